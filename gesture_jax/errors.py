@@ -1,0 +1,40 @@
+"""Typed errors a user can cause, each naming the file (or flag) and the problem.
+
+``str(err)`` is ``"<file>: <what is wrong>"``; the CLI prints ``error: <str(err)>`` and exits 2.
+"""
+from __future__ import annotations
+
+import os
+
+
+class GestureError(Exception):
+    """Base class: a problem with something the user handed us (not a bug in gesture-jax)."""
+
+    def __init__(self, path: str | os.PathLike | None, problem: str):
+        self.path = None if path is None else os.fspath(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+
+class AudioError(GestureError):
+    """Unreadable, empty, non-finite or too-short audio."""
+
+
+class BvhError(GestureError):
+    """Malformed BVH file or a skeleton that does not match."""
+
+
+class DatasetError(GestureError):
+    """Missing pairs, empty splits, missing folders, mismatched lengths."""
+
+
+class ConfigError(GestureError):
+    """Unknown key, wrong type or impossible value in a config."""
+
+
+class WorkdirError(GestureError):
+    """A work directory with no trained run, or one made by a different config."""
+
+
+class TrainingDivergedError(GestureError):
+    """A non-finite loss during training (names the stage, epoch and seed)."""
