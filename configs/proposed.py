@@ -1,0 +1,11 @@
+"""The proposed system's configuration: `--config configs/proposed.py:VARIANT`.
+
+Variants: mfcc (default), pros, spectro, mfcc_pros, spectro_pros, mfcc_spectro, mfcc_spectro_pros
+(speech features, paper Table 1), iva19_code (the authors' code values), smoke (tiny, for tests and
+the CPU demo). Every field, its value and its source are listed in `gesture_jax/config.py`.
+"""
+from gesture_jax import config
+
+
+def get_config(variant: str = "mfcc"):
+    return config.get_config("proposed", variant)

@@ -1,0 +1,146 @@
+"""``gesture-jax`` command line: parse flags and the config, call the library, report errors.
+
+Errors a user can cause (bad file, bad flag, bad config) print one line
+``error: <file>: <what is wrong>`` on stderr and exit with status 2, without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from gesture_jax.errors import ConfigError, GestureError
+
+
+def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
+    """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (flax-examples style)."""
+    rest, overrides, i = [], {}, 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("--config."):
+            key, eq, value = arg[len("--config."):].partition("=")
+            if not eq:
+                if i + 1 >= len(argv):
+                    raise ConfigError(arg, "needs a value")
+                value = argv[i + 1]
+                i += 1
+            overrides[key] = value
+        else:
+            rest.append(arg)
+        i += 1
+    return rest, overrides
+
+
+def resolve_config(spec: str, overrides: dict[str, str]):
+    """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides, validate, lock."""
+    from gesture_jax import config as config_lib
+    config = config_lib.load(spec)
+    config_lib.apply_overrides(config, overrides)
+    config_lib.validate(config)
+    config.lock()
+    return config
+
+
+def _cmd_synth(args) -> None:
+    from gesture_jax import synthetic
+    out = synthetic.write_corpus(args.out, utterances=args.utterances, seed=args.seed)
+    print(f"wrote a synthetic corpus of {args.utterances} utterances to {out}")
+
+
+def _cmd_train(args) -> None:
+    from gesture_jax import train
+    config = resolve_config(args.config, args.overrides)
+    train.fit(config, args.workdir)
+    print(f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in {args.workdir}")
+
+
+def _cmd_evaluate(args) -> None:
+    from gesture_jax import evaluate
+    report = evaluate.evaluate(args.workdir)
+    print(evaluate.markdown_table([report]))
+    print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
+
+
+def _cmd_generate(args) -> None:
+    from gesture_jax import generate
+    paths = generate.generate_files(args.workdir, args.audio, args.out, seed_index=args.seed_index,
+                                    smooth=args.smooth, video=not args.no_video)
+    for p in paths:
+        print(f"wrote {p}")
+
+
+def _cmd_demo(args) -> None:
+    from gesture_jax import demo
+    demo.run(args.workdir, utterances=args.utterances, seeds=args.seeds)
+
+
+def _cmd_bench(args) -> None:
+    from gesture_jax import bench
+    bench.main(quick=args.quick, out=args.out)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gesture-jax", description="Speech-driven 3D gesture generation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("synth", help="write a synthetic speech + motion corpus (generic layout)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--utterances", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("train", help="train a config (N seeds together); resumes an existing workdir",
+                       epilog="Override any config field with --config.a.b=value.")
+    p.add_argument("--config", required=True, help="FILE.py:variant, e.g. configs/proposed.py:mfcc")
+    p.add_argument("--workdir", required=True)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser("evaluate", help="evaluate a trained workdir on its test split")
+    p.add_argument("--workdir", required=True)
+    p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("generate", help="speech audio → gestures (PREFIX.npy, .bvh, .mp4)")
+    p.add_argument("--workdir", required=True)
+    p.add_argument("--audio", required=True)
+    p.add_argument("--out", required=True, help="output prefix")
+    p.add_argument("--seed-index", type=int, default=0)
+    p.add_argument("--smooth", action="store_true", help="Savitzky–Golay smoothing (as the authors' demo)")
+    p.add_argument("--no-video", action="store_true", help="skip the MP4")
+    p.set_defaults(func=_cmd_generate)
+
+    p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")
+    p.add_argument("--workdir", default="demo_run")
+    p.add_argument("--utterances", type=int, default=None)
+    p.add_argument("--seeds", type=int, default=None)
+    p.set_defaults(func=_cmd_demo)
+
+    p = sub.add_parser("bench", help="performance benchmarks → JSON")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", default=None)
+    p.set_defaults(func=_cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        argv, overrides = _split_config_overrides(argv)
+        args = build_parser().parse_args(argv)
+        if overrides and args.command != "train":
+            raise ConfigError(f"--config.{next(iter(overrides))}", f"config overrides only apply to train")
+        args.overrides = overrides
+        with warnings.catch_warnings():
+            warnings.simplefilter("default")
+            args.func(args)
+    except GestureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; rerun the same command to resume from the last checkpoint", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

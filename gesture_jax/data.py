@@ -1,0 +1,347 @@
+"""Datasets: layouts and splits, cached per-file features, and lazy 61-frame context windows.
+
+A training example is one motion frame and the speech features of the 61 frames centred on it
+(±``context``). Windows are never materialised: each file's features are stored once, padded with
+``context`` copies of the feature vector of silence on both sides, all files concatenated into one
+array, and :func:`gather_windows` slices windows by start index inside jit. Memory therefore stays
+O(frames × dims) however large the corpus.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import hashlib
+import json
+import multiprocessing
+import re
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from gesture_jax import audio, bvh, motion
+from gesture_jax.errors import DatasetError
+from gesture_jax.fileio import atomic_path
+
+CACHE_VERSION = 1
+SPLITS = ("train", "dev", "test")
+
+
+@dataclasses.dataclass(frozen=True)
+class Pair:
+    """One recording: its speech audio and its motion capture."""
+
+    name: str
+    audio: Path
+    motion: Path
+
+
+# ----------------------------------------------------------------------------- layouts and splits
+
+def _resolve_inside(root: Path, relative: str, split_file: Path) -> Path:
+    """A path from a split file, refused if it escapes the dataset root."""
+    candidate = (root / relative).resolve()
+    if root.resolve() not in candidate.parents and candidate != root.resolve():
+        raise DatasetError(split_file, f"entry {relative!r} points outside the dataset root")
+    return candidate
+
+
+def _pairs_by_stem(audio_dir: Path, motion_dir: Path, pattern: str = r".+") -> list[Pair]:
+    """Match ``NAME.wav`` (or .flac/.mp3) with ``NAME.bvh``; a file without its partner is an error."""
+    audio_files = {p.stem: p for ext in ("wav", "flac", "mp3") for p in audio_dir.glob(f"*.{ext}")
+                   if re.fullmatch(pattern, p.stem)}
+    motion_files = {p.stem: p for p in motion_dir.glob("*.bvh") if re.fullmatch(pattern, p.stem)}
+    for stem in sorted(set(audio_files) - set(motion_files)):
+        raise DatasetError(audio_files[stem], f"has no motion file {stem}.bvh in {motion_dir}")
+    for stem in sorted(set(motion_files) - set(audio_files)):
+        raise DatasetError(motion_files[stem], f"has no audio file {stem}.wav in {audio_dir}")
+    return [Pair(stem, audio_files[stem], motion_files[stem]) for stem in sorted(audio_files)]
+
+
+def _takeuchi_pairs(root: Path) -> list[Pair]:
+    """``speech/audio{ID}.wav`` + ``motion/gesture{ID}.bvh`` (Takeuchi et al. 2017)."""
+    audio_files = {int(m.group(1)): p for p in (root / "speech").glob("audio*.wav")
+                   if (m := re.fullmatch(r"audio(\d+)", p.stem))}
+    motion_files = {int(m.group(1)): p for p in (root / "motion").glob("gesture*.bvh")
+                    if (m := re.fullmatch(r"gesture(\d+)", p.stem))}
+    for i in sorted(set(audio_files) ^ set(motion_files)):
+        have = audio_files.get(i) or motion_files.get(i)
+        raise DatasetError(have, f"recording {i} has no {'motion' if i in audio_files else 'audio'} partner")
+    return [Pair(str(i), audio_files[i], motion_files[i]) for i in sorted(audio_files)]
+
+
+def _takeuchi_split(pairs: list[Pair]) -> dict[str, list[Pair]]:
+    """The authors' ID split: train 20..1091; dev 1093..1181 odd; test 1094..1182 even."""
+    out = {s: [] for s in SPLITS}
+    for p in pairs:
+        i = int(p.name)
+        if 20 <= i <= 1091:
+            out["train"].append(p)
+        elif 1093 <= i <= 1181 and i % 2 == 1:
+            out["dev"].append(p)
+        elif 1094 <= i <= 1182 and i % 2 == 0:
+            out["test"].append(p)
+    return out
+
+
+def discover(root: str | Path, layout: str) -> list[Pair]:
+    """All recordings of a dataset folder in the given layout, sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise DatasetError(root, "dataset folder does not exist")
+    if layout == "takeuchi":
+        pairs = _takeuchi_pairs(root)
+    elif layout == "trinity":
+        audio_dir = root / "Audio" if (root / "Audio").is_dir() else root
+        motion_dir = root / "Motion" if (root / "Motion").is_dir() else root
+        pairs = _pairs_by_stem(audio_dir, motion_dir, r"Recording_\d+")
+    elif layout == "generic":
+        pairs = _pairs_by_stem(root, root)
+    else:
+        raise DatasetError(root, f"unknown layout {layout!r} (valid: generic, takeuchi, trinity)")
+    if not pairs:
+        raise DatasetError(root, f"no audio/motion pairs found for layout {layout!r}")
+    return pairs
+
+
+def split(pairs: list[Pair], data_config, root: str | Path) -> dict[str, list[Pair]]:
+    """Train/dev/test lists: a split file, the Takeuchi ID rule, or a seeded ratio split."""
+    root = Path(root)
+    split_file = Path(data_config.split_file) if data_config.split_file else root / "split.json"
+    if data_config.split_file and not split_file.is_absolute():
+        split_file = root / split_file
+    if data_config.split_file or (data_config.layout != "takeuchi" and split_file.is_file()):
+        out = _read_split_file(split_file, pairs, root)
+    elif data_config.layout == "takeuchi":
+        out = _takeuchi_split(pairs)
+    else:
+        order = np.random.default_rng(data_config.split_seed).permutation(len(pairs))
+        n_test = int(round(len(pairs) * data_config.test_fraction))
+        n_dev = int(round(len(pairs) * data_config.dev_fraction))
+        if len(pairs) >= 3:
+            n_test, n_dev = max(n_test, 1), max(n_dev, 1)
+        shuffled = [pairs[i] for i in order]
+        out = {"test": shuffled[:n_test], "dev": shuffled[n_test:n_test + n_dev],
+               "train": shuffled[n_test + n_dev:]}
+    for name in ("train",):
+        if not out[name]:
+            raise DatasetError(split_file if split_file.is_file() else root, f"the {name} split is empty")
+    return out
+
+
+def _read_split_file(split_file: Path, pairs: list[Pair], root: Path) -> dict[str, list[Pair]]:
+    """``{"train": [...], "dev": [...], "test": [...]}`` of recording names (or relative stems)."""
+    if not split_file.is_file():
+        raise DatasetError(split_file, "split file does not exist")
+    try:
+        spec = json.loads(split_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(split_file, f"not valid JSON ({exc})") from None
+    if not isinstance(spec, dict) or not set(spec) <= set(SPLITS) or "train" not in spec:
+        raise DatasetError(split_file, 'must be an object with keys "train", "dev", "test"')
+    by_name = {p.name: p for p in pairs}
+    out: dict[str, list[Pair]] = {s: [] for s in SPLITS}
+    for split_name, names in spec.items():
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise DatasetError(split_file, f"{split_name!r} must be a list of recording names")
+        for n in names:
+            _resolve_inside(root, n, split_file)
+            if n not in by_name:
+                raise DatasetError(split_file, f"{split_name} entry {n!r} has no audio/motion pair")
+            out[split_name].append(by_name[n])
+    return out
+
+
+# ----------------------------------------------------------------------------- per-file features
+
+def _feature_settings(data_config) -> dict:
+    return {"features": data_config.features, "faithful_mfcc": bool(data_config.faithful_mfcc),
+            "fps": float(data_config.fps), "resample": data_config.resample,
+            "root_translation": bool(data_config.root_translation), "version": CACHE_VERSION}
+
+
+def cache_key(pair: Pair, settings: dict, noise_seed: int | None) -> str:
+    """Hash of both files' bytes and every setting that changes the features: a stale cache can't match."""
+    h = hashlib.sha256()
+    for path in (pair.audio, pair.motion):
+        h.update(path.read_bytes())
+    h.update(json.dumps({**settings, "noise_seed": noise_seed}, sort_keys=True).encode())
+    return h.hexdigest()[:32]
+
+
+def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[str, np.ndarray]:
+    """Speech features, motion features (pos+vel) and the silence vector of one recording.
+
+    Both streams are cut to the shorter length; a difference above ``max_length_mismatch_s`` warns
+    and one where the shorter stream is under half of the longer is refused.
+    """
+    signal, sr = audio.load(pair.audio)
+    if noise_seed is not None:
+        signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
+    speech = audio.features(signal, sr, settings["features"], faithful_mfcc=settings["faithful_mfcc"])
+    silence = audio.silence(settings["features"], sr, faithful_mfcc=settings["faithful_mfcc"])
+    clip = bvh.read(pair.motion)
+    moves = motion.clip_features(clip, fps=settings["fps"], root_translation=settings["root_translation"],
+                                 method=settings["resample"])
+    n_speech, n_motion = len(speech), len(moves)
+    shorter, longer = min(n_speech, n_motion), max(n_speech, n_motion)
+    if shorter < 1:
+        raise DatasetError(pair.audio if n_speech < 1 else pair.motion, "too short: no complete 50 ms frame")
+    if shorter < 0.5 * longer:
+        raise DatasetError(pair.motion, f"audio ({n_speech / settings['fps']:.2f} s) and motion "
+                                        f"({n_motion / settings['fps']:.2f} s) lengths differ too much")
+    return {"speech": speech[:shorter].astype(np.float32), "motion": moves[:shorter].astype(np.float32),
+            "silence": silence.astype(np.float32),
+            "mismatch_s": np.float64(abs(n_speech - n_motion) / settings["fps"]),
+            "joint_names": np.array(clip.joint_names), "parents": clip.parents}
+
+
+def _extract_cached(args) -> dict[str, np.ndarray]:
+    pair, settings, noise_seed, cache_dir = args
+    if cache_dir is None:
+        return extract(pair, settings, noise_seed)
+    path = Path(cache_dir) / f"{cache_key(pair, settings, noise_seed)}.npz"
+    if path.is_file():
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                return {k: f[k] for k in f.files}
+        except (OSError, ValueError, EOFError):
+            path.unlink()  # a damaged cache entry is recomputed, never trusted
+    item = extract(pair, settings, noise_seed)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **item)
+    return item
+
+
+def extract_all(jobs: list[tuple[Pair, int | None]], data_config, cache_dir: Path | None,
+                desc: str = "features") -> list[dict[str, np.ndarray]]:
+    """Extract (or load cached) features for many recordings, in worker processes if configured."""
+    settings = _feature_settings(data_config)
+    args = [(pair, settings, seed, None if cache_dir is None else str(cache_dir)) for pair, seed in jobs]
+    if data_config.workers > 0 and len(args) > 1:
+        ctx = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(data_config.workers, mp_context=ctx) as pool:
+            items = list(tqdm(pool.map(_extract_cached, args), total=len(args), desc=desc, leave=False))
+    else:
+        items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False)]
+    for (pair, _), item in zip(jobs, items):
+        if float(item["mismatch_s"]) > data_config.max_length_mismatch_s:
+            warnings.warn(f"{pair.motion}: audio and motion lengths differ by {float(item['mismatch_s']):.2f} s; "
+                          "cut to the shorter", RuntimeWarning, stacklevel=2)
+    return items
+
+
+# ----------------------------------------------------------------------------- windows
+
+@dataclasses.dataclass(frozen=True)
+class WindowedSet:
+    """Recordings of one split, ready for windowed training and per-file evaluation.
+
+    ``padded`` holds every file's features with ``context`` silence frames on both sides,
+    concatenated; the window of motion frame i is ``padded[starts[i] : starts[i] + 2*context + 1]``.
+    """
+
+    names: tuple[str, ...]
+    padded: np.ndarray  # (sum(T_f + 2*context), D) float32
+    starts: np.ndarray  # (N,) int32
+    motion: np.ndarray  # (N, J*6) float32, interleaved [x, y, z, vx, vy, vz] per joint
+    lengths: np.ndarray  # (F,) frames per file
+    context: int
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.starts.shape[0])
+
+    @property
+    def width(self) -> int:
+        return 2 * self.context + 1
+
+    def file_slices(self) -> list[slice]:
+        """Row ranges of each file in ``motion`` / ``starts``."""
+        ends = np.cumsum(self.lengths)
+        return [slice(int(e - n), int(e)) for e, n in zip(ends, self.lengths)]
+
+
+def build_windowed_set(names: list[str], items: list[dict[str, np.ndarray]], context: int) -> WindowedSet:
+    """Pad each file with its silence vector, concatenate, and record one window start per frame."""
+    padded_parts, starts, offset = [], [], 0
+    for item in items:
+        speech, silence = item["speech"], item["silence"]
+        pad = np.repeat(silence[None, :], context, axis=0)
+        padded_parts.append(np.concatenate([pad, speech, pad]))
+        starts.append(offset + np.arange(len(speech), dtype=np.int64))
+        offset += len(speech) + 2 * context
+    dim = items[0]["speech"].shape[1]
+    motion_dim = items[0]["motion"].shape[1]
+    return WindowedSet(
+        names=tuple(names),
+        padded=np.concatenate(padded_parts) if padded_parts else np.zeros((0, dim), np.float32),
+        starts=np.concatenate(starts).astype(np.int32) if starts else np.zeros((0,), np.int32),
+        motion=np.concatenate([i["motion"] for i in items]) if items else np.zeros((0, motion_dim), np.float32),
+        lengths=np.array([len(i["speech"]) for i in items], dtype=np.int64),
+        context=context,
+    )
+
+
+def pad_sequence(speech: np.ndarray, silence: np.ndarray, context: int) -> np.ndarray:
+    """One file's features padded with ``context`` silence frames on both sides."""
+    pad = np.repeat(np.asarray(silence, np.float32)[None, :], context, axis=0)
+    return np.concatenate([pad, np.asarray(speech, np.float32), pad])
+
+
+def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Array:
+    """``(B,)`` window starts → ``(B, width, D)`` windows, sliced inside jit (no materialised copy)."""
+    offsets = jnp.arange(width, dtype=starts.dtype)
+    return padded[starts[:, None] + offsets[None, :]]
+
+
+# ----------------------------------------------------------------------------- the whole dataset
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+    """All splits of one dataset under one feature configuration."""
+
+    splits: dict[str, WindowedSet]
+    skeleton: bvh.Clip  # the training skeleton (first training file, first frame)
+    feature_dim: int
+    motion_dim: int
+
+
+def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
+    """Discover, split, extract (cached) and window a dataset described by ``config.data``."""
+    root = Path(data_config.root) if data_config.root else None
+    if root is None:
+        raise DatasetError("config.data.root", "no dataset folder given (--config.data.root=DIR)")
+    pairs = discover(root, data_config.layout)
+    parts = split(pairs, data_config, root)
+    skeleton = bvh.read(parts["train"][0].motion)
+    skeleton = dataclasses.replace(skeleton, values=skeleton.values[:1])
+    sets = {}
+    for name in SPLITS:
+        jobs = [(p, None) for p in parts[name]]
+        names = [p.name for p in parts[name]]
+        if name == "train" and data_config.augment_noise:
+            jobs += [(p, i) for i, p in enumerate(parts[name])]
+            names += [f"{p.name}+noise" for p in parts[name]]
+        if not jobs:
+            sets[name] = None
+            continue
+        items = extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
+        for (pair, _), item in zip(jobs, items):
+            _check_skeleton(skeleton, pair, item)
+        sets[name] = build_windowed_set(names, items, data_config.context)
+    train = sets["train"]
+    return Dataset(splits=sets, skeleton=skeleton, feature_dim=int(train.padded.shape[1]),
+                   motion_dim=int(train.motion.shape[1]))
+
+
+def _check_skeleton(skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray]) -> None:
+    """Every recording must share the training skeleton (joint names and hierarchy)."""
+    names, parents = [str(n) for n in item["joint_names"]], [int(p) for p in item["parents"]]
+    if names != skeleton.joint_names or parents != [int(p) for p in skeleton.parents]:
+        raise DatasetError(pair.motion, "has a different skeleton from the first training file "
+                                        f"({len(names)} vs {len(skeleton.joints)} nodes)")

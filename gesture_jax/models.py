@@ -1,0 +1,250 @@
+"""Flax linen modules: the speech network (SpeechE / baseline) and the motion denoising autoencoder.
+
+Keras conventions of the authors' code are kept: glorot-uniform kernels, zero biases, BatchNorm
+momentum 0.99 / epsilon 1e-3 with statistics over batch × time for the per-frame layers, and a Keras
+GRU with ``reset_after=False`` and an orthogonal recurrent kernel. (Keras rescales the batch
+variance by n / (n − 1) before updating its moving variance; flax does not. With n = batch × 61 or
+n = batch ≥ 128 the difference is below 1 %.)
+
+The GRU's input projection is split from its recurrence, so at inference the per-frame stack and
+the projection run once per frame of a sequence and only the recurrence runs per 61-frame window
+(``SpeechEncoder.frame_projections``, ``SpeechEncoder.from_projections``, ``encode_sequence``).
+"""
+from __future__ import annotations
+
+from typing import Any, Callable, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import linen as nn
+
+Array = jax.Array
+Dtype = Any
+
+GATES = ("sigmoid", "hard_sigmoid")
+DAE_INITS = ("glorot", "iva19_code")
+WINDOW = 61  # 30 past + current + 30 future frames
+
+glorot_uniform = nn.initializers.glorot_uniform()
+zeros = nn.initializers.zeros
+
+
+def hard_sigmoid(x: Array) -> Array:
+    """Keras 2.2 ``hard_sigmoid``: clip(0.2·x + 0.5, 0, 1)."""
+    return jnp.clip(0.2 * x + 0.5, 0.0, 1.0)
+
+
+def recurrent_activation(gate: str) -> Callable[[Array], Array]:
+    """The GRU gate nonlinearity by name: "sigmoid" (Keras 2.3) or "hard_sigmoid" (Keras 2.2)."""
+    if gate == "sigmoid":
+        return jax.nn.sigmoid
+    if gate == "hard_sigmoid":
+        return hard_sigmoid
+    raise ValueError(f"unknown GRU gate {gate!r} (valid: {', '.join(GATES)})")
+
+
+def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
+                   gate: str = "sigmoid") -> Array:
+    """One Keras GRU step (``reset_after=False``) from a precomputed input projection.
+
+    ``x_proj`` = x W + b, laid out [z | r | h̃] like the Keras kernel (…, 3H); ``recurrent_kernel``
+    is U (H, 3H) in the same layout; ``h`` is the previous state (…, H). Returns the new state.
+    """
+    act = recurrent_activation(gate)
+    n = h.shape[-1]
+    xz, xr, xh = x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]
+    rec = h @ recurrent_kernel[:, :2 * n]
+    z = act(xz + rec[..., :n])
+    r = act(xr + rec[..., n:])
+    candidate = jnp.tanh(xh + (r * h) @ recurrent_kernel[:, 2 * n:])
+    return z * h + (1.0 - z) * candidate
+
+
+class KerasGRU(nn.Module):
+    """Keras GRU layer (``reset_after=False``) returning the last state.
+
+    Parameters: ``input/kernel`` (D, 3H) glorot-uniform, ``input/bias`` (3H,) zero,
+    ``recurrent_kernel`` (H, 3H) orthogonal; gate order [z, r, h̃] as in Keras.
+    """
+
+    features: int
+    gate: str = "sigmoid"
+    dtype: Optional[Dtype] = None
+    param_dtype: Dtype = jnp.float32
+
+    def setup(self):
+        recurrent_activation(self.gate)  # validate the name early
+        self.input = nn.Dense(3 * self.features, kernel_init=glorot_uniform, bias_init=zeros,
+                              dtype=self.dtype, param_dtype=self.param_dtype)
+        self.recurrent_kernel = self.param("recurrent_kernel", nn.initializers.orthogonal(),
+                                           (self.features, 3 * self.features), self.param_dtype)
+
+    def project(self, x: Array) -> Array:
+        """Input projection x W + b for every frame at once: (…, D) → (…, 3H)."""
+        return self.input(x)
+
+    def recur(self, x_proj: Array) -> Array:
+        """Scan the recurrence over projected frames (B, T, 3H) from a zero state → (B, H)."""
+        dtype = self.dtype or x_proj.dtype
+        u = self.recurrent_kernel.astype(dtype)
+        x_proj = x_proj.astype(dtype)
+
+        def step(h, xp):
+            return keras_gru_step(u, h, xp, self.gate), None
+
+        h0 = jnp.zeros(x_proj.shape[:-2] + (self.features,), dtype)
+        h_last, _ = jax.lax.scan(step, h0, jnp.moveaxis(x_proj, -2, 0))
+        return h_last
+
+    def __call__(self, x: Array) -> Array:
+        """Sequence (B, T, D) → last state (B, H)."""
+        return self.recur(self.project(x))
+
+
+class SpeechEncoder(nn.Module):
+    """Speech network (SpeechE, and the baseline with ``out_dim`` = 384): (B, 61, D) → (B, out_dim).
+
+    3 × [per-frame Dense(hidden) → BatchNorm → ReLU → Dropout] → GRU(hidden), last state →
+    BatchNorm → ReLU → Dropout → Dense(out_dim). Dropout draws from the "dropout" rng collection;
+    BatchNorm statistics live in "batch_stats".
+    """
+
+    out_dim: int
+    hidden: int = 256
+    dropout: float = 0.1
+    gate: str = "sigmoid"
+    dtype: Optional[Dtype] = None
+    param_dtype: Dtype = jnp.float32
+
+    def setup(self):
+        def dense(features):
+            return nn.Dense(features, kernel_init=glorot_uniform, bias_init=zeros,
+                            dtype=self.dtype, param_dtype=self.param_dtype)
+
+        def batch_norm():
+            return nn.BatchNorm(momentum=0.99, epsilon=1e-3, dtype=self.dtype,
+                                param_dtype=self.param_dtype)
+
+        self.frame_dense = [dense(self.hidden) for _ in range(3)]
+        self.frame_bn = [batch_norm() for _ in range(3)]
+        self.gru = KerasGRU(self.hidden, self.gate, dtype=self.dtype, param_dtype=self.param_dtype)
+        self.head_bn = batch_norm()
+        self.out = dense(self.out_dim)
+        self.drop = nn.Dropout(self.dropout)
+
+    def _project(self, x: Array, train: bool) -> Array:
+        """Per-frame stack and GRU input projection: (…, D) → (…, 3H)."""
+        for dense, bn in zip(self.frame_dense, self.frame_bn):
+            x = bn(dense(x), use_running_average=not train)
+            x = self.drop(nn.relu(x), deterministic=not train)
+        return self.gru.project(x)
+
+    def frame_projections(self, frames: Array) -> Array:
+        """Inference-mode projections of single frames: (T, D) → (T, 3H), one per frame."""
+        return self._project(frames, train=False)
+
+    def from_projections(self, proj_windows: Array, train: bool = False) -> Array:
+        """GRU recurrence and output head on projected windows: (B, 61, 3H) → (B, out_dim)."""
+        h = self.head_bn(self.gru.recur(proj_windows), use_running_average=not train)
+        h = self.drop(nn.relu(h), deterministic=not train)
+        return self.out(h)
+
+    def __call__(self, x: Array, train: bool) -> Array:
+        """Context windows (B, 61, D) → outputs (B, out_dim)."""
+        return self.from_projections(self._project(x, train), train=train)
+
+
+def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
+                    window: int = WINDOW, batch_size: Optional[int] = None) -> Array:
+    """Inference outputs for every window of a padded sequence: (T + window − 1, D) → (T, out_dim).
+
+    Window t covers padded frames t … t + window − 1. Frame projections are computed once per
+    frame and gathered into windows; only the recurrence and head run per window. ``batch_size``
+    bounds memory by running the windows in chunks under ``lax.map`` (None: all at once).
+    Equal to ``model.apply(variables, windows, train=False)``; jit-friendly (static shapes).
+    """
+    proj = model.apply(variables, padded_frames, method="frame_projections")
+    n = proj.shape[0] - window + 1
+    if n < 1:
+        raise ValueError(f"need at least {window} padded frames, got {proj.shape[0]}")
+    size = n if batch_size is None else min(batch_size, n)
+    chunks = -(-n // size)
+    starts = jnp.minimum(jnp.arange(chunks * size), n - 1).reshape(chunks, size)
+    offsets = jnp.arange(window)
+
+    def run(chunk_starts):
+        windows = proj[chunk_starts[:, None] + offsets]
+        return model.apply(variables, windows, method="from_projections")
+
+    out = jax.lax.map(run, starts)
+    return out.reshape(chunks * size, -1)[:n]
+
+
+class _DropoutTanhDense(nn.Module):
+    """Dropout on the input, then tanh(x W + b); width from the call or from an existing kernel."""
+
+    rate: float
+    kernel_init: Callable
+    dtype: Optional[Dtype] = None
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: Array, train: bool, features: Optional[int] = None) -> Array:
+        if features is None:
+            if not self.has_variable("params", "kernel"):
+                raise ValueError("MotionAutoencoder.decode needs out_dim (or initialised params)")
+            features = self.get_variable("params", "kernel").shape[-1]
+        x = nn.Dropout(self.rate, deterministic=not train)(x)
+        kernel = self.param("kernel", self.kernel_init, (x.shape[-1], features), self.param_dtype)
+        bias = self.param("bias", zeros, (features,), self.param_dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        return jnp.tanh(x @ kernel + bias)
+
+
+class MotionAutoencoder(nn.Module):
+    """Denoising autoencoder: MotionE = tanh(Dense(code_size)), MotionD = tanh(Dense(out_dim)).
+
+    Untied weights. ``input_dropout`` is applied to the input of both layers in training (the
+    authors' code: keep 0.9 → 0.1). ``init_scheme`` (``init`` would shadow ``Module.init``):
+    "glorot" (glorot-uniform) or "iva19_code" (U(±2·√(6/(fan_in+fan_out))), the authors' code).
+    Biases start at zero. Input noise is added
+    by the training step, not here.
+    """
+
+    code_size: int
+    out_dim: Optional[int] = None
+    input_dropout: float = 0.0
+    init_scheme: str = "glorot"
+    dtype: Optional[Dtype] = None
+    param_dtype: Dtype = jnp.float32
+
+    def setup(self):
+        if self.init_scheme not in DAE_INITS:
+            raise ValueError(f"unknown DAE init_scheme {self.init_scheme!r} "
+                             f"(valid: {', '.join(DAE_INITS)})")
+        scale = 1.0 if self.init_scheme == "glorot" else 4.0  # limit √(3·scale / fan_avg)
+        kernel_init = nn.initializers.variance_scaling(scale, "fan_avg", "uniform")
+        layer = dict(rate=self.input_dropout, kernel_init=kernel_init, dtype=self.dtype,
+                     param_dtype=self.param_dtype)
+        self.motion_e = _DropoutTanhDense(**layer)
+        self.motion_d = _DropoutTanhDense(**layer)
+
+    def encode(self, x: Array, train: bool) -> Array:
+        """MotionE: motion (…, dim) → code (…, code_size) in (−1, 1)."""
+        return self.motion_e(x, train, self.code_size)
+
+    def decode(self, z: Array, train: bool) -> Array:
+        """MotionD: code (…, code_size) → motion (…, out_dim) in (−1, 1)."""
+        return self.motion_d(z, train, self.out_dim)
+
+    def __call__(self, x: Array, train: bool) -> Array:
+        """Reconstruction decode(encode(x)); out_dim defaults to x's last dimension."""
+        return self.motion_d(self.encode(x, train), train, self.out_dim or x.shape[-1])
+
+
+def kernel_l2(params) -> Array:
+    """Σ ‖W‖² / 2 over every leaf named "kernel" (the authors' DAE weight regulariser)."""
+    leaves = jax.tree_util.tree_flatten_with_path(params)[0]
+    terms = [jnp.sum(jnp.square(leaf)) / 2 for path, leaf in leaves
+             if getattr(path[-1], "key", None) == "kernel"]
+    return sum(terms, jnp.zeros(()))

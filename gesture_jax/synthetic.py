@@ -1,0 +1,390 @@
+"""A synthetic speech + gesture corpus in the real file formats (the embedded default data set).
+
+What it contains
+----------------
+``write_corpus(out_dir)`` writes ``uttNNN.wav`` (mono 16-bit PCM, 16 kHz) + ``uttNNN.bvh`` pairs
+and ``split.json`` (``{"train": [...], "dev": [...], "test": [...]}``, names without extension).
+The BVH files alternate between 24 and 60 fps so that resampling to 20 fps is always exercised;
+each pair has exactly the same duration (a whole number of audio samples and of motion frames).
+
+*Skeleton* (``skeleton()``): 64 nodes like the paper's (51 joints + 13 End Sites), Y up, facing
++Z, the character's left on +X, centimetres, about 170 cm tall with the hips 95 cm above the
+ground. The root ``Hips`` has ``Xposition Yposition Zposition Zrotation Xrotation Yrotation``; every
+other joint ``Zrotation Xrotation Yrotation`` (local R = Rz·Rx·Ry). Spine, Spine1-3, Neck, Head;
+per side Shoulder, Arm, ForeArm, Hand, five fingers of three segments each; UpLeg, Leg, Foot.
+Zero rotations give a **T-pose** (arms along ±X, the usual mocap bind pose); the relaxed arms-down
+pose of the motion comes from the rotation channels (arm Zrotation about ∓75°).
+
+*Audio* (``utterance``): a source-filter voice. A glottal pulse train follows an F0 contour
+(speaker base 100-160 Hz, phrase declination, pitch accents, kept within 92-245 Hz); each syllable
+(3-6 per second) gets its own vowel formants (three resonances) and a rise-fall amplitude envelope;
+some syllables start with a band-passed noise burst (a fricative). Phrases last 1-4 s and are
+separated by 0.3-1.0 s pauses (only a faint noise floor). Peak-normalised to 0.5.
+
+*Motion*: generated from the **same latent plan** that made the sound, never from audio features:
+
+- arm lift (shoulder/arm raise, elbow flexion, hands opening) follows each phrase's energy, with the
+  motion leading the sound by 0.2-0.4 s (per utterance);
+- beat strokes (a quick forearm and wrist flick) land on the stressed (louder) syllables;
+- head nods on pitch accents;
+- gesticulation (smooth random arm paths) scaled by the phrase envelope, idle sway of spine and arms
+  in the pauses, small smooth noise on every joint, a nearly still root, static legs;
+- per-utterance style: gesture amplitude, handedness (right- or left-dominant), rest-pose offsets,
+  lead time, and an *arousal* level that both enlarges pitch accents / speeds up syllables and
+  enlarges gestures.
+
+Why it is learnable (but not trivial)
+-------------------------------------
+Everything that moves the arms and head is audible: phrase onsets and offsets are loudness
+changes, stressed syllables are louder, accents are pitch peaks, and the lead (≤ 0.4 s) lies inside
+the model's 1.5 s future context. What is not audible - gesticulation paths, handedness, rest-pose
+offsets, noise - is irreducible error, as in real data, so a model can beat the static mean pose
+without reaching zero error. Hand speed correlates clearly with the loudness envelope once the
+motion is shifted by the lead (see tests/test_synthetic.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import soundfile
+from scipy import signal as sps
+
+from gesture_jax import bvh, fileio
+from gesture_jax.errors import ConfigError
+
+HIP_HEIGHT = 95.0  # cm above the ground at zero Yposition offset (the root OFFSET is zero)
+ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
+JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
+MIN_SECONDS = 2.0  # shortest utterance: leading pause + one 1 s phrase + trailing pause
+
+# Finger segments (x along the left hand; mirrored for the right), the last one is the End Site.
+_FINGERS = (
+    ("Thumb", ((2.5, -1.0, 2.5), (3.0, -0.3, 1.2), (2.5, 0.0, 0.8), (2.2, 0.0, 0.5))),
+    ("Index", ((9.5, 0.0, 2.2), (4.0, 0.0, 0.0), (2.5, 0.0, 0.0), (2.0, 0.0, 0.0))),
+    ("Middle", ((9.5, 0.0, 0.3), (4.5, 0.0, 0.0), (3.0, 0.0, 0.0), (2.2, 0.0, 0.0))),
+    ("Ring", ((9.0, 0.0, -1.7), (4.0, 0.0, 0.0), (2.8, 0.0, 0.0), (2.0, 0.0, 0.0))),
+    ("Pinky", ((8.3, 0.0, -3.6), (3.2, 0.0, 0.0), (2.2, 0.0, 0.0), (1.8, 0.0, 0.0))),
+)
+_SIDES = (("Left", 1.0), ("Right", -1.0))  # mirror sign of X offsets and of Z/Y rotations
+
+# Vowel formants F1-F3 (Hz, adult male averages) and their bandwidths.
+_VOWELS = np.array([[730, 1090, 2440], [530, 1840, 2480], [270, 2290, 3010],
+                    [570, 840, 2410], [300, 870, 2240], [500, 1500, 2500]], dtype=np.float64)
+_BANDWIDTHS = np.array([60.0, 90.0, 150.0])
+
+
+def _skeleton_spec() -> list[tuple[str, str | None, tuple[float, float, float]]]:
+    """(name, parent, offset cm) in BVH file order; names ending in ``_End`` are End Sites."""
+    spec = [("Hips", None, (0.0, 0.0, 0.0)), ("Spine", "Hips", (0.0, 8.0, -1.0)),
+            ("Spine1", "Spine", (0.0, 10.0, 0.0)), ("Spine2", "Spine1", (0.0, 10.0, 0.0)),
+            ("Spine3", "Spine2", (0.0, 11.0, 0.0)), ("Neck", "Spine3", (0.0, 12.0, 1.0)),
+            ("Head", "Neck", (0.0, 9.0, 1.0)), ("Head_End", "Head", (0.0, 15.0, 1.0))]
+    for side, m in _SIDES:
+        spec += [(f"{side}Shoulder", "Spine3", (3.5 * m, 9.0, 0.0)),
+                 (f"{side}Arm", f"{side}Shoulder", (14.0 * m, 0.0, 0.0)),
+                 (f"{side}ForeArm", f"{side}Arm", (28.0 * m, 0.0, 0.0)),
+                 (f"{side}Hand", f"{side}ForeArm", (25.0 * m, 0.0, 0.0))]
+        for finger, segments in _FINGERS:
+            parent = f"{side}Hand"
+            for i, (x, y, z) in enumerate(segments, start=1):
+                name = f"{parent}_End" if i == len(segments) else f"{side}Hand{finger}{i}"
+                spec.append((name, parent, (x * m, y, z)))
+                parent = name
+    for side, m in _SIDES:
+        spec += [(f"{side}UpLeg", "Hips", (9.0 * m, -5.0, 0.0)),
+                 (f"{side}Leg", f"{side}UpLeg", (0.0, -42.0, 0.0)),
+                 (f"{side}Foot", f"{side}Leg", (0.0, -40.0, 0.0)),
+                 (f"{side}Foot_End", f"{side}Foot", (0.0, -7.0, 14.0))]
+    return spec
+
+
+def _joints() -> tuple[bvh.Joint, ...]:
+    spec = _skeleton_spec()
+    index = {name: i for i, (name, _, _) in enumerate(spec)}
+    joints = []
+    for name, parent, offset in spec:
+        end = name.endswith("_End")
+        channels = () if end else ROOT_CHANNELS if parent is None else JOINT_CHANNELS
+        joints.append(bvh.Joint(name=name, parent=-1 if parent is None else index[parent],
+                                offset=np.array(offset, dtype=np.float64), channels=channels,
+                                is_end_site=end))
+    return tuple(joints)
+
+
+def skeleton() -> bvh.Clip:
+    """The corpus skeleton as a one-frame clip in its T-pose (zero rotations, hips at 95 cm), 20 fps."""
+    joints = _joints()
+    values = np.zeros((1, sum(len(j.channels) for j in joints)))
+    values[0, 1] = HIP_HEIGHT
+    return bvh.Clip(joints=joints, frame_time=1.0 / 20.0, values=values)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Plan:
+    """The latent controls of one utterance, shared by its audio and its motion (times in s)."""
+
+    duration: float
+    phrases: np.ndarray  # (P, 2) start, end
+    phrase_gain: np.ndarray  # (P,)
+    syllables: np.ndarray  # (S, 2) onset, end
+    voice_on: np.ndarray  # (S,) start of the voiced part (after a fricative)
+    gain: np.ndarray  # (S,) peak amplitude (phrase gain × stress gain)
+    stressed: np.ndarray  # (S,) bool
+    accent: np.ndarray  # (S,) pitch-accent height in Hz (0 = none)
+    fricative: np.ndarray  # (S,) fricative burst length (0 = none)
+    formants: np.ndarray  # (S, 3) Hz
+    f0_base: float
+    arousal: float
+
+    @property
+    def nucleus(self) -> np.ndarray:
+        """(S,) time of each syllable's loudness peak (middle of its voiced part)."""
+        return 0.5 * (self.voice_on + self.syllables[:, 1])
+
+
+def _plan(rng: np.random.Generator, duration: float) -> _Plan:
+    """Draw phrases, syllables, stress, accents, formants and speaker constants."""
+    arousal = rng.uniform(0.0, 1.0)
+    phrases = []
+    start = rng.uniform(0.3, 0.6)
+    while True:
+        end = min(start + rng.uniform(1.0, 4.0), duration - 0.3)
+        phrases.append((start, end))
+        start = end + rng.uniform(0.3, 1.0)
+        if start + 1.0 > duration - 0.3:
+            break
+    rate = rng.uniform(3.5, 5.0) + 1.0 * arousal  # syllables per second
+    syllables, phrase_of = [], []
+    for p, (s, e) in enumerate(phrases):
+        lengths = rng.uniform(0.7, 1.3, int((e - s) * rate * 1.5) + 4) / rate
+        onsets = s + np.concatenate([[0.0], np.cumsum(lengths)[:-1]])
+        ends = np.minimum(onsets + lengths, e)
+        keep = ends - onsets > 0.1
+        syllables += list(zip(onsets[keep], ends[keep]))
+        phrase_of += [p] * int(keep.sum())
+    syllables = np.array(syllables)
+    phrase_of = np.array(phrase_of)
+    n = len(syllables)
+    stressed = rng.random(n) < 0.3
+    for p in range(len(phrases)):  # at least one stressed syllable per phrase
+        members = np.flatnonzero(phrase_of == p)
+        stressed[members[rng.integers(len(members))]] = True
+    phrase_gain = rng.uniform(0.6, 1.0, len(phrases))
+    gain = phrase_gain[phrase_of] * np.where(stressed, 1.0, rng.uniform(0.4, 0.7, n))
+    f0_base = rng.uniform(100.0, 160.0)
+    has_accent = stressed & (rng.random(n) < 0.85)
+    accent = np.where(has_accent, f0_base * rng.uniform(0.15, 0.35, n) * (0.7 + 0.6 * arousal), 0.0)
+    lengths = syllables[:, 1] - syllables[:, 0]
+    fricative = np.where(rng.random(n) < 0.3, np.minimum(rng.uniform(0.05, 0.12, n), 0.4 * lengths), 0.0)
+    voice_on = syllables[:, 0] + 0.7 * fricative
+    formants = _VOWELS[rng.integers(len(_VOWELS), size=n)] * rng.uniform(0.92, 1.08, (n, 3))
+    formants *= rng.uniform(0.95, 1.15)  # speaker's vocal-tract length
+    return _Plan(duration=duration, phrases=np.array(phrases), phrase_gain=phrase_gain,
+                 syllables=syllables, voice_on=voice_on, gain=gain, stressed=stressed,
+                 accent=accent, fricative=fricative, formants=formants, f0_base=f0_base,
+                 arousal=arousal)
+
+
+def _sines(rng: np.random.Generator, t: np.ndarray, channels: int, fmin: float, fmax: float,
+           k: int = 4) -> np.ndarray:
+    """(T, channels) smooth noise: k random sinusoids per channel, about unit RMS."""
+    freq = rng.uniform(fmin, fmax, (k, channels))
+    phase = rng.uniform(0.0, 2.0 * np.pi, (k, channels))
+    return np.sin(2.0 * np.pi * freq * t[:, None, None] + phase).sum(axis=1) * math.sqrt(2.0 / k)
+
+
+def _f0_contour(rng: np.random.Generator, plan: _Plan, t: np.ndarray) -> np.ndarray:
+    """F0 (Hz) at times ``t``: declination per phrase + pitch accents + jitter, within 92-245 Hz."""
+    f0 = np.full_like(t, 0.95 * plan.f0_base)
+    for s, e in plan.phrases:
+        inside = (t >= s) & (t < e)
+        f0[inside] = plan.f0_base * (1.08 - 0.16 * (t[inside] - s) / (e - s))
+    width = rng.uniform(0.06, 0.1, len(plan.accent))
+    f0 += (plan.accent * np.exp(-0.5 * ((t[:, None] - plan.nucleus) / width) ** 2)).sum(axis=1)
+    f0 *= 1.0 + 0.015 * _sines(rng, t, 1, 3.0, 8.0)[:, 0]
+    return np.clip(f0, 92.0, 245.0)
+
+
+def _resonators(formants: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
+    """Cascade of three two-pole resonators with unit gain at DC: (b, a) for lfilter."""
+    r = np.exp(-np.pi * _BANDWIDTHS / sr)
+    a = np.array([1.0])
+    for ri, fi in zip(r, formants):
+        a = np.convolve(a, [1.0, -2.0 * ri * np.cos(2.0 * np.pi * fi / sr), ri * ri])
+    return np.array([a.sum()]), a
+
+
+def _audio(rng: np.random.Generator, plan: _Plan, n: int, sr: int) -> np.ndarray:
+    """Render the plan as a float32 signal of ``n`` samples at ``sr``, peak 0.5."""
+    t = np.arange(n) / sr
+    control = np.arange(0.0, plan.duration + 0.01, 0.005)
+    f0 = np.interp(t, control, _f0_contour(rng, plan, control))
+    pulses = np.diff(np.floor(np.cumsum(f0) / sr), prepend=0.0)
+    source = sps.lfilter([1.0], [1.0, -0.7], pulses)  # glottal spectral tilt
+    sos = sps.butter(2, [2500.0, min(7000.0, 0.45 * sr)], btype="bandpass", fs=sr, output="sos")
+    hiss = sps.sosfilt(sos, rng.standard_normal(n))
+    out = np.zeros(n)
+    bounds = np.round(np.column_stack([plan.syllables, plan.voice_on]) * sr).astype(np.int64)
+    for k, (on, end, voice) in enumerate(bounds):
+        if end - voice > 8:
+            b, a = _resonators(plan.formants[k], sr)
+            y = sps.lfilter(b, a, source[voice:end])
+            u = (np.arange(end - voice) + 0.5) / (end - voice)
+            out[voice:end] += plan.gain[k] * np.sin(np.pi * u) ** 0.7 * y / (np.std(y) + 1e-12)
+        burst = int(round(plan.fricative[k] * sr))
+        if burst > 8:
+            seg = hiss[on:on + burst]
+            out[on:on + burst] += (0.25 * plan.gain[k] * np.hanning(len(seg)) * seg
+                                   / (np.std(seg) + 1e-12))
+    out /= np.max(np.abs(out))
+    out += 3e-4 * rng.standard_normal(n)  # noise floor in the pauses
+    return (0.5 * out / np.max(np.abs(out))).astype(np.float32)
+
+
+def _bumps(t: np.ndarray, centres: np.ndarray, heights: np.ndarray, width: float) -> np.ndarray:
+    """(T,) sum of Gaussian bumps."""
+    return (heights * np.exp(-0.5 * ((t[:, None] - centres) / width) ** 2)).sum(axis=1)
+
+
+def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...], frames: int,
+            fps: float) -> np.ndarray:
+    """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls."""
+    t = np.arange(frames) / fps
+    columns = {}
+    for joint in joints:
+        for channel in joint.channels:
+            columns[joint.name, channel] = len(columns)
+    values = np.zeros((frames, len(columns)))
+
+    def add(name: str, channel: str, series: np.ndarray | float) -> None:
+        values[:, columns[name, channel]] += series
+
+    # per-utterance style
+    amp = rng.uniform(0.7, 1.2) * (0.75 + 0.5 * plan.arousal)
+    dominant = "Right" if rng.random() < 0.7 else "Left"
+    weight = {side: 1.0 if side == dominant else rng.uniform(0.25, 0.8) for side, _ in _SIDES}
+    lead = rng.uniform(0.2, 0.4)
+    beat_lead = rng.uniform(0.05, 0.12)
+
+    # latent control signals at the motion frame times
+    tau = 0.18
+    lift = np.zeros(frames)
+    for (s, e), g in zip(plan.phrases, plan.phrase_gain):
+        lift += g * 0.5 * (np.tanh((t - s + lead) / tau) - np.tanh((t - e + lead) / tau))
+    lift = np.clip(lift, 0.0, 1.0)
+    stress = plan.stressed
+    beats = _bumps(t, plan.nucleus[stress] - beat_lead, plan.gain[stress] / plan.gain.max(), 0.08)
+    flicks = _bumps(t, plan.nucleus[stress] - beat_lead + 0.04, plan.gain[stress] / plan.gain.max(),
+                    0.07)
+    nods = _bumps(t, plan.nucleus - 0.1, plan.accent / plan.f0_base, 0.12)
+    idle = 1.0 - 0.7 * lift
+
+    values += 0.4 * _sines(rng, t, values.shape[1], 0.3, 2.5)  # small noise everywhere
+    for side, m in _SIDES:
+        w = weight[side] * amp
+        gest = _sines(rng, t, 4, 0.4, 1.5) * lift[:, None] * w
+        sway = _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
+        rest_down = rng.uniform(70.0, 80.0)
+        add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-2.0, 2.0) + 4.0 * w * lift))
+        add(f"{side}Arm", "Zrotation",
+            m * (-rest_down + rng.uniform(20.0, 35.0) * w * lift + 8.0 * gest[:, 0] + 2.0 * sway[:, 0]))
+        add(f"{side}Arm", "Yrotation",
+            -m * (rng.uniform(5.0, 15.0) + rng.uniform(20.0, 35.0) * w * lift + 8.0 * gest[:, 1]
+                  + 2.0 * sway[:, 1]))
+        add(f"{side}Arm", "Xrotation", 6.0 * gest[:, 2])
+        add(f"{side}ForeArm", "Yrotation",
+            -m * (rng.uniform(10.0, 25.0) + rng.uniform(35.0, 60.0) * w * lift
+                  + rng.uniform(10.0, 18.0) * w * beats + 10.0 * gest[:, 3]))
+        add(f"{side}ForeArm", "Xrotation", rng.uniform(-10.0, 10.0) + 5.0 * gest[:, 2])
+        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-5.0, 5.0) + rng.uniform(10.0, 20.0) * w * flicks))
+        curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
+        for finger, segments in _FINGERS:
+            for i in range(1, len(segments)):
+                add(f"{side}Hand{finger}{i}", "Zrotation", -m * curl * (0.5 if finger == "Thumb" else 1.0))
+    spine = _sines(rng, t, 3, 0.08, 0.3)
+    twist = 1.0 if dominant == "Right" else -1.0
+    for name, share in (("Spine", 0.4), ("Spine1", 0.3), ("Spine2", 0.3)):
+        add(name, "Zrotation", share * 3.0 * spine[:, 0] * idle)
+        add(name, "Yrotation", share * (3.0 * spine[:, 1] * idle - 6.0 * twist * amp * lift))
+        add(name, "Xrotation", share * (2.0 * spine[:, 2] + 4.0 * amp * lift))
+    head = _sines(rng, t, 3, 0.1, 0.5)
+    add("Neck", "Xrotation", rng.uniform(-3.0, 3.0) + 0.3 * rng.uniform(4.0, 8.0) * amp * nods)
+    add("Head", "Xrotation", rng.uniform(-3.0, 5.0) + rng.uniform(8.0, 16.0) * amp * nods + 2.0 * head[:, 0])
+    add("Head", "Yrotation", 4.0 * head[:, 1])
+    add("Head", "Zrotation", 2.0 * head[:, 2])
+    for side, _ in _SIDES:  # legs stay (almost) put: undo most of the noise
+        for name in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
+            for channel in JOINT_CHANNELS:
+                values[:, columns[name, channel]] *= 0.3
+    root = _sines(rng, t, 6, 0.05, 0.25)
+    values[:, 0:6] = root * np.array([0.8, 0.2, 0.8, 0.5, 0.5, 2.0])
+    values[:, 1] += HIP_HEIGHT
+    return values
+
+
+def utterance(rng: np.random.Generator, duration_s: float, sr: int = 16000,
+              fps: float = 24) -> tuple[np.ndarray, bvh.Clip]:
+    """One synthetic utterance: (float32 mono signal at ``sr``, motion Clip at ``fps``).
+
+    The clip has ``round(duration_s * fps)`` frames and the signal ``round(frames * sr / fps)``
+    samples, so both last the same time to within half a sample (exactly, when ``duration_s`` is a
+    multiple of ``1 / gcd(sr, fps)``, as in ``write_corpus``).
+    """
+    if not duration_s >= MIN_SECONDS:
+        raise ConfigError("duration_s", f"must be at least {MIN_SECONDS} s, got {duration_s}")
+    if not (sr >= 8000 and fps > 0):
+        raise ConfigError("sr/fps", f"need sr >= 8000 Hz and fps > 0, got {sr} and {fps}")
+    frames = int(round(duration_s * fps))
+    samples = int(round(frames * sr / fps))
+    plan = _plan(rng, frames / fps)
+    audio = _audio(rng, plan, samples, sr)
+    joints = _joints()
+    return audio, bvh.Clip(joints=joints, frame_time=1.0 / fps,
+                           values=_motion(rng, plan, joints, frames, fps))
+
+
+def write_corpus(out_dir: str | os.PathLike, utterances: int = 100, seed: int = 0,
+                 min_seconds: float = 6.0, max_seconds: float = 14.0, sr: int = 16000,
+                 dev_fraction: float = 0.1, test_fraction: float = 0.1) -> Path:
+    """Write ``uttNNN.wav`` + ``uttNNN.bvh`` pairs and ``split.json`` into ``out_dir``; return it.
+
+    Even-numbered utterances are 24 fps, odd ones 60 fps. Utterance ``i`` depends only on
+    ``(seed, i)``, so a corpus is byte-identical for a seed and its first N pairs do not depend on
+    how many are written. Every file is written atomically.
+    """
+    if utterances < 1:
+        raise ConfigError("utterances", f"must be at least 1, got {utterances}")
+    if not MIN_SECONDS <= min_seconds <= max_seconds:
+        raise ConfigError("min_seconds/max_seconds",
+                          f"need {MIN_SECONDS} <= min <= max, got {min_seconds} and {max_seconds}")
+    if not (0.0 <= dev_fraction and 0.0 <= test_fraction and dev_fraction + test_fraction < 1.0):
+        raise ConfigError("dev_fraction/test_fraction",
+                          f"need two fractions >= 0 summing to < 1, got {dev_fraction} and {test_fraction}")
+    out = Path(out_dir)
+    names = [f"utt{i:03d}" for i in range(utterances)]
+    for i, name in enumerate(names):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, i)))
+        fps = 24 if i % 2 == 0 else 60
+        step = math.gcd(int(sr), fps)  # durations on a 1/step grid are whole samples and frames
+        duration = max(math.ceil(min_seconds * step),
+                       min(math.floor(max_seconds * step), round(rng.uniform(min_seconds, max_seconds) * step))) / step
+        audio, clip = utterance(rng, duration, sr=sr, fps=fps)
+        with fileio.atomic_path(out / f"{name}.wav") as tmp:
+            soundfile.write(tmp, audio, sr, subtype="PCM_16", format="WAV")
+        with fileio.atomic_path(out / f"{name}.bvh") as tmp:
+            bvh.write(clip, tmp)
+    order = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,))).permutation(utterances)
+    n_dev, n_test = (max(1, round(f * utterances)) if utterances >= 3 and f > 0 else 0
+                     for f in (dev_fraction, test_fraction))
+    if n_dev + n_test >= utterances and utterances >= 3:
+        raise ConfigError("utterances", f"{utterances} leave no training utterance with "
+                          f"dev_fraction={dev_fraction} and test_fraction={test_fraction}")
+    split = {"train": sorted(names[i] for i in order[n_dev + n_test:]),
+             "dev": sorted(names[i] for i in order[:n_dev]),
+             "test": sorted(names[i] for i in order[n_dev:n_dev + n_test])}
+    fileio.write_json(out / "split.json", split)
+    return out

@@ -1,0 +1,75 @@
+"""Layout of a work directory and the small artifacts a trained run needs besides checkpoints.
+
+```
+W/config.json          resolved config (a run refuses to resume under a different one)
+W/dataset.json         feature kind and width, joint names, fps, context, split file names
+W/normalization.json   motion normalisation statistics (mean, max-abs) from the training split
+W/skeleton.bvh         the training skeleton (one frame) for BVH export
+W/mean_pose.npy        static mean pose of the training split, (J, 3)
+W/checkpoints/<stage>/ orbax checkpoints of stacked per-seed states (dae, speech)
+W/metrics.jsonl        one JSON line per stage and epoch with per-seed losses
+W/loss.png             loss curves
+W/eval/                metrics.json, metrics.md, histograms
+```
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import ml_collections
+
+from gesture_jax.errors import WorkdirError
+from gesture_jax.fileio import write_json
+
+
+class Workdir:
+    """Paths inside one work directory (created on demand)."""
+
+    def __init__(self, path: str | Path):
+        self.root = Path(path).absolute()
+
+    config = property(lambda self: self.root / "config.json")
+    dataset = property(lambda self: self.root / "dataset.json")
+    normalization = property(lambda self: self.root / "normalization.json")
+    skeleton = property(lambda self: self.root / "skeleton.bvh")
+    mean_pose = property(lambda self: self.root / "mean_pose.npy")
+    metrics_log = property(lambda self: self.root / "metrics.jsonl")
+    loss_plot = property(lambda self: self.root / "loss.png")
+    cache = property(lambda self: self.root / "cache")
+    eval = property(lambda self: self.root / "eval")
+
+    def checkpoints(self, stage: str) -> Path:
+        return self.root / "checkpoints" / stage
+
+    def save_config(self, config: ml_collections.ConfigDict) -> None:
+        """Record the resolved config; refuse a work directory made by a different config."""
+        resolved = json.loads(config.to_json(sort_keys=True))
+        if self.config.is_file():
+            previous = json.loads(self.config.read_text())
+            if previous != resolved:
+                changed = sorted(_diff_keys(previous, resolved))
+                raise WorkdirError(self.root, "holds a run with a different config "
+                                              f"(differs in {', '.join(changed[:6])}); use a new --workdir")
+            return
+        write_json(self.config, resolved)
+
+    def load_config(self) -> ml_collections.ConfigDict:
+        if not self.config.is_file():
+            raise WorkdirError(self.root, "has no trained run (config.json missing); run gesture-jax train first")
+        return ml_collections.ConfigDict(json.loads(self.config.read_text()))
+
+    def read_json(self, path: Path) -> dict:
+        if not path.is_file():
+            raise WorkdirError(self.root, f"has no {path.name}; training did not finish setting up")
+        return json.loads(path.read_text())
+
+
+def _diff_keys(a, b, prefix: str = "") -> list[str]:
+    """Dotted keys whose values differ between two nested dicts."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [prefix.rstrip(".")] if a != b else []
+    out = []
+    for key in sorted(set(a) | set(b)):
+        out += _diff_keys(a.get(key), b.get(key), f"{prefix}{key}.")
+    return out

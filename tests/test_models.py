@@ -1,0 +1,277 @@
+"""Models: Keras GRU maths, BatchNorm over batch × time, dropout, per-frame sharing, DAE, vmap."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gesture_jax import models
+
+D, H, OUT, B = 5, 6, 3, 4
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _np_keras_gru(x, kernel, recurrent, bias, gate):
+    """Keras GRUCell(reset_after=False), implementation 1, written from its equations in numpy."""
+    act = _sigmoid if gate == "sigmoid" else (lambda v: np.clip(0.2 * v + 0.5, 0.0, 1.0))
+    n = recurrent.shape[0]
+    w_z, w_r, w_h = kernel[:, :n], kernel[:, n:2 * n], kernel[:, 2 * n:]
+    u_z, u_r, u_h = recurrent[:, :n], recurrent[:, n:2 * n], recurrent[:, 2 * n:]
+    b_z, b_r, b_h = bias[:n], bias[n:2 * n], bias[2 * n:]
+    h = np.zeros((x.shape[0], n))
+    for t in range(x.shape[1]):
+        xt = x[:, t]
+        z = act(xt @ w_z + b_z + h @ u_z)
+        r = act(xt @ w_r + b_r + h @ u_r)
+        hh = np.tanh(xt @ w_h + b_h + (r * h) @ u_h)
+        h = z * h + (1.0 - z) * hh
+    return h
+
+
+def _randomise_batch_norm(variables, seed):
+    """Give every BatchNorm random scale, bias and running statistics (eval mode then matters)."""
+    rng = np.random.default_rng(seed)
+    params = jax.tree_util.tree_map(np.asarray, variables["params"])
+    stats = {}
+    for name, s in variables["batch_stats"].items():
+        n = s["mean"].shape[0]
+        params[name] = {"scale": rng.uniform(0.5, 1.5, n).astype(np.float32),
+                        "bias": rng.normal(0, 0.3, n).astype(np.float32)}
+        stats[name] = {"mean": rng.normal(0, 0.5, n).astype(np.float32),
+                       "var": rng.uniform(0.5, 2.0, n).astype(np.float32)}
+    return {"params": params, "batch_stats": stats}
+
+
+def _speech_variables(model, seed=0):
+    x = jnp.zeros((B, models.WINDOW, D))
+    return _randomise_batch_norm(model.init(jax.random.key(seed), x, train=False), seed)
+
+
+def test_hard_sigmoid_values():
+    x = jnp.array([-10.0, -2.5, -1.0, 0.0, 1.0, 2.5, 10.0])
+    np.testing.assert_allclose(models.hard_sigmoid(x), [0.0, 0.0, 0.3, 0.5, 0.7, 1.0, 1.0],
+                               atol=1e-7)
+    with pytest.raises(ValueError):
+        models.recurrent_activation("relu")
+
+
+@pytest.mark.parametrize("gate", models.GATES)
+def test_gru_matches_numpy_keras_equations(gate):
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(B, 7, D)).astype(np.float32)
+    kernel = rng.normal(size=(D, 3 * H)).astype(np.float32)
+    recurrent = rng.normal(size=(H, 3 * H)).astype(np.float32)
+    bias = rng.normal(size=(3 * H,)).astype(np.float32)
+    variables = {"params": {"input": {"kernel": kernel, "bias": bias},
+                            "recurrent_kernel": recurrent}}
+    got = models.KerasGRU(H, gate).apply(variables, x)
+    want = _np_keras_gru(x.astype(np.float64), kernel, recurrent, bias, gate)
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_gru_init_is_keras():
+    gru = models.KerasGRU(H)
+    params = gru.init(jax.random.key(0), jnp.zeros((B, 7, D)))["params"]
+    kernel, u = params["input"]["kernel"], params["recurrent_kernel"]
+    assert kernel.shape == (D, 3 * H) and u.shape == (H, 3 * H)
+    assert float(jnp.max(jnp.abs(kernel))) <= np.sqrt(6.0 / (D + 3 * H))
+    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)  # orthogonal over (H, 3H)
+    np.testing.assert_array_equal(params["input"]["bias"], 0.0)
+
+
+def test_speech_encoder_shapes():
+    model = models.SpeechEncoder(OUT, hidden=H)
+    x = jnp.ones((B, models.WINDOW, D))
+    variables = model.init(jax.random.key(0), x, train=False)
+    p = variables["params"]
+    assert p["frame_dense_0"]["kernel"].shape == (D, H)
+    assert p["frame_dense_2"]["kernel"].shape == (H, H)
+    assert p["gru"]["input"]["kernel"].shape == (H, 3 * H)
+    assert p["out"]["kernel"].shape == (H, OUT)
+    assert set(variables["batch_stats"]) == {"frame_bn_0", "frame_bn_1", "frame_bn_2", "head_bn"}
+    assert model.apply(variables, x, train=False).shape == (B, OUT)
+    proj = model.apply(variables, x[0], method="frame_projections")
+    assert proj.shape == (models.WINDOW, 3 * H)
+
+
+def test_batch_norm_statistics_over_batch_and_time():
+    model = models.SpeechEncoder(OUT, hidden=H, dropout=0.0)
+    x = jax.random.normal(jax.random.key(1), (B, models.WINDOW, D)) * 3.0 + 1.0
+    variables = model.init(jax.random.key(0), x, train=False)
+    _, state = model.apply(variables, x, train=True, mutable=["batch_stats", "intermediates"],
+                           capture_intermediates=lambda mdl, name: True)
+    inter = state["intermediates"]
+    for name, pre_name, axes in [("frame_bn_0", "frame_dense_0", (0, 1)),
+                                 ("frame_bn_1", "frame_dense_1", (0, 1)),
+                                 ("head_bn", "gru", (0,))]:
+        method = "recur" if pre_name == "gru" else "__call__"
+        a = np.asarray(inter[pre_name][method][0], np.float64)
+        mean, var = a.mean(axis=axes), a.var(axis=axes)
+        want = (a - mean) / np.sqrt(var + 1e-3)  # scale 1, bias 0 at init
+        np.testing.assert_allclose(inter[name]["__call__"][0], want, atol=1e-4)
+        stats = state["batch_stats"][name]
+        np.testing.assert_allclose(stats["mean"], 0.01 * mean, atol=1e-6)
+        np.testing.assert_allclose(stats["var"], 0.99 + 0.01 * var, atol=1e-5)
+
+
+def test_dropout_only_in_train_mode():
+    model = models.SpeechEncoder(OUT, hidden=H, dropout=0.5)
+    x = jax.random.normal(jax.random.key(1), (B, models.WINDOW, D))
+    variables = model.init(jax.random.key(0), x, train=False)
+
+    def train(key):
+        return model.apply(variables, x, train=True, rngs={"dropout": key},
+                           mutable=["batch_stats"])[0]
+
+    eval_a = model.apply(variables, x, train=False)
+    np.testing.assert_array_equal(eval_a, model.apply(variables, x, train=False))
+    np.testing.assert_array_equal(train(jax.random.key(2)), train(jax.random.key(2)))
+    assert not np.allclose(train(jax.random.key(2)), train(jax.random.key(3)))
+    with pytest.raises(Exception):  # train mode demands a dropout key
+        model.apply(variables, x, train=True, mutable=["batch_stats"])
+
+
+@pytest.mark.parametrize("batch_size", [None, 5])
+def test_shared_frame_projections_equal_naive_windows(batch_size):
+    model = models.SpeechEncoder(OUT, hidden=H, gate="hard_sigmoid")
+    variables = _speech_variables(model, seed=3)
+    t = 13
+    padded = np.random.default_rng(4).normal(size=(t + models.WINDOW - 1, D)).astype(np.float32)
+    windows = np.stack([padded[i:i + models.WINDOW] for i in range(t)])
+    naive = model.apply(variables, windows, train=False)
+    shared = jax.jit(lambda v, f: models.encode_sequence(model, v, f, batch_size=batch_size))(
+        variables, padded)
+    assert shared.shape == (t, OUT)
+    np.testing.assert_allclose(shared, naive, atol=1e-5)
+
+
+def test_dae_shapes_range_and_untied_weights():
+    dim, code = 10, 4
+    dae = models.MotionAutoencoder(code)
+    x = jax.random.normal(jax.random.key(1), (B, dim)) * 50.0
+    variables = dae.init(jax.random.key(0), x, train=False)
+    p = variables["params"]
+    assert p["motion_e"]["kernel"].shape == (dim, code)
+    assert p["motion_d"]["kernel"].shape == (code, dim)
+    z = dae.apply(variables, x, train=False, method="encode")
+    y = dae.apply(variables, z, train=False, method="decode")
+    assert z.shape == (B, code) and y.shape == (B, dim)
+    assert float(jnp.max(jnp.abs(z))) <= 1.0 and float(jnp.max(jnp.abs(y))) <= 1.0
+    e, d = p["motion_e"], p["motion_d"]
+    np.testing.assert_allclose(z, np.tanh(np.asarray(x) @ e["kernel"] + e["bias"]), atol=1e-5)
+    np.testing.assert_allclose(dae.apply(variables, x, train=False),
+                               np.tanh(np.asarray(z) @ d["kernel"] + d["bias"]), atol=1e-5)
+    # untied: the decoder's gradient does not reach the encoder kernel and vice versa
+    grads = jax.grad(lambda q: jnp.sum(dae.apply({"params": q}, z, train=False,
+                                                 method="decode")))(p)
+    np.testing.assert_array_equal(grads["motion_e"]["kernel"], 0.0)
+    assert float(jnp.sum(jnp.abs(grads["motion_d"]["kernel"]))) > 0.0
+    narrow = models.MotionAutoencoder(code, out_dim=7)
+    assert narrow.apply(narrow.init(jax.random.key(0), x, train=False), x, train=False).shape \
+        == (B, 7)
+    with pytest.raises(ValueError):
+        dae.init(jax.random.key(0), z, train=False, method="decode")
+
+
+def test_dae_input_dropout_only_in_train_mode():
+    dae = models.MotionAutoencoder(4, input_dropout=0.5)
+    x = jnp.ones((64, 10))
+    variables = dae.init(jax.random.key(0), x, train=False)
+    np.testing.assert_allclose(
+        dae.apply(variables, x, train=False),
+        models.MotionAutoencoder(4).apply(variables, x, train=False), atol=0)
+    _, state = dae.apply(variables, x, train=True, rngs={"dropout": jax.random.key(1)},
+                         mutable=["intermediates"], capture_intermediates=True)
+    for layer in ("motion_e", "motion_d"):
+        dropped = np.asarray(state["intermediates"][layer]["Dropout_0"]["__call__"][0])
+        kept = dropped != 0.0
+        assert 0.35 < kept.mean() < 0.65
+    kept_e = np.asarray(state["intermediates"]["motion_e"]["Dropout_0"]["__call__"][0])
+    assert set(np.unique(kept_e)) == {0.0, 2.0}  # inverted dropout: x / keep
+
+
+@pytest.mark.parametrize("scheme,factor", [("glorot", 1.0), ("iva19_code", 2.0)])
+def test_dae_init_bounds(scheme, factor):
+    dim, code = 60, 40
+    dae = models.MotionAutoencoder(code, init_scheme=scheme)
+    kernel = dae.init(jax.random.key(0), jnp.zeros((1, dim)), train=False)["params"]["motion_e"]
+    w = np.asarray(kernel["kernel"])
+    limit = factor * np.sqrt(6.0 / (dim + code))
+    assert np.abs(w).max() <= limit and np.abs(w).max() > 0.95 * limit
+    assert abs(w.var() / (limit ** 2 / 3) - 1.0) < 0.1  # uniform on (−limit, limit)
+    np.testing.assert_array_equal(kernel["bias"], 0.0)
+    with pytest.raises(ValueError):
+        models.MotionAutoencoder(code, init_scheme="he").init(
+            jax.random.key(0), jnp.zeros((1, dim)), train=False)
+
+
+def test_kernel_l2_sums_kernels_only():
+    rng = np.random.default_rng(0)
+    params = {"motion_e": {"kernel": rng.normal(size=(5, 3)), "bias": rng.normal(size=3)},
+              "motion_d": {"kernel": rng.normal(size=(3, 5)), "bias": rng.normal(size=5)}}
+    want = (np.sum(params["motion_e"]["kernel"] ** 2) + np.sum(params["motion_d"]["kernel"] ** 2)) / 2
+    np.testing.assert_allclose(models.kernel_l2(params), want, rtol=1e-6)
+
+
+def test_vmapped_seeds_are_independent_and_match_per_seed_apply():
+    model = models.SpeechEncoder(OUT, hidden=H, dropout=0.3)
+    x = jax.random.normal(jax.random.key(9), (B, models.WINDOW, D))
+    keys = jax.random.split(jax.random.key(0), 3)
+    variables = jax.vmap(lambda k: model.init(k, x, train=False))(keys)
+    kernels = np.asarray(variables["params"]["frame_dense_0"]["kernel"])
+    assert kernels.shape == (3, D, H)
+    assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+    drop_keys = jax.random.split(jax.random.key(1), 3)
+
+    def step(v, k):
+        return model.apply(v, x, train=True, rngs={"dropout": k}, mutable=["batch_stats"])
+
+    out, stats = jax.vmap(step)(variables, drop_keys)
+    for i in range(3):
+        v_i = jax.tree_util.tree_map(lambda a: a[i], variables)
+        out_i, stats_i = step(v_i, drop_keys[i])
+        np.testing.assert_allclose(out[i], out_i, atol=1e-5)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6),
+                               stats, stats_i)
+    dae = models.MotionAutoencoder(4)
+    dae_vars = jax.vmap(lambda k: dae.init(k, x[:, 0], train=False))(keys)
+    codes = jax.vmap(lambda v: dae.apply(v, x[:, 0], train=False, method="encode"))(dae_vars)
+    np.testing.assert_allclose(
+        codes[2], dae.apply(jax.tree_util.tree_map(lambda a: a[2], dae_vars), x[:, 0],
+                            train=False, method="encode"), atol=1e-6)
+
+
+@pytest.mark.parametrize("gate", models.GATES)
+def test_torch_peer_matches_flax(gate):
+    torch = pytest.importorskip("torch")
+    from gesture_jax import torch_peer
+
+    model = models.SpeechEncoder(OUT, hidden=H, gate=gate, dropout=0.0)
+    variables = _speech_variables(model, seed=5)
+    x = np.random.default_rng(6).normal(size=(B, models.WINDOW, D)).astype(np.float32)
+    peer = torch_peer.load_from_flax(
+        torch_peer.TorchSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate), variables)
+    with torch.no_grad():
+        peer.eval()
+        np.testing.assert_allclose(peer(torch.from_numpy(x)).numpy(),
+                                   model.apply(variables, x, train=False), atol=1e-4)
+        peer.train()  # batch statistics over batch × time in both
+        want, _ = model.apply(variables, x, train=True, mutable=["batch_stats"])
+        np.testing.assert_allclose(peer(torch.from_numpy(x)).numpy(), want, atol=1e-4)
+
+
+def test_torch_peer_init_scheme():
+    torch = pytest.importorskip("torch")
+    from gesture_jax import torch_peer
+
+    torch.manual_seed(0)
+    peer = torch_peer.TorchSpeechEncoder(D, OUT, hidden=H)
+    u = peer.recurrent_kernel.detach().numpy()
+    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)
+    w = peer.gru_input.weight.detach().numpy()
+    assert np.abs(w).max() <= np.sqrt(6.0 / (H + 3 * H))
+    assert all(float(m.bias.abs().max()) == 0.0 for m in (*peer.frame_dense, peer.out))
