@@ -3,7 +3,9 @@
 What it contains
 ----------------
 ``write_corpus(out_dir)`` writes ``uttNNN.wav`` (mono 16-bit PCM, 16 kHz) + ``uttNNN.bvh`` pairs
-and ``split.json`` (``{"train": [...], "dev": [...], "test": [...]}``, names without extension).
+and ``split.json`` (``{"train": [...], "dev": [...], "test": [...]}``, names without extension);
+by default 100 utterances of 6-14 s (about 16 min, 90 MB, 80/10/10 split), written in about
+8 s of CPU time.
 The BVH files alternate between 24 and 60 fps so that resampling to 20 fps is always exercised;
 each pair has exactly the same duration (a whole number of audio samples and of motion frames).
 
@@ -40,7 +42,9 @@ changes, stressed syllables are louder, accents are pitch peaks, and the lead (�
 the model's 1.5 s future context. What is not audible - gesticulation paths, handedness, rest-pose
 offsets, noise - is irreducible error, as in real data, so a model can beat the static mean pose
 without reaching zero error. Hand speed correlates clearly with the loudness envelope once the
-motion is shifted by the lead (see tests/test_synthetic.py).
+motion is shifted by the lead: pooled r ≈ 0.55-0.62 at the best lag (0.1-0.3 s) over six 6-8 s
+utterances, against ≈ 0.1-0.25 for shuffled audio/motion pairs (see tests/test_synthetic.py; the
+real ZEGGS sample in ``../shared/data/real`` gives r ≈ 0.27).
 """
 from __future__ import annotations
 
@@ -56,7 +60,7 @@ from scipy import signal as sps
 from gesture_jax import bvh, fileio
 from gesture_jax.errors import ConfigError
 
-HIP_HEIGHT = 95.0  # cm above the ground at zero Yposition offset (the root OFFSET is zero)
+HIP_HEIGHT = 95.0  # cm above the ground: the root OFFSET and (about) its Yposition channel
 ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
 MIN_SECONDS = 2.0  # shortest utterance: leading pause + one 1 s phrase + trailing pause
@@ -79,7 +83,7 @@ _BANDWIDTHS = np.array([60.0, 90.0, 150.0])
 
 def _skeleton_spec() -> list[tuple[str, str | None, tuple[float, float, float]]]:
     """(name, parent, offset cm) in BVH file order; names ending in ``_End`` are End Sites."""
-    spec = [("Hips", None, (0.0, 0.0, 0.0)), ("Spine", "Hips", (0.0, 8.0, -1.0)),
+    spec = [("Hips", None, (0.0, HIP_HEIGHT, 0.0)), ("Spine", "Hips", (0.0, 8.0, -1.0)),
             ("Spine1", "Spine", (0.0, 10.0, 0.0)), ("Spine2", "Spine1", (0.0, 10.0, 0.0)),
             ("Spine3", "Spine2", (0.0, 11.0, 0.0)), ("Neck", "Spine3", (0.0, 12.0, 1.0)),
             ("Head", "Neck", (0.0, 9.0, 1.0)), ("Head_End", "Head", (0.0, 15.0, 1.0))]
@@ -150,7 +154,7 @@ def _plan(rng: np.random.Generator, duration: float) -> _Plan:
     """Draw phrases, syllables, stress, accents, formants and speaker constants."""
     arousal = rng.uniform(0.0, 1.0)
     phrases = []
-    start = rng.uniform(0.3, 0.6)
+    start = rng.uniform(0.6, min(1.2, duration - 1.3))  # leading silence
     while True:
         end = min(start + rng.uniform(1.0, 4.0), duration - 0.3)
         phrases.append((start, end))
@@ -271,34 +275,35 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
     beat_lead = rng.uniform(0.05, 0.12)
 
     # latent control signals at the motion frame times
-    tau = 0.18
+    tau = 0.45
     lift = np.zeros(frames)
     for (s, e), g in zip(plan.phrases, plan.phrase_gain):
         lift += g * 0.5 * (np.tanh((t - s + lead) / tau) - np.tanh((t - e + lead) / tau))
     lift = np.clip(lift, 0.0, 1.0)
-    stress = plan.stressed
-    beats = _bumps(t, plan.nucleus[stress] - beat_lead, plan.gain[stress] / plan.gain.max(), 0.08)
-    flicks = _bumps(t, plan.nucleus[stress] - beat_lead + 0.04, plan.gain[stress] / plan.gain.max(),
-                    0.07)
+    strength = np.where(plan.stressed, 1.0, 0.35) * plan.gain / plan.gain.max()
+    beats = _bumps(t, plan.nucleus - beat_lead, strength, 0.07)
+    flicks = _bumps(t, plan.nucleus - beat_lead + 0.04, strength, 0.08)
     nods = _bumps(t, plan.nucleus - 0.1, plan.accent / plan.f0_base, 0.12)
+    energy = _bumps(t, plan.nucleus - lead, plan.gain, 0.12)
+    energy = np.clip(energy / max(energy.max(), 1e-9), 0.0, 1.0) * lift  # loudness, led like the lift
     idle = 1.0 - 0.7 * lift
 
-    values += 0.4 * _sines(rng, t, values.shape[1], 0.3, 2.5)  # small noise everywhere
+    values += 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
     for side, m in _SIDES:
         w = weight[side] * amp
-        gest = _sines(rng, t, 4, 0.4, 1.5) * lift[:, None] * w
+        gest = _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
         sway = _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
         rest_down = rng.uniform(70.0, 80.0)
         add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-2.0, 2.0) + 4.0 * w * lift))
         add(f"{side}Arm", "Zrotation",
-            m * (-rest_down + rng.uniform(20.0, 35.0) * w * lift + 8.0 * gest[:, 0] + 2.0 * sway[:, 0]))
+            m * (-rest_down + rng.uniform(15.0, 30.0) * w * lift + 15.0 * gest[:, 0] + 2.0 * sway[:, 0]))
         add(f"{side}Arm", "Yrotation",
-            -m * (rng.uniform(5.0, 15.0) + rng.uniform(20.0, 35.0) * w * lift + 8.0 * gest[:, 1]
+            -m * (rng.uniform(5.0, 15.0) + rng.uniform(15.0, 30.0) * w * lift + 15.0 * gest[:, 1]
                   + 2.0 * sway[:, 1]))
         add(f"{side}Arm", "Xrotation", 6.0 * gest[:, 2])
         add(f"{side}ForeArm", "Yrotation",
-            -m * (rng.uniform(10.0, 25.0) + rng.uniform(35.0, 60.0) * w * lift
-                  + rng.uniform(10.0, 18.0) * w * beats + 10.0 * gest[:, 3]))
+            -m * (rng.uniform(10.0, 25.0) + rng.uniform(30.0, 50.0) * w * lift
+                  + rng.uniform(15.0, 25.0) * w * beats + 15.0 * gest[:, 3]))
         add(f"{side}ForeArm", "Xrotation", rng.uniform(-10.0, 10.0) + 5.0 * gest[:, 2])
         add(f"{side}Hand", "Zrotation", m * (rng.uniform(-5.0, 5.0) + rng.uniform(10.0, 20.0) * w * flicks))
         curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
@@ -321,7 +326,7 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
             for channel in JOINT_CHANNELS:
                 values[:, columns[name, channel]] *= 0.3
     root = _sines(rng, t, 6, 0.05, 0.25)
-    values[:, 0:6] = root * np.array([0.8, 0.2, 0.8, 0.5, 0.5, 2.0])
+    values[:, 0:6] = root * np.array([0.4, 0.2, 0.4, 0.2, 0.2, 0.3])  # sway, feet (nearly) planted
     values[:, 1] += HIP_HEIGHT
     return values
 
@@ -364,27 +369,25 @@ def write_corpus(out_dir: str | os.PathLike, utterances: int = 100, seed: int = 
     if not (0.0 <= dev_fraction and 0.0 <= test_fraction and dev_fraction + test_fraction < 1.0):
         raise ConfigError("dev_fraction/test_fraction",
                           f"need two fractions >= 0 summing to < 1, got {dev_fraction} and {test_fraction}")
-    out = Path(out_dir)
-    names = [f"utt{i:03d}" for i in range(utterances)]
-    for i, name in enumerate(names):
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, i)))
-        fps = 24 if i % 2 == 0 else 60
-        step = math.gcd(int(sr), fps)  # durations on a 1/step grid are whole samples and frames
-        duration = max(math.ceil(min_seconds * step),
-                       min(math.floor(max_seconds * step), round(rng.uniform(min_seconds, max_seconds) * step))) / step
-        audio, clip = utterance(rng, duration, sr=sr, fps=fps)
-        with fileio.atomic_path(out / f"{name}.wav") as tmp:
-            soundfile.write(tmp, audio, sr, subtype="PCM_16", format="WAV")
-        with fileio.atomic_path(out / f"{name}.bvh") as tmp:
-            bvh.write(clip, tmp)
     order = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,))).permutation(utterances)
     n_dev, n_test = (max(1, round(f * utterances)) if utterances >= 3 and f > 0 else 0
                      for f in (dev_fraction, test_fraction))
     if n_dev + n_test >= utterances and utterances >= 3:
         raise ConfigError("utterances", f"{utterances} leave no training utterance with "
                           f"dev_fraction={dev_fraction} and test_fraction={test_fraction}")
+    out = Path(out_dir)
+    names = [f"utt{i:03d}" for i in range(utterances)]
     split = {"train": sorted(names[i] for i in order[n_dev + n_test:]),
              "dev": sorted(names[i] for i in order[:n_dev]),
              "test": sorted(names[i] for i in order[n_dev:n_dev + n_test])}
+    for i, name in enumerate(names):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, i)))
+        fps = 24 if i % 2 == 0 else 60
+        step = math.gcd(int(sr), fps)  # durations on a 1/step grid are whole samples and frames
+        duration = round(rng.uniform(min_seconds, max_seconds) * step) / step
+        audio, clip = utterance(rng, duration, sr=sr, fps=fps)
+        with fileio.atomic_path(out / f"{name}.wav") as tmp:
+            soundfile.write(tmp, audio, sr, subtype="PCM_16", format="WAV")
+        bvh.write(clip, out / f"{name}.bvh")  # atomic
     fileio.write_json(out / "split.json", split)
     return out

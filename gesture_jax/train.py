@@ -122,7 +122,7 @@ def _finish_epoch(state: StageState, train_loss, val_loss, params, batch_stats, 
 
 def dae_model(config: ml_collections.ConfigDict) -> models.MotionAutoencoder:
     return models.MotionAutoencoder(code_size=config.dae.code_size, input_dropout=config.dae.input_dropout,
-                                    init=config.dae.init)
+                                    init_scheme=config.dae.init)
 
 
 def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -> Stage:

@@ -15,3 +15,33 @@ def real_data() -> Path:
     if not (REAL_DATA / "067_Speech_2_x_1_0.wav").exists():
         pytest.skip("../shared/data/real is not present")
     return REAL_DATA
+
+
+@pytest.fixture(scope="session")
+def tiny_corpus(tmp_path_factory) -> Path:
+    """A small synthetic corpus in the generic layout (shared by the training-level tests)."""
+    from gesture_jax import synthetic
+    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=14, seed=3)
+
+
+def smoke_config(root: Path, model: str = "proposed", **overrides):
+    """The smoke config pointed at ``root`` with dotted-key overrides (values already typed)."""
+    from gesture_jax import config as config_lib
+    config = config_lib.get_config(model, "smoke")
+    config.data.root = str(root)
+    for key, value in overrides.items():
+        node = config
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = value
+    return config
+
+
+@pytest.fixture(scope="session")
+def trained_proposed(tiny_corpus, tmp_path_factory):
+    """The proposed model trained with the smoke config (3 seeds) on the tiny corpus."""
+    from gesture_jax import train
+    workdir = tmp_path_factory.mktemp("proposed")
+    run = train.fit(smoke_config(tiny_corpus), workdir, progress=False)
+    return workdir, run

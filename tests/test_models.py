@@ -1,6 +1,7 @@
 """Models: Keras GRU maths, BatchNorm over batch × time, dropout, per-frame sharing, DAE, vmap."""
 from __future__ import annotations
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -9,6 +10,7 @@ import pytest
 from gesture_jax import models
 
 D, H, OUT, B = 5, 6, 3, 4
+X = (np.random.default_rng(0).normal(size=(B, models.WINDOW, D)) * 2.0 + 0.5).astype(np.float32)
 
 
 def _sigmoid(x):
@@ -46,9 +48,16 @@ def _randomise_batch_norm(variables, seed):
     return {"params": params, "batch_stats": stats}
 
 
-def _speech_variables(model, seed=0):
-    x = jnp.zeros((B, models.WINDOW, D))
-    return _randomise_batch_norm(model.init(jax.random.key(seed), x, train=False), seed)
+@pytest.fixture(scope="module")
+def fresh():
+    """Freshly initialised tiny SpeechEncoder variables (independent of dropout rate and gate)."""
+    return models.SpeechEncoder(OUT, hidden=H).init(jax.random.key(0), X, train=False)
+
+
+@pytest.fixture(scope="module")
+def variables(fresh):
+    """The same network with random BatchNorm affine parameters and running statistics."""
+    return _randomise_batch_norm(fresh, seed=3)
 
 
 def test_hard_sigmoid_values():
@@ -66,79 +75,71 @@ def test_gru_matches_numpy_keras_equations(gate):
     kernel = rng.normal(size=(D, 3 * H)).astype(np.float32)
     recurrent = rng.normal(size=(H, 3 * H)).astype(np.float32)
     bias = rng.normal(size=(3 * H,)).astype(np.float32)
-    variables = {"params": {"input": {"kernel": kernel, "bias": bias},
-                            "recurrent_kernel": recurrent}}
-    got = models.KerasGRU(H, gate).apply(variables, x)
+    params = {"params": {"input": {"kernel": kernel, "bias": bias},
+                         "recurrent_kernel": recurrent}}
+    got = models.KerasGRU(H, gate).apply(params, x)
     want = _np_keras_gru(x.astype(np.float64), kernel, recurrent, bias, gate)
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
-def test_gru_init_is_keras():
-    gru = models.KerasGRU(H)
-    params = gru.init(jax.random.key(0), jnp.zeros((B, 7, D)))["params"]
-    kernel, u = params["input"]["kernel"], params["recurrent_kernel"]
-    assert kernel.shape == (D, 3 * H) and u.shape == (H, 3 * H)
-    assert float(jnp.max(jnp.abs(kernel))) <= np.sqrt(6.0 / (D + 3 * H))
-    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)  # orthogonal over (H, 3H)
-    np.testing.assert_array_equal(params["input"]["bias"], 0.0)
-
-
-def test_speech_encoder_shapes():
-    model = models.SpeechEncoder(OUT, hidden=H)
-    x = jnp.ones((B, models.WINDOW, D))
-    variables = model.init(jax.random.key(0), x, train=False)
-    p = variables["params"]
+def test_speech_encoder_shapes_and_keras_init(fresh):
+    p = fresh["params"]
     assert p["frame_dense_0"]["kernel"].shape == (D, H)
     assert p["frame_dense_2"]["kernel"].shape == (H, H)
-    assert p["gru"]["input"]["kernel"].shape == (H, 3 * H)
     assert p["out"]["kernel"].shape == (H, OUT)
-    assert set(variables["batch_stats"]) == {"frame_bn_0", "frame_bn_1", "frame_bn_2", "head_bn"}
-    assert model.apply(variables, x, train=False).shape == (B, OUT)
-    proj = model.apply(variables, x[0], method="frame_projections")
-    assert proj.shape == (models.WINDOW, 3 * H)
+    assert set(fresh["batch_stats"]) == {"frame_bn_0", "frame_bn_1", "frame_bn_2", "head_bn"}
+    kernel, u = p["gru"]["input"]["kernel"], p["gru"]["recurrent_kernel"]
+    assert kernel.shape == (H, 3 * H) and u.shape == (H, 3 * H)
+    assert float(jnp.max(jnp.abs(kernel))) <= np.sqrt(6.0 / (H + 3 * H))  # glorot over (in, 3H)
+    assert float(jnp.max(jnp.abs(p["frame_dense_0"]["kernel"]))) <= np.sqrt(6.0 / (D + H))
+    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)  # orthogonal over (H, 3H)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(p)[0]:
+        if path[-1].key == "bias":
+            np.testing.assert_array_equal(leaf, 0.0)
+    model = models.SpeechEncoder(OUT, hidden=H)
+    assert model.apply(fresh, X, train=False).shape == (B, OUT)
+    assert model.apply(fresh, X[0], method="frame_projections").shape == (models.WINDOW, 3 * H)
 
 
-def test_batch_norm_statistics_over_batch_and_time():
+def test_batch_norm_statistics_over_batch_and_time(variables):
     model = models.SpeechEncoder(OUT, hidden=H, dropout=0.0)
-    x = jax.random.normal(jax.random.key(1), (B, models.WINDOW, D)) * 3.0 + 1.0
-    variables = model.init(jax.random.key(0), x, train=False)
-    _, state = model.apply(variables, x, train=True, mutable=["batch_stats", "intermediates"],
+    _, state = model.apply(variables, X, train=True, mutable=["batch_stats", "intermediates"],
                            capture_intermediates=lambda mdl, name: True)
     inter = state["intermediates"]
-    for name, pre_name, axes in [("frame_bn_0", "frame_dense_0", (0, 1)),
-                                 ("frame_bn_1", "frame_dense_1", (0, 1)),
-                                 ("head_bn", "gru", (0,))]:
-        method = "recur" if pre_name == "gru" else "__call__"
+    for name, pre_name, method, axes in [("frame_bn_0", "frame_dense_0", "__call__", (0, 1)),
+                                         ("frame_bn_2", "frame_dense_2", "__call__", (0, 1)),
+                                         ("head_bn", "gru", "recur", (0,))]:
         a = np.asarray(inter[pre_name][method][0], np.float64)
         mean, var = a.mean(axis=axes), a.var(axis=axes)
-        want = (a - mean) / np.sqrt(var + 1e-3)  # scale 1, bias 0 at init
+        p, old = variables["params"][name], variables["batch_stats"][name]
+        want = (a - mean) / np.sqrt(var + 1e-3) * p["scale"] + p["bias"]
         np.testing.assert_allclose(inter[name]["__call__"][0], want, atol=1e-4)
-        stats = state["batch_stats"][name]
-        np.testing.assert_allclose(stats["mean"], 0.01 * mean, atol=1e-6)
-        np.testing.assert_allclose(stats["var"], 0.99 + 0.01 * var, atol=1e-5)
+        new = state["batch_stats"][name]
+        np.testing.assert_allclose(new["mean"], 0.99 * old["mean"] + 0.01 * mean, atol=1e-5)
+        np.testing.assert_allclose(new["var"], 0.99 * old["var"] + 0.01 * var, atol=1e-5)
 
 
-def test_dropout_only_in_train_mode():
+def test_dropout_only_in_train_mode(variables):
     model = models.SpeechEncoder(OUT, hidden=H, dropout=0.5)
-    x = jax.random.normal(jax.random.key(1), (B, models.WINDOW, D))
-    variables = model.init(jax.random.key(0), x, train=False)
 
     def train(key):
-        return model.apply(variables, x, train=True, rngs={"dropout": key},
+        return model.apply(variables, X, train=True, rngs={"dropout": key},
                            mutable=["batch_stats"])[0]
 
-    eval_a = model.apply(variables, x, train=False)
-    np.testing.assert_array_equal(eval_a, model.apply(variables, x, train=False))
+    np.testing.assert_array_equal(model.apply(variables, X, train=False),
+                                  model.apply(variables, X, train=False))
     np.testing.assert_array_equal(train(jax.random.key(2)), train(jax.random.key(2)))
     assert not np.allclose(train(jax.random.key(2)), train(jax.random.key(3)))
-    with pytest.raises(Exception):  # train mode demands a dropout key
-        model.apply(variables, x, train=True, mutable=["batch_stats"])
+    no_dropout = models.SpeechEncoder(OUT, hidden=H, dropout=0.0)
+    assert not np.allclose(train(jax.random.key(2)),
+                           no_dropout.apply(variables, X, train=True, mutable=["batch_stats"])[0])
+    with pytest.raises(flax.errors.InvalidRngError):  # train mode demands a dropout key
+        model.apply(variables, X, train=True, mutable=["batch_stats"])
 
 
 @pytest.mark.parametrize("batch_size", [None, 5])
-def test_shared_frame_projections_equal_naive_windows(batch_size):
+def test_shared_frame_projections_equal_naive_windows(variables, batch_size):
     model = models.SpeechEncoder(OUT, hidden=H, gate="hard_sigmoid")
-    variables = _speech_variables(model, seed=3)
     t = 13
     padded = np.random.default_rng(4).normal(size=(t + models.WINDOW - 1, D)).astype(np.float32)
     windows = np.stack([padded[i:i + models.WINDOW] for i in range(t)])
@@ -153,19 +154,19 @@ def test_dae_shapes_range_and_untied_weights():
     dim, code = 10, 4
     dae = models.MotionAutoencoder(code)
     x = jax.random.normal(jax.random.key(1), (B, dim)) * 50.0
-    variables = dae.init(jax.random.key(0), x, train=False)
-    p = variables["params"]
+    dae_vars = dae.init(jax.random.key(0), x, train=False)
+    p = dae_vars["params"]
     assert p["motion_e"]["kernel"].shape == (dim, code)
     assert p["motion_d"]["kernel"].shape == (code, dim)
-    z = dae.apply(variables, x, train=False, method="encode")
-    y = dae.apply(variables, z, train=False, method="decode")
+    z = dae.apply(dae_vars, x, train=False, method="encode")
+    y = dae.apply(dae_vars, z, train=False, method="decode")
     assert z.shape == (B, code) and y.shape == (B, dim)
     assert float(jnp.max(jnp.abs(z))) <= 1.0 and float(jnp.max(jnp.abs(y))) <= 1.0
     e, d = p["motion_e"], p["motion_d"]
     np.testing.assert_allclose(z, np.tanh(np.asarray(x) @ e["kernel"] + e["bias"]), atol=1e-5)
-    np.testing.assert_allclose(dae.apply(variables, x, train=False),
+    np.testing.assert_allclose(dae.apply(dae_vars, x, train=False),
                                np.tanh(np.asarray(z) @ d["kernel"] + d["bias"]), atol=1e-5)
-    # untied: the decoder's gradient does not reach the encoder kernel and vice versa
+    # untied: the decoder's gradient does not reach the encoder kernel
     grads = jax.grad(lambda q: jnp.sum(dae.apply({"params": q}, z, train=False,
                                                  method="decode")))(p)
     np.testing.assert_array_equal(grads["motion_e"]["kernel"], 0.0)
@@ -180,30 +181,28 @@ def test_dae_shapes_range_and_untied_weights():
 def test_dae_input_dropout_only_in_train_mode():
     dae = models.MotionAutoencoder(4, input_dropout=0.5)
     x = jnp.ones((64, 10))
-    variables = dae.init(jax.random.key(0), x, train=False)
-    np.testing.assert_allclose(
-        dae.apply(variables, x, train=False),
-        models.MotionAutoencoder(4).apply(variables, x, train=False), atol=0)
-    _, state = dae.apply(variables, x, train=True, rngs={"dropout": jax.random.key(1)},
+    dae_vars = dae.init(jax.random.key(0), x, train=False)
+    np.testing.assert_array_equal(dae.apply(dae_vars, x, train=False),
+                                  models.MotionAutoencoder(4).apply(dae_vars, x, train=False))
+    _, state = dae.apply(dae_vars, x, train=True, rngs={"dropout": jax.random.key(1)},
                          mutable=["intermediates"], capture_intermediates=True)
     for layer in ("motion_e", "motion_d"):
         dropped = np.asarray(state["intermediates"][layer]["Dropout_0"]["__call__"][0])
-        kept = dropped != 0.0
-        assert 0.35 < kept.mean() < 0.65
-    kept_e = np.asarray(state["intermediates"]["motion_e"]["Dropout_0"]["__call__"][0])
-    assert set(np.unique(kept_e)) == {0.0, 2.0}  # inverted dropout: x / keep
+        assert 0.35 < (dropped != 0.0).mean() < 0.65
+    dropped_e = np.asarray(state["intermediates"]["motion_e"]["Dropout_0"]["__call__"][0])
+    assert set(np.unique(dropped_e)) == {0.0, 2.0}  # inverted dropout: x / keep
 
 
 @pytest.mark.parametrize("scheme,factor", [("glorot", 1.0), ("iva19_code", 2.0)])
 def test_dae_init_bounds(scheme, factor):
     dim, code = 60, 40
     dae = models.MotionAutoencoder(code, init_scheme=scheme)
-    kernel = dae.init(jax.random.key(0), jnp.zeros((1, dim)), train=False)["params"]["motion_e"]
-    w = np.asarray(kernel["kernel"])
+    layer = dae.init(jax.random.key(0), jnp.zeros((1, dim)), train=False)["params"]["motion_e"]
+    w = np.asarray(layer["kernel"])
     limit = factor * np.sqrt(6.0 / (dim + code))
     assert np.abs(w).max() <= limit and np.abs(w).max() > 0.95 * limit
     assert abs(w.var() / (limit ** 2 / 3) - 1.0) < 0.1  # uniform on (−limit, limit)
-    np.testing.assert_array_equal(kernel["bias"], 0.0)
+    np.testing.assert_array_equal(layer["bias"], 0.0)
     with pytest.raises(ValueError):
         models.MotionAutoencoder(code, init_scheme="he").init(
             jax.random.key(0), jnp.zeros((1, dim)), train=False)
@@ -213,55 +212,54 @@ def test_kernel_l2_sums_kernels_only():
     rng = np.random.default_rng(0)
     params = {"motion_e": {"kernel": rng.normal(size=(5, 3)), "bias": rng.normal(size=3)},
               "motion_d": {"kernel": rng.normal(size=(3, 5)), "bias": rng.normal(size=5)}}
-    want = (np.sum(params["motion_e"]["kernel"] ** 2) + np.sum(params["motion_d"]["kernel"] ** 2)) / 2
+    want = (np.sum(params["motion_e"]["kernel"] ** 2)
+            + np.sum(params["motion_d"]["kernel"] ** 2)) / 2
     np.testing.assert_allclose(models.kernel_l2(params), want, rtol=1e-6)
 
 
 def test_vmapped_seeds_are_independent_and_match_per_seed_apply():
-    model = models.SpeechEncoder(OUT, hidden=H, dropout=0.3)
-    x = jax.random.normal(jax.random.key(9), (B, models.WINDOW, D))
+    model = models.SpeechEncoder(OUT, hidden=H, dropout=0.5)
     keys = jax.random.split(jax.random.key(0), 3)
-    variables = jax.vmap(lambda k: model.init(k, x, train=False))(keys)
-    kernels = np.asarray(variables["params"]["frame_dense_0"]["kernel"])
+    seeds = jax.jit(jax.vmap(lambda k: model.init(k, X, train=False)))(keys)
+    kernels = np.asarray(seeds["params"]["frame_dense_0"]["kernel"])
     assert kernels.shape == (3, D, H)
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
     drop_keys = jax.random.split(jax.random.key(1), 3)
 
     def step(v, k):
-        return model.apply(v, x, train=True, rngs={"dropout": k}, mutable=["batch_stats"])
+        return model.apply(v, X, train=True, rngs={"dropout": k}, mutable=["batch_stats"])
 
-    out, stats = jax.vmap(step)(variables, drop_keys)
+    out, stats = jax.jit(jax.vmap(step))(seeds, drop_keys)
+    seeds = jax.tree_util.tree_map(np.asarray, seeds)
     for i in range(3):
-        v_i = jax.tree_util.tree_map(lambda a: a[i], variables)
-        out_i, stats_i = step(v_i, drop_keys[i])
+        out_i, stats_i = step(jax.tree_util.tree_map(lambda a: a[i], seeds), drop_keys[i])
         np.testing.assert_allclose(out[i], out_i, atol=1e-5)
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6),
                                stats, stats_i)
     dae = models.MotionAutoencoder(4)
-    dae_vars = jax.vmap(lambda k: dae.init(k, x[:, 0], train=False))(keys)
-    codes = jax.vmap(lambda v: dae.apply(v, x[:, 0], train=False, method="encode"))(dae_vars)
+    dae_seeds = jax.vmap(lambda k: dae.init(k, X[:, 0], train=False))(keys)
+    codes = jax.vmap(lambda v: dae.apply(v, X[:, 0], train=False, method="encode"))(dae_seeds)
+    assert not np.allclose(codes[0], codes[1])
     np.testing.assert_allclose(
-        codes[2], dae.apply(jax.tree_util.tree_map(lambda a: a[2], dae_vars), x[:, 0],
+        codes[2], dae.apply(jax.tree_util.tree_map(lambda a: a[2], dae_seeds), X[:, 0],
                             train=False, method="encode"), atol=1e-6)
 
 
 @pytest.mark.parametrize("gate", models.GATES)
-def test_torch_peer_matches_flax(gate):
+def test_torch_peer_matches_flax(variables, gate):
     torch = pytest.importorskip("torch")
     from gesture_jax import torch_peer
 
     model = models.SpeechEncoder(OUT, hidden=H, gate=gate, dropout=0.0)
-    variables = _speech_variables(model, seed=5)
-    x = np.random.default_rng(6).normal(size=(B, models.WINDOW, D)).astype(np.float32)
     peer = torch_peer.load_from_flax(
         torch_peer.TorchSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate), variables)
     with torch.no_grad():
         peer.eval()
-        np.testing.assert_allclose(peer(torch.from_numpy(x)).numpy(),
-                                   model.apply(variables, x, train=False), atol=1e-4)
+        np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(),
+                                   model.apply(variables, X, train=False), atol=1e-4)
         peer.train()  # batch statistics over batch × time in both
-        want, _ = model.apply(variables, x, train=True, mutable=["batch_stats"])
-        np.testing.assert_allclose(peer(torch.from_numpy(x)).numpy(), want, atol=1e-4)
+        want, _ = model.apply(variables, X, train=True, mutable=["batch_stats"])
+        np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(), want, atol=1e-4)
 
 
 def test_torch_peer_init_scheme():
@@ -274,4 +272,4 @@ def test_torch_peer_init_scheme():
     np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)
     w = peer.gru_input.weight.detach().numpy()
     assert np.abs(w).max() <= np.sqrt(6.0 / (H + 3 * H))
-    assert all(float(m.bias.abs().max()) == 0.0 for m in (*peer.frame_dense, peer.out))
+    assert all(float(m.bias.detach().abs().max()) == 0.0 for m in (*peer.frame_dense, peer.out))

@@ -1,0 +1,114 @@
+"""Training: learning happens, seeds are vmapped in one compile, vmapped == alone, bitwise resume."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import smoke_config
+from gesture_jax import data as data_lib, generate, metrics, motion, train
+from gesture_jax.errors import WorkdirError
+
+
+def _tree_max_diff(a, b) -> float:
+    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a),
+                                                               jax.tree_util.tree_leaves(b)))
+
+
+def _test_ape(run, corpus_root):
+    """Held-out APE of every seed and of the static mean pose (training mean)."""
+    dataset = data_lib.load_dataset(run.config.data, None)
+    test, train_set = dataset.splits["test"], dataset.splits["train"]
+    predictor = generate.Predictor(run)
+    mean_pose = motion.positions_from_features(train_set.motion).mean(axis=0)
+    gts, preds = [], []
+    for sl, (start, n) in zip(test.file_slices(), _padded_ranges(test)):
+        speech = test.padded[start + test.context: start + test.context + n]
+        silence = test.padded[start]
+        preds.append(predictor.positions(speech, silence))
+        gts.append(motion.positions_from_features(test.motion[sl]))
+    seed_apes = [np.mean([metrics.ape(g, p[s]) for g, p in zip(gts, preds)]) for s in range(predictor.num_seeds)]
+    static = np.mean([metrics.ape(g, np.broadcast_to(mean_pose, g.shape)) for g in gts])
+    return np.array(seed_apes), static
+
+
+def _padded_ranges(ws):
+    offset = 0
+    for n in ws.lengths:
+        yield offset, int(n)
+        offset += int(n) + 2 * ws.context
+
+
+def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpus):
+    workdir, run = trained_proposed
+    for stage in ("dae", "speech"):
+        losses = np.asarray(run.states[stage].train_loss)  # (seeds, epochs)
+        assert np.all(losses[:, -1] < 0.5 * losses[:, 0]), (stage, losses[:, [0, -1]])
+    seed_apes, static = _test_ape(run, tiny_corpus)
+    # measured on this corpus: seeds ≈ 0.80–0.85 × the static mean pose's APE
+    assert np.all(seed_apes < 0.93 * static), (seed_apes, static)
+    lines = (workdir / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == run.config.dae.epochs + run.config.speech.epochs
+    assert (workdir / "loss.png").stat().st_size > 1000
+
+
+def test_baseline_learns(tiny_corpus, tmp_path):
+    run = train.fit(smoke_config(tiny_corpus, "baseline", seeds=2), tmp_path, progress=False)
+    losses = np.asarray(run.states["speech"].train_loss)
+    assert np.all(losses[:, -1] < 0.5 * losses[:, 0])
+    seed_apes, static = _test_ape(run, tiny_corpus)
+    assert np.all(seed_apes < static), (seed_apes, static)
+
+
+def _speech_setup(tiny_corpus, seeds):
+    config = smoke_config(tiny_corpus, "baseline", seeds=seeds, **{"speech.epochs": 4, "speech.hidden": 16})
+    dataset = data_lib.load_dataset(config.data, None)
+    tr, dev = dataset.splits["train"], dataset.splits["dev"]
+    stage = train.speech_stage(config, dataset.motion_dim, tr.num_frames, dev.num_frames, tr.width, False)
+    d = {"padded": jnp.asarray(tr.padded), "starts": jnp.asarray(tr.starts), "targets": jnp.asarray(tr.motion),
+         "dev_padded": jnp.asarray(dev.padded), "dev_starts": jnp.asarray(dev.starts),
+         "dev_targets": jnp.asarray(dev.motion)}
+    return config, stage, d
+
+
+def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
+    config, stage, d = _speech_setup(tiny_corpus, seeds=3)
+    init, run = train.make_runner(stage)
+    states = init(train.seed_keys(config), d)
+    states = run(states, d, jnp.asarray(1, jnp.int32))
+    states = run(states, d, jnp.asarray(2, jnp.int32))  # a different chunk length: no recompilation
+    assert run._cache_size() == 1
+    assert np.all(np.asarray(states.epoch) == 3)
+    # seeds differ from one another ...
+    p = states.params
+    assert _tree_max_diff(jax.tree_util.tree_map(lambda a: a[0], p), jax.tree_util.tree_map(lambda a: a[1], p)) > 1e-3
+    # ... and seed 1 of the vmapped run equals seed 1 trained alone
+    init1, run1 = train.make_runner(stage)
+    alone = run1(init1(train.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
+    vmapped_seed1 = jax.tree_util.tree_map(lambda a: a[1:2], states)
+    assert _tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
+    assert _tree_max_diff(vmapped_seed1.batch_stats, alone.batch_stats) <= 1e-5
+
+
+def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
+    config = smoke_config(tiny_corpus, seeds=2, checkpoint_every=2,
+                          **{"dae.epochs": 4, "speech.epochs": 4, "speech.hidden": 16, "dae.code_size": 16})
+    full = train.fit(config, tmp_path / "full", progress=False)
+    partial = train.fit(config, tmp_path / "resumed", progress=False, stop_after_epochs={"dae": 2})
+    assert int(np.asarray(partial.states["dae"].epoch)[0]) == 2 and "speech" not in partial.states
+    resumed = train.fit(config, tmp_path / "resumed", progress=False)
+    for stage in ("dae", "speech"):
+        for a, b in zip(jax.tree_util.tree_leaves(full.states[stage]), jax.tree_util.tree_leaves(resumed.states[stage])):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    loaded = train.load_trained(tmp_path / "resumed")
+    np.testing.assert_array_equal(np.asarray(loaded.states["speech"].params["out"]["kernel"]),
+                                  np.asarray(full.states["speech"].params["out"]["kernel"]))
+
+
+def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path):
+    config = smoke_config(tiny_corpus, seeds=1, **{"dae.epochs": 1, "speech.epochs": 1})
+    train.fit(config, tmp_path, progress=False)
+    other = smoke_config(tiny_corpus, seeds=2, **{"dae.epochs": 1, "speech.epochs": 1})
+    with pytest.raises(WorkdirError, match="different config"):
+        train.fit(other, tmp_path, progress=False)
