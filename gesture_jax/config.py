@@ -79,6 +79,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.speech.learning_rate = 1e-3        # paper
     c.speech.adam_eps = 1e-7             # Keras Adam epsilon
     c.speech.use_best_dae = True         # encode targets with the best-validation DAE parameters
+    c.speech.normalise_targets = False   # baseline: regress normalised pos+vel (paper/code: raw cm)
 
     c.eval = ml_collections.ConfigDict()
     c.eval.use_best = True               # evaluate best-validation parameters (else the final ones)

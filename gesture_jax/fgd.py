@@ -45,13 +45,14 @@ def frechet_distance(mu1, sigma1, mu2, sigma2, eps: float = 1e-6) -> float:
     part (singular covariances), ``eps`` is added to both diagonals and it is retried. Remaining
     imaginary rounding is discarded.
     """
-    mu1, mu2 = np.atleast_1d(np.asarray(mu1, np.float64)), np.atleast_1d(np.asarray(mu2, np.float64))
-    s1, s2 = np.atleast_2d(np.asarray(sigma1, np.float64)), np.atleast_2d(np.asarray(sigma2, np.float64))
+    mu1, mu2 = (np.atleast_1d(np.asarray(m, np.float64)) for m in (mu1, mu2))
+    s1, s2 = (np.atleast_2d(np.asarray(s, np.float64)) for s in (sigma1, sigma2))
     d = mu1.shape[0]
     if mu2.shape != (d,) or s1.shape != (d, d) or s2.shape != (d, d):
         raise ValueError(f"shapes do not match: {mu1.shape} {s1.shape} {mu2.shape} {s2.shape}")
     covmean = scipy.linalg.sqrtm(s1 @ s2)
-    if not np.isfinite(covmean).all() or np.abs(np.imag(covmean)).max() > 1e-3 * max(1.0, np.abs(covmean).max()):
+    scale = max(1.0, float(np.abs(covmean).max())) if np.isfinite(covmean).all() else np.inf
+    if not np.isfinite(scale) or np.abs(np.imag(covmean)).max() > 1e-3 * scale:
         offset = np.eye(d) * eps
         covmean = scipy.linalg.sqrtm((s1 + offset) @ (s2 + offset))
     diff = mu1 - mu2
@@ -66,8 +67,8 @@ def _positions(pos) -> np.ndarray:
 
 
 def windows(pos, n: int = 30, stride: int | None = None) -> np.ndarray:
-    """(N, n, J·3) windows of n frames every ``stride`` (default n // 2) frames, flattened per frame;
-    N = 0 when the sequence is shorter than n."""
+    """(N, n, J·3) windows of n frames every ``stride`` (default n // 2) frames, each frame
+    flattened; N = 0 when the sequence is shorter than n."""
     pos = _positions(pos)
     stride = max(1, n // 2) if stride is None else stride
     if n < 1 or stride < 1:
@@ -104,7 +105,8 @@ def raw_fgd(gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray], n: i
     """FGD on raw flattened windows (N, n·J·3) of positions (cm), no learned features."""
     a, b = _all_windows(gt_list, n, stride), _all_windows(pred_list, n, stride)
     if a.shape[2:] != b.shape[2:]:
-        raise BvhError(None, f"ground truth has {a.shape[2] // 3} joints, predictions {b.shape[2] // 3}")
+        raise BvhError(None, f"ground truth has {a.shape[2] // 3} joints, "
+                             f"predictions {b.shape[2] // 3}")
     return _fgd_of(a.reshape(len(a), -1), b.reshape(len(b), -1))
 
 
@@ -148,7 +150,12 @@ class _Decoder(nn.Module):
 
 
 class WindowAutoencoder(nn.Module):
-    """GENEA-style Conv1d motion autoencoder over windows of ``length`` frames × ``dim`` values."""
+    """GENEA-style Conv1d motion autoencoder over windows of ``length`` frames × ``dim`` values.
+
+    Encoder: conv k3, k3, k4/2, k3 (32-64-64-32 channels) → Dense 256 → 128 → ``features``;
+    decoder: Dense 64 → length·4 → two full-padded k3 convs → two valid k3 convs → ``dim``.
+    ``train_extractor`` initialises it like PyTorch (see ``_init_params``).
+    """
 
     length: int
     dim: int
@@ -177,17 +184,45 @@ def _loss(model, params, batch):
     return pose + vel
 
 
-@functools.partial(jax.jit, static_argnames=("model", "tx", "batch_size"), donate_argnums=(0, 1))
-def _train_step(params, opt_state, frames, starts, key, *, model, tx, batch_size):
-    """One Adam step on ``batch_size`` random windows ``frames[start:start + n]``.
+def _adam(learning_rate: float) -> optax.GradientTransformation:
+    return optax.adam(learning_rate, b1=0.5, b2=0.999)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "learning_rate"), donate_argnums=(0, 1))
+def _train_step(params, opt_state, batch, *, model, learning_rate):
+    """One Adam step on a batch of normalised windows (B, n, D).
 
     Called from a Python loop: on CPU, XLA ran this step about 4x slower inside ``lax.scan``.
+    The optimiser is built inside so that repeated trainings reuse the compiled step.
     """
-    idx = jax.random.randint(key, (batch_size,), 0, starts.shape[0])
-    batch = frames[starts[idx][:, None] + jnp.arange(model.length)]
     loss, grads = jax.value_and_grad(functools.partial(_loss, model))(params, batch)
-    updates, opt_state = tx.update(grads, opt_state, params)
+    updates, opt_state = _adam(learning_rate).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, loss
+
+
+def _host_rng(key: jax.Array) -> np.random.Generator:
+    """A numpy generator determined by a JAX key (typed or raw uint32)."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return np.random.default_rng(np.asarray(data, dtype=np.uint32).ravel())
+
+
+def _init_params(model: "WindowAutoencoder", rng: np.random.Generator) -> dict:
+    """PyTorch's default init (kernels U(±1/sqrt(fan_in)), zero biases), drawn on the host.
+
+    Drawing with numpy avoids compiling threefry for every parameter shape, which took longer
+    than the whole training run of the tests on the 2-core CPU machine.
+    """
+    shapes = jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, model.length, model.dim)))
+    flat = traverse_util.flatten_dict(shapes["params"])
+    params = {}
+    for path in sorted(flat):
+        shape = flat[path].shape
+        if path[-1] == "kernel":
+            bound = 1.0 / np.sqrt(np.prod(shape[:-1]))
+            params[path] = rng.uniform(-bound, bound, shape).astype(np.float32)
+        else:
+            params[path] = np.zeros(shape, np.float32)
+    return traverse_util.unflatten_dict(params)
 
 
 @functools.partial(jax.jit, static_argnames=("model",))
@@ -262,11 +297,15 @@ class FGDExtractor:
         blob = npz_path.read_bytes()
         if hashlib.sha256(blob).hexdigest() != meta.get("npz_sha256"):
             raise WorkdirError(npz_path, "does not match fgd_extractor.json (checksum differs)")
-        with np.load(npz_path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        params = traverse_util.unflatten_dict(
-            {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")}, sep="/")
-        ext = cls(params, arrays["mean"], arrays["std"], n, stride, feats, arrays["losses"])
+        try:
+            with np.load(npz_path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+            params = traverse_util.unflatten_dict(
+                {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")},
+                sep="/")
+            ext = cls(params, arrays["mean"], arrays["std"], n, stride, feats, arrays["losses"])
+        except (OSError, ValueError, KeyError) as err:
+            raise WorkdirError(npz_path, f"unreadable FGD extractor ({err})") from None
         expected = jax.eval_shape(ext.model.init, jax.random.key(0),
                                   jnp.zeros((1, n, ext.mean.shape[0])))["params"]
         shapes = jax.tree.map(lambda a: (a.shape, str(a.dtype)), params)
@@ -300,19 +339,18 @@ def train_extractor(train_positions_list: Sequence[np.ndarray], key: jax.Array, 
     mean, std = frames.mean(axis=0), frames.std(axis=0)
     std = np.where(std > _STD_FLOOR, std, 1.0)
     model = WindowAutoencoder(n, frames.shape[1], features)
-    init_key, fit_key = jax.random.split(key)
-    params = jax.jit(model.init)(init_key, jnp.zeros((1, n, frames.shape[1])))["params"]
-    tx = optax.adam(learning_rate, b1=0.5, b2=0.999)
-    opt_state = jax.jit(tx.init)(params)
-    data = jnp.asarray((frames - mean) / std, jnp.float32)
-    starts = jnp.asarray(starts, jnp.int32)
+    rng = _host_rng(key)
+    params = _init_params(model, rng)
+    opt_state = jax.jit(_adam(learning_rate).init)(params)
+    data = ((frames - mean) / std).astype(np.float32)
     losses = []
-    for i in range(int(steps)):
-        params, opt_state, loss = _train_step(params, opt_state, data, starts,
-                                              jax.random.fold_in(fit_key, i), model=model, tx=tx,
-                                              batch_size=int(batch_size))
+    for _ in range(int(steps)):
+        picks = starts[rng.integers(0, len(starts), batch_size)]
+        batch = data[picks[:, None] + np.arange(n)]
+        params, opt_state, loss = _train_step(params, opt_state, batch, model=model,
+                                              learning_rate=float(learning_rate))
         losses.append(loss)
-    losses = np.asarray(jnp.stack(losses)) if losses else np.zeros(0, np.float32)
+    losses = np.asarray(jax.device_get(losses), dtype=np.float32).reshape(-1)
     if not np.isfinite(losses).all():
         raise TrainingDivergedError(None, "FGD extractor training loss became non-finite")
     stride = max(1, n // 2) if stride is None else stride

@@ -8,17 +8,23 @@ window's output depends only on its own frames, so the padding never changes the
 """
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.signal
 
-from gesture_jax import audio, data as data_lib, models, motion
+from gesture_jax import audio, bvh, data as data_lib, kinematics, models, motion
+from gesture_jax.errors import AudioError, BvhError, ConfigError
+from gesture_jax.fileio import atomic_path, write_npy
 from gesture_jax.train import TrainedRun, dae_model, load_trained, speech_model
 
 BUCKET = 256  # frames; sequence lengths are rounded up to a multiple of this before compiling
+SMOOTH_WINDOW, SMOOTH_ORDER = 9, 3  # Savitzky–Golay: 9 frames (0.45 s at 20 fps), cubic
 
 
 @functools.partial(jax.jit, static_argnames=("speech", "dae", "batch_size"))
@@ -103,3 +109,84 @@ class Generator:
 def load(workdir: str | Path, seed_index: int = 0, use_best: bool = True) -> Generator:
     """The trained run in ``workdir`` as a :class:`Generator`."""
     return Generator(load_trained(workdir), seed_index, use_best)
+
+
+def smooth_positions(positions: np.ndarray, window: int = SMOOTH_WINDOW,
+                     order: int = SMOOTH_ORDER) -> np.ndarray:
+    """Savitzky–Golay smoothing along time (axis 0) of (T, J, 3) positions, same dtype.
+
+    A cubic fitted over 9 frames (0.45 s at 20 fps) as in the authors' later demo code, with
+    ``mode="interp"`` at the ends. Clips shorter than the window get the longest odd window that
+    fits (and order ≤ window − 1); below 3 frames nothing is smoothed.
+    """
+    pos = np.asarray(positions)
+    w = min(int(window), len(pos) if len(pos) % 2 else len(pos) - 1)
+    if w < 3:
+        return pos.copy()
+    return scipy.signal.savgol_filter(pos, w, min(int(order), w - 1), axis=0).astype(pos.dtype)
+
+
+def check_skeleton(run: TrainedRun, clip: bvh.Clip, name: str | os.PathLike | None = None) -> None:
+    """Refuse (``BvhError`` naming ``name``) a skeleton that differs from the run's training one.
+
+    Generated positions are only meaningful on the skeleton they were trained on (same nodes in the
+    same order, channels and offsets), so a reference BVH must match it.
+    """
+    diffs = run.skeleton.same_skeleton(clip)
+    if diffs:
+        shown = "; ".join(diffs[:3]) + (f"; and {len(diffs) - 3} more" if len(diffs) > 3 else "")
+        raise BvhError(name, f"skeleton differs from the training skeleton: {shown}")
+
+
+def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefix: str | os.PathLike, *,
+                   seed_index: int = 0, smooth: bool = False, video: bool = True,
+                   skeleton: str | os.PathLike | None = None) -> list[Path]:
+    """Speech file → ``PREFIX.npy``, ``PREFIX.bvh`` (and ``PREFIX.mp4``); returns the paths written.
+
+    One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
+    predicted from a context padded with silence as in training); audio shorter than one frame is
+    an ``AudioError``. Memory grows only linearly with the file (the network runs on chunks of
+    windows): with the smoke model a 10-minute file peaked at 0.96 GB RSS, 2 minutes at 0.71 GB.
+
+    - ``.npy``: float32 (T, J, 3) global positions in cm at 20 fps (optionally smoothed with
+      :func:`smooth_positions`).
+    - ``.bvh``: the training skeleton (``W/skeleton.bvh``, or ``skeleton``, a reference BVH that
+      must match it: :func:`check_skeleton`) at 20 fps with joint rotations solved by
+      :func:`gesture_jax.kinematics.solve_rotations`. Its forward kinematics reproduces the
+      ``.npy`` only as far as the generated bone lengths match the skeleton's (a BVH cannot
+      change them): per joint the error is at most its parent's error plus its own bone-length
+      mismatch along single-child chains, and on the smoke model's output it was 2.8 cm on
+      average (max 17 cm at finger tips, where generated bones were off by up to 19 cm).
+    - ``.mp4``: stick figure with the speech as audio (:func:`gesture_jax.render.render_video`).
+
+    All files are written under temporary names and renamed only after every one succeeded.
+    """
+    signal, sr = audio.load(audio_path)
+    frames = audio.n_frames(len(signal), sr)
+    if frames == 0:
+        raise AudioError(audio_path, f"is {1000 * len(signal) / sr:.1f} ms long: shorter than one "
+                                     "50 ms frame, so there is no gesture frame to generate")
+    run = load_trained(workdir)
+    if not 0 <= seed_index < run.config.seeds:
+        raise ConfigError("--seed-index", f"{seed_index} is out of range: the run in {workdir} has "
+                                          f"{run.config.seeds} seeds (valid: 0 to {run.config.seeds - 1})")
+    template = run.skeleton
+    if skeleton is not None:
+        template = bvh.read(skeleton)
+        check_skeleton(run, template, skeleton)
+    generator = Generator(run, seed_index)
+    positions = generator(signal, sr)
+    if smooth:
+        positions = smooth_positions(positions)
+    clip = kinematics.solve_rotations(template, positions, frame_time=1.0 / generator.fps)
+    prefix = os.fspath(out_prefix)
+    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")] + ([Path(prefix + ".mp4")] if video else [])
+    with contextlib.ExitStack() as stack:
+        tmp = [stack.enter_context(atomic_path(p)) for p in paths]
+        write_npy(tmp[0], positions.astype(np.float32))
+        bvh.write(clip, tmp[1])
+        if video:
+            from gesture_jax import render
+            render.render_video(positions, template.parents, generator.fps, (signal, sr), tmp[2],
+                                title=f"{Path(audio_path).name} (seed index {seed_index})")
+    return paths

@@ -130,7 +130,8 @@ def speed_histogram(pos, width: float | None = None, fps: float | None = None,
 
 def acceleration_histogram(pos, width: float | None = None, fps: float | None = None,
                            max_value: float | None = None) -> np.ndarray:
-    """(bins, J) per-joint counts of ‖Δ²x‖ (cm/frame²) or fps²·‖Δ²x‖ (cm/s²); as ``speed_histogram``."""
+    """(bins, J) per-joint counts of ‖Δ²x‖ (cm/frame²) or fps²·‖Δ²x‖ (cm/s²), binned as
+    ``speed_histogram``."""
     return _histogram(pos, 2, width, fps, max_value)
 
 
@@ -163,8 +164,8 @@ DEFAULT_JOINT_PATTERNS: dict[str, tuple[str, ...]] = {
 }
 
 
-def joint_groups(joint_names: Sequence[str],
-                 patterns: Mapping[str, str | Sequence[str]] | None = None) -> dict[str, np.ndarray]:
+def joint_groups(joint_names: Sequence[str], patterns: Mapping[str, str | Sequence[str]] | None = None
+                 ) -> dict[str, np.ndarray]:
     """Joint indices by group name for any skeleton: "all", "hands", "shoulders", "arms".
 
     A group is defined by regexes (``re.search``) tried in order, the first one matching any name
@@ -226,7 +227,8 @@ def evaluate_files(gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray
     weighted equally: ape, mae (cm), acceleration, jerk (per frame, of the predictions) and
     acceleration_fps, jerk_fps (per second). ``names`` label files in errors."""
     if len(gt_list) != len(pred_list):
-        raise DatasetError(None, f"{len(gt_list)} ground-truth files but {len(pred_list)} predictions")
+        raise DatasetError(None, f"{len(gt_list)} ground-truth files but "
+                                 f"{len(pred_list)} predictions")
     labels = _labels(len(gt_list), names)
     rows = []
     for i, (gt, pred, label) in enumerate(zip(gt_list, pred_list, labels)):

@@ -12,6 +12,7 @@ the projection run once per frame of a sequence and only the recurrence runs per
 """
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable, Optional
 
 import jax
@@ -60,6 +61,16 @@ def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
     return z * h + (1.0 - z) * candidate
 
 
+def _scan_step(gate: str, carry, x_proj):
+    """``lax.scan`` body: carry (U, h) → (U, h')."""
+    u, h = carry
+    return (u, keras_gru_step(u, h, x_proj, gate)), None
+
+
+# Stable scan bodies (not per-call closures), so JAX reuses the traced scan across eager calls.
+_SCAN_STEPS = {gate: functools.partial(_scan_step, gate) for gate in GATES}
+
+
 class KerasGRU(nn.Module):
     """Keras GRU layer (``reset_after=False``) returning the last state.
 
@@ -87,13 +98,9 @@ class KerasGRU(nn.Module):
         """Scan the recurrence over projected frames (B, T, 3H) from a zero state → (B, H)."""
         dtype = self.dtype or x_proj.dtype
         u = self.recurrent_kernel.astype(dtype)
-        x_proj = x_proj.astype(dtype)
-
-        def step(h, xp):
-            return keras_gru_step(u, h, xp, self.gate), None
-
         h0 = jnp.zeros(x_proj.shape[:-2] + (self.features,), dtype)
-        h_last, _ = jax.lax.scan(step, h0, jnp.moveaxis(x_proj, -2, 0))
+        xs = jnp.moveaxis(x_proj.astype(dtype), -2, 0)
+        (_, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u, h0), xs)
         return h_last
 
     def __call__(self, x: Array) -> Array:

@@ -31,7 +31,8 @@ separated by 0.3-1.0 s pauses (only a faint noise floor). Peak-normalised to 0.5
 - head nods on pitch accents;
 - gesticulation (smooth random arm paths) scaled by the phrase envelope, idle sway of spine and arms
   in the pauses, small smooth noise on every joint, a nearly still root, static legs;
-- per-utterance style: gesture amplitude, handedness (right- or left-dominant), rest-pose offsets,
+- per-utterance style: gesture amplitude, handedness (left-dominant for high voices, F0 base above
+  148 Hz, so it is audible), small rest-pose offsets,
   lead time, and an *arousal* level that both enlarges pitch accents / speeds up syllables and
   enlarges gestures.
 
@@ -269,8 +270,8 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
 
     # per-utterance style
     amp = rng.uniform(0.7, 1.2) * (0.75 + 0.5 * plan.arousal)
-    dominant = "Right" if rng.random() < 0.7 else "Left"
-    weight = {side: 1.0 if side == dominant else rng.uniform(0.25, 0.8) for side, _ in _SIDES}
+    dominant = "Left" if plan.f0_base > 148.0 else "Right"  # audible: high voices gesture left-handed
+    weight = {side: 1.0 if side == dominant else rng.uniform(0.6, 0.9) for side, _ in _SIDES}
     lead = rng.uniform(0.2, 0.4)
     beat_lead = rng.uniform(0.05, 0.12)
 
@@ -291,21 +292,21 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
     values += 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
     for side, m in _SIDES:
         w = weight[side] * amp
-        gest = _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
+        gest = 0.4 * _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
         sway = _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
-        rest_down = rng.uniform(70.0, 80.0)
-        add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-2.0, 2.0) + 4.0 * w * lift))
+        rest_down = rng.uniform(73.0, 77.0)
+        add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-1.0, 1.0) + 4.0 * w * lift))
         add(f"{side}Arm", "Zrotation",
-            m * (-rest_down + rng.uniform(15.0, 30.0) * w * lift + 15.0 * gest[:, 0] + 2.0 * sway[:, 0]))
+            m * (-rest_down + rng.uniform(22.0, 30.0) * w * lift + 15.0 * gest[:, 0] + 2.0 * sway[:, 0]))
         add(f"{side}Arm", "Yrotation",
-            -m * (rng.uniform(5.0, 15.0) + rng.uniform(15.0, 30.0) * w * lift + 15.0 * gest[:, 1]
+            -m * (rng.uniform(8.0, 12.0) + rng.uniform(22.0, 30.0) * w * lift + 15.0 * gest[:, 1]
                   + 2.0 * sway[:, 1]))
         add(f"{side}Arm", "Xrotation", 6.0 * gest[:, 2])
         add(f"{side}ForeArm", "Yrotation",
-            -m * (rng.uniform(10.0, 25.0) + rng.uniform(30.0, 50.0) * w * lift
+            -m * (rng.uniform(15.0, 20.0) + rng.uniform(40.0, 50.0) * w * lift
                   + rng.uniform(15.0, 25.0) * w * beats + 15.0 * gest[:, 3]))
-        add(f"{side}ForeArm", "Xrotation", rng.uniform(-10.0, 10.0) + 5.0 * gest[:, 2])
-        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-5.0, 5.0) + rng.uniform(10.0, 20.0) * w * flicks))
+        add(f"{side}ForeArm", "Xrotation", rng.uniform(-4.0, 4.0) + 5.0 * gest[:, 2])
+        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-3.0, 3.0) + rng.uniform(15.0, 20.0) * w * flicks))
         curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
         for finger, segments in _FINGERS:
             for i in range(1, len(segments)):

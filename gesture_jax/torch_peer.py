@@ -71,7 +71,7 @@ def _tensor(a) -> torch.Tensor:
 
 @torch.no_grad()
 def load_from_flax(torch_model: TorchSpeechEncoder, flax_variables) -> TorchSpeechEncoder:
-    """Copy a ``SpeechEncoder``'s params and batch stats into ``torch_model`` (in place); returns it."""
+    """Copy a flax ``SpeechEncoder``'s params and batch stats into ``torch_model``; return it."""
     params, stats = flax_variables["params"], flax_variables["batch_stats"]
 
     def linear(module, p):

@@ -292,7 +292,7 @@ class TrainedRun:
 
     config: ml_collections.ConfigDict
     states: dict[str, StageState]
-    norm: motion.NormStats | None  # DAE normalisation (proposed model only)
+    norm: motion.NormStats | None  # motion normalisation (proposed; baseline with normalise_targets)
     skeleton: bvh.Clip
     feature_dim: int
     motion_dim: int
@@ -392,8 +392,12 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
         dev_targets = encode_codes(config, dae_vars, dev_norm) if dev is not None else targets[:, :1]
         out_dim, per_seed = config.dae.code_size, True
     else:
-        targets = jnp.asarray(train.motion)
-        dev_targets = jnp.asarray(dev.motion) if dev is not None else targets[:1]
+        if config.speech.normalise_targets:
+            norm = motion.NormStats.fit(train.motion)
+            write_json(work.normalization, norm.to_dict())
+        scale = (lambda y: norm.normalize(y).astype(np.float32)) if norm is not None else (lambda y: y)
+        targets = jnp.asarray(scale(train.motion))
+        dev_targets = jnp.asarray(scale(dev.motion)) if dev is not None else targets[:1]
         out_dim, per_seed = dataset.motion_dim, False
     speech_data = {"padded": jnp.asarray(train.padded), "starts": jnp.asarray(train.starts), "targets": targets,
                    "dev_padded": jnp.asarray((dev or train).padded),
@@ -428,7 +432,8 @@ def load_trained(workdir: str | Path) -> TrainedRun:
     config = work.load_config()
     meta = work.read_json(work.dataset)
     skeleton = bvh.read(work.skeleton)
-    norm = motion.NormStats.from_dict(work.read_json(work.normalization)) if config.model == "proposed" else None
+    uses_norm = config.model == "proposed" or config.speech.normalise_targets
+    norm = motion.NormStats.from_dict(work.read_json(work.normalization)) if uses_norm else None
     keys = seed_keys(config)
     feature_dim, motion_dim = meta["feature_dim"], meta["motion_dim"]
     width = 2 * meta["context"] + 1

@@ -9,6 +9,15 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
 
 
+def pytest_configure(config):
+    """Share compiled programs between tests that build identical training stages."""
+    import tempfile
+
+    import jax
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="gesture-jax-xla-"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     """Folder with the licensed real samples (``../shared/data/real``); skip the test if missing."""
@@ -21,7 +30,8 @@ def real_data() -> Path:
 def tiny_corpus(tmp_path_factory) -> Path:
     """A small synthetic corpus in the generic layout (shared by the training-level tests)."""
     from gesture_jax import synthetic
-    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=14, seed=3)
+    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=16, seed=3,
+                                  min_seconds=6.0, max_seconds=10.0, test_fraction=0.25)
 
 
 def smoke_config(root: Path, model: str = "proposed", **overrides):

@@ -139,8 +139,8 @@ def test_evaluate_files_weights_files_equally():
 
 def test_evaluate_files_errors_name_the_file():
     with pytest.raises(DatasetError, match="b.npy: file 1: .*joints"):
-        metrics.evaluate_files([np.zeros((5, 2, 3))] * 2, [np.zeros((5, 2, 3)), np.zeros((5, 3, 3))],
-                               names=["a.npy", "b.npy"])
+        metrics.evaluate_files([np.zeros((5, 2, 3))] * 2,
+                               [np.zeros((5, 2, 3)), np.zeros((5, 3, 3))], names=["a.npy", "b.npy"])
     with pytest.raises(DatasetError, match="2 ground-truth files but 1"):
         metrics.evaluate_files([np.zeros((5, 2, 3))] * 2, [np.zeros((5, 2, 3))])
     with pytest.raises(DatasetError):
@@ -150,7 +150,8 @@ def test_evaluate_files_errors_name_the_file():
 def test_static_mean_pose_is_frame_weighted():
     train = [np.zeros((1, 1, 3)), np.full((3, 1, 3), 4.0)]
     np.testing.assert_allclose(metrics.static_mean_pose(train), [[3.0, 3.0, 3.0]])
-    res = metrics.evaluate_static([np.zeros((2, 1, 3)), np.zeros((5, 1, 3))], np.array([[3.0, 4.0, 0.0]]))
+    gt = [np.zeros((2, 1, 3)), np.zeros((5, 1, 3))]
+    res = metrics.evaluate_static(gt, np.array([[3.0, 4.0, 0.0]]))
     assert res == {"ape": pytest.approx(5.0), "mae": pytest.approx(7 / 3)}
 
 

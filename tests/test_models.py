@@ -49,9 +49,21 @@ def _randomise_batch_norm(variables, seed):
 
 
 @pytest.fixture(scope="module")
-def fresh():
-    """Freshly initialised tiny SpeechEncoder variables (independent of dropout rate and gate)."""
-    return models.SpeechEncoder(OUT, hidden=H).init(jax.random.key(0), X, train=False)
+def seeds():
+    """Three seeds of the tiny SpeechEncoder from one jitted ``jax.vmap(model.init)``.
+
+    (One compiled init is far cheaper on CPU than eager inits; params do not depend on the
+    dropout rate or the gate.)
+    """
+    model = models.SpeechEncoder(OUT, hidden=H)
+    keys = jax.random.split(jax.random.key(0), 3)
+    return jax.jit(jax.vmap(lambda k: model.init(k, X, train=False)))(keys)
+
+
+@pytest.fixture(scope="module")
+def fresh(seeds):
+    """The first seed's freshly initialised variables."""
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[0], seeds)
 
 
 @pytest.fixture(scope="module")
@@ -151,9 +163,9 @@ def test_shared_frame_projections_equal_naive_windows(variables, batch_size):
 
 
 def test_dae_shapes_range_and_untied_weights():
-    dim, code = 10, 4
+    dim, code = D, 4
     dae = models.MotionAutoencoder(code)
-    x = jax.random.normal(jax.random.key(1), (B, dim)) * 50.0
+    x = X[:, 0] * 50.0
     dae_vars = dae.init(jax.random.key(0), x, train=False)
     p = dae_vars["params"]
     assert p["motion_e"]["kernel"].shape == (dim, code)
@@ -180,7 +192,7 @@ def test_dae_shapes_range_and_untied_weights():
 
 def test_dae_input_dropout_only_in_train_mode():
     dae = models.MotionAutoencoder(4, input_dropout=0.5)
-    x = jnp.ones((64, 10))
+    x = jnp.ones((64, D))
     dae_vars = dae.init(jax.random.key(0), x, train=False)
     np.testing.assert_array_equal(dae.apply(dae_vars, x, train=False),
                                   models.MotionAutoencoder(4).apply(dae_vars, x, train=False))
@@ -217,10 +229,8 @@ def test_kernel_l2_sums_kernels_only():
     np.testing.assert_allclose(models.kernel_l2(params), want, rtol=1e-6)
 
 
-def test_vmapped_seeds_are_independent_and_match_per_seed_apply():
+def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
     model = models.SpeechEncoder(OUT, hidden=H, dropout=0.5)
-    keys = jax.random.split(jax.random.key(0), 3)
-    seeds = jax.jit(jax.vmap(lambda k: model.init(k, X, train=False)))(keys)
     kernels = np.asarray(seeds["params"]["frame_dense_0"]["kernel"])
     assert kernels.shape == (3, D, H)
     assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
@@ -237,7 +247,7 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply():
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6),
                                stats, stats_i)
     dae = models.MotionAutoencoder(4)
-    dae_seeds = jax.vmap(lambda k: dae.init(k, X[:, 0], train=False))(keys)
+    dae_seeds = jax.vmap(lambda k: dae.init(k, X[:, 0], train=False))(drop_keys)
     codes = jax.vmap(lambda v: dae.apply(v, X[:, 0], train=False, method="encode"))(dae_seeds)
     assert not np.allclose(codes[0], codes[1])
     np.testing.assert_allclose(

@@ -1,0 +1,57 @@
+"""``gesture-jax demo``: the main job on a fresh machine, end to end on the embedded corpus.
+
+synthesise a corpus → train the proposed model and the baseline (several seeds each, vmapped) →
+evaluate both on the held-out split → generate BVH + MP4 for one held-out utterance → print the
+results table and the paths. Sized to finish in minutes on two CPU cores (the ``smoke`` config).
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from gesture_jax import config as config_lib, evaluate, generate, synthetic, train
+from gesture_jax.fileio import write_text
+
+DEMO_UTTERANCES = 36
+DEMO_SEEDS = 3
+
+
+def demo_config(model: str, corpus: Path, seeds: int):
+    """The smoke config of ``model`` on the demo corpus."""
+    config = config_lib.get_config(model, "smoke")
+    config.data.root = str(corpus)
+    config.seeds = seeds
+    return config
+
+
+def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = None) -> dict:
+    """Run the whole demo in ``workdir`` (resumable: finished steps are reused); returns the reports."""
+    root = Path(workdir).absolute()
+    utterances = DEMO_UTTERANCES if utterances is None else utterances
+    seeds = DEMO_SEEDS if seeds is None else seeds
+    corpus = root / "corpus"
+    started = time.time()
+    if not (corpus / "split.json").is_file():
+        print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
+        synthetic.write_corpus(corpus, utterances=utterances, seed=0, min_seconds=6.0, max_seconds=10.0,
+                               test_fraction=0.15)
+    reports = []
+    for model in ("proposed", "baseline"):
+        work = root / model
+        print(f"[demo] training {model} ({seeds} seeds in one vmapped call)", flush=True)
+        train.fit(demo_config(model, corpus, seeds), work)
+        print(f"[demo] evaluating {model}", flush=True)
+        reports.append(evaluate.evaluate(work))
+    test_name = json.loads((corpus / "split.json").read_text())["test"][0]
+    prefix = root / "gestures" / test_name
+    print(f"[demo] generating gestures for held-out {test_name}.wav", flush=True)
+    outputs = generate.generate_files(root / "proposed", corpus / f"{test_name}.wav", prefix)
+    table = evaluate.markdown_table(reports)
+    write_text(root / "results.md", table + "\n")
+    print("\n" + table + "\n")
+    print(f"[demo] finished in {time.time() - started:.0f} s")
+    for path in [root / "results.md", *(root / m / "eval" / "metrics.json" for m in ("proposed", "baseline")),
+                 *outputs]:
+        print(f"  {path}")
+    return {"reports": reports, "outputs": outputs}

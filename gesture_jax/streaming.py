@@ -1,0 +1,306 @@
+"""Streaming speech → gestures for agents and robots: audio chunks in, final pose frames out.
+
+Features are computed incrementally yet equal to :func:`gesture_jax.audio.features` on the whole
+signal: every feature frame depends only on a known span of samples on the absolute time grid,
+so each component is recomputed over a short buffer of recent audio that starts on a grid-aligned
+sample (one where the buffer's own frame grid coincides with the absolute one) with enough left
+margin, and only frames whose span lies inside the buffer are kept.
+
+* MFCC and spectrogram frames are exact (bit-identical to offline features). Aligned starts
+  repeat every ``sr / gcd`` of the frame steps: every 50 ms at 8/16/32/48 kHz; at 44.1 kHz every
+  2.2 s for the spectrogram (its 220-sample hop); at 22.05 kHz every 22.1 s for MFCCs (psf rounds
+  the step to 221 samples). The buffer is never longer than that period plus the margins.
+* Prosody (Praat pitch and intensity) cannot be exact: Praat centres its analysis frames in the
+  sound it is given, takes the voicing threshold from the sound's global peak and picks the pitch
+  path over the whole sound. It is computed over ``prosody_margin_s`` of audio on each side of
+  the frame; the difference from offline is measured in the tests.
+
+The network side reuses per-frame sharing: each new feature frame goes through the per-frame
+layers (``SpeechEncoder.frame_projections``) once; only the GRU recurrence and the heads run per
+61-frame window. A pose frame is final once its 30 future feature frames exist, so the output
+lags the input by 1.5 s plus the features' own look-ahead (``latency_s``).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+from fractions import Fraction
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gesture_jax import audio, models, motion
+from gesture_jax.generate import Generator
+from gesture_jax.train import TrainedRun
+
+FPS = audio.FPS
+
+
+@dataclasses.dataclass(frozen=True)
+class _Component:
+    """One feature component on the absolute grid: what frame ``k`` needs, and how to compute it."""
+
+    compute: Callable[[np.ndarray, int], np.ndarray]  # (signal, sr) -> (n_frames, d)
+    period: int  # buffer starts are multiples of this many 20 fps frames
+    left: Callable[[np.ndarray], np.ndarray]  # first sample frame k depends on (vectorised in k)
+    right: Callable[[np.ndarray], np.ndarray]  # one past the last sample frame k depends on
+    exact: bool  # buffered frames equal offline ones
+
+
+def _grid(i: np.ndarray, sr: int, rate: int, step: int) -> np.ndarray:
+    """Sample start of the analysis frame nearest ``i * sr / rate`` (as ``audio._nearest_frames``)."""
+    return (2 * i * sr + rate * step) // (2 * rate * step) * step
+
+
+def _components(kind: str, sr: int, faithful_mfcc: bool, prosody_margin_s: float) -> list[_Component]:
+    """The components of a feature kind in :func:`gesture_jax.audio.features` order."""
+    out = []
+    for name in kind.split("_"):
+        if name == "mfcc":
+            length = audio._round_half_up(audio._MFCC_WINLEN * sr)
+            step = audio._round_half_up(audio._MFCC_WINSTEP * sr)
+            out.append(_Component(
+                compute=functools.partial(audio.mfcc, faithful=faithful_mfcc),
+                period=Fraction(sr, FPS * step).denominator,
+                left=lambda k, step=step: _grid(5 * k, sr, 100, step) - 1,  # pre-emphasis looks back
+                right=lambda k, step=step, length=length: _grid(5 * k + 4, sr, 100, step) + length,
+                exact=True))
+        elif name == "spectro":
+            hop, half = sr // 200, audio._N_FFT // 2
+            out.append(_Component(
+                compute=audio.spectrogram, period=Fraction(sr, FPS * hop).denominator,
+                left=lambda k, hop=hop, half=half: _grid(10 * k, sr, 200, hop) - half,
+                right=lambda k, hop=hop, half=half: _grid(10 * k + 9, sr, 200, hop) + half,
+                exact=True))
+        elif name == "pros":
+            m = int(round(prosody_margin_s * sr))
+            out.append(_Component(
+                compute=audio.prosody, period=Fraction(sr, FPS).denominator,
+                left=lambda k, m=m: k * sr // FPS - m,
+                right=lambda k, m=m: -(-(k + 1) * sr // FPS) + m,
+                exact=False))
+        else:
+            raise ValueError(f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}")
+    return out
+
+
+class IncrementalFeatures:
+    """Speech features of a growing signal: ``push`` returns the frames that became final.
+
+    Concatenated ``push`` outputs and ``flush`` equal ``audio.features(whole_signal, sr, kind)``
+    (exactly for MFCC and spectrogram components, see the module notes for prosody).
+    ``flush`` ends the stream and resets the object for the next one.
+    """
+
+    def __init__(self, kind: str, sr: int, faithful_mfcc: bool = True, prosody_margin_s: float = 0.25):
+        _, self.sr = audio.check_signal(np.zeros(1, np.float32), sr, name="sample rate")
+        if kind not in audio.FEATURE_DIMS:
+            raise ValueError(f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}")
+        if not prosody_margin_s >= 0:
+            raise ValueError(f"prosody_margin_s must be >= 0, got {prosody_margin_s}")
+        self.kind, self.dim = kind, audio.FEATURE_DIMS[kind]
+        self.components = _components(kind, self.sr, faithful_mfcc, prosody_margin_s)
+        self.exact = all(c.exact for c in self.components)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream (start a new one)."""
+        self._buffer = np.zeros(0, np.float32)
+        self._base = 0  # absolute index of self._buffer[0]
+        self.num_samples = 0  # samples pushed so far
+        self.num_frames = 0  # feature frames returned so far
+
+    @property
+    def lookahead_s(self) -> float:
+        """Worst-case seconds of audio past the end of a 50 ms block before its frame is final."""
+        k = np.arange(max(1000, 2 * max(c.period for c in self.components)), dtype=np.int64)
+        ends = -(-(k + 1) * self.sr // FPS)
+        return float(max(np.max(c.right(k) - ends) for c in self.components)) / self.sr
+
+    def _aligned_start(self, component: _Component, k: int) -> int:
+        """Latest grid-aligned 20 fps frame whose first sample is at or before frame k's span."""
+        left = int(component.left(np.int64(k)))
+        if left <= 0:
+            return 0
+        return (left * FPS // self.sr) // component.period * component.period
+
+    def _final_count(self) -> int:
+        """Frames whose every component's span ends within the samples pushed so far."""
+        total = audio.n_frames(self.num_samples, self.sr)
+        k = np.arange(self.num_frames, total, dtype=np.int64)
+        ok = np.ones(len(k), bool)
+        for c in self.components:
+            ok &= c.right(k) <= self.num_samples
+        return self.num_frames + int(np.argmin(ok)) if not ok.all() else total
+
+    def _emit(self, until: int) -> np.ndarray:
+        """Frames ``num_frames … until − 1``, each component on a buffer from its aligned start."""
+        if until <= self.num_frames:
+            return np.zeros((0, self.dim), np.float32)
+        parts = []
+        for c in self.components:
+            k0 = self._aligned_start(c, self.num_frames)
+            segment = self._buffer[k0 * self.sr // FPS - self._base:]
+            frames = c.compute(segment, self.sr)
+            parts.append(frames[self.num_frames - k0:until - k0])
+        self.num_frames = until
+        keep = min(self._aligned_start(c, until) for c in self.components) * self.sr // FPS
+        self._buffer = self._buffer[keep - self._base:]
+        self._base = keep
+        return np.concatenate(parts, axis=1).astype(np.float32)
+
+    def push(self, chunk) -> np.ndarray:
+        """Append ``chunk`` (1-D float samples in [-1, 1] at ``sr``) → newly final (k, D) frames."""
+        chunk = np.asarray(chunk)
+        if chunk.size:
+            chunk, _ = audio.check_signal(chunk, self.sr, name="audio chunk")
+            self._buffer = np.concatenate([self._buffer, chunk])
+            self.num_samples += len(chunk)
+        return self._emit(self._final_count())
+
+    def flush(self) -> np.ndarray:
+        """The remaining frames (the stream ends here, as the file would); then reset."""
+        out = self._emit(audio.n_frames(self.num_samples, self.sr))
+        self.reset()
+        return out
+
+
+@functools.partial(jax.jit, static_argnames=("speech",))
+def _project(speech: models.SpeechEncoder, variables, frames: jax.Array) -> jax.Array:
+    """(N, D) feature frames → (N, 3H) per-frame projections."""
+    return speech.apply(variables, frames, method="frame_projections")
+
+
+@functools.partial(jax.jit, static_argnames=("speech", "dae", "window"))
+def _from_projections(speech: models.SpeechEncoder, dae: models.MotionAutoencoder | None, speech_vars,
+                      dae_vars, proj: jax.Array, starts: jax.Array, window: int) -> jax.Array:
+    """Windows ``proj[s : s + window]`` for each start → (B, out) network outputs."""
+    out = speech.apply(speech_vars, proj[starts[:, None] + jnp.arange(window)], method="from_projections")
+    if dae is not None:
+        out = dae.apply(dae_vars, out, train=False, method=models.MotionAutoencoder.decode)
+    return out
+
+
+def _bucket(n: int) -> int:
+    """Power of two ≥ n (≥ 8): array sizes given to jit, so few programs get compiled."""
+    return max(8, 1 << (int(n) - 1).bit_length())
+
+
+def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
+    return np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)]) if rows > len(x) else x
+
+
+class StreamingGenerator:
+    """Incremental :class:`gesture_jax.generate.Generator`: ``push(chunk)`` → final pose frames.
+
+    ``source`` is a trained run (``seed_index`` picks the seed) or a ``Generator`` (its own seed).
+    Concatenating every ``push`` output and ``flush`` gives the offline ``Generator(signal, sr)``
+    result for any chunking (within float rounding, and up to the prosody difference for kinds
+    with prosody). ``flush`` ends the utterance, padding with silence as offline generation does,
+    and resets the stream. ``push_log`` records ``(samples, frames, seconds)`` per push.
+    """
+
+    def __init__(self, source: TrainedRun | Generator, sr: int, seed_index: int = 0, *,
+                 prosody_margin_s: float = 0.25):
+        gen = source if isinstance(source, Generator) else Generator(source, seed_index)
+        pred = gen.predictor
+        first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
+        self.generator = gen
+        self.features = IncrementalFeatures(gen.kind, sr, gen.faithful_mfcc, prosody_margin_s)
+        self.context = pred.context
+        self.window = 2 * self.context + 1
+        self._speech, self._dae, self._norm = pred.speech, pred.dae, gen.run.norm
+        self._speech_vars = first(pred.speech_vars)
+        self._dae_vars = first(pred.dae_vars) if pred.dae is not None else None
+        silence = audio.silence(gen.kind, self.features.sr, faithful_mfcc=gen.faithful_mfcc)
+        self._silence_proj = self._projections(silence[None])
+        self.num_joints = gen.run.motion_dim // 6
+        self.push_log: list[tuple[int, int, float]] = []
+        self.reset()
+
+    def reset(self) -> None:
+        """Start a new utterance (the per-push log is kept)."""
+        self.features.reset()
+        self._proj = np.repeat(self._silence_proj, self.context, axis=0)  # padded frames from _first
+        self._first = 0  # padded index of self._proj[0]; padded index p is feature frame p − context
+        self.num_frames = 0  # pose frames returned so far
+
+    @property
+    def latency_s(self) -> float:
+        """Seconds from the end of a 50 ms block's audio until its pose frame is returned (worst case,
+        compute time excluded)."""
+        return self.context / FPS + self.features.lookahead_s
+
+    def _projections(self, frames: np.ndarray) -> np.ndarray:
+        n = len(frames)
+        out = _project(self._speech, self._speech_vars, jnp.asarray(_pad_rows(frames, _bucket(n))))
+        return np.asarray(out)[:n]
+
+    def _run_windows(self, proj: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """Network outputs (n, out) of the windows at ``starts`` of ``proj`` (padded to a bucket)."""
+        n = len(starts)
+        rows = _bucket(n) + self.window - 1  # one compiled program per bucket of window counts
+        out = _from_projections(self._speech, self._dae, self._speech_vars, self._dae_vars,
+                                jnp.asarray(_pad_rows(proj, rows)), jnp.asarray(_pad_rows(starts, _bucket(n))),
+                                self.window)
+        return np.asarray(out)[:n]
+
+    def warmup(self, max_frames: int = 32) -> None:
+        """Compile the programs for pushes yielding up to ``max_frames`` frames (20 per second of
+        audio), so that the first pushes do not pay for compilation."""
+        for b in range(3, _bucket(max_frames).bit_length()):
+            size = 1 << b
+            self._projections(np.zeros((size, self.features.dim), np.float32))
+            self._run_windows(np.repeat(self._silence_proj, size + self.window - 1, axis=0),
+                              np.arange(size))
+
+    def _poses(self, until: int) -> np.ndarray:
+        """Pose frames ``num_frames … until − 1`` from the projections held (window t = padded t …)."""
+        n = until - self.num_frames
+        if n <= 0:
+            return np.zeros((0, self.num_joints, 3), np.float32)
+        starts = np.arange(self.num_frames, until) - self._first
+        proj = self._proj[:until - 1 + self.window - self._first]
+        out = self._run_windows(proj, starts)
+        if self._norm is not None:
+            out = self._norm.denormalize(out)
+        self._proj = self._proj[until - self._first:]
+        self._first = until
+        self.num_frames = until
+        return motion.positions_from_features(out.astype(np.float32))
+
+    def _append(self, feats: np.ndarray) -> None:
+        if len(feats):
+            self._proj = np.concatenate([self._proj, self._projections(feats)])
+
+    def push(self, chunk) -> np.ndarray:
+        """Feed audio samples (any count, at ``sr``) → (k, J, 3) float32 pose frames now final."""
+        start = time.perf_counter()
+        size = int(np.asarray(chunk).size)
+        self._append(self.features.push(chunk))
+        out = self._poses(max(self.num_frames, self.features.num_frames - self.context))
+        self.push_log.append((size, len(out), time.perf_counter() - start))
+        return out
+
+    def flush(self) -> np.ndarray:
+        """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then reset."""
+        self._append(self.features.flush())
+        total = self._first + len(self._proj) - self.context
+        self._proj = np.concatenate([self._proj, np.repeat(self._silence_proj, self.context, axis=0)])
+        out = self._poses(total)
+        self.reset()
+        return out
+
+    def stats(self) -> dict:
+        """Per-push compute time (ms: mean, median, p95, max) and the real-time factor so far."""
+        if not self.push_log:
+            return {"pushes": 0}
+        samples, _, seconds = (np.asarray(c, dtype=np.float64) for c in zip(*self.push_log))
+        ms = 1000 * seconds
+        return {"pushes": len(ms), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
+                "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
+                "real_time_factor": float(seconds.sum() / max(samples.sum() / self.features.sr, 1e-12)),
+                "latency_s": self.latency_s}

@@ -1,0 +1,48 @@
+"""``evaluate`` on a trained run: the DESIGN schema, values against an independent computation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from gesture_jax import data as data_lib, evaluate, generate, motion
+
+
+def test_metrics_json_schema_and_values(trained_proposed):
+    workdir, run = trained_proposed
+    report = evaluate.evaluate(workdir, beats=True)
+    on_disk = json.loads((workdir / "eval" / "metrics.json").read_text())
+    assert on_disk["mean"] == report["mean"]
+    for key in ("model", "features", "seeds", "units", "per_seed", "mean", "std", "static_mean_pose",
+                "ground_truth"):
+        assert key in on_disk
+    assert on_disk["seeds"] == list(range(run.config.seeds))
+    assert on_disk["units"]["ape"] == "cm" and on_disk["units"]["jerk"] == "cm/frame^3"
+    assert len(on_disk["per_seed"]) == run.config.seeds
+
+    # independent APE of seed 0: plain numpy over the test files, files weighted equally
+    dataset = data_lib.load_dataset(run.config.data, None)
+    test = dataset.splits["test"]
+    predictor = generate.Predictor(run, [0])
+    apes, jerks = [], []
+    for (speech, silence), sl in zip(evaluate.file_features(test), test.file_slices()):
+        gt = motion.positions_from_features(test.motion[sl])
+        pred = predictor.positions(speech, silence)[0]
+        assert pred.shape == gt.shape
+        apes.append(np.linalg.norm(pred - gt, axis=-1).mean())
+        jerks.append(np.linalg.norm(np.diff(pred, n=3, axis=0), axis=-1).mean())
+    np.testing.assert_allclose(on_disk["per_seed"][0]["ape"], np.mean(apes), rtol=1e-5)
+    np.testing.assert_allclose(on_disk["per_seed"][0]["jerk"], np.mean(jerks), rtol=1e-5)
+    per_seed_ape = [r["ape"] for r in on_disk["per_seed"]]
+    np.testing.assert_allclose(on_disk["mean"]["ape"], np.mean(per_seed_ape), rtol=1e-9)
+    np.testing.assert_allclose(on_disk["std"]["ape"], np.std(per_seed_ape, ddof=1), rtol=1e-9)
+    assert on_disk["ground_truth"]["jerk"] > 0 and on_disk["static_mean_pose"]["ape"] > 0
+    for group in ("all", "hands", "shoulders"):
+        truth = np.asarray(on_disk["histograms"]["speed"]["ground_truth"][group])
+        assert truth.sum() > 0
+    assert 0 <= on_disk["hellinger"]["speed_all"]["mean"] <= 1
+    assert on_disk["fgd"]["feature_space"]["mean"] >= 0
+    assert 0 <= on_disk["beat_alignment"]["mean"] <= 1
+    table = (workdir / "eval" / "metrics.md").read_text()
+    assert "static mean pose" in table and "ground truth" in table
+    assert (workdir / "eval" / "histograms.png").stat().st_size > 1000
