@@ -100,15 +100,17 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.dae.loss_units = "denormalised"  # code
         c.dae.weight_decay = 0.5         # code
         c.dae.learning_rate = 1e-4       # code
-    elif variant == "smoke":
+    elif variant == "smoke":             # CPU-minutes sizes for tests and the demo (not the paper's)
         c.seeds = 3
         c.checkpoint_every = 5
+        c.data.context = 15              # 31-frame windows: the synthetic motion leads speech by < 0.5 s
         c.dae.code_size = 40
         c.dae.epochs = 10
         c.dae.batch_size = 128
-        c.speech.hidden = 48
-        c.speech.epochs = 20
+        c.speech.hidden = 32
+        c.speech.epochs = 30
         c.speech.batch_size = 128
+        c.speech.normalise_targets = True  # raw-cm regression needs the paper's 120 epochs to converge
         c.eval.fgd_steps = 200
     return c
 

@@ -27,12 +27,12 @@ BUCKET = 256  # frames; sequence lengths are rounded up to a multiple of this be
 SMOOTH_WINDOW, SMOOTH_ORDER = 9, 3  # Savitzky–Golay: 9 frames (0.45 s at 20 fps), cubic
 
 
-@functools.partial(jax.jit, static_argnames=("speech", "dae", "batch_size"))
+@functools.partial(jax.jit, static_argnames=("speech", "dae", "window", "batch_size"))
 def _predict_padded(speech: models.SpeechEncoder, dae: models.MotionAutoencoder | None, speech_vars,
-                    dae_vars, padded: jax.Array, batch_size: int) -> jax.Array:
-    """(S, …) stacked variables, (T + 60, D) padded features → (S, T, out) network outputs."""
+                    dae_vars, padded: jax.Array, window: int, batch_size: int) -> jax.Array:
+    """(S, …) stacked variables, (T + window − 1, D) padded features → (S, T, out) network outputs."""
     def one_seed(sv, dv):
-        out = models.encode_sequence(speech, sv, padded, batch_size=batch_size)
+        out = models.encode_sequence(speech, sv, padded, window=window, batch_size=batch_size)
         if dae is not None:
             out = dae.apply(dv, out, train=False, method=models.MotionAutoencoder.decode)
         return out
@@ -68,7 +68,7 @@ class Predictor:
         tail = np.repeat(np.asarray(silence, np.float32)[None], bucket - n, axis=0)
         padded = data_lib.pad_sequence(np.concatenate([speech, tail]), silence, self.context)
         out = _predict_padded(self.speech, self.dae, self.speech_vars, self.dae_vars, jnp.asarray(padded),
-                              min(self.batch_size, bucket))
+                              2 * self.context + 1, min(self.batch_size, bucket))
         out = np.asarray(out)[:, :n]
         if self.run.norm is not None:
             out = self.run.norm.denormalize(out)
@@ -155,8 +155,9 @@ def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefi
       :func:`gesture_jax.kinematics.solve_rotations`. Its forward kinematics reproduces the
       ``.npy`` only as far as the generated bone lengths match the skeleton's (a BVH cannot
       change them): per joint the error is at most its parent's error plus its own bone-length
-      mismatch along single-child chains, and on the smoke model's output it was 2.8 cm on
-      average (max 17 cm at finger tips, where generated bones were off by up to 19 cm).
+      mismatch along single-child chains. On the smoke model's output it was 3.0 cm on average,
+      1.01× the mean bone-length mismatch (max 16–17 cm at fingers, whose generated bones were off
+      by up to 17–19 cm); the root is placed exactly.
     - ``.mp4``: stick figure with the speech as audio (:func:`gesture_jax.render.render_video`).
 
     All files are written under temporary names and renamed only after every one succeeded.

@@ -2,8 +2,8 @@
 
 Frames are drawn by matplotlib (Agg) into one reused figure — front view (X right, Y up) and side
 view (Z right, Y up) — with bones as line segments from each joint to its parent and axis limits
-fixed over the whole clip. Only the moving artists are redrawn per frame (blitting onto a cached
-background), and the RGB frames are piped to the ffmpeg binary of ``imageio_ffmpeg`` (libx264,
+fixed over the whole clip. Only the moving artists are redrawn per frame (blitting onto cached
+backgrounds; the clock only when its text changes), and the RGBA frames are piped to the ffmpeg binary of ``imageio_ffmpeg`` (libx264,
 yuv420p) together with the speech (AAC). The video has exactly ``T`` frames at ``fps``; the audio
 track is the whole signal, so the durations differ by less than one frame (``-shortest`` is not
 used: nothing is cut).
@@ -50,7 +50,8 @@ def _limits(pos: np.ndarray, axis: int) -> tuple[tuple[float, float], tuple[floa
 
 
 class _Figure:
-    """One reused figure with two views; ``frame(t)`` returns frame t as (H, W, 3) uint8."""
+    """One reused figure with two views; ``frame(t)`` draws frame t and returns the (H, W, 4) RGBA
+    canvas buffer (a view, valid until the next call)."""
 
     def __init__(self, pos: np.ndarray, parents: np.ndarray, fps: float, size: tuple[int, int],
                  title: str | None):
@@ -58,12 +59,12 @@ class _Figure:
         self.bones = np.array([(j, p) for j, p in enumerate(parents) if p >= 0], dtype=np.int64)
         width, height = size
         dpi = 100
-        self.fig, axes = plt.subplots(1, 2, figsize=(width / dpi, height / dpi), dpi=dpi)
+        self.fig, self.axes = plt.subplots(1, 2, figsize=(width / dpi, height / dpi), dpi=dpi)
         self.fig.subplots_adjust(left=0.08, right=0.98, bottom=0.12, top=0.88, wspace=0.25)
         if title:
             self.fig.suptitle(title, fontsize=9)
-        self.axes, self.lines = axes, []
-        for ax, (name, axis, label) in zip(axes, _VIEWS):
+        self.lines = []
+        for ax, (name, axis, label) in zip(self.axes, _VIEWS):
             (xlim, ylim) = _limits(pos, axis)
             ax.set(xlim=xlim, ylim=ylim, aspect="equal", xlabel=label, ylabel="y (cm)", title=name)
             ax.tick_params(labelsize=6)
@@ -73,22 +74,29 @@ class _Figure:
             lines = LineCollection([], colors="tab:blue", linewidths=1.5, animated=True)
             ax.add_collection(lines)
             self.lines.append((lines, axis))
-        self.clock = axes[0].text(0.02, 0.95, "", transform=axes[0].transAxes, fontsize=7,
-                                  va="top", animated=True)
+        # animated artists are left out of draw(): cache the static backgrounds they go onto
+        self.clock = self.fig.text(0.01, 0.98, "", fontsize=7, va="top", animated=True)
         self.fig.canvas.draw()
-        self.background = self.fig.canvas.copy_from_bbox(self.fig.bbox)
+        canvas = self.fig.canvas
+        self.backgrounds = [canvas.copy_from_bbox(ax.bbox) for ax in self.axes]
+        clock_box = matplotlib.transforms.Bbox([[0.0, 0.9], [0.2, 1.0]]).transformed(self.fig.transFigure)
+        self.clock_background = canvas.copy_from_bbox(clock_box)
+        self.clock_text = None
 
     def frame(self, t: int) -> np.ndarray:
         canvas = self.fig.canvas
-        canvas.restore_region(self.background)
         p = self.pos[t]
-        for (lines, axis), ax in zip(self.lines, self.axes):
-            seg = p[self.bones][:, :, [axis, 1]]  # (bones, 2 ends, [horizontal, y])
-            lines.set_segments(seg)
+        for (lines, axis), ax, background in zip(self.lines, self.axes, self.backgrounds):
+            canvas.restore_region(background)
+            lines.set_segments(p[self.bones][:, :, [axis, 1]])  # (bones, 2 ends, [horizontal, y])
             ax.draw_artist(lines)
-        self.clock.set_text(f"{t / self.fps:6.2f} s")
-        self.axes[0].draw_artist(self.clock)
-        return np.asarray(canvas.buffer_rgba())[..., :3]
+        text = f"{t / self.fps:.1f} s"
+        if text != self.clock_text:  # the rest of the canvas keeps the previous frame's pixels
+            canvas.restore_region(self.clock_background)
+            self.clock.set_text(text)
+            self.fig.draw_artist(self.clock)
+            self.clock_text = text
+        return np.asarray(canvas.buffer_rgba())
 
     def close(self) -> None:
         plt.close(self.fig)
@@ -126,14 +134,14 @@ def render_video(positions, parents, fps: float, speech, out_path: str | os.Path
             wav = Path(tmpdir) / "speech.wav"
             soundfile.write(wav, signal, sr, subtype="FLOAT")
             cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error",
-                   "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", f"{fps:g}",
+                   "-f", "rawvideo", "-pix_fmt", "rgba", "-s", f"{width}x{height}", "-r", f"{fps:g}",
                    "-i", "-", "-i", os.fspath(wav), "-map", "0:v:0", "-map", "1:a:0",
                    "-c:v", "libx264", "-preset", "veryfast", "-crf", str(crf), "-pix_fmt", "yuv420p",
                    "-c:a", "aac", "-b:a", "96k", "-movflags", "+faststart", "-f", "mp4", os.fspath(tmp)]
             proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
             try:
                 for t in range(len(pos)):
-                    proc.stdin.write(figure.frame(t).tobytes())
+                    proc.stdin.write(figure.frame(t).data)
                 proc.stdin.close()
             except BrokenPipeError:
                 pass  # ffmpeg died: its exit status and message are reported below

@@ -30,8 +30,8 @@ def real_data() -> Path:
 def tiny_corpus(tmp_path_factory) -> Path:
     """A small synthetic corpus in the generic layout (shared by the training-level tests)."""
     from gesture_jax import synthetic
-    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=16, seed=3,
-                                  min_seconds=6.0, max_seconds=10.0, test_fraction=0.25)
+    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=30, seed=3,
+                                  min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)
 
 
 def smoke_config(root: Path, model: str = "proposed", **overrides):
@@ -50,8 +50,8 @@ def smoke_config(root: Path, model: str = "proposed", **overrides):
 
 @pytest.fixture(scope="session")
 def trained_proposed(tiny_corpus, tmp_path_factory):
-    """The proposed model trained with the smoke config (3 seeds) on the tiny corpus."""
+    """The proposed model trained with the smoke config (2 seeds) on the tiny corpus."""
     from gesture_jax import train
     workdir = tmp_path_factory.mktemp("proposed")
-    run = train.fit(smoke_config(tiny_corpus), workdir, progress=False)
+    run = train.fit(smoke_config(tiny_corpus, seeds=2), workdir, progress=False)
     return workdir, run

@@ -46,8 +46,8 @@ def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpu
         losses = np.asarray(run.states[stage].train_loss)  # (seeds, epochs)
         assert np.all(losses[:, -1] < 0.5 * losses[:, 0]), (stage, losses[:, [0, -1]])
     seed_apes, static = _test_ape(run, tiny_corpus)
-    # measured on this corpus: seeds ≈ 0.80–0.85 × the static mean pose's APE
-    assert np.all(seed_apes < 0.93 * static), (seed_apes, static)
+    # measured on this corpus (one seed, same sizes): 0.72 × the static mean pose's APE
+    assert np.all(seed_apes < 0.85 * static), (seed_apes, static)
     lines = (workdir / "metrics.jsonl").read_text().splitlines()
     assert len(lines) == run.config.dae.epochs + run.config.speech.epochs
     assert (workdir / "loss.png").stat().st_size > 1000
@@ -58,7 +58,8 @@ def test_baseline_learns(tiny_corpus, tmp_path):
     losses = np.asarray(run.states["speech"].train_loss)
     assert np.all(losses[:, -1] < 0.5 * losses[:, 0])
     seed_apes, static = _test_ape(run, tiny_corpus)
-    assert np.all(seed_apes < static), (seed_apes, static)
+    # measured: 0.58 × the static mean pose's APE
+    assert np.all(seed_apes < 0.8 * static), (seed_apes, static)
 
 
 def _speech_setup(tiny_corpus, seeds):
