@@ -10,7 +10,19 @@ import sys
 import warnings
 from pathlib import Path
 
-from gesture_jax.errors import ConfigError, GestureError
+from gesture_jax.errors import ConfigError, GestureError, UsageError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with the CLI's error contract: a bad flag is one ``error:`` line and status 2."""
+
+    def error(self, message: str):
+        raise UsageError(self.prog, message)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings as one ``warning: <file>: <what>`` line each (no source line, no location)."""
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
 
 
 def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -49,8 +61,8 @@ def _cmd_synth(args) -> None:
 
 
 def _cmd_train(args) -> None:
+    config = resolve_config(args.config, args.overrides)  # before the heavy imports: bad flags fail fast
     from gesture_jax import train
-    config = resolve_config(args.config, args.overrides)
     train.fit(config, args.workdir)
     print(f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in {args.workdir}")
 
@@ -65,7 +77,7 @@ def _cmd_evaluate(args) -> None:
 def _cmd_generate(args) -> None:
     from gesture_jax import generate
     paths = generate.generate_files(args.workdir, args.audio, args.out, seed_index=args.seed_index,
-                                    smooth=args.smooth, video=not args.no_video)
+                                    smooth=args.smooth, video=not args.no_video, skeleton=args.skeleton)
     for p in paths:
         print(f"wrote {p}")
 
@@ -81,7 +93,7 @@ def _cmd_bench(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gesture-jax", description="Speech-driven 3D gesture generation.")
+    parser = _Parser(prog="gesture-jax", description="Speech-driven 3D gesture generation.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("synth", help="write a synthetic speech + motion corpus (generic layout)")
@@ -107,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-index", type=int, default=0)
     p.add_argument("--smooth", action="store_true", help="Savitzky–Golay smoothing (as the authors' demo)")
     p.add_argument("--no-video", action="store_true", help="skip the MP4")
+    p.add_argument("--skeleton", default=None,
+                   help="reference BVH for the .bvh output; refused unless it matches the training skeleton")
     p.set_defaults(func=_cmd_generate)
 
     p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")
@@ -132,9 +146,15 @@ def main(argv: list[str] | None = None) -> int:
         args.overrides = overrides
         with warnings.catch_warnings():
             warnings.simplefilter("default")
+            warnings.showwarning = _show_warning
             args.func(args)
     except GestureError as exc:
         print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if exc.filename is None:  # not about a path the user gave: a bug, keep the traceback
+            raise
+        print(f"error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted; rerun the same command to resume from the last checkpoint", file=sys.stderr)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import math
 from pathlib import Path
 
 import ml_collections
@@ -122,7 +123,10 @@ def load(spec: str) -> ml_collections.ConfigDict:
     """
     path, _, variant = spec.partition(":")
     if path in MODELS:
-        return get_config(path, variant or "mfcc")
+        try:
+            return get_config(path, variant or "mfcc")
+        except ConfigError as exc:
+            raise ConfigError(f"--config={spec}", exc.problem) from None
     file = Path(path)
     if not file.is_file():
         raise ConfigError(path, "config file not found")
@@ -130,13 +134,35 @@ def load(spec: str) -> ml_collections.ConfigDict:
     module = importlib.util.module_from_spec(module_spec)
     try:
         module_spec.loader.exec_module(module)
-    except ConfigError:
-        raise
     except Exception as exc:  # a user's config file: report, don't crash
         raise ConfigError(path, f"cannot load config: {exc}") from exc
     if not hasattr(module, "get_config"):
         raise ConfigError(path, "defines no get_config()")
-    return module.get_config(variant) if variant else module.get_config()
+    try:
+        config = module.get_config(variant) if variant else module.get_config()
+    except ConfigError as exc:
+        raise ConfigError(path, exc.problem) from None
+    except Exception as exc:  # e.g. a KeyError for an unknown variant in the user's own file
+        raise ConfigError(path, f"get_config({variant!r}) failed: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(config, ml_collections.ConfigDict):
+        raise ConfigError(path, f"get_config() returned {type(config).__name__}, not an ml_collections.ConfigDict")
+    _check_keys(config, path)
+    return config
+
+
+def _check_keys(config: ml_collections.ConfigDict, path: str) -> None:
+    """A config file must have exactly the fields of the built-in configs (a typo is an error)."""
+    model = config.get("model")
+    if model not in MODELS:
+        raise ConfigError(path, f"config.model must be one of {', '.join(MODELS)}, got {model!r}")
+    def leaves(c, prefix=""):
+        for k, v in c.items():
+            yield from leaves(v, f"{prefix}{k}.") if isinstance(v, ml_collections.ConfigDict) else [prefix + k]
+    have, want = set(leaves(config)), set(leaves(get_config(model)))
+    if want - have:
+        raise ConfigError(path, f"missing config fields: {', '.join(sorted(want - have)[:8])}")
+    if have - want:
+        raise ConfigError(path, f"unknown config fields: {', '.join(sorted(have - want)[:8])}")
 
 
 def _parse_value(key: str, text: str, current):
@@ -192,7 +218,18 @@ def validate(config: ml_collections.ConfigDict) -> None:
         if not ok:
             raise ConfigError(f"config.{key}", what)
 
+    def floats(c, prefix=""):
+        for k, v in c.items():
+            if isinstance(v, ml_collections.ConfigDict):
+                yield from floats(v, f"{prefix}{k}.")
+            elif isinstance(v, float):
+                yield prefix + k, v
+
+    for key, value in floats(config):
+        need(math.isfinite(value), key, f"must be finite, got {value}")
     need(config.model in MODELS, "model", f"must be one of {', '.join(MODELS)}")
+    need(config.data.fps > 0, "data.fps", "must be positive")
+    need(config.data.max_length_mismatch_s >= 0, "data.max_length_mismatch_s", "must be non-negative")
     need(config.seeds >= 1, "seeds", "must be at least 1")
     need(config.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
     need(config.data.layout in LAYOUTS, "data.layout", f"must be one of {', '.join(LAYOUTS)}")
@@ -221,3 +258,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")
     need(config.speech.gate in ("sigmoid", "hard_sigmoid"), "speech.gate",
          "must be sigmoid or hard_sigmoid")
+    need(config.eval.histogram_width > 0, "eval.histogram_width", "must be positive")
+    need(config.eval.fgd_steps >= 1, "eval.fgd_steps", "must be at least 1")
+    need(config.eval.batch_frames >= 1, "eval.batch_frames", "must be at least 1")

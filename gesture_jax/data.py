@@ -15,6 +15,7 @@ import json
 import multiprocessing
 import re
 import warnings
+import zipfile
 from pathlib import Path
 
 import jax
@@ -28,6 +29,7 @@ from gesture_jax.fileio import atomic_path
 
 CACHE_VERSION = 1
 SPLITS = ("train", "dev", "test")
+_ITEM_KEYS = frozenset({"speech", "motion", "silence", "mismatch_s", "joint_names", "parents"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -207,9 +209,12 @@ def _extract_cached(args) -> dict[str, np.ndarray]:
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as f:
-                return {k: f[k] for k in f.files}
-        except (OSError, ValueError, EOFError):
-            path.unlink()  # a damaged cache entry is recomputed, never trusted
+                item = {k: f[k] for k in f.files}
+            if set(item) == _ITEM_KEYS:
+                return item
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):  # truncated, bad CRC, ...
+            pass
+        path.unlink(missing_ok=True)  # a damaged cache entry is recomputed, never trusted
     item = extract(pair, settings, noise_seed)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
@@ -225,9 +230,10 @@ def extract_all(jobs: list[tuple[Pair, int | None]], data_config, cache_dir: Pat
     if data_config.workers > 0 and len(args) > 1:
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(data_config.workers, mp_context=ctx) as pool:
-            items = list(tqdm(pool.map(_extract_cached, args), total=len(args), desc=desc, leave=False))
-    else:
-        items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False)]
+            items = list(tqdm(pool.map(_extract_cached, args), total=len(args), desc=desc, leave=False,
+                              disable=None))
+    else:  # disable=None: no progress bar when stderr is not a terminal (logs, the CLI's error line)
+        items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False, disable=None)]
     for (pair, _), item in zip(jobs, items):
         if float(item["mismatch_s"]) > data_config.max_length_mismatch_s:
             warnings.warn(f"{pair.motion}: audio and motion lengths differ by {float(item['mismatch_s']):.2f} s; "
@@ -332,16 +338,29 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
             continue
         items = extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
         for (pair, _), item in zip(jobs, items):
-            _check_skeleton(skeleton, pair, item)
+            _check_skeleton(skeleton, pair, item, parts["train"][0].motion)
         sets[name] = build_windowed_set(names, items, data_config.context)
     train = sets["train"]
     return Dataset(splits=sets, skeleton=skeleton, feature_dim=int(train.padded.shape[1]),
                    motion_dim=int(train.motion.shape[1]))
 
 
-def _check_skeleton(skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray]) -> None:
+def _check_skeleton(skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray], source: Path) -> None:
     """Every recording must share the training skeleton (joint names and hierarchy)."""
     names, parents = [str(n) for n in item["joint_names"]], [int(p) for p in item["parents"]]
-    if names != skeleton.joint_names or parents != [int(p) for p in skeleton.parents]:
-        raise DatasetError(pair.motion, "has a different skeleton from the first training file "
-                                        f"({len(names)} vs {len(skeleton.joints)} nodes)")
+    ref_names, ref_parents = skeleton.joint_names, [int(p) for p in skeleton.parents]
+    if names == ref_names and parents == ref_parents:
+        return
+    if len(names) != len(ref_names):
+        extra, missing = sorted(set(names) - set(ref_names)), sorted(set(ref_names) - set(names))
+        what = f"{len(names)} nodes instead of {len(ref_names)}" + (
+            f"; not in the training skeleton: {', '.join(extra[:5])}" if extra else "") + (
+            f"; missing: {', '.join(missing[:5])}" if missing else "")
+    else:
+        i = next(k for k in range(len(names)) if names[k] != ref_names[k] or parents[k] != ref_parents[k])
+        parent = lambda ns, ps: "(root)" if ps[i] < 0 else ns[ps[i]]
+        what = (f"node {i} is {names[i]!r} instead of {ref_names[i]!r}" if names[i] != ref_names[i] else
+                f"node {i} {names[i]!r} has parent {parent(names, parents)!r} instead of "
+                f"{parent(ref_names, ref_parents)!r}")
+    raise DatasetError(pair.motion, f"has a different skeleton from the first training file "
+                                    f"{source.name}: {what}")

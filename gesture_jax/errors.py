@@ -36,5 +36,9 @@ class WorkdirError(GestureError):
     """A work directory with no trained run, or one made by a different config."""
 
 
+class UsageError(GestureError):
+    """A malformed command line (unknown flag, missing argument); names the (sub)command."""
+
+
 class TrainingDivergedError(GestureError):
     """A non-finite loss during training (names the stage, epoch and seed)."""

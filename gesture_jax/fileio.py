@@ -15,6 +15,13 @@ from typing import Any, Iterator
 import numpy as np
 
 
+def _default_mode() -> int:
+    """``0o666`` less the process umask (what ``open(path, "w")`` gives a new file)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is fsynced and renamed to ``path``.
@@ -25,7 +32,10 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
+    try:  # mkstemp makes the file 0600: give the result the mode a plain open() would have
+        os.fchmod(fd, _default_mode())
+    finally:
+        os.close(fd)
     tmp = Path(tmp)
     try:
         yield tmp

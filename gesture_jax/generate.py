@@ -115,9 +115,11 @@ def smooth_positions(positions: np.ndarray, window: int = SMOOTH_WINDOW,
                      order: int = SMOOTH_ORDER) -> np.ndarray:
     """Savitzky–Golay smoothing along time (axis 0) of (T, J, 3) positions, same dtype.
 
-    A cubic fitted over 9 frames (0.45 s at 20 fps) as in the authors' later demo code, with
-    ``mode="interp"`` at the ends. Clips shorter than the window get the longest odd window that
-    fits (and order ≤ window − 1); below 3 frames nothing is smoothed.
+    A cubic fitted over 9 frames (0.45 s at 20 fps), ``mode="interp"`` at the ends: the authors'
+    ``predict.py`` applies ``savgol_filter(column, 9, 3)`` to every output column of the network
+    (the paper's results are unsmoothed); here it smooths the final positions. Clips shorter than
+    the window get the longest odd window that fits (order ≤ window − 1); below 3 frames nothing
+    is smoothed.
     """
     pos = np.asarray(positions)
     w = min(int(window), len(pos) if len(pos) % 2 else len(pos) - 1)

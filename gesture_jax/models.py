@@ -124,15 +124,17 @@ class SpeechEncoder(nn.Module):
     param_dtype: Dtype = jnp.float32
 
     def setup(self):
-        def dense(features):
-            return nn.Dense(features, kernel_init=glorot_uniform, bias_init=zeros,
+        def dense(features, use_bias=True):
+            return nn.Dense(features, use_bias=use_bias, kernel_init=glorot_uniform, bias_init=zeros,
                             dtype=self.dtype, param_dtype=self.param_dtype)
 
         def batch_norm():
             return nn.BatchNorm(momentum=0.99, epsilon=1e-3, dtype=self.dtype,
                                 param_dtype=self.param_dtype)
 
-        self.frame_dense = [dense(self.hidden) for _ in range(3)]
+        # No bias before BatchNorm (Keras has one): BN cancels it, so its gradient is zero up to
+        # rounding and Adam would turn that rounding noise into ±learning-rate steps.
+        self.frame_dense = [dense(self.hidden, use_bias=False) for _ in range(3)]
         self.frame_bn = [batch_norm() for _ in range(3)]
         self.gru = KerasGRU(self.hidden, self.gate, dtype=self.dtype, param_dtype=self.param_dtype)
         self.head_bn = batch_norm()

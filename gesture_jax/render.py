@@ -22,6 +22,7 @@ import matplotlib.pyplot as plt  # noqa: E402  (after choosing the backend)
 import numpy as np  # noqa: E402
 import soundfile  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.transforms import Bbox  # noqa: E402
 
 from gesture_jax import audio  # noqa: E402
 from gesture_jax.fileio import atomic_path  # noqa: E402
@@ -79,7 +80,7 @@ class _Figure:
         self.fig.canvas.draw()
         canvas = self.fig.canvas
         self.backgrounds = [canvas.copy_from_bbox(ax.bbox) for ax in self.axes]
-        clock_box = matplotlib.transforms.Bbox([[0.0, 0.9], [0.2, 1.0]]).transformed(self.fig.transFigure)
+        clock_box = Bbox([[0.0, 0.9], [0.2, 1.0]]).transformed(self.fig.transFigure)
         self.clock_background = canvas.copy_from_bbox(clock_box)
         self.clock_text = None
 

@@ -34,7 +34,7 @@ class TorchSpeechEncoder(nn.Module):
         super().__init__()
         self.hidden = hidden
         self.act = _gate(gate)
-        self.frame_dense = nn.ModuleList(nn.Linear(d, hidden) for d in (in_dim, hidden, hidden))
+        self.frame_dense = nn.ModuleList(nn.Linear(d, hidden, bias=False) for d in (in_dim, hidden, hidden))
         self.frame_bn = nn.ModuleList(nn.BatchNorm1d(hidden, eps=1e-3, momentum=0.01)
                                       for _ in range(3))
         self.gru_input = nn.Linear(hidden, 3 * hidden)
@@ -44,7 +44,8 @@ class TorchSpeechEncoder(nn.Module):
         self.drop = nn.Dropout(dropout)
         for linear in (*self.frame_dense, self.gru_input, self.out):
             nn.init.xavier_uniform_(linear.weight)
-            nn.init.zeros_(linear.bias)
+            if linear.bias is not None:
+                nn.init.zeros_(linear.bias)
         nn.init.orthogonal_(self.recurrent_kernel)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -76,7 +77,8 @@ def load_from_flax(torch_model: TorchSpeechEncoder, flax_variables) -> TorchSpee
 
     def linear(module, p):
         module.weight.copy_(_tensor(p["kernel"]).T)
-        module.bias.copy_(_tensor(p["bias"]))
+        if module.bias is not None:
+            module.bias.copy_(_tensor(p["bias"]))
 
     def batch_norm(module, p, s):
         module.weight.copy_(_tensor(p["scale"]))

@@ -42,27 +42,49 @@ class Workdir:
     def checkpoints(self, stage: str) -> Path:
         return self.root / "checkpoints" / stage
 
+    def has_checkpoints(self) -> bool:
+        """Whether any stage has a committed checkpoint (``checkpoints/<stage>/<epoch>``)."""
+        root = self.root / "checkpoints"
+        return root.is_dir() and any(step.is_dir() and step.name.isdigit()
+                                     for stage in root.iterdir() if stage.is_dir() for step in stage.iterdir())
+
     def save_config(self, config: ml_collections.ConfigDict) -> None:
-        """Record the resolved config; refuse a work directory made by a different config."""
+        """Record the resolved config; refuse a work directory whose checkpoints a different config made.
+
+        A ``config.json`` without any checkpoint (a run that stopped before its first one, e.g. on
+        a bad dataset file) protects nothing and is replaced, so a corrected command can be rerun.
+        """
         resolved = json.loads(config.to_json(sort_keys=True))
         if self.config.is_file():
-            previous = json.loads(self.config.read_text())
-            if previous != resolved:
+            try:
+                previous = json.loads(self.config.read_text())
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                previous = None
+            if previous == resolved:
+                return
+            if self.has_checkpoints():
+                if previous is None:
+                    raise WorkdirError(self.config, "is not valid JSON, so the checkpoints beside it cannot "
+                                                    "be matched to a config; use a new --workdir")
                 changed = sorted(_diff_keys(previous, resolved))
                 raise WorkdirError(self.root, "holds a run with a different config "
                                               f"(differs in {', '.join(changed[:6])}); use a new --workdir")
-            return
         write_json(self.config, resolved)
 
     def load_config(self) -> ml_collections.ConfigDict:
+        if not self.root.is_dir():
+            raise WorkdirError(self.root, "does not exist; run gesture-jax train --workdir there first")
         if not self.config.is_file():
             raise WorkdirError(self.root, "has no trained run (config.json missing); run gesture-jax train first")
-        return ml_collections.ConfigDict(json.loads(self.config.read_text()))
+        return ml_collections.ConfigDict(self.read_json(self.config))
 
     def read_json(self, path: Path) -> dict:
         if not path.is_file():
             raise WorkdirError(self.root, f"has no {path.name}; training did not finish setting up")
-        return json.loads(path.read_text())
+        try:
+            return json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise WorkdirError(path, f"is not valid JSON ({exc})") from None
 
 
 def _diff_keys(a, b, prefix: str = "") -> list[str]:

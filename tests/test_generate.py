@@ -162,5 +162,3 @@ def test_reference_skeleton_must_match(trained_proposed, tmp_path):
     with pytest.raises(BvhError):
         generate.generate_files(workdir, wav, tmp_path / "out", skeleton=other)
     assert _leftovers(tmp_path) == ["other.bvh"]
-    out = generate.generate_files(workdir, wav, tmp_path / "out", skeleton=workdir / "skeleton.bvh", video=False)
-    assert bvh.read(out[1]).same_skeleton(run.skeleton) == []

@@ -98,6 +98,7 @@ def test_speech_encoder_shapes_and_keras_init(fresh):
     p = fresh["params"]
     assert p["frame_dense_0"]["kernel"].shape == (D, H)
     assert p["frame_dense_2"]["kernel"].shape == (H, H)
+    assert all("bias" not in p[f"frame_dense_{i}"] for i in range(3))  # BatchNorm cancels a bias
     assert p["out"]["kernel"].shape == (H, OUT)
     assert set(fresh["batch_stats"]) == {"frame_bn_0", "frame_bn_1", "frame_bn_2", "head_bn"}
     kernel, u = p["gru"]["input"]["kernel"], p["gru"]["recurrent_kernel"]
@@ -282,4 +283,5 @@ def test_torch_peer_init_scheme():
     np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)
     w = peer.gru_input.weight.detach().numpy()
     assert np.abs(w).max() <= np.sqrt(6.0 / (H + 3 * H))
-    assert all(float(m.bias.detach().abs().max()) == 0.0 for m in (*peer.frame_dense, peer.out))
+    assert all(m.bias is None for m in peer.frame_dense)  # no bias before BatchNorm
+    assert float(peer.out.bias.detach().abs().max()) == 0.0

@@ -57,16 +57,17 @@ def test_video_has_both_streams_and_matching_durations(tmp_path, sr, seconds, sp
 
 
 def test_frames_show_the_motion(tmp_path):
-    moving = _decode(render.render_video(_positions(20), PARENTS, 20, (_speech(1.0, 16000), 16000),
-                                         tmp_path / "m.mp4"), "v", ["-f", "rawvideo", "-pix_fmt", "gray"])
-    still = _decode(render.render_video(_positions(20, moving=False), PARENTS, 20,
-                                        (_speech(1.0, 16000), 16000), tmp_path / "s.mp4"),
-                    "v", ["-f", "rawvideo", "-pix_fmt", "gray"])
-    frame = lambda raw, k: np.frombuffer(raw, np.uint8).reshape(-1, 360, 640)[k].astype(int)
-    body = (slice(60, 330), slice(40, 640))  # below the clock and the titles
-    assert np.abs(frame(moving, 0) - frame(moving, 7))[body].mean() > 5 * np.abs(
-        frame(still, 0) - frame(still, 7))[body].mean()
-    assert (frame(still, 0) < 128).mean() > 0.002  # bones are drawn (dark pixels on white)
+    pos = _positions(20)
+    pos[:10] = pos[0]  # still for 0.5 s, then moving
+    raw = _decode(render.render_video(pos, PARENTS, 20, (_speech(1.0, 16000), 16000), tmp_path / "m.mp4"),
+                  "v", ["-f", "rawvideo", "-pix_fmt", "gray"])
+    frames = np.frombuffer(raw, np.uint8).reshape(-1, 360, 640).astype(int)
+    body = (slice(40, 330), slice(40, 640))  # below the clock
+    still = np.abs(frames[0] - frames[7])[body].mean()
+    moving = np.abs(frames[10] - frames[17])[body].mean()
+    assert moving > 5 * still
+    assert (frames[0][body] < 128).mean() > 0.002  # bones are drawn (dark pixels on white)
+    assert np.abs(frames[0] - frames[1])[:30, :120].mean() > 1.0  # the clock ticks: 0.0 s, 0.1 s
 
 
 def test_bad_input_is_refused_and_nothing_is_written(tmp_path, monkeypatch):

@@ -1,0 +1,331 @@
+"""Shared machinery of the experiment scripts (``table1_features``, ``fig3_code_size``,
+``fig4_histograms``, ``seed_variance``).
+
+* one command-line shape for all four scripts (:func:`parse_args`): ``--data DIR --out OUT
+  [--layout L] [--seeds N] [--quick] [--config.a.b=value ...]``;
+* corpus selection: ``--data`` if given, else (``--quick`` only) a small synthetic corpus written
+  once into ``OUT/corpus``;
+* :class:`Experiment`: builds each run's config (paper config, or the ``smoke`` config in quick
+  mode; then the data, the seed count, the user's ``--config`` overrides, and finally the
+  experiment's own settings such as the feature kind or the code size), trains it with
+  :func:`gesture_jax.train.fit` and evaluates it with :func:`gesture_jax.evaluate.evaluate`;
+* every run lives in ``OUT/<name>/``, a normal gesture-jax work directory. ``<name>`` is
+  ``{model}-{features}[-d{code}]-{hash}``, the hash being of the whole resolved config, so the same
+  (model, kind, overrides) always maps to the same folder whichever script asks for it: the four
+  scripts share runs when pointed at the same ``--out``, a rerun reuses finished runs (their
+  ``eval/metrics.json``) and resumes unfinished ones from their last checkpoint, and a changed
+  override gets a fresh folder instead of clashing with the old one;
+* tables (markdown + csv) and figures written atomically through :mod:`gesture_jax.fileio`.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import io
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from gesture_jax import config as config_lib
+from gesture_jax.errors import ConfigError, GestureError
+from gesture_jax.fileio import atomic_path, write_json, write_text
+
+METRICS = ("ape", "mae", "acceleration", "jerk")
+METRIC_LABELS = {"ape": "APE (cm)", "mae": "MAE (cm)", "acceleration": "acceleration (cm/frame²)",
+                 "jerk": "jerk (cm/frame³)"}
+FEATURE_LABELS = {"mfcc": "MFCC", "pros": "Prosodic", "spectro": "Spectrogram", "mfcc_pros": "MFCC + Pros.",
+                  "spectro_pros": "Spectr. + Pros.", "mfcc_spectro": "MFCC + Spectr.",
+                  "mfcc_spectro_pros": "MFCC + Spectr. + Pros."}
+
+# Quick mode: the synthetic corpus written into OUT/corpus when --data is not given.
+QUICK_UTTERANCES = 24
+QUICK_CORPUS = dict(seed=0, min_seconds=6.0, max_seconds=10.0, dev_fraction=0.1, test_fraction=0.2)
+
+# The paper's Table 1 (Takeuchi data, mean ± std over five re-trainings; cm, cm/frame², cm/frame³),
+# from shared/reference/original-implementation.md. None = not reported.
+PAPER_TABLE1 = {
+    "static": {"ape": (8.95, None), "acceleration": (0.0, None), "jerk": (0.0, None)},
+    "pros": {"ape": (8.56, 0.2), "acceleration": (0.90, 0.03), "jerk": (1.52, 0.07)},
+    "spectro": {"ape": (8.27, 0.4), "acceleration": (0.51, 0.07), "jerk": (0.85, 0.12)},
+    "spectro_pros": {"ape": (8.11, 0.3), "acceleration": (0.57, 0.08), "jerk": (0.95, 0.12)},
+    "mfcc": {"ape": (7.66, 0.2), "acceleration": (0.53, 0.03), "jerk": (0.91, 0.05)},
+    "mfcc_pros": {"ape": (7.65, 0.2), "acceleration": (0.58, 0.06), "jerk": (0.97, 0.11)},
+    "baseline": {"ape": (8.07, 0.1), "acceleration": (1.50, 0.03), "jerk": (2.62, 0.05)},
+    "ground_truth": {"ape": (0.0, None), "acceleration": (0.38, None), "jerk": (0.54, None)},
+}
+# The paper's Fig. 3 (code-size sweep, MFCC input): the baseline's numbers and the best size.
+PAPER_FIG3 = {"baseline_ape": (8.3, 0.4), "baseline_jerk": (2.8, 0.3), "ground_truth_jerk": 0.54,
+              "best_code_size": 325, "motion_dim": 384}
+
+
+def log(tag: str, message: str) -> None:
+    print(f"[{tag}] {message}", flush=True)
+
+
+# ----------------------------------------------------------------------------- command line
+
+def split_overrides(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
+    """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (as ``gesture-jax train``)."""
+    rest, overrides, i = [], {}, 0
+    argv = list(argv)
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("--config."):
+            key, eq, value = arg[len("--config."):].partition("=")
+            if not eq:
+                if i + 1 >= len(argv):
+                    raise ConfigError(arg, "needs a value")
+                value = argv[i + 1]
+                i += 1
+            if not key:
+                raise ConfigError(arg, "names no config key")
+            overrides[key] = value
+        else:
+            rest.append(arg)
+        i += 1
+    return rest, overrides
+
+
+def csv_list(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def feature_list(text: str) -> list[str]:
+    kinds = csv_list(text)
+    bad = [k for k in kinds if k not in config_lib.FEATURE_KINDS]
+    if bad or not kinds:
+        raise ConfigError("--features", f"unknown feature kind {', '.join(bad) or '(none)'} "
+                                        f"(valid: {', '.join(config_lib.FEATURE_KINDS)})")
+    return list(dict.fromkeys(kinds))
+
+
+def int_list(text: str, flag: str) -> list[int]:
+    try:
+        values = [int(t) for t in csv_list(text)]
+    except ValueError:
+        raise ConfigError(flag, f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise ConfigError(flag, f"expected positive integers, got {text!r}")
+    return sorted(set(values))
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad flag as a ConfigError (one line, exit 2) instead of usage text."""
+
+    def error(self, message):  # noqa: D401 - argparse API
+        raise ConfigError("arguments", message)
+
+
+def build_parser(description: str) -> argparse.ArgumentParser:
+    p = _Parser(description=description,
+                epilog="Any config field can be overridden for every run with --config.a.b=value "
+                       "(e.g. --config.speech.epochs=60).")
+    p.add_argument("--data", default=None, help="dataset root (default with --quick: a synthetic corpus in OUT/corpus)")
+    p.add_argument("--out", required=True, help="output folder: tables, figures and one work directory per run")
+    p.add_argument("--layout", default="generic", choices=config_lib.LAYOUTS, help="dataset layout")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="re-trainings per configuration, trained together (default 5; 3 with --quick)")
+    p.add_argument("--quick", action="store_true",
+                   help="CPU-sized: the smoke config (and, without --data, a small synthetic corpus)")
+    p.add_argument("--utterances", type=int, default=QUICK_UTTERANCES,
+                   help=f"size of the synthetic corpus written without --data (default {QUICK_UTTERANCES})")
+    p.add_argument("--no-fgd", dest="fgd", action="store_false", help="skip the FGD metric")
+    p.add_argument("--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric")
+    p.add_argument("--reevaluate", action="store_true",
+                   help="re-run evaluation of finished runs (training is still reused)")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
+    return p
+
+
+def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict]:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    rest, overrides = split_overrides(argv)
+    args = parser.parse_args(rest)
+    if args.seeds is not None and args.seeds < 1:
+        raise ConfigError("--seeds", "must be at least 1")
+    if args.utterances < 3:
+        raise ConfigError("--utterances", "must be at least 3 (train, dev and test)")
+    return args, overrides
+
+
+def main_wrapper(main: Callable[[Sequence[str] | None], object], argv: Sequence[str] | None = None) -> int:
+    """Run ``main``; a user's mistake prints ``error: <what>: <problem>`` and returns 2."""
+    try:
+        main(argv)
+    except GestureError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted; rerun the same command to resume (finished runs are reused)", file=sys.stderr)
+        return 130
+    return 0
+
+
+# ----------------------------------------------------------------------------- runs
+
+@dataclasses.dataclass
+class Run:
+    """One trained and evaluated configuration."""
+
+    name: str
+    workdir: Path
+    model: str
+    features: str
+    code_size: int | None
+    report: dict
+    reused: bool
+
+
+def config_hash(config) -> str:
+    resolved = json.loads(config.to_json(sort_keys=True))
+    return hashlib.sha1(json.dumps(resolved, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def run_name(config) -> str:
+    """``{model}-{features}[-d{code}]-{hash of the resolved config}``: stable across scripts."""
+    parts = [config.model, config.data.features]
+    if config.model == "proposed":
+        parts.append(f"d{config.dae.code_size}")
+    return "-".join(parts + [config_hash(config)])
+
+
+class Experiment:
+    """Configs, runs (train + evaluate, reused when finished) and outputs under one ``--out``."""
+
+    def __init__(self, tag: str, args: argparse.Namespace, overrides: dict[str, str]):
+        self.tag = tag
+        self.out = Path(args.out).absolute()
+        self.quick = bool(args.quick)
+        self.layout = args.layout
+        self.seeds = args.seeds
+        self.overrides = dict(overrides)
+        self.fgd = bool(args.fgd)
+        self.beats = bool(args.beats)
+        self.reevaluate = bool(args.reevaluate)
+        self.progress = bool(args.progress)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.data = self._dataset(args)
+        # Check the overrides once, up front (unknown keys / bad types are one-line errors).
+        self.config("proposed", "mfcc")
+        self.config("baseline", "mfcc")
+
+    def _dataset(self, args) -> Path:
+        if args.data is not None:
+            root = Path(args.data).absolute()
+            if not root.is_dir():
+                raise ConfigError("--data", f"{root} is not a folder")
+            return root
+        if not self.quick:
+            raise ConfigError("--data", "full mode needs a dataset folder (or use --quick for the synthetic corpus)")
+        corpus = self.out / "corpus"
+        if not (corpus / "split.json").is_file():
+            from gesture_jax import synthetic
+            log(self.tag, f"synthesising {args.utterances} utterances into {corpus}")
+            synthetic.write_corpus(corpus, utterances=args.utterances, **QUICK_CORPUS)
+        return corpus
+
+    def config(self, model: str, features: str, code_size: int | None = None):
+        """The resolved config of one run: base → data → seeds → --config overrides → this run's settings."""
+        config = config_lib.get_config(model, "smoke" if self.quick else features)
+        config.data.root = str(self.data)
+        config.data.layout = self.layout
+        if self.seeds is not None:
+            config.seeds = int(self.seeds)
+        config_lib.apply_overrides(config, self.overrides)
+        config.data.features = features
+        if code_size is not None:
+            config.dae.code_size = int(code_size)
+        config_lib.validate(config)
+        return config
+
+    def run(self, model: str, features: str, code_size: int | None = None) -> Run:
+        """Train (or resume) and evaluate one configuration; a finished, evaluated run is reused."""
+        from gesture_jax import evaluate, train
+        config = self.config(model, features, code_size)
+        name = run_name(config)
+        work = self.out / name
+        metrics_file = work / "eval" / "metrics.json"
+        if metrics_file.is_file() and not self.reevaluate:
+            report = json.loads(metrics_file.read_text())
+            if (not self.fgd or "fgd" in report) and (not self.beats or "beat_alignment" in report):
+                log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
+                return Run(name, work, model, features, config.dae.code_size if model == "proposed" else None,
+                           report, True)
+        started = time.time()
+        log(self.tag, f"{name}: training {model} ({features}, {config.seeds} seeds) in {work}")
+        train.fit(config, work, progress=self.progress)
+        log(self.tag, f"{name}: evaluating")
+        report = evaluate.evaluate(work, fgd=self.fgd, beats=self.beats)
+        log(self.tag, f"{name}: done in {time.time() - started:.0f} s "
+                      f"(APE {report['mean']['ape']:.2f} ± {report['std']['ape']:.2f})")
+        return Run(name, work, model, features, config.dae.code_size if model == "proposed" else None,
+                   report, False)
+
+    def header(self) -> str:
+        """A line saying what the numbers come from (mode, data, seeds, overrides)."""
+        c = self.config("proposed", "mfcc")
+        mode = "quick (smoke config)" if self.quick else "full (paper config)"
+        extra = " ".join(f"--config.{k}={v}" for k, v in self.overrides.items())
+        return (f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
+                f"{c.seeds}" + (f"; overrides: `{extra}`" if extra else "") + ".")
+
+
+# ----------------------------------------------------------------------------- tables and figures
+
+def fmt(value: float | None, digits: int = 2) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "–"
+    return f"{value:.{digits}f}"
+
+
+def pm(mean: float | None, std: float | None, digits: int = 2) -> str:
+    if mean is None:
+        return "–"
+    return fmt(mean, digits) if std is None else f"{fmt(mean, digits)} ± {fmt(std, digits)}"
+
+
+def markdown(headers: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
+    lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def write_csv(path: Path, headers: Sequence[str], rows: Iterable[dict]) -> None:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(headers), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in headers})
+    write_text(path, buf.getvalue())
+
+
+def save_figure(fig, path: Path) -> None:
+    import matplotlib.pyplot as plt
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+
+
+def pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def write_runs_index(exp: Experiment, name: str, runs: Sequence[Run]) -> None:
+    """``OUT/<name>_runs.json``: which work directory produced which row."""
+    write_json(exp.out / f"{name}_runs.json",
+               [{"name": r.name, "workdir": str(r.workdir), "model": r.model, "features": r.features,
+                 "code_size": r.code_size, "seeds": len(r.report["seeds"]), "reused": r.reused} for r in runs])
+
+
+def seed_values(report: dict, key: str) -> np.ndarray:
+    return np.asarray([row[key] for row in report["per_seed"]], dtype=np.float64)

@@ -1,0 +1,115 @@
+"""Streaming generation: incremental features equal offline ones, pushed poses equal offline poses."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from gesture_jax import audio, generate, streaming, synthetic
+from gesture_jax.errors import AudioError
+
+SR = 16000
+
+
+@pytest.fixture(scope="module")
+def speech() -> np.ndarray:
+    signal, _ = synthetic.utterance(np.random.default_rng(5), 6.0, sr=SR)
+    return signal[:int(3.5 * SR)]
+
+
+def _stream(obj, signal: np.ndarray, chunk: int) -> list[np.ndarray]:
+    return [obj.push(signal[i:i + chunk]) for i in range(0, len(signal), chunk)] + [obj.flush()]
+
+
+@pytest.mark.parametrize("sr, chunk_s", [(16000, 0.01), (16000, 1.0), (16000, 10.0), (44100, 0.3), (22050, 0.7)])
+def test_incremental_mfcc_and_spectrogram_are_exact(speech, sr, chunk_s):
+    signal = speech[:int(2.1 * SR)]
+    if sr != SR:  # 44.1 kHz and 22.05 kHz have frame grids that only realign every 2.2 s / 22.1 s
+        signal = np.clip(scipy.signal.resample_poly(signal, sr // 50, SR // 50), -1, 1).astype(np.float32)
+    inc = streaming.IncrementalFeatures("mfcc_spectro", sr)
+    parts = _stream(inc, signal, max(1, int(chunk_s * sr)))
+    np.testing.assert_array_equal(np.concatenate(parts), audio.features(signal, sr, "mfcc_spectro"))
+    assert inc.num_samples == 0 and inc.num_frames == 0  # flush reset the stream
+
+
+def test_features_become_final_only_with_their_samples(speech):
+    assert streaming.IncrementalFeatures("mfcc_spectro", SR).exact
+    assert not streaming.IncrementalFeatures("mfcc_pros", SR).exact
+    inc = streaming.IncrementalFeatures("mfcc", SR)
+    assert len(inc.push(speech[:799])) == 0  # not even one 50 ms block yet
+    got = len(inc.push(speech[799:SR]))
+    assert got == 19  # frame 19 waits for the 20 ms window of its last 10 ms frame
+    assert inc.lookahead_s == pytest.approx(0.01)
+    assert len(inc.flush()) == 1
+
+
+def _prosody_difference(signal: np.ndarray, chunk: int) -> np.ndarray:
+    inc = streaming.IncrementalFeatures("pros", SR)
+    return np.abs(np.concatenate(_stream(inc, signal, chunk)) - audio.features(signal, SR, "pros"))
+
+
+def test_incremental_prosody_is_close_on_synthetic_speech(speech):
+    d = _prosody_difference(speech, 1600)
+    assert d[:, 0].max() < 0.01 and d[:, 1].max() < 1e-3  # intensity: measured 1.5e-3, 1e-4
+    assert d[:, 2].mean() < 0.02 and d[:, 3].mean() < 1e-3  # pitch: measured 0.005, 1e-4 (6 s)
+
+
+def test_incremental_prosody_bound_on_real_speech(real_data):
+    signal, sr = audio.load(real_data / "067_Speech_2_x_1_0.wav")
+    assert sr == SR
+    d = _prosody_difference(signal[:10 * SR], 1600)
+    assert d[:, 0].max() < 0.01  # intensity: measured 7e-4 (Praat frame phase only)
+    assert d[:, 2].mean() < 0.08  # pitch voicing / path decisions differ: measured 0.036
+
+
+@pytest.fixture(scope="module")
+def offline(trained_proposed, speech):
+    gen = generate.Generator(trained_proposed[1], seed_index=1)
+    return gen, gen(speech, SR)
+
+
+@pytest.mark.parametrize("chunk", [160, SR, 10 ** 7])  # 10 ms, 1 s, everything at once
+def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
+    gen, expected = offline
+    if chunk > SR:  # one push of 70 frames: run the network on several bounded batches
+        monkeypatch.setattr(streaming, "MAX_BATCH", 8)
+    stream = streaming.StreamingGenerator(gen, SR)
+    if chunk == 160:
+        stream.warmup(max_frames=1)
+    compiled = streaming._project._cache_size(), streaming._from_projections._cache_size()
+    parts = [stream.push(speech[i:i + chunk]) for i in range(0, len(speech), chunk)]
+    if chunk == 160:  # 10 ms pushes yield at most one frame: they run on what warmup compiled
+        assert (streaming._project._cache_size(), streaming._from_projections._cache_size()) == compiled
+    parts.append(stream.flush())
+    got = np.concatenate(parts)
+    assert got.shape == expected.shape and got.dtype == np.float32
+    # float32 positions reach ~175 cm, where one ulp is 1.5e-5 cm: measured max difference 2.3e-5
+    np.testing.assert_allclose(got, expected, rtol=5e-7, atol=1e-5)
+    assert sum(len(p) for p in parts[:-1]) == len(expected) - 31  # the last 1.51 s wait for flush
+    stats = stream.stats()
+    assert stats["pushes"] == len(parts) - 1 and stats["max_ms"] > 0 and stats["latency_s"] == pytest.approx(1.51)
+
+
+def test_pose_frames_wait_for_30_future_frames(trained_proposed, speech):
+    stream = streaming.StreamingGenerator(trained_proposed[1], SR)
+    assert len(stream.push(speech[:int(1.5 * SR)])) == 0
+    assert len(stream.push(speech[int(1.5 * SR):2 * SR])) == 9  # 39 final feature frames − 30
+    first = np.concatenate([stream.push(speech[2 * SR:]), stream.flush()])
+    again = np.concatenate(_stream(stream, speech, 4000))  # flush started a fresh utterance
+    np.testing.assert_allclose(again[9:], first, rtol=5e-7, atol=1e-5)
+
+
+def test_short_utterance_and_bad_chunks(offline, trained_proposed):
+    gen, _ = offline
+    stream = streaming.StreamingGenerator(gen, SR)
+    short = (0.2 * np.sin(np.arange(int(0.1 * SR)) / 7.0)).astype(np.float32)
+    got = np.concatenate(_stream(stream, short, 100))
+    assert got.shape == (2, 64, 3)
+    np.testing.assert_allclose(got, gen(short, SR), rtol=5e-7, atol=1e-5)
+    assert stream.flush().shape == (0, 64, 3)  # nothing pushed
+    with pytest.raises(AudioError, match="audio chunk"):
+        stream.push(np.zeros(160, np.int16))
+    with pytest.raises(AudioError, match="sample rate"):
+        streaming.StreamingGenerator(gen, 2000)
+    with pytest.raises(ValueError, match="seed index 9"):
+        streaming.StreamingGenerator(trained_proposed[1], SR, seed_index=9)
