@@ -49,19 +49,19 @@ QUICK_UTTERANCES = 24
 QUICK_CORPUS = dict(seed=0, min_seconds=6.0, max_seconds=10.0, dev_fraction=0.1, test_fraction=0.2)
 
 # The paper's Table 1 (Takeuchi data, mean ± std over five re-trainings; cm, cm/frame², cm/frame³),
-# from shared/reference/original-implementation.md. None = not reported.
-PAPER_TABLE1 = {
-    "static": {"ape": (8.95, None), "acceleration": (0.0, None), "jerk": (0.0, None)},
-    "pros": {"ape": (8.56, 0.2), "acceleration": (0.90, 0.03), "jerk": (1.52, 0.07)},
-    "spectro": {"ape": (8.27, 0.4), "acceleration": (0.51, 0.07), "jerk": (0.85, 0.12)},
-    "spectro_pros": {"ape": (8.11, 0.3), "acceleration": (0.57, 0.08), "jerk": (0.95, 0.12)},
-    "mfcc": {"ape": (7.66, 0.2), "acceleration": (0.53, 0.03), "jerk": (0.91, 0.05)},
-    "mfcc_pros": {"ape": (7.65, 0.2), "acceleration": (0.58, 0.06), "jerk": (0.97, 0.11)},
-    "baseline": {"ape": (8.07, 0.1), "acceleration": (1.50, 0.03), "jerk": (2.62, 0.05)},
-    "ground_truth": {"ape": (0.0, None), "acceleration": (0.38, None), "jerk": (0.54, None)},
+# from shared/reference/original-implementation.md.
+PAPER_TABLE1 = {  # as printed in the paper: APE, acceleration, jerk
+    "static": ("8.95", "0", "0"),
+    "pros": ("8.56 ± 0.2", "0.90 ± 0.03", "1.52 ± 0.07"),
+    "spectro": ("8.27 ± 0.4", "0.51 ± 0.07", "0.85 ± 0.12"),
+    "spectro_pros": ("8.11 ± 0.3", "0.57 ± 0.08", "0.95 ± 0.12"),
+    "mfcc": ("7.66 ± 0.2", "0.53 ± 0.03", "0.91 ± 0.05"),
+    "mfcc_pros": ("7.65 ± 0.2", "0.58 ± 0.06", "0.97 ± 0.11"),
+    "baseline": ("8.07 ± 0.1", "1.50 ± 0.03", "2.62 ± 0.05"),
+    "ground_truth": ("0", "0.38", "0.54"),
 }
 # The paper's Fig. 3 (code-size sweep, MFCC input): the baseline's numbers and the best size.
-PAPER_FIG3 = {"baseline_ape": (8.3, 0.4), "baseline_jerk": (2.8, 0.3), "ground_truth_jerk": 0.54,
+PAPER_FIG3 = {"baseline_ape": "8.3 ± 0.4", "baseline_jerk": "2.8 ± 0.3", "ground_truth_jerk": "0.54",
               "best_code_size": 325, "motion_dim": 384}
 
 
@@ -136,7 +136,9 @@ def build_parser(description: str) -> argparse.ArgumentParser:
                    help="CPU-sized: the smoke config (and, without --data, a small synthetic corpus)")
     p.add_argument("--utterances", type=int, default=QUICK_UTTERANCES,
                    help=f"size of the synthetic corpus written without --data (default {QUICK_UTTERANCES})")
-    p.add_argument("--no-fgd", dest="fgd", action="store_false", help="skip the FGD metric")
+    p.add_argument("--fgd", action="store_true",
+                   help="also compute FGD (off by default: the raw-space FGD's matrix square root of "
+                        "n·J·3 dims takes minutes per seed on a CPU)")
     p.add_argument("--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric")
     p.add_argument("--reevaluate", action="store_true",
                    help="re-run evaluation of finished runs (training is still reused)")

@@ -73,7 +73,7 @@ def markdown(table: list[dict], header: str, motion_dim: int | None) -> str:
         + (f"; motion dimensionality (pos + vel) {motion_dim}." if motion_dim else "."), "",
         "The paper (Takeuchi data, MFCC): code size "
         f"{PAPER_FIG3['best_code_size']} best (of < {PAPER_FIG3['motion_dim']}); baseline APE "
-        f"{pm(*b_ape, digits=1)} cm, baseline jerk {pm(*b_jerk, digits=1)} cm/frame³, ground-truth jerk "
+        f"{b_ape} cm, baseline jerk {b_jerk} cm/frame³, ground-truth jerk "
         f"{PAPER_FIG3['ground_truth_jerk']} cm/frame³.", ""])
 
 
@@ -101,8 +101,9 @@ def plot(path: Path, table: list[dict]) -> None:
         ax.grid(alpha=0.3)
     if len(sizes) > 1 and max(sizes) / min(sizes) >= 8:
         axes[1].set_xscale("log", base=2)
-        axes[1].set_xticks(sizes)
-        axes[1].set_xticklabels([str(s) for s in sizes])
+    axes[1].set_xticks(sizes)
+    axes[1].set_xticklabels([str(s) for s in sizes])
+    axes[1].minorticks_off()
     axes[1].set_xlabel("DAE code size (representation dimensionality)")
     axes[0].set_title("(a) average position error")
     axes[1].set_title("(b) average jerk")

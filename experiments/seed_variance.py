@@ -123,12 +123,12 @@ def plot(path: Path, run: common.Run, losses: dict, rows: list[dict]) -> None:
         ax.legend(fontsize=7)
     ax = axes[-1]
     seeds = [r["seed"] for r in rows]
-    ax.plot(seeds, [r["ape"] for r in rows], "o-", color="C3", label="APE (cm)")
+    ax.plot(seeds, [r["ape"] for r in rows], "o", color="C3", label="APE (cm)")
     ax.axhline(run.report["static_mean_pose"]["ape"], color="gray", linestyle=":", label="static mean pose APE")
     ax.set(title="per-seed test metrics", xlabel="seed index", ylabel="APE (cm)")
     ax.set_xticks(seeds)
     twin = ax.twinx()
-    twin.plot(seeds, [r["jerk"] for r in rows], "s--", color="C0", label="jerk (cm/frame³)")
+    twin.plot(seeds, [r["jerk"] for r in rows], "s", color="C0", label="jerk (cm/frame³)")
     twin.set_ylabel("jerk (cm/frame³)")
     lines = ax.get_legend_handles_labels(), twin.get_legend_handles_labels()
     ax.legend(lines[0][0] + lines[1][0], lines[0][1] + lines[1][1], fontsize=7)

@@ -17,7 +17,7 @@ from typing import Sequence
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
-from common import FEATURE_LABELS, METRICS, PAPER_TABLE1, fmt, pm  # noqa: E402
+from common import FEATURE_LABELS, METRICS, PAPER_TABLE1, pm  # noqa: E402
 
 from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax.fileio import write_text  # noqa: E402
@@ -73,8 +73,7 @@ def markdown(table: list[dict], header: str) -> str:
     for key, label in (("static", "Static mean pose"), ("pros", "Prosodic"), ("spectro", "Spectrogram"),
                        ("spectro_pros", "Spectr. + Pros."), ("mfcc", "MFCC"), ("mfcc_pros", "MFCC + Pros."),
                        ("baseline", "Baseline (MFCC)"), ("ground_truth", "Ground truth")):
-        p = PAPER_TABLE1[key]
-        paper_rows.append([label] + [pm(*p[k]) for k in ("ape", "acceleration", "jerk")])
+        paper_rows.append([label, *PAPER_TABLE1[key]])
     paper = common.markdown(["model / feature", "APE (cm)", "acceleration (cm/frame²)", "jerk (cm/frame³)"],
                             paper_rows)
     return "\n".join([

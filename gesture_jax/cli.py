@@ -145,7 +145,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--config.{next(iter(overrides))}", f"config overrides only apply to train")
         args.overrides = overrides
         with warnings.catch_warnings():
-            warnings.simplefilter("default")
+            warnings.simplefilter("default")  # gesture-jax's own warnings: once per message
+            for developer_only in (DeprecationWarning, PendingDeprecationWarning):  # libraries' API notes
+                warnings.simplefilter("ignore", developer_only)
             warnings.showwarning = _show_warning
             args.func(args)
     except GestureError as exc:

@@ -85,10 +85,26 @@ def _gaussian(features: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     return x.mean(axis=0), np.atleast_2d(np.cov(x, rowvar=False))
 
 
-def _fgd_of(a: np.ndarray, b: np.ndarray) -> float:
+def frechet_distance_of_samples(a: np.ndarray, b: np.ndarray) -> float:
+    """Fréchet distance between the Gaussians fitted to samples ``a`` (n₁, d) and ``b`` (n₂, d).
+
+    With fewer samples than dimensions (raw windows: d = n·J·3 in the thousands) the d × d
+    square root is both slow and ill-conditioned; the same value comes exactly from the samples:
+    with centred data A₁, A₂, Tr (Σ₁Σ₂)^{1/2} = Σ singular values of A₁A₂ᵀ / sqrt((n₁−1)(n₂−1)).
+    """
     mu1, s1 = _gaussian(a, "ground truth")
     mu2, s2 = _gaussian(b, "predictions")
-    return frechet_distance(mu1, s1, mu2, s2)
+    d = mu1.shape[0]
+    if min(len(a), len(b)) >= d:
+        return frechet_distance(mu1, s1, mu2, s2)
+    c1, c2 = np.asarray(a, np.float64) - mu1, np.asarray(b, np.float64) - mu2
+    n1, n2 = len(c1) - 1, len(c2) - 1
+    cross = np.linalg.svd(c1 @ c2.T, compute_uv=False).sum() / np.sqrt(n1 * n2)
+    diff = mu1 - mu2
+    return float(diff @ diff + np.sum(c1 * c1) / n1 + np.sum(c2 * c2) / n2 - 2.0 * cross)
+
+
+_fgd_of = frechet_distance_of_samples
 
 
 def _all_windows(pos_list, n, stride) -> np.ndarray:

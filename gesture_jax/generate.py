@@ -148,7 +148,7 @@ def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefi
     One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
     predicted from a context padded with silence as in training); audio shorter than one frame is
     an ``AudioError``. Memory grows only linearly with the file (the network runs on chunks of
-    windows): with the smoke model a 10-minute file peaked at 0.96 GB RSS, 2 minutes at 0.71 GB.
+    windows): with smoke models a 10-minute file peaked at 0.8–1.0 GB RSS, 2 minutes at 0.7 GB.
 
     - ``.npy``: float32 (T, J, 3) global positions in cm at 20 fps (optionally smoothed with
       :func:`smooth_positions`).
@@ -156,10 +156,12 @@ def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefi
       must match it: :func:`check_skeleton`) at 20 fps with joint rotations solved by
       :func:`gesture_jax.kinematics.solve_rotations`. Its forward kinematics reproduces the
       ``.npy`` only as far as the generated bone lengths match the skeleton's (a BVH cannot
-      change them): per joint the error is at most its parent's error plus its own bone-length
-      mismatch along single-child chains. On the smoke model's output it was 3.0 cm on average,
-      1.01× the mean bone-length mismatch (max 16–17 cm at fingers, whose generated bones were off
-      by up to 17–19 cm); the root is placed exactly.
+      change them) and as far as one rotation per joint can match all of its children (a hand's
+      five finger bases). The root is placed exactly; below a single-child joint the error is at
+      most its parent's error plus its own bone-length mismatch, so errors do not pile up. On the
+      smoke model's output (6 s of synthetic speech) the error was 5.1 cm on average, 1.6× the
+      mean bone-length mismatch of 3.2 cm, and at most 23 cm, at finger joints (an earlier smoke
+      model: 3.0 cm, 1.0×, max 16 cm).
     - ``.mp4``: stick figure with the speech as audio (:func:`gesture_jax.render.render_video`).
 
     All files are written under temporary names and renamed only after every one succeeded.

@@ -3,10 +3,11 @@
 Frames are drawn by matplotlib (Agg) into one reused figure — front view (X right, Y up) and side
 view (Z right, Y up) — with bones as line segments from each joint to its parent and axis limits
 fixed over the whole clip. Only the moving artists are redrawn per frame (blitting onto cached
-backgrounds; the clock only when its text changes), and the RGBA frames are piped to the ffmpeg binary of ``imageio_ffmpeg`` (libx264,
-yuv420p) together with the speech (AAC). The video has exactly ``T`` frames at ``fps``; the audio
-track is the whole signal, so the durations differ by less than one frame (``-shortest`` is not
-used: nothing is cut).
+backgrounds; the clock only when its text changes), and the RGBA canvas is piped to the ffmpeg
+binary of ``imageio_ffmpeg`` (libx264, yuv420p) together with the speech (AAC). The video has
+exactly ``T`` frames at ``fps``; the audio track is the whole signal, so for generated motion
+(one frame per complete 50 ms) the durations differ by less than one frame (``-shortest`` is
+not used: nothing is cut). About 90–150 frames/s at 640×360 on two busy CPU cores.
 """
 from __future__ import annotations
 
@@ -139,18 +140,17 @@ def render_video(positions, parents, fps: float, speech, out_path: str | os.Path
                    "-i", "-", "-i", os.fspath(wav), "-map", "0:v:0", "-map", "1:a:0",
                    "-c:v", "libx264", "-preset", "veryfast", "-crf", str(crf), "-pix_fmt", "yuv420p",
                    "-c:a", "aac", "-b:a", "96k", "-movflags", "+faststart", "-f", "mp4", os.fspath(tmp)]
-            proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
-            try:
-                for t in range(len(pos)):
-                    proc.stdin.write(figure.frame(t).data)
-                proc.stdin.close()
-            except BrokenPipeError:
-                pass  # ffmpeg died: its exit status and message are reported below
-            finally:
+            with subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+                try:
+                    for t in range(len(pos)):
+                        proc.stdin.write(figure.frame(t).data)
+                    proc.stdin.close()
+                except BrokenPipeError:
+                    pass  # ffmpeg died: its exit status and message are reported below
                 err = proc.stderr.read().decode(errors="replace")
-                proc.wait()
             if proc.returncode != 0:
-                raise RuntimeError(f"ffmpeg failed ({proc.returncode}): {err.strip()[-500:]}")
+                detail = err.strip()[-500:]
+                raise RuntimeError(f"ffmpeg failed (exit status {proc.returncode})" + (f": {detail}" if detail else ""))
     finally:
         figure.close()
     return Path(out_path)

@@ -7,9 +7,11 @@ sample (one where the buffer's own frame grid coincides with the absolute one) w
 margin, and only frames whose span lies inside the buffer are kept.
 
 * MFCC and spectrogram frames are exact (bit-identical to offline features). Aligned starts
-  repeat every ``sr / gcd`` of the frame steps: every 50 ms at 8/16/32/48 kHz; at 44.1 kHz every
-  2.2 s for the spectrogram (its 220-sample hop); at 22.05 kHz every 22.1 s for MFCCs (psf rounds
-  the step to 221 samples). The buffer is never longer than that period plus the margins.
+  repeat every ``denominator(sr / (20 · step))`` frames: every 50 ms at 8/16/32/48 kHz; at
+  44.1 kHz every 2.2 s for the spectrogram (its 220-sample hop); at 22.05 kHz every 22.1 s for
+  MFCCs (psf rounds the step to 221 samples). The buffer is never longer than that period plus
+  the margins, so tiny chunks at those two rates recompute seconds of audio per frame (10 ms
+  chunks of 44.1 kHz speech: slower than real time for the spectrogram; 1 s chunks are fine).
 * Prosody (Praat pitch and intensity) cannot be exact: Praat centres its analysis frames in the
   sound it is given, takes the voicing threshold from the sound's global peak and picks the pitch
   path over the whole sound. It is computed over ``prosody_margin_s`` (0.25 s) of audio on each
@@ -20,8 +22,10 @@ margin, and only frames whose span lies inside the buffer are kept.
 
 The network side reuses per-frame sharing: each new feature frame goes through the per-frame
 layers (``SpeechEncoder.frame_projections``) once; only the GRU recurrence and the heads run per
-61-frame window. A pose frame is final once its 30 future feature frames exist, so the output
-lags the input by 1.5 s plus the features' own look-ahead (``latency_s``).
+window. A pose frame is final once its ``context`` future feature frames exist, so the output
+lags the input by context / 20 s (1.5 s with the paper's 30 frames) plus the features' own
+look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at 16 kHz, ``prosody_margin_s`` for
+prosody (``latency_s``).
 """
 from __future__ import annotations
 
@@ -40,7 +44,7 @@ from gesture_jax.generate import Generator
 from gesture_jax.train import TrainedRun
 
 FPS = audio.FPS
-MAX_BATCH = 512  # frames or windows per network call: bounds memory whatever the chunk size
+MIN_BATCH, MAX_BATCH = 8, 512  # frames or windows per network call (memory bound for big chunks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -189,8 +193,10 @@ def _from_projections(speech: models.SpeechEncoder, dae: models.MotionAutoencode
 
 
 def _bucket(n: int) -> int:
-    """Power of two ≥ n, clipped to 8 … MAX_BATCH: array sizes given to jit, so few programs get compiled."""
-    return min(MAX_BATCH, max(8, 1 << (int(n) - 1).bit_length()))
+    """Power of two ≥ n, clipped to MIN_BATCH … MAX_BATCH: the array sizes given to jit, so that
+    few programs get compiled while a 10 ms push still runs one small batch (8 windows: 1.4 ms on
+    the smoke model, 32 windows: 2.9 ms)."""
+    return min(MAX_BATCH, max(MIN_BATCH, 1 << (int(n) - 1).bit_length()))
 
 
 def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
@@ -264,7 +270,7 @@ class StreamingGenerator:
     def warmup(self, max_frames: int = 32) -> None:
         """Compile the programs for pushes yielding up to ``max_frames`` frames (20 per second of
         audio), so that the first pushes do not pay for compilation."""
-        for b in range(3, _bucket(max_frames).bit_length()):
+        for b in range(_bucket(1).bit_length() - 1, _bucket(max_frames).bit_length()):
             size = 1 << b
             self._projections(np.zeros((size, self.features.dim), np.float32))
             self._run_windows(np.repeat(self._silence_proj, size + self.window - 1, axis=0), size)

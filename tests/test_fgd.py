@@ -114,3 +114,17 @@ def test_extractor_save_load_round_trip(extractor, tmp_path):
         fgd.FGDExtractor.load(tmp_path)
     with pytest.raises(WorkdirError, match="no FGD extractor"):
         fgd.FGDExtractor.load(tmp_path / "missing")
+
+
+def test_sample_space_frechet_distance_equals_covariance_route():
+    """Fewer samples than dimensions: the exact sample-space formula matches sqrtm on Σ₁Σ₂."""
+    from gesture_jax.fgd import frechet_distance, frechet_distance_of_samples
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(12, 20))
+    b = 0.5 + 1.5 * rng.normal(size=(9, 20))
+    want = frechet_distance(a.mean(0), np.cov(a, rowvar=False), b.mean(0), np.cov(b, rowvar=False))
+    np.testing.assert_allclose(frechet_distance_of_samples(a, b), want, rtol=1e-6)
+    # and with more samples than dimensions both routes are the covariance one
+    a, b = rng.normal(size=(50, 4)), rng.normal(size=(60, 4)) + 1.0
+    want = frechet_distance(a.mean(0), np.cov(a, rowvar=False), b.mean(0), np.cov(b, rowvar=False))
+    np.testing.assert_allclose(frechet_distance_of_samples(a, b), want, rtol=1e-9)

@@ -72,31 +72,34 @@ def offline(trained_proposed, speech):
 def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
     gen, expected = offline
     if chunk > SR:  # one push of 70 frames: run the network on several bounded batches
-        monkeypatch.setattr(streaming, "MAX_BATCH", 8)
+        monkeypatch.setattr(streaming, "MAX_BATCH", streaming.MIN_BATCH)
     stream = streaming.StreamingGenerator(gen, SR)
-    if chunk == 160:
-        stream.warmup(max_frames=1)
+    stream.warmup(max_frames=min(chunk, len(speech)) // 800)  # frames per push
     compiled = streaming._project._cache_size(), streaming._from_projections._cache_size()
     parts = [stream.push(speech[i:i + chunk]) for i in range(0, len(speech), chunk)]
-    if chunk == 160:  # 10 ms pushes yield at most one frame: they run on what warmup compiled
-        assert (streaming._project._cache_size(), streaming._from_projections._cache_size()) == compiled
+    # every push runs on the programs warmup compiled (the one big push in 8-frame batches)
+    assert (streaming._project._cache_size(), streaming._from_projections._cache_size()) == compiled
     parts.append(stream.flush())
     got = np.concatenate(parts)
     assert got.shape == expected.shape and got.dtype == np.float32
     # float32 positions reach ~175 cm, where one ulp is 1.5e-5 cm: measured max difference 2.3e-5
     np.testing.assert_allclose(got, expected, rtol=5e-7, atol=1e-5)
-    assert sum(len(p) for p in parts[:-1]) == len(expected) - 31  # the last 1.51 s wait for flush
+    # the last context + 1 frames wait for flush (the MFCC frame of the last block looks 10 ms ahead)
+    assert sum(len(p) for p in parts[:-1]) == len(expected) - stream.context - 1
     stats = stream.stats()
-    assert stats["pushes"] == len(parts) - 1 and stats["max_ms"] > 0 and stats["latency_s"] == pytest.approx(1.51)
+    assert stats["pushes"] == len(parts) - 1 and stats["max_ms"] > 0
+    assert stats["latency_s"] == pytest.approx(stream.context / 20 + 0.01)
 
 
-def test_pose_frames_wait_for_30_future_frames(trained_proposed, speech):
+def test_pose_frames_wait_for_their_future_context(trained_proposed, speech):
     stream = streaming.StreamingGenerator(trained_proposed[1], SR)
-    assert len(stream.push(speech[:int(1.5 * SR)])) == 0
-    assert len(stream.push(speech[int(1.5 * SR):2 * SR])) == 9  # 39 final feature frames − 30
+    c = stream.context
+    assert len(stream.push(speech[:c * 800])) == 0  # c frames of audio: the first pose needs c + 1
+    early = stream.push(speech[c * 800:2 * SR])
+    assert len(early) == 39 - c  # 39 final feature frames after 2 s, minus the future context
     first = np.concatenate([stream.push(speech[2 * SR:]), stream.flush()])
     again = np.concatenate(_stream(stream, speech, 4000))  # flush started a fresh utterance
-    np.testing.assert_allclose(again[9:], first, rtol=5e-7, atol=1e-5)
+    np.testing.assert_allclose(again, np.concatenate([early, first]), rtol=5e-7, atol=1e-5)
 
 
 def test_short_utterance_and_bad_chunks(offline, trained_proposed):

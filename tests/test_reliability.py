@@ -1,0 +1,752 @@
+"""Reliability (issue 6) through the library: bad input of every kind is a typed error naming the
+file and the problem; training survives SIGKILL and damaged checkpoints bitwise; outputs are
+written atomically; a non-finite loss stops training; runs are deterministic; nothing is pickled.
+
+The command-line side of the same cases (one ``error:`` line, exit status 2) is in test_cli.py,
+which shares the helpers and the tiny trained run defined here.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+import soundfile
+
+from conftest import smoke_config
+from gesture_jax import audio, bvh, config as config_lib, data as data_lib, fileio, generate, synthetic, train
+from gesture_jax.checkpoint import StageCheckpoints
+from gesture_jax.errors import (AudioError, BvhError, ConfigError, DatasetError, TrainingDivergedError,
+                                WorkdirError)
+from gesture_jax.workdir import Workdir
+
+REPO = Path(__file__).resolve().parents[1]
+GESTURE_JAX = str(Path(sys.executable).with_name("gesture-jax"))
+SR = 16000
+
+# The tiny system every training test uses: 1 seed, 3 + 4 epochs, a checkpoint after every epoch.
+TINY = {"seeds": 1, "checkpoint_every": 1, "dae.epochs": 3, "speech.epochs": 4, "speech.hidden": 16,
+        "dae.code_size": 8}
+
+
+def tiny_config(root, **extra) -> ml_collections.ConfigDict:
+    return smoke_config(root, **{**TINY, **extra})
+
+
+def tiny_flags(**extra) -> list[str]:
+    """The same config as ``gesture-jax train`` flags (after ``--config proposed:smoke``)."""
+    return [f"--config.{k}={v}" for k, v in {**TINY, **extra}.items()]
+
+
+_SHARED: dict = {}  # fixtures imported by test_cli.py run twice under pytest; compute once
+
+
+@pytest.fixture(scope="session")
+def rel_corpus(tmp_path_factory) -> Path:
+    """Four 2.5-3.5 s utterances: train 2, dev 1, test 1."""
+    if "corpus" not in _SHARED:
+        _SHARED["corpus"] = synthetic.write_corpus(tmp_path_factory.mktemp("rel_corpus"), utterances=4, seed=1,
+                                                   min_seconds=2.5, max_seconds=3.5, dev_fraction=0.25,
+                                                   test_fraction=0.25)
+    return _SHARED["corpus"]
+
+
+@pytest.fixture(scope="session")
+def rel_trained(rel_corpus, tmp_path_factory):
+    """The tiny system trained without interruption: (workdir, TrainedRun)."""
+    if "trained" not in _SHARED:
+        workdir = tmp_path_factory.mktemp("rel_reference")
+        _SHARED["trained"] = workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)
+    return _SHARED["trained"]
+
+
+def first_train_name(corpus: Path) -> str:
+    return json.loads((corpus / "split.json").read_text())["train"][0]
+
+
+def copy_corpus(corpus: Path, dest: Path) -> Path:
+    shutil.copytree(corpus, dest)
+    return dest
+
+
+def assert_states_equal(a: dict, b: dict) -> None:
+    """Bitwise equality of every array of every stage's stacked states."""
+    assert a.keys() == b.keys()
+    for stage in a:
+        la, lb = jax.tree_util.tree_leaves(a[stage]), jax.tree_util.tree_leaves(b[stage])
+        assert len(la) == len(lb)
+        for x, y in zip(la, lb):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=stage)
+
+
+def temp_files(root: Path) -> list[Path]:
+    """Files left under a temporary name (fileio's ``.NAME.XXXX.tmp.EXT`` or orbax's ``*tmp*``)."""
+    return [p for p in Path(root).rglob("*") if ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name]
+
+
+def subprocess_env() -> dict:
+    """Environment for ``gesture-jax`` subprocesses: share this session's compilation cache."""
+    env = dict(os.environ)
+    cache = jax.config.jax_compilation_cache_dir
+    if cache:
+        env["JAX_COMPILATION_CACHE_DIR"] = cache
+        env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
+    return env
+
+
+# ----------------------------------------------------------------------------- bad and odd audio
+
+def _voice(seconds: float, sr: int = SR) -> np.ndarray:
+    """A voiced, amplitude-modulated harmonic tone (float32, peak 0.5)."""
+    t = np.arange(int(round(seconds * sr))) / sr
+    f0 = 120 + 20 * np.sin(2 * np.pi * 0.7 * t)
+    phase = 2 * np.pi * np.cumsum(f0) / sr
+    x = sum(np.sin(k * phase) / k for k in range(1, 6)) * (0.6 + 0.4 * np.sin(2 * np.pi * 3 * t))
+    return (0.5 * x / np.abs(x).max()).astype(np.float32)
+
+
+def write_audio(kind: str, directory: Path) -> Path:
+    """One audio file of a named kind (good, odd or broken) in ``directory``."""
+    directory.mkdir(parents=True, exist_ok=True)
+    voice = _voice(1.0)
+    path = directory / f"{kind}.wav"
+    if kind == "empty_file":
+        path.write_bytes(b"")
+    elif kind == "zero_length_wav":
+        soundfile.write(path, np.zeros(0, np.float32), SR, subtype="PCM_16")
+    elif kind in ("nan_samples", "inf_samples"):
+        x = voice.copy()
+        x[[100, 5000]] = np.nan if kind == "nan_samples" else np.inf
+        soundfile.write(path, x, SR, subtype="FLOAT")
+    elif kind == "text_named_wav":
+        path.write_text("this is a text file, not a recording\n" * 20)
+    elif kind == "truncated_header":
+        soundfile.write(path, voice, SR, subtype="PCM_16")
+        path.write_bytes(path.read_bytes()[:30])
+    elif kind == "truncated_data_chunk":
+        soundfile.write(path, voice, SR, subtype="PCM_16")
+        raw = path.read_bytes()
+        path.write_bytes(raw[: len(raw) // 2 + 1])  # header says 1 s; half of it (and half a sample) is there
+    elif kind == "clip_30ms":
+        soundfile.write(path, voice[: int(0.03 * SR)], SR, subtype="PCM_16")
+    elif kind == "clip_0_1s":
+        soundfile.write(path, voice[: int(0.1 * SR)], SR, subtype="PCM_16")
+    elif kind == "silence":
+        soundfile.write(path, np.zeros(SR, np.float32), SR, subtype="PCM_16")
+    elif kind == "stereo":
+        soundfile.write(path, np.stack([voice, 0.5 * voice[::-1]], axis=1), SR, subtype="PCM_16")
+    elif kind == "six_channel":
+        soundfile.write(path, np.stack([voice * (k + 1) / 6 for k in range(6)], axis=1), SR, subtype="PCM_16")
+    elif kind == "rate_8k":
+        soundfile.write(path, _voice(1.0, 8000), 8000, subtype="PCM_16")
+    elif kind == "rate_96k":
+        soundfile.write(path, _voice(1.0, 96000), 96000, subtype="PCM_24")
+    elif kind == "mp3":
+        if "MP3" not in soundfile.available_formats():
+            pytest.skip(f"libsndfile {soundfile.__libsndfile_version__} cannot write MP3")
+        path = directory / "mp3.mp3"
+        soundfile.write(path, voice, SR, format="MP3")
+    else:
+        raise ValueError(kind)
+    return path
+
+
+BAD_AUDIO = {  # kind -> what the error must say
+    "empty_file": "not a readable audio file",
+    "zero_length_wav": "contains no audio samples",
+    "nan_samples": "2 non-finite samples",
+    "inf_samples": "2 non-finite samples",
+    "text_named_wav": "not a readable audio file",
+    "truncated_header": "not a readable audio file",
+}
+# Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it goes.
+GOOD_AUDIO = {"stereo": SR, "six_channel": SR, "rate_8k": 8000, "rate_96k": 96000, "mp3": SR,
+              "silence": SR, "clip_0_1s": SR, "truncated_data_chunk": SR}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_AUDIO))
+def test_bad_audio_is_a_typed_error_naming_the_file(kind, tmp_path):
+    path = write_audio(kind, tmp_path)
+    with pytest.raises(AudioError) as err:
+        audio.load(path)
+    assert err.value.path == str(path)
+    assert BAD_AUDIO[kind] in err.value.problem
+    assert str(err.value).startswith(f"{path}: ")
+
+
+@pytest.mark.parametrize("kind", sorted(GOOD_AUDIO))
+def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_path):
+    path = write_audio(kind, tmp_path)
+    signal_, sr = audio.load(path)
+    assert sr == GOOD_AUDIO[kind] and signal_.ndim == 1 and signal_.dtype == np.float32
+    assert np.isfinite(signal_).all() and np.abs(signal_).max() <= 1.0
+    info = soundfile.info(path)
+    if kind == "truncated_data_chunk":  # the samples that are there, no more (and no error)
+        raw = path.read_bytes()
+        assert raw[36:40] == b"data" and int.from_bytes(raw[40:44], "little") == 2 * SR  # header: 1 s
+        assert len(signal_) == (path.stat().st_size - 44) // 2 < SR
+        np.testing.assert_allclose(signal_, _voice(1.0)[: len(signal_)], atol=1 / 32768 + 1e-6)
+    elif kind == "mp3":
+        assert abs(len(signal_) - SR) <= 0.02 * SR
+    else:
+        assert len(signal_) == info.frames
+    if kind in ("stereo", "six_channel"):  # channels are averaged
+        raw, _ = soundfile.read(path, dtype="float32", always_2d=True)
+        np.testing.assert_allclose(signal_, raw.mean(axis=1), atol=1e-6)
+    for kind_ in ("mfcc", "spectro", "pros"):
+        feats = audio.features(signal_, sr, kind_)
+        assert feats.shape == (audio.n_frames(len(signal_), sr), audio.FEATURE_DIMS[kind_])
+        assert np.isfinite(feats).all()
+
+
+def test_silence_has_undefined_pitch_and_gives_zero_prosody(tmp_path):
+    signal_, sr = audio.load(write_audio("silence", tmp_path))
+    pros = audio.prosody(signal_, sr)
+    assert pros.shape == (20, 4)
+    np.testing.assert_array_equal(pros, 0.0)  # Praat finds no pitch: defined as 0, not NaN
+    np.testing.assert_array_equal(audio.features(signal_, sr, "mfcc"), audio.silence("mfcc", sr)[None].repeat(20, 0))
+
+
+@pytest.mark.parametrize("kind,frames", [("clip_0_1s", 2), ("silence", 20), ("six_channel", 20),
+                                         ("rate_96k", 20), ("rate_8k", 20)])
+def test_generation_on_odd_audio(rel_trained, tmp_path, kind, frames):
+    """0.1 s is shorter than one 61-frame context window: it is padded with silence, one frame per 50 ms."""
+    workdir, run = rel_trained
+    paths = generate.generate_files(workdir, write_audio(kind, tmp_path / "in"), tmp_path / "out", video=False)
+    positions = np.load(paths[0], allow_pickle=False)
+    assert positions.shape == (frames, len(run.skeleton.joints), 3) and np.isfinite(positions).all()
+    assert bvh.read(paths[1]).num_frames == frames
+    assert temp_files(tmp_path) == []
+
+
+def test_audio_shorter_than_one_frame_is_refused_with_no_output(rel_trained, tmp_path):
+    workdir, _ = rel_trained
+    wav = write_audio("clip_30ms", tmp_path)
+    with pytest.raises(AudioError, match=r"30\.0 ms long: shorter than one 50 ms frame") as err:
+        generate.generate_files(workdir, wav, tmp_path / "out")
+    assert err.value.path == str(wav)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [wav.name]
+
+
+# ----------------------------------------------------------------------------- bad BVH
+
+def break_bvh(kind: str, text: str) -> str:
+    """A corpus BVH damaged in one named way."""
+    lines = text.splitlines()
+    motion = lines.index("MOTION")
+    frames = int(lines[motion + 1].split()[1])
+    first = motion + 3  # first frame line
+    if kind == "truncated_mid_line":
+        return text[: len(text) - len(lines[-1]) // 2 - len(lines[-2]) - 2]
+    if kind == "truncated_at_line_end":
+        return "\n".join(lines[:-10]) + "\n"
+    if kind in ("too_few_values", "too_many_values", "non_numeric", "non_finite"):
+        values = lines[first + 4].split()
+        if kind == "too_few_values":
+            values = values[:-1]
+        elif kind == "too_many_values":
+            values.append("0.0")
+        else:
+            values[7] = "abc" if kind == "non_numeric" else "inf"
+        lines[first + 4] = " ".join(values)
+    elif kind == "frames_more_than_data":
+        lines[motion + 1] = f"Frames: {frames + 3}"
+    elif kind == "frames_fewer_than_data":
+        lines[motion + 1] = f"Frames: {frames - 3}"
+    elif kind == "unknown_channel":
+        return text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Xrotation Wrotation", 1)
+    elif kind == "missing_brace":
+        del lines[next(i for i, s in enumerate(lines) if s.strip() == "}")]
+    elif kind == "extra_brace":
+        i = next(i for i, s in enumerate(lines) if s.strip() == "}")
+        lines.insert(i, lines[i])
+    else:
+        raise ValueError(kind)
+    return "\n".join(lines) + "\n"
+
+
+BAD_BVH = {  # kind -> (line of the problem, relative to the first frame line (None: any), what it says)
+    "truncated_mid_line": ("last", r"expected 156 values per frame .*found \d+"),
+    "truncated_at_line_end": ("last", r"truncated motion section: 'Frames:' says \d+, found \d+ frame lines"),
+    "too_few_values": (4, r"expected 156 values per frame \(the hierarchy's channel count\), found 155"),
+    "too_many_values": (4, r"expected 156 values per frame \(the hierarchy's channel count\), found 157"),
+    "non_numeric": (4, r"frame value is not a number: 'abc'"),
+    "non_finite": (4, r"frame value is not finite: 'inf'"),
+    "frames_more_than_data": ("last", r"truncated motion section: 'Frames:' says \d+, found \d+"),
+    "frames_fewer_than_data": ("last", r"too many frames: 'Frames:' says \d+, found \d+"),
+    "unknown_channel": (None, r"unknown channel name 'Wrotation'"),
+    "missing_brace": (None, r"unbalanced braces"),
+    "extra_brace": (None, r"unbalanced braces\?|without a matching"),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(BAD_BVH))
+def test_bad_bvh_is_a_typed_error_naming_file_line_and_problem(kind, rel_corpus, tmp_path):
+    text = (rel_corpus / "utt000.bvh").read_text()
+    path = tmp_path / f"{kind}.bvh"
+    path.write_text(break_bvh(kind, text))
+    with pytest.raises(BvhError) as err:
+        bvh.read(path)
+    where, what = BAD_BVH[kind]
+    assert err.value.path == str(path)
+    match = re.fullmatch(r"line (\d+): (.*)", err.value.problem)
+    assert match, err.value.problem
+    assert re.search(what, match.group(2)), err.value.problem
+    if where is not None:
+        lines = path.read_text().splitlines()
+        expected = len(lines) if where == "last" else lines.index("MOTION") + 4 + where
+        assert int(match.group(1)) == expected, err.value.problem
+
+
+def _renamed_skeleton(text: str) -> str:
+    """The same motion on a skeleton whose joint LeftHand is called LeftPalm."""
+    return re.sub(r"\bLeftHand\b", "LeftPalm", text)
+
+
+def test_dataset_mixing_skeletons_is_refused(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
+    other = json.loads((corpus / "split.json").read_text())["dev"][0]
+    odd = corpus / f"{other}.bvh"
+    odd.write_text(_renamed_skeleton(odd.read_text()))
+    with pytest.raises(DatasetError) as err:
+        data_lib.load_dataset(tiny_config(corpus).data, None)
+    assert err.value.path == str(odd)
+    assert re.search(rf"different skeleton from the first training file {first_train_name(corpus)}\.bvh: "
+                     r"node \d+ is 'LeftPalm' instead of 'LeftHand'", err.value.problem), err.value.problem
+
+
+@pytest.mark.parametrize("change", ["renamed_joint", "longer_bone"])
+def test_generation_refuses_a_different_skeleton(rel_trained, rel_corpus, tmp_path, change):
+    workdir, _ = rel_trained
+    text = (rel_corpus / "utt001.bvh").read_text()
+    if change == "renamed_joint":
+        text = _renamed_skeleton(text)
+    else:  # the first OFFSET after the root's: a longer spine
+        offsets = [m.start() for m in re.finditer("OFFSET", text)]
+        line_end = text.index("\n", offsets[1])
+        text = text[: offsets[1]] + "OFFSET 0.000000 25.000000 0.000000" + text[line_end:]
+    reference = tmp_path / "other_skeleton.bvh"
+    reference.write_text(text)
+    with pytest.raises(BvhError) as err:
+        generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out",
+                                video=False, skeleton=reference)
+    assert err.value.path == str(reference)
+    assert "skeleton differs from the training skeleton" in err.value.problem
+    assert ("'LeftPalm'" if change == "renamed_joint" else "offset") in err.value.problem
+    assert not list(tmp_path.glob("out*"))
+    # the training skeleton's own recordings (another frame rate, same skeleton) are accepted
+    paths = generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "ok",
+                                    video=False, skeleton=rel_corpus / "utt001.bvh")
+    assert bvh.read(paths[1]).num_frames == 2
+
+
+# ----------------------------------------------------------------------------- datasets
+
+def test_audio_without_motion_and_motion_without_audio(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "a")
+    (corpus / "utt001.bvh").unlink()
+    with pytest.raises(DatasetError, match=r"has no motion file utt001\.bvh") as err:
+        data_lib.discover(corpus, "generic")
+    assert err.value.path == str(corpus / "utt001.wav")
+    corpus = copy_corpus(rel_corpus, tmp_path / "b")
+    (corpus / "utt002.wav").unlink()
+    with pytest.raises(DatasetError, match=r"has no audio file utt002\.wav") as err:
+        data_lib.discover(corpus, "generic")
+    assert err.value.path == str(corpus / "utt002.bvh")
+
+
+def _shorten_audio(wav: Path, seconds: float) -> None:
+    x, sr = soundfile.read(wav, dtype="float32")
+    soundfile.write(wav, x[: len(x) - int(seconds * sr)], sr, subtype="PCM_16")
+
+
+def test_audio_and_motion_of_very_different_lengths_are_refused(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
+    name = first_train_name(corpus)
+    x, sr = soundfile.read(corpus / f"{name}.wav", dtype="float32")
+    soundfile.write(corpus / f"{name}.wav", x[: len(x) // 3], sr, subtype="PCM_16")
+    with pytest.raises(DatasetError) as err:
+        data_lib.load_dataset(tiny_config(corpus).data, None)
+    assert err.value.path == str(corpus / f"{name}.bvh")
+    assert re.fullmatch(r"audio \(\d\.\d\d s\) and motion \(\d\.\d\d s\) lengths differ too much", err.value.problem)
+
+
+def test_length_mismatch_above_the_threshold_warns_and_cuts(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
+    name = first_train_name(corpus)
+    _shorten_audio(corpus / f"{name}.wav", 0.6)
+    pair = data_lib.Pair(name, corpus / f"{name}.wav", corpus / f"{name}.bvh")
+    config = tiny_config(corpus, **{"data.max_length_mismatch_s": 0.5})
+    with pytest.warns(RuntimeWarning, match=rf"{name}\.bvh: audio and motion lengths differ by 0\.60 s; cut to the "
+                                            "shorter"):
+        item, = data_lib.extract_all([(pair, None)], config.data, None)
+    signal_, sr = audio.load(pair.audio)
+    assert len(item["speech"]) == len(item["motion"]) == audio.n_frames(len(signal_), sr)
+    config.data.max_length_mismatch_s = 0.7
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data_lib.extract_all([(pair, None)], config.data, None)
+
+
+def test_empty_split_missing_folder_and_escaping_split_entries(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
+    split = json.loads((corpus / "split.json").read_text())
+    config = tiny_config(corpus)
+    (corpus / "split.json").write_text(json.dumps({**split, "train": []}))
+    with pytest.raises(DatasetError, match="the train split is empty") as err:
+        data_lib.load_dataset(config.data, None)
+    assert err.value.path == str(corpus / "split.json")
+    for entry in ("../x", "../corpus/utt000", "/etc/passwd", "sub/../../outside"):
+        (corpus / "split.json").write_text(json.dumps({**split, "dev": [entry]}))
+        with pytest.raises(DatasetError, match="points outside the dataset root") as err:
+            data_lib.load_dataset(config.data, None)
+        assert err.value.path == str(corpus / "split.json") and repr(entry) in err.value.problem
+    missing = tiny_config(tmp_path / "no_such_folder")
+    with pytest.raises(DatasetError, match="dataset folder does not exist") as err:
+        data_lib.load_dataset(missing.data, None)
+    assert err.value.path == str(tmp_path / "no_such_folder")
+    with pytest.raises(DatasetError, match="no dataset folder given"):
+        data_lib.load_dataset(tiny_config("").data, None)
+
+
+def test_a_damaged_feature_cache_entry_is_recomputed(rel_corpus, tmp_path):
+    config = tiny_config(rel_corpus)
+    pair = data_lib.discover(rel_corpus, "generic")[0]
+    fresh, = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+    entry, = tmp_path.glob("*.npz")
+    for damage in (lambda b: b[: len(b) // 2], lambda b: b[:200] + bytes([b[200] ^ 0xFF]) + b[201:]):
+        entry.write_bytes(damage(entry.read_bytes()))
+        again, = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+        for key in fresh:
+            np.testing.assert_array_equal(again[key], fresh[key])
+        with np.load(entry, allow_pickle=False) as f:  # rewritten whole
+            np.testing.assert_array_equal(f["speech"], fresh["speech"])
+
+
+# ----------------------------------------------------------------------------- configs
+
+@pytest.mark.parametrize("key,value,where,what", [
+    ("dae.nope", "1", "--config.dae.nope", r"unknown config key 'dae\.nope' \(valid here: adam_eps, "),
+    ("nope.deeper", "1", "--config.nope.deeper", r"unknown config key 'nope'"),
+    ("seeds", "abc", "--config.seeds", r"expected a number, got 'abc'"),
+    ("seeds", "1.5", "--config.seeds", r"expected an integer, got '1\.5'"),
+    ("data.augment_noise", "maybe", "--config.data.augment_noise", r"expected true/false, got 'maybe'"),
+    ("dae", "3", "--config.dae", r"is a group, not a value"),
+])
+def test_config_overrides_unknown_key_and_wrong_type(key, value, where, what):
+    config = config_lib.get_config("proposed", "smoke")
+    with pytest.raises(ConfigError) as err:
+        config_lib.apply_overrides(config, {key: value})
+    assert err.value.path == where and re.search(what, err.value.problem), err.value.problem
+
+
+@pytest.mark.parametrize("key,value,what", [
+    ("dae.epochs", "-1", "must be at least 1"), ("speech.epochs", "0", "must be at least 1"),
+    ("dae.code_size", "0", "must be at least 1"), ("seeds", "0", "must be at least 1"),
+    ("dae.learning_rate", "1e999", "must be finite"), ("speech.batch_size", "0", "must be at least 1"),
+    ("data.features", "mfccc", "must be one of mfcc, pros"), ("data.fps", "0.0", "must be positive"),
+])
+def test_impossible_config_values_are_refused(key, value, what):
+    config = config_lib.get_config("proposed", "smoke")
+    config_lib.apply_overrides(config, {key: value})
+    with pytest.raises(ConfigError, match=what) as err:
+        config_lib.validate(config)
+    assert err.value.path == f"config.{key}"
+
+
+def test_config_files_missing_broken_or_bad_variant(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found") as err:
+        config_lib.load(str(tmp_path / "nope.py:mfcc"))
+    assert err.value.path == str(tmp_path / "nope.py")
+    with pytest.raises(ConfigError, match=r"unknown config variant 'nope' \(valid: mfcc,") as err:
+        config_lib.load("proposed:nope")
+    assert err.value.path == "--config=proposed:nope"
+    with pytest.raises(ConfigError, match="unknown config variant 'nope'") as err:
+        config_lib.load(f"{REPO / 'configs' / 'proposed.py'}:nope")
+    assert err.value.path == str(REPO / "configs" / "proposed.py")
+    user = tmp_path / "mine.py"
+    user.write_text("def get_config(variant):\n    return {'a': {}}[variant]\n")
+    with pytest.raises(ConfigError, match=r"get_config\('b'\) failed: KeyError") as err:
+        config_lib.load(f"{user}:b")
+    assert err.value.path == str(user)
+    user.write_text("def get_config(:\n")
+    with pytest.raises(ConfigError, match="cannot load config"):
+        config_lib.load(str(user))
+    user.write_text("from gesture_jax import config\n"
+                    "def get_config():\n    c = config.get_config('proposed', 'smoke')\n"
+                    "    c.dae.code_sise = 3\n    return c\n")
+    with pytest.raises(ConfigError, match=r"unknown config fields: dae\.code_sise") as err:
+        config_lib.load(str(user))
+    assert err.value.path == str(user)
+
+
+# ----------------------------------------------------------------------------- work directories
+
+def test_workdir_with_no_trained_run(tmp_path):
+    from gesture_jax import evaluate
+    with pytest.raises(WorkdirError, match="does not exist"):
+        train.load_trained(tmp_path / "nowhere")
+    with pytest.raises(WorkdirError, match=r"has no trained run \(config.json missing\)") as err:
+        train.load_trained(tmp_path)
+    assert err.value.path == str(tmp_path)
+    with pytest.raises(WorkdirError, match="has no trained run"):
+        evaluate.evaluate(tmp_path)
+    assert list(tmp_path.iterdir()) == []  # looking did not create anything
+
+
+def test_training_refuses_a_workdir_made_by_another_config(rel_trained):
+    workdir, _ = rel_trained
+    before = (workdir / "config.json").read_text()
+    other = tiny_config(_SHARED["corpus"], **{"dae.code_size": 9})
+    with pytest.raises(WorkdirError, match=r"holds a run with a different config \(differs in dae\.code_size\)"):
+        train.fit(other, workdir, progress=False)
+    assert (workdir / "config.json").read_text() == before
+
+
+def test_a_config_without_checkpoints_is_replaced_not_defended(rel_corpus, tmp_path):
+    """A run that failed before its first checkpoint (e.g. on a bad file) must not lock the workdir."""
+    work = Workdir(tmp_path)
+    work.save_config(tiny_config(tmp_path / "wrong_folder"))
+    work.save_config(tiny_config(rel_corpus))  # corrected command: accepted
+    assert json.loads(work.config.read_text())["data"]["root"] == str(rel_corpus)
+    (tmp_path / "checkpoints" / "dae" / "1").mkdir(parents=True)
+    with pytest.raises(WorkdirError, match=r"differs in data\.root"):
+        work.save_config(tiny_config(tmp_path / "wrong_folder"))
+
+
+@pytest.mark.xfail(strict=True, reason="train.fit writes W/config.json before loading the dataset, so a "
+                                       "dataset error leaves a config.json for a run that never existed; "
+                                       "fix in train.fit: work.check_config(config) first, "
+                                       "work.save_config(config) after data_lib.load_dataset(...)")
+def test_a_failed_train_leaves_no_run_files(rel_corpus, tmp_path):
+    corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
+    bad = corpus / f"{first_train_name(corpus)}.bvh"
+    bad.write_text(break_bvh("non_numeric", bad.read_text()))
+    with pytest.raises(BvhError):
+        train.fit(tiny_config(corpus), tmp_path / "W", progress=False)
+    left = sorted(p.relative_to(tmp_path / "W").as_posix() for p in (tmp_path / "W").rglob("*") if p.is_file())
+    assert [p for p in left if not p.startswith("cache/")] == []
+
+
+# ----------------------------------------------------------------------------- crash-safe training
+
+def _assert_files_that_look_complete_are(work: Path) -> None:
+    """After a SIGKILL every file under its real name is whole (temporary names may remain)."""
+    for p in work.rglob("*"):
+        if not p.is_file() or ".tmp" in p.name or "checkpoints" in p.parts:
+            continue
+        if p.suffix == ".json":
+            json.loads(p.read_text())
+        elif p.suffix == ".jsonl":
+            [json.loads(line) for line in p.read_text().splitlines()]
+        elif p.suffix == ".npy":
+            fileio.read_npy(p)
+        elif p.suffix == ".npz":
+            with np.load(p, allow_pickle=False) as f:
+                [f[k] for k in f.files]
+        elif p.suffix == ".bvh":
+            bvh.read(p)
+
+
+def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_trained, tmp_path):
+    reference_dir, _ = rel_trained
+    work = tmp_path / "W"
+    cmd = [GESTURE_JAX, "train", "--config", "proposed:smoke", "--workdir", str(work),
+           f"--config.data.root={rel_corpus}", *tiny_flags()]
+    seed = random.randrange(2**32)
+    rng = random.Random(seed)
+    events = [("dae", e) for e in range(1, TINY["dae.epochs"] + 1)] + \
+             [("speech", e) for e in range(1, TINY["speech.epochs"] + 1)]
+    stage, epoch = rng.choice(events[:-2])  # after that checkpoint and a random delay: at least 2 remain
+    delay = rng.uniform(0.0, 0.3)
+    where = f"kill after checkpoint {stage}/{epoch} + {delay:.3f} s (random seed {seed})"
+    with open(tmp_path / "killed.err", "wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=subprocess_env())
+        deadline = time.monotonic() + 300
+        while not (work / "checkpoints" / stage / str(epoch)).is_dir():
+            assert proc.poll() is None, f"{where}: exited early: {(tmp_path / 'killed.err').read_text()}"
+            assert time.monotonic() < deadline, where
+            time.sleep(0.02)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert proc.returncode == -signal.SIGKILL, f"{where}: the run finished before the kill"
+    _assert_files_that_look_complete_are(work)
+    with pytest.raises(WorkdirError, match="has no finished"):
+        train.load_trained(work)  # a half-trained run cannot be used by mistake
+
+    rerun = subprocess.run(cmd, capture_output=True, text=True, env=subprocess_env(), timeout=300)
+    assert rerun.returncode == 0, f"{where}: {rerun.stderr}"
+    assert "Traceback" not in rerun.stderr and "error" not in rerun.stderr, rerun.stderr
+    assert_states_equal(train.load_trained(work).states, train.load_trained(reference_dir).states)
+    assert (work / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
+    assert temp_files(work / "checkpoints") == [], where  # orbax's half-written folders are cleaned up
+
+
+def _damage_newest(work: Path, stage: str, how: str) -> Path:
+    """Damage the largest data file inside the newest checkpoint of ``stage``; return that folder."""
+    newest = max((p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+    target = max((p for p in newest.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    raw = target.read_bytes()
+    if how == "truncate":
+        target.write_bytes(raw[: len(raw) // 2])
+    else:  # flipped bytes inside a compressed chunk: orbax itself does not notice these
+        target.write_bytes(bytes(b ^ 0xFF if i % 97 == 50 else b for i, b in enumerate(raw)))
+    return newest
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip_bytes"])
+def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_trained, tmp_path, how):
+    reference_dir, reference = rel_trained
+    work = shutil.copytree(reference_dir, tmp_path / "W")
+    damaged = _damage_newest(work, "dae", how)
+    assert damaged.name == str(TINY["dae.epochs"])
+    with pytest.warns(RuntimeWarning) as record:
+        with pytest.raises(WorkdirError, match="has no finished dae stage; run gesture-jax train"):
+            train.load_trained(work)  # generation/evaluation refuse until training has repaired it
+    assert any(f"{damaged}: checkpoint unreadable" in str(w.message) for w in record)
+    with pytest.warns(RuntimeWarning, match=rf"{re.escape(str(damaged))}: checkpoint unreadable \(.+\); trying an "
+                                            r"older one \(this one will be replaced"):
+        run = train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
+    assert_states_equal(run.states, reference.states)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # repaired: loads without falling back
+        assert_states_equal(train.load_trained(work).states, reference.states)
+
+
+def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(rel_trained, tmp_path):
+    reference_dir, _ = rel_trained
+    work = shutil.copytree(reference_dir, tmp_path / "W")
+    stage_dir = work / "checkpoints" / "dae"
+    for step in stage_dir.iterdir():
+        for f in step.rglob("*"):
+            if f.is_file() and f.stat().st_size > 1000:
+                f.write_bytes(f.read_bytes()[:100])
+    before = {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()}
+    with pytest.warns(RuntimeWarning, match="checkpoint unreadable"):
+        with pytest.raises(WorkdirError, match=r"none of its 3 checkpoints \(epochs 1, 2, 3\) can be restored") as err:
+            train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
+    assert err.value.path == str(stage_dir)
+    assert {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()} == before  # nothing overwritten
+
+
+# ----------------------------------------------------------------------------- atomic outputs
+
+def test_no_temporary_files_after_success(rel_trained, tmp_path):
+    workdir, _ = rel_trained
+    assert temp_files(workdir) == []
+    paths = generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out")
+    assert [p.suffix for p in paths] == [".npy", ".bvh", ".mp4"] and all(p.stat().st_size > 0 for p in paths)
+    assert temp_files(tmp_path) == []
+    mode = fileio._default_mode()
+    for p in paths + [workdir / "config.json", workdir / "metrics.jsonl"]:
+        assert p.stat().st_mode & 0o777 == mode, p  # as open() would make it, not mkstemp's 0600
+
+
+def test_a_failing_write_leaves_no_target_and_keeps_the_old_file(tmp_path, monkeypatch):
+    def broken_save(f, *args, **kwargs):
+        f.write(b"\x93NUMPY partial")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "save", broken_save)
+    with pytest.raises(OSError, match="No space left"):
+        fileio.write_npy(tmp_path / "positions.npy", np.zeros(3))
+    assert list(tmp_path.iterdir()) == []
+    fileio.write_json(tmp_path / "metrics.json", {"ape": 1.0})
+    monkeypatch.setattr(json, "dumps", lambda *a, **k: (_ for _ in ()).throw(KeyboardInterrupt()))
+    with pytest.raises(KeyboardInterrupt):
+        fileio.write_json(tmp_path / "metrics.json", {"ape": 2.0})
+    monkeypatch.undo()
+    assert json.loads((tmp_path / "metrics.json").read_text()) == {"ape": 1.0}
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]
+
+
+def test_generation_failing_half_way_leaves_no_output(rel_trained, tmp_path, monkeypatch):
+    workdir, _ = rel_trained
+
+    def broken_write(clip, path):
+        Path(path).write_text("HIERARCHY\nROOT Hips\n{\n")
+        raise RuntimeError("disk went away")
+
+    monkeypatch.setattr(bvh, "write", broken_write)
+    with pytest.raises(RuntimeError, match="disk went away"):
+        generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out" / "x")
+    assert list((tmp_path / "out").iterdir()) == []  # the .npy written before the failure is gone too
+
+
+# ----------------------------------------------------------------------------- numerical safety
+
+def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, tmp_path):
+    config = tiny_config(rel_corpus, **{"dae.learning_rate": 1e30})
+    with pytest.raises(TrainingDivergedError) as err:
+        train.fit(config, tmp_path, progress=False)
+    assert err.value.path == "stage dae"
+    assert re.fullmatch(r"non-finite loss at epoch 1 for seed index 0; training stopped, the last good "
+                        r"checkpoint is kept", err.value.problem), err.value.problem
+    assert not [p for p in (tmp_path / "checkpoints" / "dae").iterdir() if p.name.isdigit()]
+
+
+def _toy_stage(epochs: int) -> train.Stage:
+    """A one-parameter stage whose seed k's loss turns NaN at epoch ``data["nan_epoch"][k]`` (1-based)."""
+    def init(key, d):
+        return train._new_state(key, {"w": jnp.ones(())}, {}, train._adam(0.1, 1e-7), epochs)
+
+    def epoch(state, d):
+        loss = jnp.where(state.epoch + 1 >= d["nan_epoch"], jnp.nan, jnp.square(state.params["w"]))
+        params = {"w": state.params["w"] * 0.5}
+        return train._finish_epoch(state, loss, loss, params, {}, state.opt_state, state.step + 1)
+
+    return train.Stage("dae", epochs, init, epoch, data_axes={"nan_epoch": 0})
+
+
+def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path):
+    stage = _toy_stage(6)
+    data = {"nan_epoch": jnp.array([99, 4])}  # seed index 1 diverges at epoch 4
+    keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
+    checkpoints = StageCheckpoints(tmp_path / "dae")
+    with pytest.raises(TrainingDivergedError, match="non-finite loss at epoch 4 for seed index 1"):
+        train.train_stage(stage, data, keys, 1, checkpoints, progress=False)
+    assert checkpoints.steps() == [1, 2, 3]  # nothing saved from the diverged chunk, for any seed
+    init, _ = train.make_runner(stage)
+    step, state = checkpoints.restore_latest(init(keys, data))
+    assert step == 3 and np.isfinite(np.asarray(state.train_loss)[:, :3]).all()
+    np.testing.assert_array_equal(np.asarray(state.params["w"]), [0.125, 0.125])
+
+
+def test_same_config_and_seed_twice_is_bitwise_identical(rel_corpus, rel_trained, tmp_path):
+    from gesture_jax import evaluate
+    reference_dir, reference = rel_trained
+    again = train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
+    assert_states_equal(again.states, reference.states)
+    assert (tmp_path / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
+    a = evaluate.evaluate(tmp_path, fgd=False, beats=False)
+    b = evaluate.evaluate(reference_dir, fgd=False, beats=False)
+    assert json.dumps(a["per_seed"]) == json.dumps(b["per_seed"]) and a["mean"] == b["mean"]
+
+
+# ----------------------------------------------------------------------------- no pickle
+
+def test_no_pickle_anywhere_in_the_package():
+    package = REPO / "gesture_jax"
+    sources = sorted(package.rglob("*.py"))
+    assert len(sources) > 10
+    bad = re.compile(r"allow_pickle\s*=\s*True|^\s*(import|from)\s+(c?pickle|dill|cloudpickle|joblib|shelve)\b"
+                     r"|\bpickle\.loads?\(|torch\.load\(", re.MULTILINE)
+    offenders = [f"{p.relative_to(REPO)}: {m.group(0).strip()}" for p in sources for m in bad.finditer(p.read_text())]
+    assert offenders == []
+    loads = [f"{p.relative_to(REPO)}:{i + 1}" for p in sources for i, line in enumerate(p.read_text().splitlines())
+             if re.search(r"\bnp\.load\(", line) and "allow_pickle=False" not in line]
+    assert loads == []  # every np.load says allow_pickle=False explicitly
