@@ -65,6 +65,10 @@ PAPER_FIG3 = {"baseline_ape": "8.3 ± 0.4", "baseline_jerk": "2.8 ± 0.3", "grou
               "best_code_size": 325, "motion_dim": 384}
 
 
+# What the scripts read from a run's eval/metrics.json; a report missing any is re-evaluated.
+REPORT_KEYS = ("seeds", "per_seed", "mean", "std", "static_mean_pose", "ground_truth", "histograms", "hellinger")
+
+
 def log(tag: str, message: str) -> None:
     print(f"[{tag}] {message}", flush=True)
 
@@ -255,8 +259,12 @@ class Experiment:
         work = self.out / name
         metrics_file = work / "eval" / "metrics.json"
         if metrics_file.is_file() and not self.reevaluate:
-            report = json.loads(metrics_file.read_text())
-            if (not self.fgd or "fgd" in report) and (not self.beats or "beat_alignment" in report):
+            try:
+                report = json.loads(metrics_file.read_text())
+            except ValueError:
+                report = {}
+            needed = set(REPORT_KEYS) | ({"fgd"} if self.fgd else set()) | ({"beat_alignment"} if self.beats else set())
+            if needed <= set(report):
                 log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
                 return Run(name, work, model, features, config.dae.code_size if model == "proposed" else None,
                            report, True)

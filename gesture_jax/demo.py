@@ -13,7 +13,7 @@ from pathlib import Path
 from gesture_jax import config as config_lib, evaluate, generate, synthetic, train
 from gesture_jax.fileio import write_text
 
-DEMO_UTTERANCES = 36
+DEMO_UTTERANCES = 30
 DEMO_SEEDS = 3
 
 
@@ -34,8 +34,8 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     started = time.time()
     if not (corpus / "split.json").is_file():
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
-        synthetic.write_corpus(corpus, utterances=utterances, seed=0, min_seconds=6.0, max_seconds=10.0,
-                               test_fraction=0.15)
+        synthetic.write_corpus(corpus, utterances=utterances, seed=0, min_seconds=3.0, max_seconds=5.0,
+                               test_fraction=0.2)
     reports = []
     for model in ("proposed", "baseline"):
         work = root / model

@@ -37,8 +37,8 @@ REPO = Path(__file__).resolve().parents[1]
 GESTURE_JAX = str(Path(sys.executable).with_name("gesture-jax"))
 SR = 16000
 
-# The tiny system every training test uses: 1 seed, 3 + 4 epochs, a checkpoint after every epoch.
-TINY = {"seeds": 1, "checkpoint_every": 1, "dae.epochs": 3, "speech.epochs": 4, "speech.hidden": 16,
+# The tiny system every training test uses: 1 seed, 2 + 3 epochs, a checkpoint after every epoch.
+TINY = {"seeds": 1, "checkpoint_every": 1, "dae.epochs": 2, "speech.epochs": 3, "speech.hidden": 16,
         "dae.code_size": 8}
 
 
@@ -52,6 +52,13 @@ def tiny_flags(**extra) -> list[str]:
 
 
 _SHARED: dict = {}  # fixtures imported by test_cli.py run twice under pytest; compute once
+
+
+@pytest.fixture(autouse=True)
+def no_loss_plots(monkeypatch):
+    """In-process training skips redrawing loss.png after every epoch: with checkpoint_every=1 it is
+    most of a tiny run's CPU time, and no test here looks at it (subprocess runs still draw it)."""
+    monkeypatch.setattr(train, "_plot_losses", lambda *args, **kwargs: None, raising=False)
 
 
 @pytest.fixture(scope="session")
@@ -69,7 +76,9 @@ def rel_trained(rel_corpus, tmp_path_factory):
     """The tiny system trained without interruption: (workdir, TrainedRun)."""
     if "trained" not in _SHARED:
         workdir = tmp_path_factory.mktemp("rel_reference")
-        _SHARED["trained"] = workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(train, "_plot_losses", lambda *args, **kwargs: None, raising=False)
+            _SHARED["trained"] = workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)
     return _SHARED["trained"]
 
 
@@ -409,7 +418,7 @@ def test_empty_split_missing_folder_and_escaping_split_entries(rel_corpus, tmp_p
     with pytest.raises(DatasetError, match="the train split is empty") as err:
         data_lib.load_dataset(config.data, None)
     assert err.value.path == str(corpus / "split.json")
-    for entry in ("../x", "../corpus/utt000", "/etc/passwd", "sub/../../outside"):
+    for entry in ("../x", "/etc/passwd", "sub/../../outside", f"../{corpus.name}2/utt000"):
         (corpus / "split.json").write_text(json.dumps({**split, "dev": [entry]}))
         with pytest.raises(DatasetError, match="points outside the dataset root") as err:
             data_lib.load_dataset(config.data, None)
@@ -636,8 +645,10 @@ def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(rel_trained
             if f.is_file() and f.stat().st_size > 1000:
                 f.write_bytes(f.read_bytes()[:100])
     before = {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()}
+    n = TINY["dae.epochs"]
     with pytest.warns(RuntimeWarning, match="checkpoint unreadable"):
-        with pytest.raises(WorkdirError, match=r"none of its 3 checkpoints \(epochs 1, 2, 3\) can be restored") as err:
+        with pytest.raises(WorkdirError, match=rf"none of its {n} checkpoints \(epochs "
+                                               rf"{', '.join(map(str, range(1, n + 1)))}\) can be restored") as err:
             train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
     assert err.value.path == str(stage_dir)
     assert {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()} == before  # nothing overwritten
@@ -689,14 +700,33 @@ def test_generation_failing_half_way_leaves_no_output(rel_trained, tmp_path, mon
 
 # ----------------------------------------------------------------------------- numerical safety
 
-def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, tmp_path):
-    config = tiny_config(rel_corpus, **{"dae.learning_rate": 1e30})
+def nan_codes(monkeypatch) -> None:
+    """Make one DAE code (a speech-stage target frame) NaN: the speech stage's loss turns non-finite.
+
+    (A huge learning rate does not do it: the networks' tanh layers saturate and the loss stays finite.)
+    """
+    original = train.encode_codes
+
+    def encode_codes(*args, **kwargs):
+        return original(*args, **kwargs).at[:, 3].set(jnp.nan)
+
+    monkeypatch.setattr(train, "encode_codes", encode_codes)
+
+
+def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, rel_trained, tmp_path, monkeypatch):
+    nan_codes(monkeypatch)
     with pytest.raises(TrainingDivergedError) as err:
-        train.fit(config, tmp_path, progress=False)
-    assert err.value.path == "stage dae"
+        train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
+    assert err.value.path == "stage speech"
     assert re.fullmatch(r"non-finite loss at epoch 1 for seed index 0; training stopped, the last good "
                         r"checkpoint is kept", err.value.problem), err.value.problem
-    assert not [p for p in (tmp_path / "checkpoints" / "dae").iterdir() if p.name.isdigit()]
+    assert not [p for p in (tmp_path / "checkpoints" / "speech").iterdir() if p.name.isdigit()]
+    # the finished DAE stage's checkpoints are kept and intact
+    _, reference = rel_trained
+    dae = StageCheckpoints(tmp_path / "checkpoints" / "dae")
+    assert dae.steps() == list(range(1, TINY["dae.epochs"] + 1))
+    step, state = dae.restore_latest(reference.states["dae"])
+    assert_states_equal({"dae": state}, {"dae": reference.states["dae"]})
 
 
 def _toy_stage(epochs: int) -> train.Stage:

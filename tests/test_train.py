@@ -89,7 +89,9 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
     alone = run1(init1(train.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
     vmapped_seed1 = jax.tree_util.tree_map(lambda a: a[1:2], states)
     assert _tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
-    assert _tree_max_diff(vmapped_seed1.batch_stats, alone.batch_stats) <= 1e-5
+    # running statistics of raw MFCC inputs reach magnitudes ~100: compare them relative to size
+    for a, b in zip(jax.tree_util.tree_leaves(vmapped_seed1.batch_stats), jax.tree_util.tree_leaves(alone.batch_stats)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
 def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
