@@ -83,9 +83,11 @@ def markdown(table: list[dict], header: str) -> str:
         "Fréchet gesture distance of gesture-jax's motion autoencoder; it is not in the paper.", "",
         ours, "",
         "## The paper's Table 1 (Takeuchi data, 5 re-trainings) for comparison", "",
-        "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data and split; on the "
-        "synthetic corpus compare the ordering (proposed below the static mean pose in APE, baseline "
-        "much jerkier than the proposed model, generated jerk near the ground truth's).", "",
+        "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and sizes. "
+        "The paper's findings to check a full run against: every proposed variant below the static mean "
+        "pose in APE, MFCC (alone or with prosody) lowest, the baseline worse in APE and much jerkier "
+        "than the proposed model. A --quick run (smoke config, synthetic corpus) checks the pipeline; "
+        "its ordering need not match.", "",
         paper, ""])
 
 

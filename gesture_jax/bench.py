@@ -1,0 +1,561 @@
+"""Performance benchmarks: ``gesture-jax bench [--quick] --out FILE.json`` → one JSON object.
+
+Every figure that has a target is a ratio of two things run side by side on the same machine,
+alternated, medians of the repeats: the development machine is a shared 2-core VM whose absolute
+speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record it).
+
+1. **Training throughput** (``train_*``): samples/s of the paper-size SpeechE training epoch —
+   gesture-jax's own speech stage (``train.speech_stage`` + ``train.make_runner``: shuffled
+   batches of 2048 windows of 61 × 26 MFCC frames, 325 outputs, hidden 256, BatchNorm, dropout,
+   Adam, then one validation batch) against the same network and epoch in PyTorch
+   (:mod:`gesture_jax.torch_peer`, same init scheme, ``torch.set_num_threads(cores)``).
+2. **Seeds** (``vmap_*``, ``seeds_*``): 5 seeds in one compiled call (the runner's default seed
+   strategy) against 5 single-seed runs one after another, each configuration in its own
+   subprocess for its peak RSS (``VmHWM``). Full mode adds the diagnosis: plain ``vmap`` of all
+   seeds against sequential at a smaller batch, and plain ``vmap``'s compiled memory at full size.
+3. **Inference** (``inference_*``, ``sharing_*``): 60 s of speech → positions through
+   ``generate.Generator`` (features included) on a freshly initialised paper-size run, as a
+   real-time factor, for MFCC and Praat prosody; and the speech network alone, naive (every
+   61-frame window through the whole network) against per-frame sharing
+   (``models.encode_sequence``), with the largest output difference.
+4. **Features** (``feature_speed_*``): seconds of audio per second for every feature kind; a
+   corpus of 171 minutes (the paper's size; quick: a few seconds) from the synthetic generator,
+   prepared with ``data.extract_all`` in worker processes: time and peak memory.
+5. **Machine limit** (``flops_fraction``): the training epoch's FLOPs (counted analytically:
+   every matmul of the forward pass, twice that for the backward pass less the unneeded input
+   gradient of the first layer) per second, over the measured peak of a large float32 matmul in
+   JAX on the same machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+WINDOW = 61
+CONTEXT = 30
+
+FULL = dict(batch=2048, steps=2, hidden=256, out_dim=325, feature_dim=26, reps=3, seeds=5,
+            seed_epochs=1, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
+            corpus_minutes=171.0, corpus_seconds=(6.0, 14.0), matmul=3072, matmul_reps=5,
+            inference_reps=3, code_size=325)
+QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=2, seeds=2,
+             seed_epochs=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
+             corpus_minutes=0.1, corpus_seconds=(2.0, 3.0), matmul=256, matmul_reps=3,
+             inference_reps=1, code_size=8)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def _median(xs) -> float:
+    return float(statistics.median(xs))
+
+
+def _peak_rss_gb() -> float:
+    """This process's peak resident set (``VmHWM``) in GB."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024 / 1e9
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+def _children_peak_rss_gb() -> float:
+    """The largest peak RSS among this process's finished children, in GB."""
+    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 / 1e9
+
+
+def machine() -> dict:
+    """CPU model, cores, memory, library versions and the JAX device."""
+    import flax
+    import jax
+    import jaxlib
+
+    from gesture_jax import models
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    memory_gb = None
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemTotal:"):
+                memory_gb = round(int(line.split()[1]) * 1024 / 1e9, 1)
+    except OSError:
+        pass
+    try:
+        import torch
+        torch_version = torch.__version__
+    except ImportError:
+        torch_version = None
+    return {"cpu": cpu, "cores": os.cpu_count(),
+            "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+            "memory_gb": memory_gb, "platform": platform.platform(), "python": platform.python_version(),
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "flax": flax.__version__, "torch": torch_version,
+            "backend": jax.default_backend(), "device": str(jax.devices()[0]),
+            "device_kind": jax.devices()[0].device_kind, "device_count": jax.device_count(),
+            "xla_flags": os.environ.get("XLA_FLAGS", ""), "unrolled_threefry": bool(models.UNROLLED_THREEFRY),
+            "load_avg_start": [round(x, 2) for x in os.getloadavg()]}
+
+
+def speech_flops(hidden: int, feature_dim: int, out_dim: int, window: int = WINDOW) -> tuple[float, float]:
+    """(forward FLOPs per window, training FLOPs per window) of the SpeechE network's matmuls.
+
+    Forward: per frame three Dense layers and the GRU input projection, per step the recurrence
+    h·U_zr and (r ⊙ h)·U_h, then the output Dense (2 FLOPs per multiply-add). Training: the
+    forward pass plus a backward pass of twice its matmul FLOPs (input and weight gradients)
+    less the input gradient of the first layer, which nothing needs. Elementwise work
+    (BatchNorm, gates, dropout, Adam) is not counted.
+    """
+    h, d = hidden, feature_dim
+    per_frame = 2 * window * (d * h + 2 * h * h + h * 3 * h)
+    recurrence = 2 * window * (h * 2 * h + h * h)
+    head = 2 * h * out_dim
+    forward = per_frame + recurrence + head
+    return float(forward), float(3 * forward - 2 * window * d * h)
+
+
+def _random_speech_data(n: int, seeds: int, feature_dim: int, out_dim: int, seed: int = 0) -> dict:
+    """Arrays in the speech stage's layout: ``n`` training windows, per-seed targets, 1 dev window."""
+    import jax.numpy as jnp
+    rng = np.random.default_rng(seed)
+    padded = rng.standard_normal((n + 2 * CONTEXT, feature_dim)).astype(np.float32)
+    targets = (0.3 * rng.standard_normal((seeds, n, out_dim))).astype(np.float32)
+    return {"padded": jnp.asarray(padded), "starts": jnp.arange(n, dtype=jnp.int32),
+            "targets": jnp.asarray(targets), "dev_padded": jnp.asarray(padded[:WINDOW]),
+            "dev_starts": jnp.zeros((1,), jnp.int32), "dev_targets": jnp.asarray(targets[:, :1])}
+
+
+def _speech_config(size: dict, seeds: int = 1):
+    from gesture_jax import config as config_lib
+    cfg = config_lib.get_config("proposed", "mfcc")
+    cfg.seeds = seeds
+    cfg.speech.batch_size = size["batch"]
+    cfg.speech.hidden = size["hidden"]
+    cfg.dae.code_size = size["out_dim"]
+    return cfg
+
+
+def _val_windows(batch: int) -> int:
+    """Windows in the speech stage's one validation batch (one dev window, padded to a batch)."""
+    return min(batch, 1024)
+
+
+# ----------------------------------------------------------------------------- 1. training
+
+class JaxSpeechTrainer:
+    """One compiled gesture-jax speech-stage runner on random data; ``epoch()`` runs one epoch."""
+
+    def __init__(self, size: dict, seeds: int = 1, seed_group="auto", keys=None, data=None):
+        import jax
+        import jax.numpy as jnp
+
+        from gesture_jax import train
+        self.n = size["batch"] * size["steps"]
+        cfg = _speech_config(size, seeds)
+        self.data = data if data is not None else _random_speech_data(
+            self.n, seeds, size["feature_dim"], size["out_dim"])
+        self.stage = train.speech_stage(cfg, size["out_dim"], self.n, 1, WINDOW, per_seed_targets=True)
+        self.init, self.run = train.make_runner(self.stage, seed_group=seed_group)
+        self.keys = train.seed_keys(cfg) if keys is None else keys
+        self.states = self.init(self.keys, self.data)
+        t0 = time.perf_counter()
+        self.states = jax.block_until_ready(self.run(self.states, self.data, jnp.asarray(0, jnp.int32)))
+        self.compile_s = time.perf_counter() - t0  # zero epochs: compile (and a no-op run)
+
+    def epoch(self, epochs: int = 1) -> float:
+        """Run ``epochs`` epochs; returns their wall time in seconds."""
+        import jax
+        import jax.numpy as jnp
+        t0 = time.perf_counter()
+        self.states = jax.block_until_ready(self.run(self.states, self.data, jnp.asarray(epochs, jnp.int32)))
+        return time.perf_counter() - t0
+
+
+class TorchSpeechTrainer:
+    """The same epoch in PyTorch: shuffled batches through ``TorchSpeechEncoder`` + Adam, then one
+    validation batch in eval mode."""
+
+    def __init__(self, size: dict, data: dict):
+        import torch
+
+        from gesture_jax import torch_peer
+        torch.set_num_threads(os.cpu_count() or 1)
+        torch.manual_seed(0)
+        self.torch = torch
+        self.batch, self.n = size["batch"], size["batch"] * size["steps"]
+        self.model = torch_peer.TorchSpeechEncoder(size["feature_dim"], size["out_dim"], size["hidden"], 0.1)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-7)
+        self.padded = torch.from_numpy(np.array(data["padded"]))
+        self.targets = torch.from_numpy(np.array(data["targets"][0]))
+        self.offsets = torch.arange(WINDOW)
+        self.val = torch.zeros(_val_windows(self.batch), dtype=torch.long)
+
+    def epoch(self) -> float:
+        torch = self.torch
+        t0 = time.perf_counter()
+        self.model.train()
+        perm = torch.randperm(self.n)
+        for s in range(self.n // self.batch):
+            idx = perm[s * self.batch:(s + 1) * self.batch]
+            windows = self.padded[idx[:, None] + self.offsets]
+            self.opt.zero_grad(set_to_none=True)
+            loss = torch.nn.functional.mse_loss(self.model(windows), self.targets[idx])
+            loss.backward()
+            self.opt.step()
+        self.model.eval()
+        with torch.no_grad():
+            self.model(self.padded[self.val[:, None] + self.offsets])
+        return time.perf_counter() - t0
+
+
+def bench_train(size: dict) -> dict:
+    """gesture-jax vs PyTorch training epochs, alternated; medians."""
+    jax_trainer = JaxSpeechTrainer(size)
+    try:
+        torch_trainer = TorchSpeechTrainer(size, jax_trainer.data)
+    except ImportError:
+        torch_trainer = None
+    jax_t, torch_t = [], []
+    if torch_trainer is not None:
+        torch_trainer.epoch()  # warm-up (allocator, thread pool)
+    for _ in range(size["reps"]):
+        jax_t.append(jax_trainer.epoch())
+        if torch_trainer is not None:
+            torch_t.append(torch_trainer.epoch())
+    n = jax_trainer.n
+    fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
+    epoch_flops = n * trn + _val_windows(size["batch"]) * fwd
+    jax_sps = n / _median(jax_t)
+    out = {"train_samples_per_s": jax_sps, "train_epoch_s": jax_t, "train_compile_s": jax_trainer.compile_s,
+           "train_flop_per_s": epoch_flops / _median(jax_t), "train_flops_per_sample": trn,
+           "torch_train_samples_per_s": None, "torch_train_epoch_s": torch_t, "train_ratio": None}
+    if torch_t:
+        out["torch_train_samples_per_s"] = n / _median(torch_t)
+        out["train_ratio"] = jax_sps / out["torch_train_samples_per_s"]
+        out["torch_train_flop_per_s"] = epoch_flops / _median(torch_t)
+    return out
+
+
+def matmul_peak(n: int, reps: int) -> float:
+    """Best-case float32 FLOP/s of an ``n × n`` matmul in JAX here (median of ``reps``)."""
+    import jax
+    import jax.numpy as jnp
+    rng = np.random.default_rng(0)
+    a = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
+    b = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
+    f = jax.jit(jnp.matmul)
+    f(a, b).block_until_ready()
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f(a, b).block_until_ready()
+        times.append(time.perf_counter() - t0)
+    return 2.0 * n ** 3 / _median(times)
+
+
+# ----------------------------------------------------------------------------- 2. seeds
+
+def _seed_worker(spec: dict) -> dict:
+    """One seeds configuration, run in its own process (for its peak RSS)."""
+    import jax
+
+    from gesture_jax import train
+    size = spec["size"]
+    seeds, epochs = spec["seeds"], spec["epochs"]
+    n = size["batch"] * size["steps"]
+    keys = train.seed_keys(_speech_config(size, seeds))
+    data = _random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
+    out = {"mode": spec["mode"], "seeds": seeds, "batch": size["batch"]}
+    if spec["mode"] == "memory":  # compile only: plain vmap's buffers at this size
+        stage = train.speech_stage(_speech_config(size, seeds), size["out_dim"], n, 1, WINDOW, True)
+        init, run = train.make_runner(stage, seed_group=spec["seed_group"])
+        states = jax.eval_shape(init, keys, data)
+        mem = run.lower(states, data, jax.ShapeDtypeStruct((), "int32")).compile().memory_analysis()
+        out["temp_gb"] = getattr(mem, "temp_size_in_bytes", 0) / 1e9
+        out["argument_gb"] = getattr(mem, "argument_size_in_bytes", 0) / 1e9
+        out["peak_rss_gb"] = _peak_rss_gb()
+        return out
+    if spec["mode"] == "sequential":
+        one = {k: (v[:1] if k in ("targets", "dev_targets") else v) for k, v in data.items()}
+        trainer = JaxSpeechTrainer(size, 1, keys=keys[:1], data=one)
+        total = 0.0
+        for k in range(seeds):
+            trainer.data = {**one, "targets": data["targets"][k:k + 1], "dev_targets": data["dev_targets"][k:k + 1]}
+            trainer.states = trainer.init(keys[k:k + 1], trainer.data)
+            total += trainer.epoch(epochs)
+    else:
+        trainer = JaxSpeechTrainer(size, seeds, seed_group=spec["seed_group"], keys=keys, data=data)
+        total = trainer.epoch(epochs)
+    out.update(samples_per_s=seeds * epochs * n / total, seconds=total, compile_s=trainer.compile_s,
+               peak_rss_gb=_peak_rss_gb())
+    return out
+
+
+def _run_worker(spec: dict, timeout: float = 3600) -> dict:
+    """Run ``_worker`` in a fresh Python process; returns its JSON result."""
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "") if env.get("PYTHONPATH") else root
+    proc = subprocess.run([sys.executable, "-m", "gesture_jax.bench", "--worker", json.dumps(spec)],
+                          capture_output=True, text=True, env=env, timeout=timeout)
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("BENCH_RESULT ")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"benchmark worker {spec.get('kind')} failed (exit {proc.returncode}):\n"
+                           f"{proc.stderr[-3000:]}")
+    return json.loads(lines[-1][len("BENCH_RESULT "):])
+
+
+def bench_seeds(size: dict) -> dict:
+    """Seeds in one call (default strategy) vs one after another; full mode adds plain vmap."""
+    def worker(mode, seed_group=None, batch=None, seeds=None):
+        s = dict(size, batch=batch or size["batch"])
+        return _run_worker({"kind": "seeds", "mode": mode, "seed_group": seed_group, "size": s,
+                            "seeds": seeds or size["seeds"], "epochs": size["seed_epochs"]})
+
+    sequential = worker("sequential")
+    together = worker("together", "auto")
+    out = {"vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
+           "vmap_peak_rss_gb": together["peak_rss_gb"], "seeds_samples_per_s": together["samples_per_s"],
+           "seeds_sequential_samples_per_s": sequential["samples_per_s"],
+           "seeds_sequential_peak_rss_gb": sequential["peak_rss_gb"], "seeds": size["seeds"],
+           "seeds_batch": size["batch"], "seeds_details": {"sequential": sequential, "together": together}}
+    if size.get("diag_batch"):
+        plain = worker("together", "all", size["diag_batch"], size["diag_seeds"])
+        seq = worker("sequential", None, size["diag_batch"], size["diag_seeds"])
+        grouped = worker("together", "auto", size["diag_batch"], size["diag_seeds"])
+        memory = worker("memory", "all")
+        out.update(vmap_plain_ratio=plain["samples_per_s"] / seq["samples_per_s"],
+                   vmap_auto_ratio_small=grouped["samples_per_s"] / seq["samples_per_s"],
+                   vmap_plain_peak_rss_gb_small=plain["peak_rss_gb"],
+                   vmap_plain_temp_gb=memory["temp_gb"])
+        out["seeds_details"].update(plain_small=plain, sequential_small=seq, auto_small=grouped,
+                                    plain_memory=memory)
+    return out
+
+
+# ----------------------------------------------------------------------------- 3. inference
+
+def fresh_run(kind: str, hidden: int, code_size: int):
+    """A freshly initialised one-seed proposed run (DAE + SpeechE) on the synthetic skeleton."""
+    import jax.numpy as jnp
+
+    from gesture_jax import audio, config as config_lib, kinematics, motion, synthetic, train
+    cfg = config_lib.get_config("proposed", kind)
+    cfg.seeds = 1
+    cfg.speech.hidden = hidden
+    cfg.dae.code_size = code_size
+    skeleton = synthetic.skeleton()
+    motion_dim = 6 * kinematics.positions(skeleton).shape[1]
+    feature_dim = audio.FEATURE_DIMS[kind]
+    keys = train.seed_keys(cfg)
+    pad = jnp.zeros((WINDOW, feature_dim), jnp.float32)
+    one = jnp.zeros((1,), jnp.int32)
+    targets = jnp.zeros((1, 1, code_size), jnp.float32)
+    dae = train.dae_stage(cfg, 1, 1)
+    speech = train.speech_stage(cfg, code_size, 1, 1, WINDOW, True)
+    states = {"dae": train.make_runner(dae)[0](keys, {"train": jnp.zeros((1, motion_dim)), "dev": jnp.zeros((1, motion_dim)),
+                                                      "noise_std": jnp.zeros((motion_dim,)), "scale": jnp.ones((motion_dim,))}),
+              "speech": train.make_runner(speech)[0](keys, {"padded": pad, "starts": one, "targets": targets,
+                                                            "dev_padded": pad, "dev_starts": one, "dev_targets": targets})}
+    norm = motion.NormStats(mean=np.zeros(motion_dim), max_abs=np.ones(motion_dim))
+    return train.TrainedRun(cfg, states, norm, skeleton, feature_dim, motion_dim)
+
+
+def _speech_audio(seconds: float, seed: int = 0) -> tuple[np.ndarray, int]:
+    from gesture_jax import synthetic
+    sr = 16000
+    signal, _ = synthetic.utterance(np.random.default_rng(seed), seconds, sr=sr)
+    return signal, sr
+
+
+def bench_inference(size: dict) -> dict:
+    """Real-time factors of audio → positions (features included), MFCC and prosody."""
+    from gesture_jax import generate
+    signal, sr = _speech_audio(size["speech_s"])
+    seconds = len(signal) / sr
+    out = {"inference_audio_s": seconds}
+    for kind in ("mfcc", "pros"):
+        gen = generate.Generator(fresh_run(kind, size["hidden"], size["code_size"]))
+        positions = gen(signal, sr)  # compile
+        total, feats, net = [], [], []
+        for _ in range(size["inference_reps"]):
+            t0 = time.perf_counter()
+            speech, silence = gen.features(signal, sr)
+            t1 = time.perf_counter()
+            positions = gen.predictor.positions(speech, silence)[0]
+            t2 = time.perf_counter()
+            feats.append(t1 - t0)
+            net.append(t2 - t1)
+            total.append(t2 - t0)
+        assert positions.shape[0] == len(speech) and np.isfinite(positions).all()
+        out[f"inference_rtf_{kind}"] = seconds / _median(total)
+        out[f"inference_{kind}_features_s"] = _median(feats)
+        out[f"inference_{kind}_network_s"] = _median(net)
+    return out
+
+
+def bench_sharing(size: dict, reps: int = 5) -> dict:
+    """Speech network alone on every window of ``speech_s`` seconds: naive vs per-frame sharing."""
+    import jax
+    import jax.numpy as jnp
+
+    from gesture_jax import data as data_lib, models
+    frames = int(round(size["speech_s"] * 20))
+    d = size["feature_dim"]
+    model = models.SpeechEncoder(size["code_size"], hidden=size["hidden"])
+    rng = np.random.default_rng(1)
+    padded = jnp.asarray(rng.standard_normal((frames + WINDOW - 1, d)).astype(np.float32))
+    variables = model.init(jax.random.key(0), padded[None, :WINDOW], train=False)
+    # non-trivial BatchNorm statistics, so eval-mode normalisation is exercised
+    variables = {"params": variables["params"], "batch_stats": jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape).astype(np.float32)), variables["batch_stats"])}
+    starts = jnp.arange(frames, dtype=jnp.int32)
+    naive = jax.jit(lambda v, p: model.apply(v, data_lib.gather_windows(p, starts, WINDOW), train=False))
+    shared = jax.jit(lambda v, p: models.encode_sequence(model, v, p, window=WINDOW))
+    a = naive(variables, padded).block_until_ready()
+    b = shared(variables, padded).block_until_ready()
+    tn, ts = [], []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        naive(variables, padded).block_until_ready()
+        t1 = time.perf_counter()
+        shared(variables, padded).block_until_ready()
+        t2 = time.perf_counter()
+        tn.append(t1 - t0)
+        ts.append(t2 - t1)
+    fwd, _ = speech_flops(size["hidden"], d, size["code_size"])
+    per_frame = 2 * WINDOW * (d * size["hidden"] + 2 * size["hidden"] ** 2 + 3 * size["hidden"] ** 2)
+    shared_flops = frames * (fwd - per_frame) + (frames + WINDOW - 1) * per_frame / WINDOW
+    return {"sharing_speedup": _median(tn) / _median(ts), "sharing_max_abs_diff": float(jnp.max(jnp.abs(a - b))),
+            "sharing_naive_s": _median(tn), "sharing_shared_s": _median(ts),
+            "sharing_flop_ratio": frames * fwd / shared_flops, "sharing_frames": frames}
+
+
+# ----------------------------------------------------------------------------- 4. features
+
+def bench_features(size: dict) -> dict:
+    """Seconds of audio per second of compute, per feature kind."""
+    from gesture_jax import audio
+    signal, sr = _speech_audio(size["feature_s"], seed=1)
+    seconds = len(signal) / sr
+    out = {}
+    for kind in audio.FEATURE_DIMS:
+        times = []
+        for _ in range(max(1, size["inference_reps"])):
+            t0 = time.perf_counter()
+            audio.features(signal, sr, kind)
+            times.append(time.perf_counter() - t0)
+        out[f"feature_speed_{kind}"] = seconds / _median(times)
+    return out
+
+
+def _corpus_worker(spec: dict) -> dict:
+    """Write a synthetic corpus of about ``minutes`` and time its feature extraction with workers."""
+    from gesture_jax import config as config_lib, data as data_lib, synthetic
+    minutes, (lo, hi), workers = spec["minutes"], spec["seconds"], spec["workers"]
+    utterances = max(1, int(math.ceil(minutes * 60 / ((lo + hi) / 2))))
+    with tempfile.TemporaryDirectory(prefix="gesture-jax-bench-") as tmp:
+        t0 = time.perf_counter()
+        root = synthetic.write_corpus(Path(tmp) / "corpus", utterances=utterances, seed=0,
+                                      min_seconds=lo, max_seconds=hi)
+        synth_s = time.perf_counter() - t0
+        cfg = config_lib.get_config("proposed", "mfcc").data
+        cfg.root, cfg.workers = str(root), workers
+        pairs = data_lib.discover(root, "generic")
+        rss_before = _peak_rss_gb()
+        t0 = time.perf_counter()
+        items = data_lib.extract_all([(p, None) for p in pairs], cfg, None, desc="bench corpus")
+        prepare_s = time.perf_counter() - t0
+        frames = int(sum(len(i["speech"]) for i in items))
+    return {"corpus_minutes": frames / 20 / 60, "corpus_frames": frames, "corpus_files": len(pairs),
+            "corpus_workers": workers, "corpus_prepare_s": prepare_s, "corpus_synth_s": synth_s,
+            "corpus_audio_s_per_s": frames / 20 / prepare_s, "corpus_peak_rss_gb": _peak_rss_gb(),
+            "corpus_peak_rss_before_gb": rss_before, "corpus_worker_peak_rss_gb": _children_peak_rss_gb()}
+
+
+def bench_corpus(size: dict) -> dict:
+    workers = max(1, min(os.cpu_count() or 1, 8))
+    return _run_worker({"kind": "corpus", "minutes": size["corpus_minutes"], "seconds": list(size["corpus_seconds"]),
+                        "workers": workers})
+
+
+# ----------------------------------------------------------------------------- main
+
+REQUIRED = ("train_samples_per_s", "torch_train_samples_per_s", "train_ratio", "vmap_ratio", "vmap_peak_rss_gb",
+            "inference_rtf_mfcc", "inference_rtf_pros", "sharing_speedup", "sharing_max_abs_diff",
+            "flops_fraction")
+TARGETS = {"train_ratio": (">=", 1.3), "vmap_ratio": (">=", 1.0), "vmap_peak_rss_gb": ("<=", 8.0),
+           "inference_rtf_mfcc": (">=", 100.0), "inference_rtf_pros": (">=", 50.0),
+           "sharing_speedup": (">=", 2.4), "sharing_max_abs_diff": ("<=", 1e-5), "flops_fraction": (">=", 0.7)}
+
+
+def run_all(quick: bool = False, log=print) -> dict:
+    """Every benchmark; returns the JSON-ready dict (targets checked in ``targets_met``)."""
+    size = QUICK if quick else FULL
+    t_start = time.perf_counter()
+    result = {"mode": "quick" if quick else "full", "machine": machine(), "sizes": size}
+    sections = [("train", bench_train), ("seeds", bench_seeds), ("inference", bench_inference),
+                ("sharing", bench_sharing), ("features", bench_features), ("corpus", bench_corpus)]
+    for name, fn in sections:
+        t0 = time.perf_counter()
+        log(f"bench: {name} ...")
+        result.update(fn(size))
+        log(f"bench: {name} done in {time.perf_counter() - t0:.1f} s")
+    result["matmul_peak_flop_per_s"] = matmul_peak(size["matmul"], size["matmul_reps"])
+    result["flops_fraction"] = result["train_flop_per_s"] / result["matmul_peak_flop_per_s"]
+    result["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
+    result["bench_wall_s"] = time.perf_counter() - t_start
+    met = {}
+    for key, (op, target) in TARGETS.items():
+        value = result.get(key)
+        met[key] = None if value is None else bool(value >= target if op == ">=" else value <= target)
+    result["targets"] = {k: f"{op} {t:g}" for k, (op, t) in TARGETS.items()}
+    result["targets_met"] = met
+    return result
+
+
+def main(quick: bool = False, out: str | None = None) -> dict:
+    """Run the benchmarks, print one JSON object on stdout and write it to ``out`` (atomically)."""
+    from gesture_jax.fileio import write_json
+    result = run_all(quick, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    text = json.dumps(result, indent=2, default=float)
+    print(text, flush=True)
+    if out:
+        write_json(out, json.loads(text))
+    return result
+
+
+def _worker_main(spec_json: str) -> None:
+    spec = json.loads(spec_json)
+    fn = {"seeds": _seed_worker, "corpus": _corpus_worker}[spec["kind"]]
+    print("BENCH_RESULT " + json.dumps(fn(spec), default=float), flush=True)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description="gesture-jax benchmarks (see the module docstring)")
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--out", default=None)
+    parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        _worker_main(args.worker)
+    else:
+        main(quick=args.quick, out=args.out)

@@ -1,0 +1,60 @@
+"""Several devices: the stacked seed axis of a training stage split over a 1-D device mesh.
+
+With one device nothing here changes anything (:func:`seed_mesh` returns None). With several
+(GPUs, or CPU "devices" from ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the seeds
+are divided over the largest number of devices that divides the seed count; each device trains
+its own seeds with the same per-seed program as on one device (``train.make_runner(stage,
+mesh=mesh)`` wraps the runner in ``shard_map``), so results equal the one-device results::
+
+    mesh = sharding.seed_mesh(len(keys))
+    init, run = train.make_runner(stage, mesh=mesh)
+    states, data = sharding.shard_seeds(init(keys, data), data, stage.data_axes, mesh)
+    states = run(states, data, num_epochs)
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+SEED_AXIS = "seeds"
+
+
+def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Mesh | None:
+    """A 1-D ``Mesh`` named ``"seeds"`` over the most devices that divide ``num_seeds`` evenly.
+
+    None when there is one device, one seed, or no such divisor above 1: 6 seeds on 4 devices use
+    3 devices (2 seeds each), 4 seeds on 4 devices one each, 5 seeds need 5 devices (on 2–4
+    devices they stay on one; ``shard_map`` needs an even split).
+    """
+    devices = list(jax.devices() if devices is None else devices)
+    usable = [k for k in range(2, min(len(devices), int(num_seeds)) + 1) if num_seeds % k == 0]
+    if not usable:
+        return None
+    return Mesh(np.array(devices[:max(usable)]), (SEED_AXIS,))
+
+
+def shard_seeds(states: Any, data: dict, data_axes: dict | None = None,
+                mesh: Mesh | None = None) -> tuple[Any, dict]:
+    """Place stacked per-seed ``states`` (seed axis first on every leaf) and ``data`` on ``mesh``.
+
+    States are split along the seed axis. A ``data`` entry whose ``data_axes`` value is 0 (per
+    seed, e.g. each seed's own DAE codes) is split the same way; everything else (the shared
+    speech features, window starts) is replicated on every device of the mesh. ``mesh``
+    defaults to :func:`seed_mesh` for the seed count; with no mesh (one device) both come back
+    unchanged.
+    """
+    leaves = jax.tree_util.tree_leaves(states)
+    if not leaves:
+        return states, data
+    mesh = seed_mesh(int(leaves[0].shape[0])) if mesh is None else mesh
+    if mesh is None:
+        return states, data
+    seeded = NamedSharding(mesh, PartitionSpec(SEED_AXIS))
+    replicated = NamedSharding(mesh, PartitionSpec())
+    axes = data_axes or {}
+    states = jax.device_put(states, seeded)
+    data = {k: jax.device_put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()}
+    return states, data
