@@ -34,11 +34,17 @@ _ITEM_KEYS = frozenset({"speech", "motion", "silence", "mismatch_s", "joint_name
 
 @dataclasses.dataclass(frozen=True)
 class Pair:
-    """One recording: its speech audio and its motion capture."""
+    """One recording (or a time segment of one): its speech audio and its motion capture."""
 
     name: str
     audio: Path
     motion: Path
+    segment: tuple[float, float] | None = None  # (start, end) seconds; None = the whole recording
+
+    @property
+    def label(self) -> str:
+        """Unique name within a split: the recording name, plus its segment if any."""
+        return self.name if self.segment is None else f"{self.name}[{self.segment[0]:g}s:{self.segment[1]:g}s]"
 
 
 # ----------------------------------------------------------------------------- layouts and splits
@@ -146,15 +152,39 @@ def _read_split_file(split_file: Path, pairs: list[Pair], root: Path) -> dict[st
         raise DatasetError(split_file, 'must be an object with keys "train", "dev", "test"')
     by_name = {p.name: p for p in pairs}
     out: dict[str, list[Pair]] = {s: [] for s in SPLITS}
-    for split_name, names in spec.items():
-        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+    for split_name, entries in spec.items():
+        if not isinstance(entries, list):
             raise DatasetError(split_file, f"{split_name!r} must be a list of recording names")
-        for n in names:
+        for entry in entries:
+            n, segment = _split_entry(split_file, split_name, entry)
             _resolve_inside(root, n, split_file)
             if n not in by_name:
                 raise DatasetError(split_file, f"{split_name} entry {n!r} has no audio/motion pair")
-            out[split_name].append(by_name[n])
+            out[split_name].append(dataclasses.replace(by_name[n], segment=segment))
     return out
+
+
+def _split_entry(split_file: Path, split_name: str, entry) -> tuple[str, tuple[float, float] | None]:
+    """A split entry: ``"NAME"`` or ``{"name": "NAME", "start_s": a, "end_s": b}`` (a time segment)."""
+    if isinstance(entry, str):
+        return entry, None
+    if isinstance(entry, dict) and set(entry) == {"name", "start_s", "end_s"} and isinstance(entry["name"], str):
+        start, end = entry["start_s"], entry["end_s"]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (start, end)) and 0 <= start < end:
+            return entry["name"], (float(start), float(end))
+    raise DatasetError(split_file, f"{split_name} entry {entry!r} must be a name or "
+                                   '{"name": ..., "start_s": a, "end_s": b} with 0 <= a < b')
+
+
+def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[str, np.ndarray]:
+    """The frames of ``pair.segment`` of an extracted recording (all of it without a segment)."""
+    if pair.segment is None:
+        return item
+    first, last = (int(round(t * fps)) for t in pair.segment)
+    if last > len(item["speech"]) or last - first < 1:
+        raise DatasetError(pair.motion, f"segment {pair.segment[0]:g}–{pair.segment[1]:g} s lies outside "
+                                        f"the recording's {len(item['speech']) / fps:.2f} s")
+    return {**item, "speech": item["speech"][first:last], "motion": item["motion"][first:last]}
 
 
 # ----------------------------------------------------------------------------- per-file features
@@ -329,14 +359,15 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
     sets = {}
     for name in SPLITS:
         jobs = [(p, None) for p in parts[name]]
-        names = [p.name for p in parts[name]]
+        names = [p.label for p in parts[name]]
         if name == "train" and data_config.augment_noise:
             jobs += [(p, i) for i, p in enumerate(parts[name])]
-            names += [f"{p.name}+noise" for p in parts[name]]
+            names += [f"{p.label}+noise" for p in parts[name]]
         if not jobs:
             sets[name] = None
             continue
-        items = extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
+        items = [_cut_segment(item, pair, data_config.fps) for (pair, _), item in
+                 zip(jobs, extract_all(jobs, data_config, cache_dir, desc=f"{name} features"))]
         for (pair, _), item in zip(jobs, items):
             _check_skeleton(skeleton, pair, item, parts["train"][0].motion)
         sets[name] = build_windowed_set(names, items, data_config.context)

@@ -124,10 +124,13 @@ def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
 
 def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
     """BEAT-convention beat alignment of generated and ground-truth motion with the test audio."""
-    pairs = {p.name: p for p in _test_pairs(config)}
+    pairs = {p.label: p for p in _test_pairs(config)}
     onsets = []
     for name in test.names:
         signal, sr = audio.load(pairs[name].audio)
+        if pairs[name].segment is not None:
+            start, end = pairs[name].segment
+            signal = signal[int(round(start * sr)): int(round(end * sr))]
         onsets.append(metrics.audio_beats(signal, sr, preset="beat"))
     mean_speed = metrics.mean_joint_speed(gts, fps)
     score = lambda pos_list: float(np.mean([metrics.beat_alignment(p, o, fps, preset="beat", mask=groups["all"],
