@@ -304,9 +304,9 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
         add(f"{side}Arm", "Xrotation", 6.0 * gest[:, 2])
         add(f"{side}ForeArm", "Yrotation",
             -m * (rng.uniform(15.0, 20.0) + rng.uniform(40.0, 50.0) * w * lift
-                  + rng.uniform(15.0, 25.0) * w * beats + 15.0 * gest[:, 3]))
+                  + rng.uniform(40.0, 50.0) * w * beats + 15.0 * gest[:, 3]))
         add(f"{side}ForeArm", "Xrotation", rng.uniform(-4.0, 4.0) + 5.0 * gest[:, 2])
-        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-3.0, 3.0) + rng.uniform(15.0, 20.0) * w * flicks))
+        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-3.0, 3.0) + rng.uniform(20.0, 30.0) * w * flicks))
         curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
         for finger, segments in _FINGERS:
             for i in range(1, len(segments)):
