@@ -50,7 +50,7 @@ FULL = dict(batch=2048, steps=2, hidden=256, out_dim=325, feature_dim=26, reps=3
             seed_epochs=1, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
             corpus_minutes=171.0, corpus_seconds=(6.0, 14.0), matmul=3072, matmul_reps=5,
             inference_reps=3, code_size=325)
-QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=2, seeds=2,
+QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=1, seeds=2,
              seed_epochs=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
              corpus_minutes=0.1, corpus_seconds=(2.0, 3.0), matmul=256, matmul_reps=3,
              inference_reps=1, code_size=8)
@@ -73,9 +73,53 @@ def _peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
 
 
-def _children_peak_rss_gb() -> float:
-    """The largest peak RSS among this process's finished children, in GB."""
-    return resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024 / 1e9
+class TreeMemory:
+    """Samples the resident memory of this process plus all its descendants (``/proc``) in a
+    background thread; ``peak_gb`` is the largest sum seen. (``getrusage(RUSAGE_CHILDREN)`` is
+    no use for spawned workers: a child's high-water mark starts at its parent's RSS at fork.)"""
+
+    def __init__(self, interval: float = 0.1):
+        import threading
+        self.interval, self.peak_gb, self.workers_peak_gb = interval, 0.0, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+
+    @staticmethod
+    def _tree() -> tuple[float, float]:
+        me = os.getpid()
+        parents, rss = {}, {}
+        for entry in os.listdir("/proc"):
+            if not entry.isdigit():
+                continue
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+                parents[int(entry)] = int(fields[1])
+                rss[int(entry)] = int(fields[21]) * os.sysconf("SC_PAGE_SIZE")
+            except (OSError, IndexError, ValueError):
+                continue
+        tree, frontier = {me}, [me]
+        while frontier:
+            frontier = [p for p, pp in parents.items() if pp in frontier and p not in tree]
+            tree.update(frontier)
+        total = sum(rss.get(p, 0) for p in tree)
+        return total / 1e9, (total - rss.get(me, 0)) / 1e9
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            total, workers = self._tree()
+            self.peak_gb, self.workers_peak_gb = max(self.peak_gb, total), max(self.workers_peak_gb, workers)
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> "TreeMemory":
+        if Path("/proc/self/stat").exists():
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join()
 
 
 def machine() -> dict:
@@ -160,6 +204,9 @@ def _val_windows(batch: int) -> int:
 
 # ----------------------------------------------------------------------------- 1. training
 
+_RUNNERS: dict = {}
+
+
 class JaxSpeechTrainer:
     """One compiled gesture-jax speech-stage runner on random data; ``epoch()`` runs one epoch."""
 
@@ -172,8 +219,11 @@ class JaxSpeechTrainer:
         cfg = _speech_config(size, seeds)
         self.data = data if data is not None else _random_speech_data(
             self.n, seeds, size["feature_dim"], size["out_dim"])
-        self.stage = train.speech_stage(cfg, size["out_dim"], self.n, 1, WINDOW, per_seed_targets=True)
-        self.init, self.run = train.make_runner(self.stage, seed_group=seed_group)
+        key = (self.n, size["batch"], size["hidden"], size["out_dim"], size["feature_dim"], seeds, seed_group)
+        if key not in _RUNNERS:  # one compile per shape within a process
+            stage = train.speech_stage(cfg, size["out_dim"], self.n, 1, WINDOW, per_seed_targets=True)
+            _RUNNERS[key] = train.make_runner(stage, seed_group=seed_group)
+        self.init, self.run = _RUNNERS[key]
         self.keys = train.seed_keys(cfg) if keys is None else keys
         self.states = self.init(self.keys, self.data)
         t0 = time.perf_counter()
@@ -234,8 +284,8 @@ def bench_train(size: dict) -> dict:
     except ImportError:
         torch_trainer = None
     jax_t, torch_t = [], []
-    if torch_trainer is not None:
-        torch_trainer.epoch()  # warm-up (allocator, thread pool)
+    if torch_trainer is not None and size["reps"] > 1:
+        torch_trainer.epoch()  # warm-up (allocator, thread pool); the quick run skips it
     for _ in range(size["reps"]):
         jax_t.append(jax_trainer.epoch())
         if torch_trainer is not None:
@@ -244,6 +294,11 @@ def bench_train(size: dict) -> dict:
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
     epoch_flops = n * trn + _val_windows(size["batch"]) * fwd
     jax_sps = n / _median(jax_t)
+    if torch_trainer is not None:  # context: one thread is immune to the other thread being descheduled
+        import torch
+        torch.set_num_threads(1)
+        torch_1 = torch_trainer.epoch()
+        torch.set_num_threads(os.cpu_count() or 1)
     out = {"train_samples_per_s": jax_sps, "train_epoch_s": jax_t, "train_compile_s": jax_trainer.compile_s,
            "train_flop_per_s": epoch_flops / _median(jax_t), "train_flops_per_sample": trn,
            "torch_train_samples_per_s": None, "torch_train_epoch_s": torch_t, "train_ratio": None}
@@ -251,6 +306,11 @@ def bench_train(size: dict) -> dict:
         out["torch_train_samples_per_s"] = n / _median(torch_t)
         out["train_ratio"] = jax_sps / out["torch_train_samples_per_s"]
         out["torch_train_flop_per_s"] = epoch_flops / _median(torch_t)
+        out["torch_train_samples_per_s_1thread"] = n / torch_1
+        out["torch_threads"] = os.cpu_count() or 1
+        # against PyTorch's better thread setting here: on a loaded machine one OpenMP thread can
+        # beat two (each parallel region waits for the descheduled thread)
+        out["train_ratio_vs_best_torch"] = jax_sps / max(out["torch_train_samples_per_s"], n / torch_1)
     return out
 
 
@@ -309,52 +369,74 @@ def _seed_worker(spec: dict) -> dict:
     return out
 
 
-def _run_worker(spec: dict, timeout: float = 3600) -> dict:
-    """Run ``_worker`` in a fresh Python process; returns its JSON result."""
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "") if env.get("PYTHONPATH") else root
-    proc = subprocess.run([sys.executable, "-m", "gesture_jax.bench", "--worker", json.dumps(spec)],
-                          capture_output=True, text=True, env=env, timeout=timeout)
-    lines = [l for l in proc.stdout.splitlines() if l.startswith("BENCH_RESULT ")]
-    if proc.returncode != 0 or not lines:
-        raise RuntimeError(f"benchmark worker {spec.get('kind')} failed (exit {proc.returncode}):\n"
-                           f"{proc.stderr[-3000:]}")
-    return json.loads(lines[-1][len("BENCH_RESULT "):])
+class Worker:
+    """A benchmark configuration in a fresh Python process; ``result()`` waits for its JSON."""
+
+    def __init__(self, spec: dict, timeout: float = 3600):
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        self.spec, self.timeout = spec, timeout
+        self.proc = subprocess.Popen([sys.executable, "-m", "gesture_jax.bench", "--worker", json.dumps(spec)],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+    def result(self) -> dict:
+        try:
+            stdout, stderr = self.proc.communicate(timeout=self.timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            stdout, stderr = self.proc.communicate()
+        lines = [l for l in stdout.splitlines() if l.startswith("BENCH_RESULT ")]
+        if self.proc.returncode != 0 or not lines:
+            raise RuntimeError(f"benchmark worker {self.spec.get('kind')}/{self.spec.get('mode')} failed "
+                               f"(exit {self.proc.returncode}):\n{stderr[-3000:]}")
+        return json.loads(lines[-1][len("BENCH_RESULT "):])
 
 
-def bench_seeds(size: dict) -> dict:
-    """Seeds in one call (default strategy) vs one after another; full mode adds plain vmap."""
-    def worker(mode, seed_group=None, batch=None, seeds=None):
-        s = dict(size, batch=batch or size["batch"])
-        return _run_worker({"kind": "seeds", "mode": mode, "seed_group": seed_group, "size": s,
-                            "seeds": seeds or size["seeds"], "epochs": size["seed_epochs"]})
+def _seed_specs(size: dict) -> dict:
+    def spec(mode, seed_group=None, batch=None, seeds=None):
+        return {"kind": "seeds", "mode": mode, "seed_group": seed_group, "size": dict(size, batch=batch or size["batch"]),
+                "seeds": seeds or size["seeds"], "epochs": size["seed_epochs"]}
 
-    sequential = worker("sequential")
-    together = worker("together", "auto")
+    specs = {"sequential": spec("sequential"), "together": spec("together", "auto")}
+    if size.get("diag_batch"):
+        specs.update(plain_small=spec("together", "all", size["diag_batch"], size["diag_seeds"]),
+                     sequential_small=spec("sequential", None, size["diag_batch"], size["diag_seeds"]),
+                     auto_small=spec("together", "auto", size["diag_batch"], size["diag_seeds"]),
+                     plain_memory=spec("memory", "all"))
+    return specs
+
+
+def bench_seeds(size: dict, in_process: bool = False) -> dict:
+    """Seeds in one call (default strategy) vs one after another; full mode adds plain vmap.
+
+    Each configuration runs in its own process, one after another, for its own peak RSS;
+    ``in_process`` (the quick smoke run) runs the same functions here instead, saving the
+    processes' start-up, and the RSS figures are then this process's.
+    """
+    specs = _seed_specs(size)
+    r = {name: (_seed_worker(spec) if in_process else Worker(spec).result()) for name, spec in specs.items()}
+    sequential, together = r["sequential"], r["together"]
     out = {"vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
            "vmap_peak_rss_gb": together["peak_rss_gb"], "seeds_samples_per_s": together["samples_per_s"],
            "seeds_sequential_samples_per_s": sequential["samples_per_s"],
            "seeds_sequential_peak_rss_gb": sequential["peak_rss_gb"], "seeds": size["seeds"],
-           "seeds_batch": size["batch"], "seeds_details": {"sequential": sequential, "together": together}}
-    if size.get("diag_batch"):
-        plain = worker("together", "all", size["diag_batch"], size["diag_seeds"])
-        seq = worker("sequential", None, size["diag_batch"], size["diag_seeds"])
-        grouped = worker("together", "auto", size["diag_batch"], size["diag_seeds"])
-        memory = worker("memory", "all")
-        out.update(vmap_plain_ratio=plain["samples_per_s"] / seq["samples_per_s"],
-                   vmap_auto_ratio_small=grouped["samples_per_s"] / seq["samples_per_s"],
-                   vmap_plain_peak_rss_gb_small=plain["peak_rss_gb"],
-                   vmap_plain_temp_gb=memory["temp_gb"])
-        out["seeds_details"].update(plain_small=plain, sequential_small=seq, auto_small=grouped,
-                                    plain_memory=memory)
+           "seeds_batch": size["batch"], "seeds_details": r}
+    if "plain_small" in r:
+        out.update(vmap_plain_ratio=r["plain_small"]["samples_per_s"] / r["sequential_small"]["samples_per_s"],
+                   vmap_auto_ratio_small=r["auto_small"]["samples_per_s"] / r["sequential_small"]["samples_per_s"],
+                   vmap_plain_peak_rss_gb_small=r["plain_small"]["peak_rss_gb"],
+                   vmap_plain_temp_gb=r["plain_memory"]["temp_gb"])
     return out
 
 
 # ----------------------------------------------------------------------------- 3. inference
 
-def fresh_run(kind: str, hidden: int, code_size: int):
-    """A freshly initialised one-seed proposed run (DAE + SpeechE) on the synthetic skeleton."""
+def fresh_run(kind: str, hidden: int, code_size: int, dae_states=None):
+    """A freshly initialised one-seed proposed run (DAE + SpeechE) on the synthetic skeleton.
+
+    ``dae_states`` reuses another fresh run's DAE (it does not depend on the feature kind).
+    """
     import jax.numpy as jnp
 
     from gesture_jax import audio, config as config_lib, kinematics, motion, synthetic, train
@@ -366,15 +448,17 @@ def fresh_run(kind: str, hidden: int, code_size: int):
     motion_dim = 6 * kinematics.positions(skeleton).shape[1]
     feature_dim = audio.FEATURE_DIMS[kind]
     keys = train.seed_keys(cfg)
+    if dae_states is None:
+        dae_init = train.make_runner(train.dae_stage(cfg, 1, 1))[0]
+        dae_states = dae_init(keys, {"train": jnp.zeros((1, motion_dim)), "dev": jnp.zeros((1, motion_dim)),
+                                     "noise_std": jnp.zeros((motion_dim,)), "scale": jnp.ones((motion_dim,))})
     pad = jnp.zeros((WINDOW, feature_dim), jnp.float32)
     one = jnp.zeros((1,), jnp.int32)
     targets = jnp.zeros((1, 1, code_size), jnp.float32)
-    dae = train.dae_stage(cfg, 1, 1)
-    speech = train.speech_stage(cfg, code_size, 1, 1, WINDOW, True)
-    states = {"dae": train.make_runner(dae)[0](keys, {"train": jnp.zeros((1, motion_dim)), "dev": jnp.zeros((1, motion_dim)),
-                                                      "noise_std": jnp.zeros((motion_dim,)), "scale": jnp.ones((motion_dim,))}),
-              "speech": train.make_runner(speech)[0](keys, {"padded": pad, "starts": one, "targets": targets,
-                                                            "dev_padded": pad, "dev_starts": one, "dev_targets": targets})}
+    speech_init = train.make_runner(train.speech_stage(cfg, code_size, 1, 1, WINDOW, True))[0]
+    states = {"dae": dae_states,
+              "speech": speech_init(keys, {"padded": pad, "starts": one, "targets": targets,
+                                           "dev_padded": pad, "dev_starts": one, "dev_targets": targets})}
     norm = motion.NormStats(mean=np.zeros(motion_dim), max_abs=np.ones(motion_dim))
     return train.TrainedRun(cfg, states, norm, skeleton, feature_dim, motion_dim)
 
@@ -392,8 +476,11 @@ def bench_inference(size: dict) -> dict:
     signal, sr = _speech_audio(size["speech_s"])
     seconds = len(signal) / sr
     out = {"inference_audio_s": seconds}
+    dae_states = None
     for kind in ("mfcc", "pros"):
-        gen = generate.Generator(fresh_run(kind, size["hidden"], size["code_size"]))
+        run = fresh_run(kind, size["hidden"], size["code_size"], dae_states)
+        dae_states = run.states["dae"]
+        gen = generate.Generator(run)
         positions = gen(signal, sr)  # compile
         total, feats, net = [], [], []
         for _ in range(size["inference_reps"]):
@@ -457,7 +544,9 @@ def bench_features(size: dict) -> dict:
     signal, sr = _speech_audio(size["feature_s"], seed=1)
     seconds = len(signal) / sr
     out = {}
+    warm, _ = _speech_audio(2.0, seed=2)
     for kind in audio.FEATURE_DIMS:
+        audio.features(warm, sr, kind)  # first-call costs (filter banks, FFT plans, imports)
         times = []
         for _ in range(max(1, size["inference_reps"])):
             t0 = time.perf_counter()
@@ -480,21 +569,27 @@ def _corpus_worker(spec: dict) -> dict:
         cfg = config_lib.get_config("proposed", "mfcc").data
         cfg.root, cfg.workers = str(root), workers
         pairs = data_lib.discover(root, "generic")
-        rss_before = _peak_rss_gb()
-        t0 = time.perf_counter()
-        items = data_lib.extract_all([(p, None) for p in pairs], cfg, None, desc="bench corpus")
-        prepare_s = time.perf_counter() - t0
+        with TreeMemory() as memory:
+            t0 = time.perf_counter()
+            items = data_lib.extract_all([(p, None) for p in pairs], cfg, None, desc="bench corpus")
+            prepare_s = time.perf_counter() - t0
         frames = int(sum(len(i["speech"]) for i in items))
+        held_gb = sum(a.nbytes for i in items for a in i.values() if isinstance(a, np.ndarray)) / 1e9
     return {"corpus_minutes": frames / 20 / 60, "corpus_frames": frames, "corpus_files": len(pairs),
             "corpus_workers": workers, "corpus_prepare_s": prepare_s, "corpus_synth_s": synth_s,
-            "corpus_audio_s_per_s": frames / 20 / prepare_s, "corpus_peak_rss_gb": _peak_rss_gb(),
-            "corpus_peak_rss_before_gb": rss_before, "corpus_worker_peak_rss_gb": _children_peak_rss_gb()}
+            "corpus_audio_s_per_s": frames / 20 / prepare_s, "corpus_peak_rss_gb": memory.peak_gb,
+            "corpus_workers_peak_rss_gb": memory.workers_peak_gb, "corpus_main_peak_rss_gb": _peak_rss_gb(),
+            "corpus_features_gb": held_gb}
+
+
+def _corpus_spec(size: dict) -> dict:
+    return {"kind": "corpus", "minutes": size["corpus_minutes"], "seconds": list(size["corpus_seconds"]),
+            "workers": max(1, min(os.cpu_count() or 1, 8))}
 
 
 def bench_corpus(size: dict) -> dict:
-    workers = max(1, min(os.cpu_count() or 1, 8))
-    return _run_worker({"kind": "corpus", "minutes": size["corpus_minutes"], "seconds": list(size["corpus_seconds"]),
-                        "workers": workers})
+    """The corpus preparation in its own process (its memory figures are that process tree's)."""
+    return Worker(_corpus_spec(size)).result()
 
 
 # ----------------------------------------------------------------------------- main
@@ -512,8 +607,9 @@ def run_all(quick: bool = False, log=print) -> dict:
     size = QUICK if quick else FULL
     t_start = time.perf_counter()
     result = {"mode": "quick" if quick else "full", "machine": machine(), "sizes": size}
-    sections = [("train", bench_train), ("seeds", bench_seeds), ("inference", bench_inference),
-                ("sharing", bench_sharing), ("features", bench_features), ("corpus", bench_corpus)]
+    sections = [("train", bench_train), ("seeds", lambda sz: bench_seeds(sz, in_process=quick)),
+                ("inference", bench_inference), ("sharing", bench_sharing), ("features", bench_features),
+                ("corpus", bench_corpus)]
     for name, fn in sections:
         t0 = time.perf_counter()
         log(f"bench: {name} ...")

@@ -5,13 +5,18 @@ completed. Restores use an abstract target (``jax.eval_shape`` of the state) so 
 back with their types, and a damaged latest checkpoint falls back to the previous good one.
 
 orbax notices a truncated or missing file, but not flipped bytes inside a compressed chunk (they
-can decode to wrong numbers), so every checkpoint also records a SHA-256 of its arrays in its
-orbax metadata and a restore whose arrays do not hash to it counts as damaged.
+can decode to wrong numbers), and a read it abandons half-way prints tracebacks from TensorStore
+threads later on. So every checkpoint also gets ``gesture_jax_files.json`` (size and SHA-256 of
+each of its files), checked *before* orbax reads anything, and a SHA-256 of its arrays in its orbax
+metadata, checked after; a checkpoint failing either counts as damaged.
 """
 from __future__ import annotations
 
+import gc
 import hashlib
+import json
 import logging
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -21,10 +26,49 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from gesture_jax.errors import WorkdirError
+from gesture_jax.fileio import write_json
 
 log = logging.getLogger(__name__)
 
 _DIGEST_KEY = "gesture_jax_sha256"
+_MANIFEST = "gesture_jax_files.json"
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _file_manifest(step_dir: Path) -> dict[str, list]:
+    """``{relative path: [size, sha256]}`` of every file of a checkpoint folder."""
+    return {p.relative_to(step_dir).as_posix(): [p.stat().st_size, _sha256(p)]
+            for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != _MANIFEST}
+
+
+def _check_files(step_dir: Path) -> None:
+    """Raise ``ValueError`` naming the first file that differs from the folder's manifest.
+
+    A folder without a manifest (saved by an older version, or killed between orbax's commit and
+    the manifest) is left to orbax and the array checksum.
+    """
+    manifest = step_dir / _MANIFEST
+    if not manifest.is_file():
+        return
+    try:
+        files = json.loads(manifest.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{_MANIFEST} is unreadable ({exc})") from None
+    for rel, (size, digest) in files.items():
+        path = step_dir / rel
+        if not path.is_file():
+            raise ValueError(f"{rel} is missing")
+        if path.stat().st_size != size:
+            raise ValueError(f"{rel} has {path.stat().st_size} bytes instead of {size}")
+        if _sha256(path) != digest:
+            raise ValueError(f"{rel} does not match the checksum recorded at save time")
 
 
 def state_digest(state: Any) -> str:
@@ -41,6 +85,41 @@ def state_digest(state: Any) -> str:
     return h.hexdigest()
 
 
+def _is_orbax_read_aftermath(unraisable) -> bool:
+    """Whether an unraisable-exception report is the known debris of a failed orbax read.
+
+    When one array of a restore fails, orbax abandons its other reads: their coroutines, once
+    garbage-collected, raise from their ``except`` blocks ("Exception ignored in: <coroutine
+    _read_array_index_and_device_put>"), and TensorStore reads that finish later call back into the
+    closed event loop ("Event loop is closed" from ``call_soon_threadsafe``, on a TensorStore thread).
+    Python prints each with its tracebacks on stderr at a random moment, often after the CLI's one
+    error line or at exit.
+    """
+    code = getattr(unraisable.object, "cr_code", None)
+    if code is not None and "orbax" in code.co_filename:
+        return True
+    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+        tb, names = unraisable.exc_traceback, set()
+        while tb is not None:
+            names.add(tb.tb_frame.f_code.co_name)
+            tb = tb.tb_next
+        return "call_soon_threadsafe" in names
+    return False
+
+
+def _quiet_failed_reads() -> None:
+    """After a failed restore: drop its debris from then on (see above) and collect it now."""
+    hook = sys.unraisablehook
+    if not getattr(hook, "_drops_orbax_read_aftermath", False):
+        def filtered(unraisable, previous=hook):
+            if not _is_orbax_read_aftermath(unraisable):
+                previous(unraisable)
+
+        filtered._drops_orbax_read_aftermath = True
+        sys.unraisablehook = filtered
+    gc.collect()
+
+
 class StageCheckpoints:
     """Save/restore one training stage's stacked states, keeping the last few epochs."""
 
@@ -52,6 +131,8 @@ class StageCheckpoints:
                                                enable_async_checkpointing=False,
                                                cleanup_tmp_directories=True)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
+        for stray in self.directory.glob(f"*/.{Path(_MANIFEST).stem}.*.tmp.json"):  # a manifest write killed
+            stray.unlink(missing_ok=True)
 
     def steps(self) -> list[int]:
         """Epoch counts with a saved checkpoint, oldest first."""
@@ -68,6 +149,8 @@ class StageCheckpoints:
         self._manager.save(epoch, args=ocp.args.StandardSave(state), force=True,
                            custom_metadata={_DIGEST_KEY: state_digest(state)})
         self._manager.wait_until_finished()
+        step_dir = self.directory / str(epoch)
+        write_json(step_dir / _MANIFEST, {"files": _file_manifest(step_dir)})
 
     def _expected_digest(self, step: int) -> str | None:
         try:
@@ -88,7 +171,10 @@ class StageCheckpoints:
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
         steps, reasons = self.steps(), []
         for step in reversed(steps):
+            if reasons:
+                _quiet_failed_reads()
             try:
+                _check_files(self.directory / str(step))
                 state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
                 expected = self._expected_digest(step)
                 if expected is not None and state_digest(state) != expected:
@@ -102,6 +188,8 @@ class StageCheckpoints:
                                   RuntimeWarning, stacklevel=2)
                 continue
             return step, state
+        if reasons:
+            _quiet_failed_reads()
         if steps:
             raise WorkdirError(self.directory, f"none of its {len(steps)} checkpoints (epochs "
                                f"{', '.join(map(str, steps))}) can be restored: they are damaged or were "

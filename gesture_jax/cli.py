@@ -22,7 +22,8 @@ class _Parser(argparse.ArgumentParser):
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Warnings as one ``warning: <file>: <what>`` line each (no source line, no location)."""
-    print(f"warning: {message}", file=sys.stderr if file is None else file)
+    text = " ".join(str(message).splitlines())
+    print(f"warning: {text}", file=sys.stderr if file is None else file)
 
 
 def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:

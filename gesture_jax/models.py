@@ -26,6 +26,41 @@ GATES = ("sigmoid", "hard_sigmoid")
 DAE_INITS = ("glorot", "iva19_code")
 WINDOW = 61  # 30 past + current + 30 future frames
 
+
+def _unrolled_threefry_on_cpu() -> bool:
+    """Lower JAX's threefry hash unrolled on CPU too (as on GPU/TPU): the same bits, ~4× faster.
+
+    JAX emits a rolled ``fori_loop`` over the 5 × 4 rounds on CPU to save compile time; XLA then
+    runs each of the 5 iterations as a separate pass over the full counter arrays, which makes
+    dropout on (B, 61, 256) activations memory-bound: the four dropout masks of one batch-2048
+    SpeechE step took 2.5–2.9 CPU-seconds rolled and 0.6 unrolled (measured on the 2-core dev
+    VM; compile time unchanged). Unrolled, the hash is one fused elementwise kernel. Returns
+    whether the lowering was installed (False on a JAX without these internals, which then
+    keeps its own lowering: same bits, slower).
+    """
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as impl
+    except ImportError:
+        try:
+            from jax._src import prng as impl
+            from jax._src.interpreters import mlir
+        except ImportError:
+            return False
+    lowering = getattr(impl, "_threefry2x32_lowering", None)
+    primitive = getattr(impl, "threefry2x32_p", None)
+    if lowering is None or primitive is None:
+        return False
+    try:
+        rule = mlir.lower_fun(functools.partial(lowering, use_rolled_loops=False), multiple_results=True)
+        mlir.register_lowering(primitive, rule, platform="cpu", inline=False)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+UNROLLED_THREEFRY = _unrolled_threefry_on_cpu()
+
 glorot_uniform = nn.initializers.glorot_uniform()
 zeros = nn.initializers.zeros
 
@@ -51,20 +86,26 @@ def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
     ``x_proj`` = x W + b, laid out [z | r | h̃] like the Keras kernel (…, 3H); ``recurrent_kernel``
     is U (H, 3H) in the same layout; ``h`` is the previous state (…, H). Returns the new state.
     """
+    n = h.shape[-1]
+    return _gru_step(recurrent_kernel[:, :2 * n], recurrent_kernel[:, 2 * n:], h, x_proj, gate)
+
+
+def _gru_step(u_zr: Array, u_h: Array, h: Array, x_proj: Array, gate: str) -> Array:
+    """:func:`keras_gru_step` with U given as its [z | r] (H, 2H) and h̃ (H, H) blocks."""
     act = recurrent_activation(gate)
     n = h.shape[-1]
     xz, xr, xh = x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]
-    rec = h @ recurrent_kernel[:, :2 * n]
+    rec = h @ u_zr
     z = act(xz + rec[..., :n])
     r = act(xr + rec[..., n:])
-    candidate = jnp.tanh(xh + (r * h) @ recurrent_kernel[:, 2 * n:])
+    candidate = jnp.tanh(xh + (r * h) @ u_h)
     return z * h + (1.0 - z) * candidate
 
 
 def _scan_step(gate: str, carry, x_proj):
-    """``lax.scan`` body: carry (U, h) → (U, h')."""
-    u, h = carry
-    return (u, keras_gru_step(u, h, x_proj, gate)), None
+    """``lax.scan`` body: carry (U_zr, U_h, h) → (U_zr, U_h, h')."""
+    u_zr, u_h, h = carry
+    return (u_zr, u_h, _gru_step(u_zr, u_h, h, x_proj, gate)), None
 
 
 # Stable scan bodies (not per-call closures), so JAX reuses the traced scan across eager calls.
@@ -94,13 +135,20 @@ class KerasGRU(nn.Module):
         """Input projection x W + b for every frame at once: (…, D) → (…, 3H)."""
         return self.input(x)
 
-    def recur(self, x_proj: Array) -> Array:
-        """Scan the recurrence over projected frames (B, T, 3H) from a zero state → (B, H)."""
+    def recur(self, x_proj: Array, time_major: bool = False) -> Array:
+        """Scan the recurrence over projected frames from a zero state: (B, T, 3H) → (B, H).
+
+        ``time_major=True`` takes (T, B, 3H), the layout ``lax.scan`` iterates over, and saves
+        the transposes of the (B, T, 3H) projections and of their gradient.
+        """
         dtype = self.dtype or x_proj.dtype
+        n = self.features
         u = self.recurrent_kernel.astype(dtype)
-        h0 = jnp.zeros(x_proj.shape[:-2] + (self.features,), dtype)
-        xs = jnp.moveaxis(x_proj.astype(dtype), -2, 0)
-        (_, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u, h0), xs)
+        xs = x_proj.astype(dtype) if time_major else jnp.moveaxis(x_proj.astype(dtype), -2, 0)
+        h0 = jnp.zeros(xs.shape[1:-1] + (n,), dtype)
+        # U is split once outside the loop, so the backward pass accumulates the two blocks'
+        # gradients directly instead of padding each step's slice gradient to (H, 3H).
+        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u[:, :2 * n], u[:, 2 * n:], h0), xs)
         return h_last
 
     def __call__(self, x: Array) -> Array:
@@ -141,26 +189,48 @@ class SpeechEncoder(nn.Module):
         self.out = dense(self.out_dim)
         self.drop = nn.Dropout(self.dropout)
 
-    def _project(self, x: Array, train: bool) -> Array:
+    def _dropout(self, x: Array, train: bool, time_major: bool = False) -> Array:
+        """``self.drop``; with ``time_major`` x is (T, B, H) and gets the mask that the same
+        key gives the (B, T, H) layout, so both layouts train identically."""
+        if not time_major or not train or self.dropout == 0.0 or self.dropout == 1.0:
+            return self.drop(x, deterministic=not train)
+        keep = 1.0 - self.dropout
+        mask = jax.random.bernoulli(self.drop.make_rng("dropout"), p=keep,
+                                    shape=(x.shape[1], x.shape[0]) + x.shape[2:])
+        return jax.lax.select(jnp.swapaxes(mask, 0, 1), x / keep, jnp.zeros_like(x))
+
+    def _project(self, x: Array, train: bool, time_major: bool = False) -> Array:
         """Per-frame stack and GRU input projection: (…, D) → (…, 3H)."""
         for dense, bn in zip(self.frame_dense, self.frame_bn):
             x = bn(dense(x), use_running_average=not train)
-            x = self.drop(nn.relu(x), deterministic=not train)
+            x = self._dropout(nn.relu(x), train, time_major)
         return self.gru.project(x)
+
+    def _head(self, h: Array, train: bool) -> Array:
+        h = self.head_bn(h, use_running_average=not train)
+        h = self.drop(nn.relu(h), deterministic=not train)
+        return self.out(h)
 
     def frame_projections(self, frames: Array) -> Array:
         """Inference-mode projections of single frames: (T, D) → (T, 3H), one per frame."""
         return self._project(frames, train=False)
 
-    def from_projections(self, proj_windows: Array, train: bool = False) -> Array:
-        """GRU recurrence and output head on projected windows: (B, 61, 3H) → (B, out_dim)."""
-        h = self.head_bn(self.gru.recur(proj_windows), use_running_average=not train)
-        h = self.drop(nn.relu(h), deterministic=not train)
-        return self.out(h)
+    def from_projections(self, proj_windows: Array, train: bool = False,
+                         time_major: bool = False) -> Array:
+        """GRU recurrence and output head on projected windows: (B, 61, 3H) → (B, out_dim)
+        (``time_major``: (61, B, 3H))."""
+        return self._head(self.gru.recur(proj_windows, time_major=time_major), train)
 
     def __call__(self, x: Array, train: bool) -> Array:
-        """Context windows (B, 61, D) → outputs (B, out_dim)."""
-        return self.from_projections(self._project(x, train), train=train)
+        """Context windows (B, 61, D) → outputs (B, out_dim).
+
+        Runs time-major inside: the (B, 61, D) input is transposed (D is small) so that the
+        per-frame stack produces the GRU's (61, B, 3H) scan layout directly.
+        """
+        if x.ndim != 3:
+            return self.from_projections(self._project(x, train), train=train)
+        proj = self._project(jnp.swapaxes(x, 0, 1), train, time_major=True)
+        return self.from_projections(proj, train=train, time_major=True)
 
 
 def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
@@ -182,8 +252,8 @@ def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
     offsets = jnp.arange(window)
 
     def run(chunk_starts):
-        windows = proj[chunk_starts[:, None] + offsets]
-        return model.apply(variables, windows, method="from_projections")
+        windows = proj[offsets[:, None] + chunk_starts[None, :]]  # (window, size, 3H): scan layout
+        return model.apply(variables, windows, time_major=True, method="from_projections")
 
     out = jax.lax.map(run, starts)
     return out.reshape(chunks * size, -1)[:n]

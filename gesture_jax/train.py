@@ -6,9 +6,12 @@ one jitted call that runs ``num_epochs`` epochs for all seeds at once::
 
     run = jax.jit(jax.vmap(run_epochs, in_axes=(0, data_axes, None)))
 
-``num_epochs`` is a traced loop bound, so the call compiles once whatever the chunk length, and the
-dataset is an argument (never a closed-over constant). Every epoch's loss history lives in the
-state, so a checkpoint holds everything needed to resume bitwise-identically and to rewrite the log.
+(on GPU/TPU; on CPU the same call runs the seeds one after another under ``lax.map``, see
+:func:`resolve_seed_group`; with several devices the seeds are split over them, see
+:mod:`gesture_jax.sharding`). ``num_epochs`` is a traced loop bound, so the call compiles once
+whatever the chunk length, and the dataset is an argument (never a closed-over constant). Every
+epoch's loss history lives in the state, so a checkpoint holds everything needed to resume
+bitwise-identically and to rewrite the log.
 
 Randomness: seed k's key is ``fold_in(PRNGKey(config.seed), k)``; each stage folds in its own id;
 shuffles fold in the epoch, dropout/noise keys fold in the global step.
@@ -29,7 +32,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from gesture_jax import bvh, data as data_lib, models, motion
+from gesture_jax import bvh, data as data_lib, models, motion, sharding
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
 from gesture_jax.errors import TrainingDivergedError
@@ -230,14 +233,63 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
 
 # ----------------------------------------------------------------------------- running stages
 
-def make_runner(stage: Stage):
-    """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data, num_epochs)``."""
+def resolve_seed_group(seed_group: int | str | None = "auto", backend: str | None = None) -> int | None:
+    """How many seeds one compiled call trains side by side: an int, or None for all at once.
+
+    "auto" is 1 on CPU (seeds one after another in one compiled ``lax.map``: batched matmuls of
+    stacked seeds ran ~1.3–1.6 × slower per seed than the same unbatched ones on XLA:CPU, and
+    memory stays at one seed's activations) and None elsewhere (GPU/TPU: one vmapped program).
+    "all" or None: plain ``vmap`` over all seeds.
+    """
+    if seed_group == "auto":
+        return 1 if (backend or jax.default_backend()) == "cpu" else None
+    if seed_group is None or seed_group == "all":
+        return None
+    if isinstance(seed_group, bool) or not isinstance(seed_group, int) or seed_group < 1:
+        raise ValueError(f"seed_group must be a positive int, 'auto', 'all' or None, got {seed_group!r}")
+    return seed_group
+
+
+def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None):
+    """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data, num_epochs)``.
+
+    ``seed_group`` (see :func:`resolve_seed_group`) picks how the stacked seeds run inside the one
+    compiled call: all vmapped together (None / "all"), or ``lax.map`` over groups of that many
+    vmapped seeds (1: one seed at a time). Every choice computes the same per-seed maths.
+    ``mesh`` (a 1-D ``jax.sharding.Mesh``, see :func:`gesture_jax.sharding.seed_mesh`) splits the
+    seed axis over its devices with ``shard_map``; each device runs its own seeds as above.
+    """
     def run_epochs(state, d, num_epochs):
         return jax.lax.fori_loop(0, num_epochs, lambda _, s: stage.epoch(s, d), state)
 
+    group = resolve_seed_group(seed_group)
+    per_seed = [k for k, axis in stage.data_axes.items() if axis == 0]
+    vmapped = jax.vmap(run_epochs, in_axes=(0, stage.data_axes, None))
+
+    def run_seeds(states, d, num_epochs):
+        seeds = jax.tree_util.tree_leaves(states)[0].shape[0]
+        if group is None or group >= seeds:
+            return vmapped(states, d, num_epochs)
+        shared = {k: v for k, v in d.items() if k not in per_seed}
+        xs = (states, {k: d[k] for k in per_seed})
+        if group == 1:
+            return jax.lax.map(lambda x: run_epochs(x[0], {**shared, **x[1]}, num_epochs), xs)
+        chunks = -(-seeds // group)
+        # pad with copies of the last seed to whole groups; the copies are dropped afterwards
+        stacked = jax.tree_util.tree_map(lambda a: jnp.concatenate(
+            [a, jnp.repeat(a[-1:], chunks * group - seeds, axis=0)]).reshape((chunks, group) + a.shape[1:]), xs)
+        out = jax.lax.map(lambda x: vmapped(x[0], {**shared, **x[1]}, num_epochs), stacked)
+        return jax.tree_util.tree_map(lambda a: a.reshape((chunks * group,) + a.shape[2:])[:seeds], out)
+
+    if mesh is not None:
+        from jax.sharding import PartitionSpec as P
+        axis = mesh.axis_names[0]
+        data_specs = {k: P(axis) if a == 0 else P() for k, a in stage.data_axes.items()}
+        run_seeds = jax.shard_map(run_seeds, mesh=mesh, in_specs=(P(axis), data_specs, P()),
+                                  out_specs=P(axis), check_vma=False)
     init = jax.jit(jax.vmap(lambda key, d: stage.init(jax.random.fold_in(key, STAGE_IDS[stage.name]), d),
                             in_axes=(0, stage.data_axes)))
-    run = jax.jit(jax.vmap(run_epochs, in_axes=(0, stage.data_axes, None)), donate_argnums=(0,))
+    run = jax.jit(run_seeds, donate_argnums=(0,))
     return init, run
 
 
@@ -250,10 +302,12 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
     checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption).
     """
-    init, run = make_runner(stage)
+    mesh = sharding.seed_mesh(int(keys.shape[0]))  # None on one device: nothing changes
+    init, run = make_runner(stage, mesh=mesh)
     states = init(keys, data)
     if checkpoints is not None and (restored := checkpoints.restore_latest(states)) is not None:
         states = restored[1]
+    states, data = sharding.shard_seeds(states, data, stage.data_axes, mesh)
     done = int(np.asarray(states.epoch)[0])
     goal = stage.epochs if stop_after_epochs is None else min(stage.epochs, stop_after_epochs)
     bar = tqdm(total=stage.epochs, initial=done, desc=stage.name, unit="epoch", disable=not progress or None,
@@ -323,8 +377,8 @@ def encode_codes(config, dae_variables: dict, motion_norm: np.ndarray) -> jax.Ar
     return jax.jit(jax.vmap(encode))(dae_variables)
 
 
-def _write_log(work: Workdir, states: dict[str, StageState]) -> None:
-    """Rewrite ``metrics.jsonl`` (one line per stage and epoch) and ``loss.png`` from the states."""
+def _write_log(work: Workdir, states: dict[str, StageState], plot: bool) -> None:
+    """Rewrite ``metrics.jsonl`` (one line per stage and epoch), and ``loss.png`` if ``plot``."""
     lines = []
     for name, s in states.items():
         train, val = np.asarray(s.train_loss), np.asarray(s.val_loss)
@@ -332,7 +386,8 @@ def _write_log(work: Workdir, states: dict[str, StageState]) -> None:
             lines.append(json.dumps({"stage": name, "epoch": e + 1, "train_loss": train[:, e].tolist(),
                                      "val_loss": val[:, e].tolist()}))
     write_text(work.metrics_log, "\n".join(lines) + ("\n" if lines else ""))
-    _plot_losses(work.loss_plot, states)
+    if plot:
+        _plot_losses(work.loss_plot, states)
 
 
 def _plot_losses(path: Path, states: dict[str, StageState]) -> None:
@@ -366,14 +421,17 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
     validate(config)
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
-    work.save_config(config)
+    work.check_config(config)  # refuse a different run's workdir before any work ...
     dataset = data_lib.load_dataset(config.data, work.cache)
+    work.save_config(config)  # ... but record the config only once its data has loaded
     train, dev = dataset.splits["train"], dataset.splits["dev"]
     _save_artifacts(work, config, dataset)
     keys = seed_keys(config)
     stop_after_epochs = stop_after_epochs or {}
     states: dict[str, StageState] = {}
-    log = lambda name: (lambda s: _write_log(work, {**states, name: s}))
+    def log(name: str):  # the loss plot is drawn once per stage, when its last epoch is done
+        return lambda s: _write_log(work, {**states, name: s},
+                                    plot=int(np.asarray(s.epoch)[0]) >= config[name].epochs)
     norm = None
     if config.model == "proposed":
         norm = motion.NormStats.fit(train.motion)

@@ -48,28 +48,35 @@ class Workdir:
         return root.is_dir() and any(step.is_dir() and step.name.isdigit()
                                      for stage in root.iterdir() if stage.is_dir() for step in stage.iterdir())
 
-    def save_config(self, config: ml_collections.ConfigDict) -> None:
-        """Record the resolved config; refuse a work directory whose checkpoints a different config made.
+    def check_config(self, config: ml_collections.ConfigDict) -> bool:
+        """Refuse (``WorkdirError``) a work directory whose checkpoints a different config made.
 
-        A ``config.json`` without any checkpoint (a run that stopped before its first one, e.g. on
-        a bad dataset file) protects nothing and is replaced, so a corrected command can be rerun.
+        Returns whether ``config.json`` already records exactly this config. A ``config.json``
+        without any checkpoint (a run that stopped before its first one, e.g. on a bad dataset
+        file) protects nothing: it does not lock the directory and is replaced by :meth:`save_config`.
         """
+        if not self.config.is_file():
+            return False
         resolved = json.loads(config.to_json(sort_keys=True))
-        if self.config.is_file():
-            try:
-                previous = json.loads(self.config.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                previous = None
-            if previous == resolved:
-                return
-            if self.has_checkpoints():
-                if previous is None:
-                    raise WorkdirError(self.config, "is not valid JSON, so the checkpoints beside it cannot "
-                                                    "be matched to a config; use a new --workdir")
-                changed = sorted(_diff_keys(previous, resolved))
-                raise WorkdirError(self.root, "holds a run with a different config "
-                                              f"(differs in {', '.join(changed[:6])}); use a new --workdir")
-        write_json(self.config, resolved)
+        try:
+            previous = json.loads(self.config.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            previous = None
+        if previous == resolved:
+            return True
+        if self.has_checkpoints():
+            if previous is None:
+                raise WorkdirError(self.config, "is not valid JSON, so the checkpoints beside it cannot "
+                                                "be matched to a config; use a new --workdir")
+            changed = sorted(_diff_keys(previous, resolved))
+            raise WorkdirError(self.root, "holds a run with a different config "
+                                          f"(differs in {', '.join(changed[:6])}); use a new --workdir")
+        return False
+
+    def save_config(self, config: ml_collections.ConfigDict) -> None:
+        """Record the resolved config, after :meth:`check_config`."""
+        if not self.check_config(config):
+            write_json(self.config, json.loads(config.to_json(sort_keys=True)))
 
     def load_config(self) -> ml_collections.ConfigDict:
         if not self.root.is_dir():

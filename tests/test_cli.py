@@ -16,8 +16,8 @@ import subprocess
 import numpy as np
 import pytest
 
-from gesture_jax import bvh, cli
-from test_reliability import (BAD_AUDIO, BAD_BVH, GESTURE_JAX, REPO, _damage_newest, _renamed_skeleton,  # noqa: F401
+from gesture_jax import cli
+from test_reliability import (BAD_AUDIO, BAD_BVH, GESTURE_JAX, REPO, _damage_newest, _renamed_skeleton,  # noqa: F401 (fixtures)
                               break_bvh, copy_corpus, first_train_name, nan_codes, no_loss_plots, rel_corpus,
                               rel_trained, subprocess_env, temp_files, tiny_flags, write_audio)
 
@@ -31,7 +31,7 @@ def run_cli(capfd, *argv) -> tuple[int, str, str]:
 
 
 def run_subprocess(*argv, timeout: int = 300) -> tuple[int, str, str]:
-    proc = subprocess.run([GESTURE_JAX, *map(str, argv)], capture_output=True, text=True, env=subprocess_env(),
+    proc = subprocess.run([*GESTURE_JAX, *map(str, argv)], capture_output=True, text=True, env=subprocess_env(),
                           timeout=timeout, cwd=REPO)
     return proc.returncode, proc.stdout, proc.stderr
 
@@ -57,7 +57,7 @@ def assert_no_run_files(workdir) -> None:
     if not workdir.exists():
         return
     made = sorted(p.relative_to(workdir).as_posix() for p in workdir.rglob("*") if p.is_file())
-    assert [p for p in made if not p.startswith("cache/") and p != "config.json"] == [], made
+    assert [p for p in made if not p.startswith("cache/")] == [], made
     assert temp_files(workdir) == []
 
 
@@ -159,11 +159,12 @@ def test_train_diverging_is_an_error_line(rel_corpus, tmp_path, capfd, monkeypat
     assert_error_line(rc, err, "error: stage speech: non-finite loss at epoch 1 for seed index 0")
 
 
-def test_train_resuming_past_a_damaged_checkpoint_warns_in_one_line(rel_trained, rel_corpus, tmp_path, capfd):
+def test_subprocess_train_resuming_past_a_damaged_checkpoint_warns_in_one_line(rel_trained, rel_corpus, tmp_path):
+    """A real process: orbax's abandoned reads must not print "Exception ignored" noise at exit."""
     reference_dir, _ = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
     damaged = _damage_newest(work, "dae", "truncate")
-    rc, out, err = run_cli(capfd, *train_argv(work, rel_corpus))
+    rc, out, err = run_subprocess(*train_argv(work, rel_corpus))
     assert rc == 0 and "Traceback" not in err, err
     assert len(err.splitlines()) == 1, err
     assert err.startswith(f"warning: {damaged}: checkpoint unreadable (") and "trying an older one" in err

@@ -34,7 +34,8 @@ from gesture_jax.errors import (AudioError, BvhError, ConfigError, DatasetError,
 from gesture_jax.workdir import Workdir
 
 REPO = Path(__file__).resolve().parents[1]
-GESTURE_JAX = str(Path(sys.executable).with_name("gesture-jax"))
+_SCRIPT = Path(sys.executable).with_name("gesture-jax")  # the console script of this environment
+GESTURE_JAX = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "gesture_jax.cli"]
 SR = 16000
 
 # The tiny system every training test uses: 1 seed, 2 + 3 epochs, a checkpoint after every epoch.
@@ -532,14 +533,14 @@ def test_a_config_without_checkpoints_is_replaced_not_defended(rel_corpus, tmp_p
     work.save_config(tiny_config(rel_corpus))  # corrected command: accepted
     assert json.loads(work.config.read_text())["data"]["root"] == str(rel_corpus)
     (tmp_path / "checkpoints" / "dae" / "1").mkdir(parents=True)
+    assert work.check_config(tiny_config(rel_corpus)) is True
+    with pytest.raises(WorkdirError, match=r"differs in data\.root"):
+        work.check_config(tiny_config(tmp_path / "wrong_folder"))
     with pytest.raises(WorkdirError, match=r"differs in data\.root"):
         work.save_config(tiny_config(tmp_path / "wrong_folder"))
+    assert json.loads(work.config.read_text())["data"]["root"] == str(rel_corpus)
 
 
-@pytest.mark.xfail(strict=True, reason="train.fit writes W/config.json before loading the dataset, so a "
-                                       "dataset error leaves a config.json for a run that never existed; "
-                                       "fix in train.fit: work.check_config(config) first, "
-                                       "work.save_config(config) after data_lib.load_dataset(...)")
 def test_a_failed_train_leaves_no_run_files(rel_corpus, tmp_path):
     corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
     bad = corpus / f"{first_train_name(corpus)}.bvh"
@@ -573,7 +574,7 @@ def _assert_files_that_look_complete_are(work: Path) -> None:
 def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_trained, tmp_path):
     reference_dir, _ = rel_trained
     work = tmp_path / "W"
-    cmd = [GESTURE_JAX, "train", "--config", "proposed:smoke", "--workdir", str(work),
+    cmd = [*GESTURE_JAX, "train", "--config", "proposed:smoke", "--workdir", str(work),
            f"--config.data.root={rel_corpus}", *tiny_flags()]
     seed = random.randrange(2**32)
     rng = random.Random(seed)
@@ -610,15 +611,27 @@ def _damage_newest(work: Path, stage: str, how: str) -> Path:
     newest = max((p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
     target = max((p for p in newest.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
     raw = target.read_bytes()
-    if how == "truncate":
+    if how.startswith("truncate"):
         target.write_bytes(raw[: len(raw) // 2])
-    else:  # flipped bytes inside a compressed chunk: orbax itself does not notice these
+    elif how == "flip_bytes":  # flipped bytes inside a compressed chunk may decode to wrong numbers
         target.write_bytes(bytes(b ^ 0xFF if i % 97 == 50 else b for i, b in enumerate(raw)))
+    elif how == "array_checksum_mismatch":  # arrays that read fine but are not what was saved
+        meta = newest / "_CHECKPOINT_METADATA"
+        info = json.loads(meta.read_text())
+        info["custom_metadata"]["gesture_jax_sha256"] = "0" * 64
+        meta.write_text(json.dumps(info))
+    if how in ("truncate_without_manifest", "array_checksum_mismatch"):  # as if saved by an older version
+        (newest / "gesture_jax_files.json").unlink()
     return newest
 
 
-@pytest.mark.parametrize("how", ["truncate", "flip_bytes"])
-def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_trained, tmp_path, how):
+@pytest.mark.parametrize("how,reason", [
+    ("truncate", r"ValueError: default/\S+ has \d+ bytes instead of \d+"),  # found by the file list
+    ("flip_bytes", r"ValueError: default/\S+ does not match the checksum recorded at save time"),
+    ("truncate_without_manifest", r"Exception: Encountered error while reading"),  # found by orbax
+    ("array_checksum_mismatch", r"ValueError: array contents do not match the checksum"),  # after orbax
+])
+def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_trained, tmp_path, how, reason):
     reference_dir, reference = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
     damaged = _damage_newest(work, "dae", how)
@@ -627,8 +640,8 @@ def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_traine
         with pytest.raises(WorkdirError, match="has no finished dae stage; run gesture-jax train"):
             train.load_trained(work)  # generation/evaluation refuse until training has repaired it
     assert any(f"{damaged}: checkpoint unreadable" in str(w.message) for w in record)
-    with pytest.warns(RuntimeWarning, match=rf"{re.escape(str(damaged))}: checkpoint unreadable \(.+\); trying an "
-                                            r"older one \(this one will be replaced"):
+    with pytest.warns(RuntimeWarning, match=rf"{re.escape(str(damaged))}: checkpoint unreadable \({reason}.*\); "
+                                            r"trying an older one \(this one will be replaced"):
         run = train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
     assert_states_equal(run.states, reference.states)
     with warnings.catch_warnings():
