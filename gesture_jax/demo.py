@@ -39,7 +39,7 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     reports = []
     for model in ("proposed", "baseline"):
         work = root / model
-        print(f"[demo] training {model} ({seeds} seeds in one vmapped call)", flush=True)
+        print(f"[demo] training {model} ({seeds} seeds in one compiled call)", flush=True)
         train.fit(demo_config(model, corpus, seeds), work)
         print(f"[demo] evaluating {model}", flush=True)
         reports.append(evaluate.evaluate(work))
