@@ -23,8 +23,8 @@ speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record 
    prepared with ``data.extract_all`` in worker processes: time and peak memory.
 5. **Machine limit** (``flops_fraction``): the training epoch's FLOPs (counted analytically:
    every matmul of the forward pass, twice that for the backward pass less the unneeded input
-   gradient of the first layer) per second, over the measured peak of a large float32 matmul in
-   JAX on the same machine.
+   gradient of the first layer) per second, over the float32 FLOP/s of a large matmul in JAX
+   (3072², median), measured between the training epochs of section 1.
 """
 from __future__ import annotations
 
@@ -47,11 +47,11 @@ WINDOW = 61
 CONTEXT = 30
 
 FULL = dict(batch=2048, steps=2, hidden=256, out_dim=325, feature_dim=26, reps=3, seeds=5,
-            seed_epochs=1, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
+            seed_epochs=1, seed_reps=2, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
             corpus_minutes=171.0, corpus_seconds=(6.0, 14.0), matmul=3072, matmul_reps=5,
             inference_reps=3, code_size=325)
 QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=1, seeds=2,
-             seed_epochs=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
+             seed_epochs=1, seed_reps=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
              corpus_minutes=0.1, corpus_seconds=(2.0, 3.0), matmul=256, matmul_reps=3,
              inference_reps=1, code_size=8)
 
@@ -286,8 +286,10 @@ def bench_train(size: dict) -> dict:
     jax_t, torch_t = [], []
     if torch_trainer is not None and size["reps"] > 1:
         torch_trainer.epoch()  # warm-up (allocator, thread pool); the quick run skips it
+    peak, matmul = [], _matmul_timer(size["matmul"])
     for _ in range(size["reps"]):
         jax_t.append(jax_trainer.epoch())
+        peak += [matmul() for _ in range(size["matmul_reps"])]  # the machine limit, side by side
         if torch_trainer is not None:
             torch_t.append(torch_trainer.epoch())
     n = jax_trainer.n
@@ -301,6 +303,9 @@ def bench_train(size: dict) -> dict:
         torch.set_num_threads(os.cpu_count() or 1)
     out = {"train_samples_per_s": jax_sps, "train_epoch_s": jax_t, "train_compile_s": jax_trainer.compile_s,
            "train_flop_per_s": epoch_flops / _median(jax_t), "train_flops_per_sample": trn,
+           "matmul_peak_flop_per_s": _median(peak), "matmul_best_flop_per_s": max(peak),
+           "matmul_size": size["matmul"],
+           "flops_fraction": epoch_flops / _median(jax_t) / _median(peak),
            "torch_train_samples_per_s": None, "torch_train_epoch_s": torch_t, "train_ratio": None}
     if torch_t:
         out["torch_train_samples_per_s"] = n / _median(torch_t)
@@ -314,8 +319,8 @@ def bench_train(size: dict) -> dict:
     return out
 
 
-def matmul_peak(n: int, reps: int) -> float:
-    """Best-case float32 FLOP/s of an ``n × n`` matmul in JAX here (median of ``reps``)."""
+def _matmul_timer(n: int):
+    """A function returning the float32 FLOP/s of one jitted ``n × n`` matmul in JAX here."""
     import jax
     import jax.numpy as jnp
     rng = np.random.default_rng(0)
@@ -323,18 +328,24 @@ def matmul_peak(n: int, reps: int) -> float:
     b = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
     f = jax.jit(jnp.matmul)
     f(a, b).block_until_ready()
-    times = []
-    for _ in range(reps):
+
+    def timed() -> float:
         t0 = time.perf_counter()
         f(a, b).block_until_ready()
-        times.append(time.perf_counter() - t0)
-    return 2.0 * n ** 3 / _median(times)
+        return 2.0 * n ** 3 / (time.perf_counter() - t0)
+    return timed
 
 
 # ----------------------------------------------------------------------------- 2. seeds
 
 def _seed_worker(spec: dict) -> dict:
-    """One seeds configuration, run in its own process (for its peak RSS)."""
+    """Seed configurations ``spec["modes"]``, alternated ``spec["reps"]`` times, in one process.
+
+    Modes: "sequential" (one single-seed runner, the seeds one after another, one call each),
+    "together:G" (all seeds in one call of ``make_runner(stage, seed_group=G)``), "memory:G"
+    (compile only; XLA's buffer sizes for that runner). Every timed unit trains every seed
+    ``spec["epochs"]`` epochs.
+    """
     import jax
 
     from gesture_jax import train
@@ -343,29 +354,42 @@ def _seed_worker(spec: dict) -> dict:
     n = size["batch"] * size["steps"]
     keys = train.seed_keys(_speech_config(size, seeds))
     data = _random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
-    out = {"mode": spec["mode"], "seeds": seeds, "batch": size["batch"]}
-    if spec["mode"] == "memory":  # compile only: plain vmap's buffers at this size
-        stage = train.speech_stage(_speech_config(size, seeds), size["out_dim"], n, 1, WINDOW, True)
-        init, run = train.make_runner(stage, seed_group=spec["seed_group"])
-        states = jax.eval_shape(init, keys, data)
-        mem = run.lower(states, data, jax.ShapeDtypeStruct((), "int32")).compile().memory_analysis()
-        out["temp_gb"] = getattr(mem, "temp_size_in_bytes", 0) / 1e9
-        out["argument_gb"] = getattr(mem, "argument_size_in_bytes", 0) / 1e9
-        out["peak_rss_gb"] = _peak_rss_gb()
-        return out
-    if spec["mode"] == "sequential":
-        one = {k: (v[:1] if k in ("targets", "dev_targets") else v) for k, v in data.items()}
-        trainer = JaxSpeechTrainer(size, 1, keys=keys[:1], data=one)
-        total = 0.0
-        for k in range(seeds):
-            trainer.data = {**one, "targets": data["targets"][k:k + 1], "dev_targets": data["dev_targets"][k:k + 1]}
-            trainer.states = trainer.init(keys[k:k + 1], trainer.data)
-            total += trainer.epoch(epochs)
-    else:
-        trainer = JaxSpeechTrainer(size, seeds, seed_group=spec["seed_group"], keys=keys, data=data)
-        total = trainer.epoch(epochs)
-    out.update(samples_per_s=seeds * epochs * n / total, seconds=total, compile_s=trainer.compile_s,
-               peak_rss_gb=_peak_rss_gb())
+    out = {"seeds": seeds, "batch": size["batch"], "modes": {}}
+    timed = {}
+    for mode in spec["modes"]:
+        kind, _, group = mode.partition(":")
+        group = int(group) if group.isdigit() else group
+        if kind == "memory":  # compile only: the runner's buffers at this size
+            stage = train.speech_stage(_speech_config(size, seeds), size["out_dim"], n, 1, WINDOW, True)
+            init, run = train.make_runner(stage, seed_group=group)
+            states = jax.eval_shape(init, keys, data)
+            mem = run.lower(states, data, jax.ShapeDtypeStruct((), "int32")).compile().memory_analysis()
+            out["modes"][mode] = {"temp_gb": getattr(mem, "temp_size_in_bytes", 0) / 1e9,
+                                  "argument_gb": getattr(mem, "argument_size_in_bytes", 0) / 1e9}
+        elif kind == "sequential":
+            one = {k: (v[:1] if k in ("targets", "dev_targets") else v) for k, v in data.items()}
+            trainer = JaxSpeechTrainer(size, 1, keys=keys[:1], data=one)
+
+            def run_sequential(trainer=trainer, one=one):
+                total = 0.0
+                for k in range(seeds):
+                    trainer.data = {**one, "targets": data["targets"][k:k + 1],
+                                    "dev_targets": data["dev_targets"][k:k + 1]}
+                    trainer.states = jax.block_until_ready(trainer.init(keys[k:k + 1], trainer.data))
+                    total += trainer.epoch(epochs)
+                return total
+            timed[mode] = (run_sequential, trainer.compile_s)
+        else:
+            trainer = JaxSpeechTrainer(size, seeds, seed_group=group, keys=keys, data=data)
+            timed[mode] = (lambda trainer=trainer: trainer.epoch(epochs), trainer.compile_s)
+    times = {mode: [] for mode in timed}
+    for _ in range(spec["reps"]):
+        for mode, (fn, _) in timed.items():
+            times[mode].append(fn())
+    for mode, (_, compile_s) in timed.items():
+        out["modes"][mode] = {"samples_per_s": seeds * epochs * n / _median(times[mode]), "seconds": times[mode],
+                              "compile_s": compile_s}
+    out["peak_rss_gb"] = _peak_rss_gb()
     return out
 
 
@@ -388,46 +412,57 @@ class Worker:
             stdout, stderr = self.proc.communicate()
         lines = [l for l in stdout.splitlines() if l.startswith("BENCH_RESULT ")]
         if self.proc.returncode != 0 or not lines:
-            raise RuntimeError(f"benchmark worker {self.spec.get('kind')}/{self.spec.get('mode')} failed "
+            raise RuntimeError(f"benchmark worker {self.spec.get('kind')} {self.spec.get('modes', '')} failed "
                                f"(exit {self.proc.returncode}):\n{stderr[-3000:]}")
         return json.loads(lines[-1][len("BENCH_RESULT "):])
 
 
 def _seed_specs(size: dict) -> dict:
-    def spec(mode, seed_group=None, batch=None, seeds=None):
-        return {"kind": "seeds", "mode": mode, "seed_group": seed_group, "size": dict(size, batch=batch or size["batch"]),
+    def spec(modes, reps, batch=None, seeds=None):
+        return {"kind": "seeds", "modes": modes, "reps": reps, "size": dict(size, batch=batch or size["batch"]),
                 "seeds": seeds or size["seeds"], "epochs": size["seed_epochs"]}
 
-    specs = {"sequential": spec("sequential"), "together": spec("together", "auto")}
+    specs = {"compare": spec(["sequential", "together:auto"], size["seed_reps"])}
     if size.get("diag_batch"):
-        specs.update(plain_small=spec("together", "all", size["diag_batch"], size["diag_seeds"]),
-                     sequential_small=spec("sequential", None, size["diag_batch"], size["diag_seeds"]),
-                     auto_small=spec("together", "auto", size["diag_batch"], size["diag_seeds"]),
-                     plain_memory=spec("memory", "all"))
+        specs.update(rss=spec(["together:auto"], 1),
+                     compare_small=spec(["sequential", "together:all", "together:auto"], size["seed_reps"],
+                                        size["diag_batch"], size["diag_seeds"]),
+                     memory=spec(["memory:all", "memory:auto"], 0))
     return specs
 
 
 def bench_seeds(size: dict, in_process: bool = False) -> dict:
-    """Seeds in one call (default strategy) vs one after another; full mode adds plain vmap.
+    """Seeds in one call (the runner's default strategy) vs one after another.
 
-    Each configuration runs in its own process, one after another, for its own peak RSS;
-    ``in_process`` (the quick smoke run) runs the same functions here instead, saving the
-    processes' start-up, and the RSS figures are then this process's.
+    The two alternate in one process (throughput ratio, medians); the one-call configuration
+    also runs alone in its own process for its peak RSS. Full mode adds the diagnosis at a
+    smaller batch (plain ``vmap`` of all seeds vs sequential vs the default) and XLA's buffer
+    sizes of plain ``vmap`` and of the default at full size (compiled, not run).
+    ``in_process`` (the quick smoke run) runs the comparison here, saving a process start-up;
+    its RSS is then this process's.
     """
     specs = _seed_specs(size)
     r = {name: (_seed_worker(spec) if in_process else Worker(spec).result()) for name, spec in specs.items()}
-    sequential, together = r["sequential"], r["together"]
+    modes = r["compare"]["modes"]
+    sequential, together = modes["sequential"], modes["together:auto"]
+    rss = r["rss"]["peak_rss_gb"] if "rss" in r else r["compare"]["peak_rss_gb"]
     out = {"vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
-           "vmap_peak_rss_gb": together["peak_rss_gb"], "seeds_samples_per_s": together["samples_per_s"],
-           "seeds_sequential_samples_per_s": sequential["samples_per_s"],
-           "seeds_sequential_peak_rss_gb": sequential["peak_rss_gb"], "seeds": size["seeds"],
-           "seeds_batch": size["batch"], "seeds_details": r}
-    if "plain_small" in r:
-        out.update(vmap_plain_ratio=r["plain_small"]["samples_per_s"] / r["sequential_small"]["samples_per_s"],
-                   vmap_auto_ratio_small=r["auto_small"]["samples_per_s"] / r["sequential_small"]["samples_per_s"],
-                   vmap_plain_peak_rss_gb_small=r["plain_small"]["peak_rss_gb"],
-                   vmap_plain_temp_gb=r["plain_memory"]["temp_gb"])
+           "vmap_peak_rss_gb": rss, "seeds_samples_per_s": together["samples_per_s"],
+           "seeds_sequential_samples_per_s": sequential["samples_per_s"], "seeds": size["seeds"],
+           "seeds_batch": size["batch"], "seeds_strategy": f"seed_group={train_seed_group()}",
+           "seeds_details": r}
+    if "compare_small" in r:
+        small = r["compare_small"]["modes"]
+        out.update(vmap_plain_ratio_small=small["together:all"]["samples_per_s"] / small["sequential"]["samples_per_s"],
+                   vmap_auto_ratio_small=small["together:auto"]["samples_per_s"] / small["sequential"]["samples_per_s"],
+                   vmap_plain_temp_gb=r["memory"]["modes"]["memory:all"]["temp_gb"],
+                   vmap_auto_temp_gb=r["memory"]["modes"]["memory:auto"]["temp_gb"])
     return out
+
+
+def train_seed_group():
+    from gesture_jax import train
+    return train.resolve_seed_group("auto")
 
 
 # ----------------------------------------------------------------------------- 3. inference
@@ -615,8 +650,6 @@ def run_all(quick: bool = False, log=print) -> dict:
         log(f"bench: {name} ...")
         result.update(fn(size))
         log(f"bench: {name} done in {time.perf_counter() - t0:.1f} s")
-    result["matmul_peak_flop_per_s"] = matmul_peak(size["matmul"], size["matmul_reps"])
-    result["flops_fraction"] = result["train_flop_per_s"] / result["matmul_peak_flop_per_s"]
     result["machine"]["load_avg_end"] = [round(x, 2) for x in os.getloadavg()]
     result["bench_wall_s"] = time.perf_counter() - t_start
     met = {}

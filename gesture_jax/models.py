@@ -87,14 +87,16 @@ def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
     is U (H, 3H) in the same layout; ``h`` is the previous state (…, H). Returns the new state.
     """
     n = h.shape[-1]
-    return _gru_step(recurrent_kernel[:, :2 * n], recurrent_kernel[:, 2 * n:], h, x_proj, gate)
+    return _gru_step(recurrent_kernel[:, :2 * n], recurrent_kernel[:, 2 * n:], h,
+                     (x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]), gate)
 
 
-def _gru_step(u_zr: Array, u_h: Array, h: Array, x_proj: Array, gate: str) -> Array:
-    """:func:`keras_gru_step` with U given as its [z | r] (H, 2H) and h̃ (H, H) blocks."""
+def _gru_step(u_zr: Array, u_h: Array, h: Array, x_parts: tuple[Array, Array, Array], gate: str) -> Array:
+    """:func:`keras_gru_step` with U as its [z | r] (H, 2H) and h̃ (H, H) blocks and the input
+    projection as its three (…, H) parts."""
     act = recurrent_activation(gate)
     n = h.shape[-1]
-    xz, xr, xh = x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]
+    xz, xr, xh = x_parts
     rec = h @ u_zr
     z = act(xz + rec[..., :n])
     r = act(xr + rec[..., n:])
@@ -102,10 +104,10 @@ def _gru_step(u_zr: Array, u_h: Array, h: Array, x_proj: Array, gate: str) -> Ar
     return z * h + (1.0 - z) * candidate
 
 
-def _scan_step(gate: str, carry, x_proj):
+def _scan_step(gate: str, carry, x_parts):
     """``lax.scan`` body: carry (U_zr, U_h, h) → (U_zr, U_h, h')."""
     u_zr, u_h, h = carry
-    return (u_zr, u_h, _gru_step(u_zr, u_h, h, x_proj, gate)), None
+    return (u_zr, u_h, _gru_step(u_zr, u_h, h, x_parts, gate)), None
 
 
 # Stable scan bodies (not per-call closures), so JAX reuses the traced scan across eager calls.
@@ -146,9 +148,36 @@ class KerasGRU(nn.Module):
         u = self.recurrent_kernel.astype(dtype)
         xs = x_proj.astype(dtype) if time_major else jnp.moveaxis(x_proj.astype(dtype), -2, 0)
         h0 = jnp.zeros(xs.shape[1:-1] + (n,), dtype)
-        # U is split once outside the loop, so the backward pass accumulates the two blocks'
-        # gradients directly instead of padding each step's slice gradient to (H, 3H).
-        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u[:, :2 * n], u[:, 2 * n:], h0), xs)
+        # Both are split once outside the loop: U, so that the backward pass accumulates the two
+        # blocks' gradients directly instead of padding each step's slice gradient to (H, 3H); the
+        # projections, because XLA:CPU ran the gate fusion ~9 × slower per element when it sliced
+        # the z / r / h̃ columns out of each step's (B, 3H) row block itself.
+        parts = (xs[..., :n], xs[..., n:2 * n], xs[..., 2 * n:])
+        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u[:, :2 * n], u[:, 2 * n:], h0), parts)
+        return h_last
+
+    def recur_windows(self, frame_proj: Array, starts: Array, window: int) -> Array:
+        """The recurrence over the windows ``frame_proj[s : s + window]`` for every s in ``starts``:
+        (T, 3H) projected frames, (B,) starts → (B, H) last states.
+
+        Equal to ``recur`` on the gathered (B, window, 3H) windows, but each step gathers its
+        (B, H) rows from the small per-frame arrays itself, so the windows are never copied out.
+        """
+        dtype = self.dtype or frame_proj.dtype
+        n = self.features
+        u = self.recurrent_kernel.astype(dtype)
+        proj = frame_proj.astype(dtype)
+        parts = (proj[:, :n], proj[:, n:2 * n], proj[:, 2 * n:])
+        gate = self.gate
+
+        def step(carry, t):
+            u_zr, u_h, h = carry
+            rows = starts + t
+            return (u_zr, u_h, _gru_step(u_zr, u_h, h, tuple(p[rows] for p in parts), gate)), None
+
+        h0 = jnp.zeros(starts.shape + (n,), dtype)
+        (_, _, h_last), _ = jax.lax.scan(step, (u[:, :2 * n], u[:, 2 * n:], h0),
+                                         jnp.arange(window, dtype=starts.dtype))
         return h_last
 
     def __call__(self, x: Array) -> Array:
@@ -221,6 +250,11 @@ class SpeechEncoder(nn.Module):
         (``time_major``: (61, B, 3H))."""
         return self._head(self.gru.recur(proj_windows, time_major=time_major), train)
 
+    def from_frame_projections(self, frame_proj: Array, starts: Array, window: int = WINDOW) -> Array:
+        """Inference outputs of the windows ``frame_proj[s : s + window]``, s in ``starts``:
+        (T, 3H) frame projections, (B,) starts → (B, out_dim) (see ``KerasGRU.recur_windows``)."""
+        return self._head(self.gru.recur_windows(frame_proj, starts, window), train=False)
+
     def __call__(self, x: Array, train: bool) -> Array:
         """Context windows (B, 61, D) → outputs (B, out_dim).
 
@@ -238,7 +272,8 @@ def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
     """Inference outputs for every window of a padded sequence: (T + window − 1, D) → (T, out_dim).
 
     Window t covers padded frames t … t + window − 1. Frame projections are computed once per
-    frame and gathered into windows; only the recurrence and head run per window. ``batch_size``
+    frame; only the recurrence and head run per window, each recurrence step gathering its rows
+    from the per-frame projections (``SpeechEncoder.from_frame_projections``). ``batch_size``
     bounds memory by running the windows in chunks under ``lax.map`` (None: all at once).
     Equal to ``model.apply(variables, windows, train=False)``; jit-friendly (static shapes).
     """
@@ -249,11 +284,9 @@ def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
     size = n if batch_size is None else min(batch_size, n)
     chunks = -(-n // size)
     starts = jnp.minimum(jnp.arange(chunks * size), n - 1).reshape(chunks, size)
-    offsets = jnp.arange(window)
 
     def run(chunk_starts):
-        windows = proj[offsets[:, None] + chunk_starts[None, :]]  # (window, size, 3H): scan layout
-        return model.apply(variables, windows, time_major=True, method="from_projections")
+        return model.apply(variables, proj, chunk_starts, window, method="from_frame_projections")
 
     out = jax.lax.map(run, starts)
     return out.reshape(chunks * size, -1)[:n]
