@@ -17,7 +17,10 @@ speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record 
    ``generate.Generator`` (features included) on a freshly initialised paper-size run, as a
    real-time factor, for MFCC and Praat prosody; and the speech network alone, naive (every
    61-frame window through the whole network) against per-frame sharing
-   (``models.encode_sequence``), with the largest output difference.
+   (``models.encode_sequence``), with the largest output difference. Streaming
+   (``streaming_*``): the same 60 s pushed through ``streaming.StreamingGenerator`` in 10, 100 and
+   500 ms chunks (prosody: 100 ms): per-push compute, worst-case latency, and the largest
+   difference from offline generation.
 4. **Features** (``feature_speed_*``): seconds of audio per second for every feature kind; a
    corpus of 171 minutes (the paper's size; quick: a few seconds) from the synthetic generator,
    prepared with ``data.extract_all`` in worker processes: time and peak memory.
@@ -49,11 +52,11 @@ CONTEXT = 30
 FULL = dict(batch=2048, steps=2, hidden=256, out_dim=325, feature_dim=26, reps=3, seeds=5,
             seed_epochs=1, seed_reps=2, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
             corpus_minutes=171.0, corpus_seconds=(6.0, 14.0), matmul=3072, matmul_reps=5,
-            inference_reps=3, code_size=325)
+            inference_reps=3, code_size=325, stream_chunks_ms=(10, 100, 500))
 QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=1, seeds=2,
              seed_epochs=1, seed_reps=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
              corpus_minutes=0.1, corpus_seconds=(2.0, 3.0), matmul=256, matmul_reps=3,
-             inference_reps=1, code_size=8)
+             inference_reps=1, code_size=8, stream_chunks_ms=(100,))
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -571,6 +574,37 @@ def bench_sharing(size: dict, reps: int = 5) -> dict:
             "sharing_flop_ratio": frames * fwd / shared_flops, "sharing_frames": frames}
 
 
+def bench_streaming(size: dict) -> dict:
+    """Streaming generation of ``speech_s`` seconds in chunks of several sizes (MFCC model, and
+    prosody at 100 ms): per-push compute (ms), real-time factor, worst-case latency, and the
+    largest difference from offline generation of the same audio."""
+    from gesture_jax import generate, streaming
+    signal, sr = _speech_audio(size["speech_s"], seed=3)
+    out = {"streaming_audio_s": len(signal) / sr, "streaming": {}}
+    dae_states = None
+    for kind, chunks_ms in (("mfcc", size["stream_chunks_ms"]), ("pros", (100,))):
+        run = fresh_run(kind, size["hidden"], size["code_size"], dae_states)
+        dae_states = run.states["dae"]
+        gen = generate.Generator(run)
+        offline = gen(signal, sr)
+        for ms in chunks_ms:
+            stream = streaming.StreamingGenerator(gen, sr)
+            chunk = int(sr * ms / 1000)
+            stream.warmup(max(1, 20 * ms // 1000 + 2))
+            stream.push_log.clear()
+            poses = [stream.push(signal[i:i + chunk]) for i in range(0, len(signal), chunk)] + [stream.flush()]
+            poses = np.concatenate(poses)
+            stats = stream.stats()
+            stats["max_abs_diff_cm"] = float(np.max(np.abs(poses - offline))) if poses.shape == offline.shape else None
+            out["streaming"][f"{kind}_{ms}ms"] = stats
+    first = out["streaming"][f"mfcc_{size['stream_chunks_ms'][0]}ms"]
+    out.update(streaming_latency_s=first["latency_s"], streaming_median_push_ms=first["median_ms"],
+               streaming_p95_push_ms=first["p95_ms"],
+               streaming_max_abs_diff_cm=max(v["max_abs_diff_cm"] for k, v in out["streaming"].items()
+                                             if k.startswith("mfcc")))
+    return out
+
+
 # ----------------------------------------------------------------------------- 4. features
 
 def bench_features(size: dict) -> dict:
@@ -643,7 +677,8 @@ def run_all(quick: bool = False, log=print) -> dict:
     t_start = time.perf_counter()
     result = {"mode": "quick" if quick else "full", "machine": machine(), "sizes": size}
     sections = [("train", bench_train), ("seeds", lambda sz: bench_seeds(sz, in_process=quick)),
-                ("inference", bench_inference), ("sharing", bench_sharing), ("features", bench_features),
+                ("inference", bench_inference), ("sharing", bench_sharing), ("streaming", bench_streaming),
+                ("features", bench_features),
                 ("corpus", bench_corpus)]
     for name, fn in sections:
         t0 = time.perf_counter()

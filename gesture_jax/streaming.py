@@ -186,7 +186,7 @@ def _project(speech: models.SpeechEncoder, variables, frames: jax.Array) -> jax.
 def _from_projections(speech: models.SpeechEncoder, dae: models.MotionAutoencoder | None, speech_vars,
                       dae_vars, proj: jax.Array, starts: jax.Array, window: int) -> jax.Array:
     """Windows ``proj[s : s + window]`` for each start → (B, out) network outputs."""
-    out = speech.apply(speech_vars, proj[starts[:, None] + jnp.arange(window)], method="from_projections")
+    out = speech.apply(speech_vars, proj, starts, window, method="from_frame_projections")
     if dae is not None:
         out = dae.apply(dae_vars, out, train=False, method=models.MotionAutoencoder.decode)
     return out

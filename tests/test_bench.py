@@ -35,6 +35,9 @@ def test_quick_bench_reports_every_figure(tmp_path):
         assert isinstance(value, (int, float)) and math.isfinite(value) and value > 0, (key, value)
     assert 0.0 <= result["sharing_max_abs_diff"] <= 1e-5
     assert result["corpus_frames"] > 0 and result["corpus_workers"] >= 1
+    assert result["streaming_latency_s"] == pytest.approx(1.5 + 0.01)  # 30 context frames + MFCC look-ahead
+    assert result["streaming_median_push_ms"] > 0 and result["streaming_max_abs_diff_cm"] <= 1e-4
+    assert result["streaming"]["pros_100ms"]["pushes"] == math.ceil(result["streaming_audio_s"] / 0.1)
     m = result["machine"]
     for key in ("cpu", "cores", "memory_gb", "jax", "torch", "device", "backend", "load_avg_start"):
         assert m[key], key
