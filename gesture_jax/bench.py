@@ -27,7 +27,10 @@ speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record 
 5. **Machine limit** (``flops_fraction``): the training epoch's FLOPs (counted analytically:
    every matmul of the forward pass, twice that for the backward pass less the unneeded input
    gradient of the first layer) per second, over the float32 FLOP/s of a large matmul in JAX
-   (3072², median), measured between the training epochs of section 1.
+   (3072², median), measured between the training epochs of section 1. The ceiling
+   (``flops_fraction_matmul_bound``): the same FLOPs over the summed time of the step's matmuls,
+   each timed alone at its own shape and layout (``speech_matmuls``) — what the fraction would be
+   if BatchNorm, gates, dropout, Adam and the scan cost nothing.
 """
 from __future__ import annotations
 
@@ -304,11 +307,13 @@ def bench_train(size: dict) -> dict:
         torch.set_num_threads(1)
         torch_1 = torch_trainer.epoch()
         torch.set_num_threads(os.cpu_count() or 1)
+    bound = bench_matmul_bound(size)
     out = {"train_samples_per_s": jax_sps, "train_epoch_s": jax_t, "train_compile_s": jax_trainer.compile_s,
            "train_flop_per_s": epoch_flops / _median(jax_t), "train_flops_per_sample": trn,
            "matmul_peak_flop_per_s": _median(peak), "matmul_best_flop_per_s": max(peak),
            "matmul_size": size["matmul"],
            "flops_fraction": epoch_flops / _median(jax_t) / _median(peak),
+           "flops_fraction_matmul_bound": bound["matmul_bound_flop_per_s"] / _median(peak), **bound,
            "torch_train_samples_per_s": None, "torch_train_epoch_s": torch_t, "train_ratio": None}
     if torch_t:
         out["torch_train_samples_per_s"] = n / _median(torch_t)
@@ -337,6 +342,60 @@ def _matmul_timer(n: int):
         f(a, b).block_until_ready()
         return 2.0 * n ** 3 / (time.perf_counter() - t0)
     return timed
+
+
+def speech_matmuls(batch: int, hidden: int, feature_dim: int, out_dim: int,
+                   window: int = WINDOW) -> list[tuple[str, int, tuple[int, int, int], str]]:
+    """Every matmul of one SpeechE training step as ``(name, count, (m, k, n), layout)``.
+
+    ``layout`` says which operand is read transposed, as the backward pass does: "nn" (x·W),
+    "nt" (dy·Wᵀ, input gradients), "tn" (xᵀ·dy, weight gradients). Their FLOPs sum to
+    ``batch ×`` :func:`speech_flops`'s training count.
+    """
+    b, h, d, o, n = batch, hidden, feature_dim, out_dim, batch * window
+    frame = [("frame_dense1", (n, d, h)), ("frame_dense2", (n, h, h)), ("frame_dense3", (n, h, h)),
+             ("gru_input", (n, h, 3 * h))]
+    out = []
+    for name, (m, k, c) in frame:
+        out += [(name, 1, (m, k, c), "nn"), (name + "_dw", 1, (k, m, c), "tn")]
+        if name != "frame_dense1":  # nothing needs the input gradient of the first layer
+            out.append((name + "_dx", 1, (m, c, k), "nt"))
+    for name, c in (("gru_zr", 2 * h), ("gru_h", h)):
+        out += [(name, window, (b, h, c), "nn"), (name + "_dw", window, (h, b, c), "tn"),
+                (name + "_dx", window, (b, c, h), "nt")]
+    return out + [("head", 1, (b, h, o), "nn"), ("head_dw", 1, (h, b, o), "tn"), ("head_dx", 1, (b, o, h), "nt")]
+
+
+def bench_matmul_bound(size: dict, reps: int = 3) -> dict:
+    """The training step's matmuls, each timed alone at its shape and layout (median of ``reps``).
+
+    Their total time bounds the step from below if nothing but matmuls cost anything: the
+    achievable ``flops_fraction`` on this machine is at most their FLOP/s over the big-matmul peak.
+    """
+    import jax
+    import jax.numpy as jnp
+    rng = np.random.default_rng(0)
+    dims = {"nn": (((1,), (0,)), ((), ())), "nt": (((1,), (1,)), ((), ())), "tn": (((0,), (0,)), ((), ()))}
+    total_s, total_flops, per = 0.0, 0.0, {}
+    for name, count, (m, k, n), layout in speech_matmuls(size["batch"], size["hidden"], size["feature_dim"],
+                                                          size["out_dim"]):
+        lhs = (k, m) if layout == "tn" else (m, k)
+        rhs = (n, k) if layout == "nt" else (k, n)
+        a = jnp.asarray(rng.standard_normal(lhs).astype(np.float32))
+        w = jnp.asarray(rng.standard_normal(rhs).astype(np.float32))
+        f = jax.jit(lambda a, w, nums=dims[layout]: jax.lax.dot_general(a, w, nums))
+        f(a, w).block_until_ready()
+        times = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            f(a, w).block_until_ready()
+            times.append(time.perf_counter() - t0)
+        flops = 2.0 * m * k * n
+        per[name] = flops / _median(times)
+        total_s += count * _median(times)
+        total_flops += count * flops
+    return {"matmul_bound_step_s": total_s, "matmul_bound_flop_per_s": total_flops / total_s,
+            "matmul_bound_by_shape_flop_per_s": per}
 
 
 # ----------------------------------------------------------------------------- 2. seeds

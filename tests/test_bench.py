@@ -29,7 +29,8 @@ def test_quick_bench_reports_every_figure(tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(result, default=float))
     positive = [k for k in bench.REQUIRED if k != "sharing_max_abs_diff"]
     positive += [f"feature_speed_{kind}" for kind in ("mfcc", "pros", "spectro", "mfcc_pros")]
-    positive += ["corpus_prepare_s", "corpus_peak_rss_gb", "matmul_peak_flop_per_s", "seeds_sequential_samples_per_s"]
+    positive += ["corpus_prepare_s", "corpus_peak_rss_gb", "matmul_peak_flop_per_s", "seeds_sequential_samples_per_s",
+                 "flops_fraction_matmul_bound", "matmul_bound_step_s"]
     for key in positive:
         value = result[key]
         assert isinstance(value, (int, float)) and math.isfinite(value) and value > 0, (key, value)
@@ -42,6 +43,13 @@ def test_quick_bench_reports_every_figure(tmp_path):
     for key in ("cpu", "cores", "memory_gb", "jax", "torch", "device", "backend", "load_avg_start"):
         assert m[key], key
     assert set(result["targets_met"]) == set(bench.TARGETS)
+
+
+def test_listed_matmuls_are_the_counted_flops():
+    from gesture_jax import bench
+    for b, h, d, o in ((2048, 256, 26, 325), (3, 5, 7, 2)):
+        listed = sum(count * 2 * m * k * n for _, count, (m, k, n), _ in bench.speech_matmuls(b, h, d, o))
+        assert listed == b * bench.speech_flops(h, d, o)[1]
 
 
 def test_speech_flops_count_matches_xla_for_a_forward_pass():
