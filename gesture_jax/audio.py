@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import decimal
 import os
+import warnings
 from pathlib import Path
 
 import librosa
@@ -93,8 +94,9 @@ def load(path: str | os.PathLike) -> tuple[np.ndarray, int]:
 
     Anything libsndfile reads (WAV PCM 16/24/32-bit and float, FLAC, MP3, OGG, ...) at any rate;
     other formats go through audioread when it has a backend (ffmpeg/GStreamer). Channels are
-    averaged. A truncated file is read as far as its data goes; one with no readable sample is
-    refused. Float files peaking above 1 are clipped to [-1, 1] (as any integer conversion would).
+    averaged. A truncated file is read as far as its data goes, with a warning when a WAV's data
+    chunk declares more audio than the file holds; one with no readable sample is refused. Float
+    files peaking above 1 are clipped to [-1, 1] (as any integer conversion would).
     """
     path = Path(path)
     if not path.exists():
@@ -107,11 +109,40 @@ def load(path: str | os.PathLike) -> tuple[np.ndarray, int]:
         data, sr = _read_with_audioread(path, err)
     if data.shape[0] == 0:
         raise AudioError(path, "contains no audio samples (empty or truncated data chunk)")
+    _warn_if_wav_truncated(path, data.shape[0], sr)
     bad = ~np.isfinite(data)
     if bad.any():
         raise AudioError(path, f"contains {np.count_nonzero(bad)} non-finite samples (NaN or Inf)")
     signal = data[:, 0] if data.shape[1] == 1 else data.mean(axis=1, dtype=np.float64)
     return check_signal(np.clip(signal, -1.0, 1.0), sr, name=path)
+
+
+def _wav_declared_frames(path: Path) -> int | None:
+    """Sample frames a RIFF/WAVE file's ``data`` chunk header declares (None: not a WAV, or no
+    ``fmt ``/``data`` chunk header found in the file)."""
+    with open(path, "rb") as f:
+        head = f.read(12)
+        if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+            return None
+        block_align = None
+        while len(chunk := f.read(8)) == 8:
+            size = int.from_bytes(chunk[4:], "little")
+            if chunk[:4] == b"fmt ":
+                fmt = f.read(size)
+                block_align = int.from_bytes(fmt[12:14], "little") if len(fmt) >= 14 else None
+                size -= len(fmt)
+            elif chunk[:4] == b"data":  # 0 / 0xFFFFFFFF: written by a streaming writer, size unknown
+                return size // block_align if block_align and 0 < size < 0xFFFFFFFF else None
+            f.seek(size + (size & 1), os.SEEK_CUR)  # chunks are word-aligned
+    return None
+
+
+def _warn_if_wav_truncated(path: Path, frames: int, sr: int) -> None:
+    declared = _wav_declared_frames(path)
+    if declared is not None and frames < declared:
+        warnings.warn(f"{path}: truncated WAV: its header declares {declared / sr:.2f} s of audio but the "
+                      f"file holds {frames / sr:.2f} s; using the {frames / sr:.2f} s that are there",
+                      stacklevel=3)
 
 
 def _read_with_audioread(path: Path, sf_error: Exception) -> tuple[np.ndarray, int]:

@@ -1,4 +1,5 @@
-"""Several devices: the stacked seed axis of a training stage split over a 1-D device mesh.
+"""Several devices: the stacked seed axis of a training stage split over a 1-D device mesh, or,
+when the seeds do not divide evenly (one seed, 5 seeds on 4 GPUs), every training batch.
 
 With one device nothing here changes anything (:func:`seed_mesh` returns None). With several
 (GPUs, or CPU "devices" from ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the seeds
@@ -10,6 +11,11 @@ mesh=mesh)`` wraps the runner in ``shard_map``), so results equal the one-device
     init, run = train.make_runner(stage, mesh=mesh)
     states, data = sharding.shard_seeds(init(keys, data), data, stage.data_axes, mesh)
     states = run(states, data, num_epochs)
+
+Batch splitting (:func:`batch_mesh`, ``train.make_runner(stage, batch_mesh=...)``) replicates
+states and data and constrains each gathered batch to be split along its examples
+(:func:`batch_constraint`); XLA partitions the step and all-reduces BatchNorm statistics and
+gradients, so results equal one device's up to the order of float sums.
 """
 from __future__ import annotations
 
@@ -58,3 +64,29 @@ def shard_seeds(states: Any, data: dict, data_axes: dict | None = None,
     states = jax.device_put(states, seeded)
     data = {k: jax.device_put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()}
     return states, data
+
+
+BATCH_AXIS = "batch"
+
+
+def batch_mesh(batch_size: int, devices: Sequence[jax.Device] | None = None) -> Mesh | None:
+    """A 1-D ``Mesh`` named ``"batch"`` over the most devices that divide ``batch_size`` evenly
+    (None on one device, or when no divisor above 1 exists)."""
+    devices = list(jax.devices() if devices is None else devices)
+    usable = [k for k in range(2, min(len(devices), int(batch_size)) + 1) if batch_size % k == 0]
+    if not usable:
+        return None
+    return Mesh(np.array(devices[:max(usable)]), (BATCH_AXIS,))
+
+
+def batch_constraint(mesh: Mesh | None):
+    """``x → x`` split along its leading (examples) axis over ``mesh``; the identity without one."""
+    if mesh is None:
+        return lambda x: x
+    split = NamedSharding(mesh, PartitionSpec(BATCH_AXIS))
+    return lambda x: jax.lax.with_sharding_constraint(x, split)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Every array of ``tree`` copied to all devices of ``mesh``."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

@@ -1,14 +1,14 @@
 """Training: pure per-seed stages, N seeds vmapped in one compiled call, chunked epochs, resume.
 
 A *stage* (the DAE, or the speech network) is a pair of pure functions of one seed: ``init(key,
-data) -> StageState`` and ``epoch(state, data) -> state``. :func:`make_runner` turns a stage into
+data) -> StageState`` and ``epoch(state, data, shard_batch) -> state``. :func:`make_runner` turns a stage into
 one jitted call that runs ``num_epochs`` epochs for all seeds at once::
 
     run = jax.jit(jax.vmap(run_epochs, in_axes=(0, data_axes, None)))
 
 (on GPU/TPU; on CPU the same call runs the seeds one after another under ``lax.map``, see
-:func:`resolve_seed_group`; with several devices the seeds are split over them, see
-:mod:`gesture_jax.sharding`). ``num_epochs`` is a traced loop bound, so the call compiles once
+:func:`resolve_seed_group`; with several devices the seeds are split over them, or each
+batch when the seeds do not split evenly, see :mod:`gesture_jax.sharding`). ``num_epochs`` is a traced loop bound, so the call compiles once
 whatever the chunk length, and the dataset is an argument (never a closed-over constant). Every
 epoch's loss history lives in the state, so a checkpoint holds everything needed to resume
 bitwise-identically and to rewrite the log.
@@ -62,13 +62,19 @@ class StageState:
 
 @dataclasses.dataclass(frozen=True)
 class Stage:
-    """A training stage for one seed, in pure functions; ``data_axes`` says which data is per-seed."""
+    """A training stage for one seed, in pure functions; ``data_axes`` says which data is per-seed.
+
+    ``epoch(state, data, shard_batch)`` passes every training batch it gathers (leading axis:
+    examples) through ``shard_batch``: the identity on one device, a sharding constraint that
+    splits the batch over the devices otherwise (see :func:`make_runner`).
+    """
 
     name: str
     epochs: int
     init: Callable[[jax.Array, dict], StageState]
-    epoch: Callable[[StageState, dict], StageState]
+    epoch: Callable[[StageState, dict, Callable[[jax.Array], jax.Array]], StageState]
     data_axes: dict
+    batch_size: int
 
 
 def seed_keys(config: ml_collections.ConfigDict, indices: list[int] | None = None) -> jax.Array:
@@ -156,11 +162,12 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
         params = model.init({"params": jax.random.fold_in(key, 0)}, d["train"][:1], train=False)["params"]
         return _new_state(key, params, {}, tx, c.epochs)
 
-    def epoch(state, d):
+    def epoch(state, d, shard_batch):
         def step(carry, idx):
             params, opt_state, n = carry
             k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
-            loss, grads = jax.value_and_grad(loss_fn)(params, d["train"][idx], d["noise_std"], d["scale"], k)
+            loss, grads = jax.value_and_grad(loss_fn)(params, shard_batch(d["train"][idx]), d["noise_std"],
+                                                      d["scale"], k)
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state, n + 1), loss
 
@@ -172,7 +179,7 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
         return _finish_epoch(state, jnp.mean(losses), val, params, {}, opt_state, n)
 
     return Stage("dae", c.epochs, init, epoch, data_axes={"train": None, "dev": None, "noise_std": None,
-                                                          "scale": None})
+                                                          "scale": None}, batch_size=batch)
 
 
 # ----------------------------------------------------------------------------- the speech stage
@@ -201,13 +208,13 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
         variables = model.init({"params": jax.random.fold_in(key, 0)}, windows, train=False)
         return _new_state(key, variables["params"], variables["batch_stats"], tx, c.epochs)
 
-    def epoch(state, d):
+    def epoch(state, d, shard_batch):
         def step(carry, idx):
             params, batch_stats, opt_state, n = carry
             k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
-            windows = data_lib.gather_windows(d["padded"], d["starts"][idx], width)
+            windows = shard_batch(data_lib.gather_windows(d["padded"], d["starts"][idx], width))
             (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                params, batch_stats, windows, d["targets"][idx], k)
+                params, batch_stats, windows, shard_batch(d["targets"][idx]), k)
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
 
@@ -228,7 +235,8 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
     target_axis = 0 if per_seed_targets else None
     return Stage("speech", c.epochs, init, epoch,
                  data_axes={"padded": None, "starts": None, "targets": target_axis,
-                            "dev_padded": None, "dev_starts": None, "dev_targets": target_axis})
+                            "dev_padded": None, "dev_starts": None, "dev_targets": target_axis},
+                 batch_size=batch)
 
 
 # ----------------------------------------------------------------------------- running stages
@@ -250,7 +258,7 @@ def resolve_seed_group(seed_group: int | str | None = "auto", backend: str | Non
     return seed_group
 
 
-def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None):
+def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, batch_mesh=None):
     """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data, num_epochs)``.
 
     ``seed_group`` (see :func:`resolve_seed_group`) picks how the stacked seeds run inside the one
@@ -258,9 +266,15 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None):
     vmapped seeds (1: one seed at a time). Every choice computes the same per-seed maths.
     ``mesh`` (a 1-D ``jax.sharding.Mesh``, see :func:`gesture_jax.sharding.seed_mesh`) splits the
     seed axis over its devices with ``shard_map``; each device runs its own seeds as above.
+    ``batch_mesh`` (see :func:`gesture_jax.sharding.batch_mesh`; for when the seeds do not split
+    evenly, e.g. one seed) instead splits every training batch over its devices: states and data
+    are replicated and XLA partitions each step, reducing BatchNorm statistics and gradients
+    across devices (the same maths; sums in a different order).
     """
+    shard_batch = sharding.batch_constraint(batch_mesh)
+
     def run_epochs(state, d, num_epochs):
-        return jax.lax.fori_loop(0, num_epochs, lambda _, s: stage.epoch(s, d), state)
+        return jax.lax.fori_loop(0, num_epochs, lambda _, s: stage.epoch(s, d, shard_batch), state)
 
     group = resolve_seed_group(seed_group)
     per_seed = [k for k, axis in stage.data_axes.items() if axis == 0]
@@ -302,12 +316,17 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
     checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption).
     """
-    mesh = sharding.seed_mesh(int(keys.shape[0]))  # None on one device: nothing changes
-    init, run = make_runner(stage, mesh=mesh)
+    # one device: both None and nothing changes; several: split the seeds, else each batch
+    mesh = sharding.seed_mesh(int(keys.shape[0]))
+    batch_mesh = None if mesh is not None else sharding.batch_mesh(stage.batch_size)
+    init, run = make_runner(stage, mesh=mesh, batch_mesh=batch_mesh)
     states = init(keys, data)
     if checkpoints is not None and (restored := checkpoints.restore_latest(states)) is not None:
         states = restored[1]
-    states, data = sharding.shard_seeds(states, data, stage.data_axes, mesh)
+    if batch_mesh is not None:
+        states, data = sharding.replicate((states, data), batch_mesh)
+    else:
+        states, data = sharding.shard_seeds(states, data, stage.data_axes, mesh)
     done = int(np.asarray(states.epoch)[0])
     goal = stage.epochs if stop_after_epochs is None else min(stage.epochs, stop_after_epochs)
     bar = tqdm(total=stage.epochs, initial=done, desc=stage.name, unit="epoch", disable=not progress or None,

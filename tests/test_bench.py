@@ -152,11 +152,29 @@ _MULTI_DEVICE = textwrap.dedent("""
         report[f"{seeds}-{group}"] = {"diff": diff, "same_nans": same_nans, "mesh": int(mesh.devices.size),
                                       "devices": len(kernel.sharding.device_set),
                                       "shard_rows": int(kernel.addressable_shards[0].data.shape[0])}
+    # seeds that do not split evenly (1; 5 on 4 devices): train_stage splits each batch instead
+    for seeds in (1, 5):
+        cfg = bench._speech_config(size, seeds)
+        keys = train.seed_keys(cfg)
+        data = bench._random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
+        stage = train.speech_stage(cfg, size["out_dim"], n, 1, bench.WINDOW, True)
+        init, run = train.make_runner(stage)
+        one = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
+        many = train.train_stage(stage, data, keys, checkpoint_every=1, stop_after_epochs=2, progress=False)
+        mesh = sharding.batch_mesh(stage.batch_size)
+        init_b, run_b = train.make_runner(stage, batch_mesh=mesh)
+        states, placed = sharding.replicate((init_b(keys, data), data), mesh)
+        hlo = run_b.lower(states, placed, jnp.asarray(1, jnp.int32)).compile().as_text()
+        diff = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+                   for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)))
+        report[f"batch-{seeds}"] = {"diff": diff, "same_nans": True, "mesh": int(mesh.devices.size),
+                                    "all_reduce": "all-reduce" in hlo,
+                                    "seed_mesh": sharding.seed_mesh(seeds) is not None}
     print("RESULT " + json.dumps(report))
 """)
 
 
-def test_seeds_shard_over_four_host_devices_with_one_device_results():
+def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     proc = subprocess.run([sys.executable, "-c", _MULTI_DEVICE], capture_output=True, text=True, env=env,
@@ -167,6 +185,9 @@ def test_seeds_shard_over_four_host_devices_with_one_device_results():
     assert report["4-all"]["shard_rows"] == 1
     assert report["6-auto"]["mesh"] == 3 and report["6-auto"]["devices"] == 3
     assert report["6-auto"]["shard_rows"] == 2
+    for seeds in (1, 5):  # the batch of 8 split over the 4 devices, statistics reduced across them
+        r = report[f"batch-{seeds}"]
+        assert r["mesh"] == 4 and r["all_reduce"] and not r["seed_mesh"], r
     for name, r in report.items():
         assert r["diff"] <= 1e-5 and r["same_nans"], (name, r)
 

@@ -182,7 +182,8 @@ BAD_AUDIO = {  # kind -> what the error must say
     "text_named_wav": "not a readable audio file",
     "truncated_header": "not a readable audio file",
 }
-# Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it goes.
+# Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it goes
+# (with a warning).
 GOOD_AUDIO = {"stereo": SR, "six_channel": SR, "rate_8k": 8000, "rate_96k": 96000, "mp3": SR,
               "silence": SR, "clip_0_1s": SR, "truncated_data_chunk": SR}
 
@@ -200,7 +201,12 @@ def test_bad_audio_is_a_typed_error_naming_the_file(kind, tmp_path):
 @pytest.mark.parametrize("kind", sorted(GOOD_AUDIO))
 def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_path):
     path = write_audio(kind, tmp_path)
-    signal_, sr = audio.load(path)
+    if kind == "truncated_data_chunk":
+        with pytest.warns(UserWarning, match=rf"{re.escape(str(path))}: truncated WAV: its header declares 1\.00 s "
+                                             r"of audio but the file holds 0\.50 s"):
+            signal_, sr = audio.load(path)
+    else:
+        signal_, sr = audio.load(path)
     assert sr == GOOD_AUDIO[kind] and signal_.ndim == 1 and signal_.dtype == np.float32
     assert np.isfinite(signal_).all() and np.abs(signal_).max() <= 1.0
     info = soundfile.info(path)
@@ -747,12 +753,12 @@ def _toy_stage(epochs: int) -> train.Stage:
     def init(key, d):
         return train._new_state(key, {"w": jnp.ones(())}, {}, train._adam(0.1, 1e-7), epochs)
 
-    def epoch(state, d):
+    def epoch(state, d, shard_batch):
         loss = jnp.where(state.epoch + 1 >= d["nan_epoch"], jnp.nan, jnp.square(state.params["w"]))
         params = {"w": state.params["w"] * 0.5}
         return train._finish_epoch(state, loss, loss, params, {}, state.opt_state, state.step + 1)
 
-    return train.Stage("dae", epochs, init, epoch, data_axes={"nan_epoch": 0})
+    return train.Stage("dae", epochs, init, epoch, data_axes={"nan_epoch": 0}, batch_size=1)
 
 
 def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path):
