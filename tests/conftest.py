@@ -9,13 +9,23 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
 
 
+_XLA_CACHE = pytest.StashKey[str]()
+
+
 def pytest_configure(config):
-    """Share compiled programs between tests that build identical training stages."""
+    """Share compiled programs between tests that build identical training stages (in a
+    temporary folder, removed when the session ends)."""
     import tempfile
 
     import jax
-    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="gesture-jax-xla-"))
+    config.stash[_XLA_CACHE] = tempfile.mkdtemp(prefix="gesture-jax-xla-")
+    jax.config.update("jax_compilation_cache_dir", config.stash[_XLA_CACHE])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def pytest_unconfigure(config):
+    import shutil
+    shutil.rmtree(config.stash.get(_XLA_CACHE, ""), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
