@@ -148,10 +148,9 @@ class KerasGRU(nn.Module):
         u = self.recurrent_kernel.astype(dtype)
         xs = x_proj.astype(dtype) if time_major else jnp.moveaxis(x_proj.astype(dtype), -2, 0)
         h0 = jnp.zeros(xs.shape[1:-1] + (n,), dtype)
-        # Both are split once outside the loop: U, so that the backward pass accumulates the two
-        # blocks' gradients directly instead of padding each step's slice gradient to (H, 3H); the
-        # projections, because XLA:CPU ran the gate fusion ~9 × slower per element when it sliced
-        # the z / r / h̃ columns out of each step's (B, 3H) row block itself.
+        # Both are split into their gate blocks once, outside the loop: U, so that the backward
+        # pass accumulates the blocks' gradients directly instead of padding each step's slice
+        # gradient to (H, 3H); the projections, so that each step reads contiguous (B, H) blocks.
         parts = (xs[..., :n], xs[..., n:2 * n], xs[..., 2 * n:])
         (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u[:, :2 * n], u[:, 2 * n:], h0), parts)
         return h_last
