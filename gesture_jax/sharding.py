@@ -35,11 +35,7 @@ def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Me
     3 devices (2 seeds each), 4 seeds on 4 devices one each, 5 seeds need 5 devices (on 2–4
     devices they stay on one; ``shard_map`` needs an even split).
     """
-    devices = list(jax.devices() if devices is None else devices)
-    usable = [k for k in range(2, min(len(devices), int(num_seeds)) + 1) if num_seeds % k == 0]
-    if not usable:
-        return None
-    return Mesh(np.array(devices[:max(usable)]), (SEED_AXIS,))
+    return _dividing_mesh(int(num_seeds), SEED_AXIS, devices)
 
 
 def shard_seeds(states: Any, data: dict, data_axes: dict | None = None,
@@ -72,11 +68,14 @@ BATCH_AXIS = "batch"
 def batch_mesh(batch_size: int, devices: Sequence[jax.Device] | None = None) -> Mesh | None:
     """A 1-D ``Mesh`` named ``"batch"`` over the most devices that divide ``batch_size`` evenly
     (None on one device, or when no divisor above 1 exists)."""
+    return _dividing_mesh(int(batch_size), BATCH_AXIS, devices)
+
+
+def _dividing_mesh(n: int, axis: str, devices: Sequence[jax.Device] | None) -> Mesh | None:
+    """A 1-D mesh named ``axis`` over the largest number (> 1) of ``devices`` that divides ``n``."""
     devices = list(jax.devices() if devices is None else devices)
-    usable = [k for k in range(2, min(len(devices), int(batch_size)) + 1) if batch_size % k == 0]
-    if not usable:
-        return None
-    return Mesh(np.array(devices[:max(usable)]), (BATCH_AXIS,))
+    usable = [k for k in range(2, min(len(devices), n) + 1) if n % k == 0]
+    return Mesh(np.array(devices[:max(usable)]), (axis,)) if usable else None
 
 
 def batch_constraint(mesh: Mesh | None):

@@ -204,3 +204,8 @@ def test_seed_mesh_and_shard_seeds_on_one_device_change_nothing():
     assert sharding.seed_mesh(4, devices).devices.size == 4
     assert sharding.seed_mesh(6, devices).devices.size == 3
     assert sharding.seed_mesh(5, devices) is None
+    assert sharding.batch_mesh(2048, devices).devices.size == 4
+    assert sharding.batch_mesh(6, devices).devices.size == 3
+    assert sharding.batch_mesh(7, devices) is None and sharding.batch_mesh(2048) is None
+    x = jnp.ones((4, 2))
+    assert sharding.batch_constraint(None)(x) is x
