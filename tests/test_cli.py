@@ -80,7 +80,9 @@ def test_generate_with_odd_but_valid_audio(kind, frames, video, rel_trained, tmp
     prefix = tmp_path / "out" / "g"
     rc, out, err = run_cli(capfd, "generate", "--workdir", workdir, "--audio", path, "--out", prefix,
                            *([] if video else ["--no-video"]))
-    assert (rc, err) == (0, "")
+    warning = (f"warning: {path}: truncated WAV: its header declares 1.00 s of audio but the file holds 0.50 s; "
+               "using the 0.50 s that are there\n") if kind == "truncated_data_chunk" else ""
+    assert (rc, err) == (0, warning)
     names = ["g.npy", "g.bvh"] + (["g.mp4"] if video else [])
     assert sorted(p.name for p in prefix.parent.iterdir()) == sorted(names)
     assert out.splitlines() == [f"wrote {prefix.parent / n}" for n in names]
