@@ -10,9 +10,10 @@ speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record 
    Adam, then one validation batch) against the same network and epoch in PyTorch
    (:mod:`gesture_jax.torch_peer`, same init scheme, ``torch.set_num_threads(cores)``).
 2. **Seeds** (``vmap_*``, ``seeds_*``): 5 seeds in one compiled call (the runner's default seed
-   strategy) against 5 single-seed runs one after another, each configuration in its own
-   subprocess for its peak RSS (``VmHWM``). Full mode adds the diagnosis: plain ``vmap`` of all
-   seeds against sequential at a smaller batch, and plain ``vmap``'s compiled memory at full size.
+   strategy) against 5 single-seed runs one after another, alternated in one subprocess; the
+   one-call configuration also runs alone in a fresh subprocess for its peak RSS (``VmHWM``).
+   Full mode adds the diagnosis: plain ``vmap`` of all seeds, sequential and the default at a
+   smaller batch, and the compiled buffer sizes of plain ``vmap`` and of the default at full size.
 3. **Inference** (``inference_*``, ``sharing_*``): 60 s of speech → positions through
    ``generate.Generator`` (features included) on a freshly initialised paper-size run, as a
    real-time factor, for MFCC and Praat prosody; and the speech network alone, naive (every
