@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 from pathlib import Path
 from typing import Any, Iterator
@@ -45,6 +46,27 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+# atomic_path's temporary names: "." + stem + "." + mkstemp's 8 random characters + ".tmp" + suffix
+_TEMPORARY = re.compile(r"\..*\.[a-z0-9_]{8}\.tmp(\.[^.]*)?")
+
+
+def remove_stale_temporaries(root: str | os.PathLike, skip: tuple[str, ...] = ()) -> list[Path]:
+    """Delete the temporaries :func:`atomic_path` leaves when its process is killed mid-write, in
+    ``root`` and below (except folders named in ``skip``); returns what was removed.
+
+    Only for a folder no other process is writing into: a live writer's temporary looks the same.
+    """
+    removed = []
+    for folder, subdirs, files in os.walk(root):
+        subdirs[:] = [d for d in subdirs if d not in skip]
+        for name in files:
+            if _TEMPORARY.fullmatch(name):
+                path = Path(folder) / name
+                path.unlink(missing_ok=True)
+                removed.append(path)
+    return removed
 
 
 def write_text(path: str | os.PathLike, text: str) -> None:

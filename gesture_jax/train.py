@@ -36,7 +36,7 @@ from gesture_jax import bvh, data as data_lib, models, motion, sharding
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
 from gesture_jax.errors import TrainingDivergedError
-from gesture_jax.fileio import write_json, write_npy, write_text
+from gesture_jax.fileio import remove_stale_temporaries, write_json, write_npy, write_text
 from gesture_jax.workdir import Workdir
 
 STAGE_IDS = {"dae": 1, "speech": 2}
@@ -441,6 +441,7 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
     work.check_config(config)  # refuse a different run's workdir before any work ...
+    remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-written files
     dataset = data_lib.load_dataset(config.data, work.cache)
     work.save_config(config)  # ... but record the config only once its data has loaded
     train, dev = dataset.splits["train"], dataset.splits["dev"]

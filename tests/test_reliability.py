@@ -604,12 +604,29 @@ def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_tr
     with pytest.raises(WorkdirError, match="has no finished"):
         train.load_trained(work)  # a half-trained run cannot be used by mistake
 
+    (work / ".metrics.k3j4h5g6.tmp.jsonl").write_text("half a line")  # as a kill mid-write leaves it
     rerun = subprocess.run(cmd, capture_output=True, text=True, env=subprocess_env(), timeout=300)
     assert rerun.returncode == 0, f"{where}: {rerun.stderr}"
     assert "Traceback" not in rerun.stderr and "error" not in rerun.stderr, rerun.stderr
     assert_states_equal(train.load_trained(work).states, train.load_trained(reference_dir).states)
     assert (work / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
-    assert temp_files(work / "checkpoints") == [], where  # orbax's half-written folders are cleaned up
+    assert temp_files(work) == [], where  # ours swept at the start, orbax's half-written folders cleaned up
+
+
+def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
+    from gesture_jax import fileio
+    stale = [tmp_path / ".config.abc_1234.tmp.json", tmp_path / "eval" / ".histograms.zz99zz99.tmp.png",
+             tmp_path / "cache" / ".entry.q1w2e3r4.tmp"]
+    kept = [tmp_path / ".hidden", tmp_path / "notes.tmp.txt", tmp_path / ".a.short.tmp.json",
+            tmp_path / "checkpoints" / "dae" / ".x.abcdefgh.tmp.json", tmp_path / "config.json"]
+    for path in stale + kept:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("x")
+    with fileio.atomic_path(tmp_path / "out.json") as live:  # a real temporary name matches the pattern
+        assert fileio._TEMPORARY.fullmatch(live.name), live.name
+    removed = fileio.remove_stale_temporaries(tmp_path, skip=("checkpoints",))
+    assert sorted(removed) == sorted(stale)
+    assert all(p.exists() for p in kept) and not any(p.exists() for p in stale)
 
 
 def _damage_newest(work: Path, stage: str, how: str) -> Path:
