@@ -334,7 +334,7 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
     while done < goal:
         n = min(checkpoint_every, goal - done)
         states = run(states, data, jnp.asarray(n, jnp.int32))
-        _check_finite(stage.name, states, done, done + n)
+        _check_finite(stage.name, states, done, done + n, checkpoints)
         done += n
         if checkpoints is not None:
             checkpoints.save(done, states)
@@ -347,13 +347,16 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
     return states
 
 
-def _check_finite(stage_name: str, states: StageState, first: int, last: int) -> None:
+def _check_finite(stage_name: str, states: StageState, first: int, last: int,
+                  checkpoints: StageCheckpoints | None) -> None:
+    """``TrainingDivergedError`` naming the stage's checkpoint folder (or the stage) on a NaN/Inf loss."""
     train = np.asarray(states.train_loss)[:, first:last]
     val = np.asarray(states.val_loss)[:, first:last]
     bad = ~(np.isfinite(train) & np.isfinite(val))
     if bad.any():
         seed, epoch = np.argwhere(bad)[0]
-        raise TrainingDivergedError(f"stage {stage_name}", f"non-finite loss at epoch {first + epoch + 1} "
+        where = str(checkpoints.directory) if checkpoints is not None else f"stage {stage_name}"
+        raise TrainingDivergedError(where, f"non-finite loss in stage {stage_name} at epoch {first + epoch + 1} "
                                     f"for seed index {seed}; training stopped, the last good checkpoint is kept")
 
 

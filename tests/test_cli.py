@@ -158,7 +158,8 @@ def test_train_with_a_bad_dataset(kind, rel_corpus, tmp_path, capfd):
 def test_train_diverging_is_an_error_line(rel_corpus, tmp_path, capfd, monkeypatch):
     nan_codes(monkeypatch)
     rc, _, err = run_cli(capfd, *train_argv(tmp_path / "W", rel_corpus))
-    assert_error_line(rc, err, "error: stage speech: non-finite loss at epoch 1 for seed index 0")
+    assert_error_line(rc, err, f"error: {tmp_path / 'W' / 'checkpoints' / 'speech'}: non-finite loss in stage speech "
+                               "at epoch 1 for seed index 0")
 
 
 def test_subprocess_train_resuming_past_a_damaged_checkpoint_warns_in_one_line(rel_trained, rel_corpus, tmp_path):

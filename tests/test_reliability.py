@@ -753,8 +753,8 @@ def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, rel_tr
     nan_codes(monkeypatch)
     with pytest.raises(TrainingDivergedError) as err:
         train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
-    assert err.value.path == "stage speech"
-    assert re.fullmatch(r"non-finite loss at epoch 1 for seed index 0; training stopped, the last good "
+    assert err.value.path == str(tmp_path / "checkpoints" / "speech")
+    assert re.fullmatch(r"non-finite loss in stage speech at epoch 1 for seed index 0; training stopped, the last good "
                         r"checkpoint is kept", err.value.problem), err.value.problem
     assert not [p for p in (tmp_path / "checkpoints" / "speech").iterdir() if p.name.isdigit()]
     # the finished DAE stage's checkpoints are kept and intact
@@ -783,7 +783,7 @@ def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path
     data = {"nan_epoch": jnp.array([99, 4])}  # seed index 1 diverges at epoch 4
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
     checkpoints = StageCheckpoints(tmp_path / "dae")
-    with pytest.raises(TrainingDivergedError, match="non-finite loss at epoch 4 for seed index 1"):
+    with pytest.raises(TrainingDivergedError, match="non-finite loss in stage dae at epoch 4 for seed index 1"):
         train.train_stage(stage, data, keys, 1, checkpoints, progress=False)
     assert checkpoints.steps() == [1, 2, 3]  # nothing saved from the diverged chunk, for any seed
     init, _ = train.make_runner(stage)
