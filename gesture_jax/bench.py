@@ -69,6 +69,14 @@ def _median(xs) -> float:
     return float(statistics.median(xs))
 
 
+def _seconds(fn, *args) -> float:
+    """Wall time of one ``fn(*args)`` call, waiting for its JAX result."""
+    import jax
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    return time.perf_counter() - t0
+
+
 def _peak_rss_gb() -> float:
     """This process's peak resident set (``VmHWM``) in GB."""
     try:
@@ -337,12 +345,7 @@ def _matmul_timer(n: int):
     b = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
     f = jax.jit(jnp.matmul)
     f(a, b).block_until_ready()
-
-    def timed() -> float:
-        t0 = time.perf_counter()
-        f(a, b).block_until_ready()
-        return 2.0 * n ** 3 / (time.perf_counter() - t0)
-    return timed
+    return lambda: 2.0 * n ** 3 / _seconds(f, a, b)
 
 
 def speech_matmuls(batch: int, hidden: int, feature_dim: int, out_dim: int,
@@ -386,11 +389,7 @@ def bench_matmul_bound(size: dict, reps: int = 3) -> dict:
         w = jnp.asarray(rng.standard_normal(rhs).astype(np.float32))
         f = jax.jit(lambda a, w, nums=dims[layout]: jax.lax.dot_general(a, w, nums))
         f(a, w).block_until_ready()
-        times = []
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            f(a, w).block_until_ready()
-            times.append(time.perf_counter() - t0)
+        times = [_seconds(f, a, w) for _ in range(reps)]
         flops = 2.0 * m * k * n
         per[name] = flops / _median(times)
         total_s += count * _median(times)
@@ -504,6 +503,7 @@ def bench_seeds(size: dict, in_process: bool = False) -> dict:
     ``in_process`` (the quick smoke run) runs the comparison here, saving a process start-up;
     its RSS is then this process's.
     """
+    from gesture_jax import train
     specs = _seed_specs(size)
     r = {name: (_seed_worker(spec) if in_process else Worker(spec).result()) for name, spec in specs.items()}
     modes = r["compare"]["modes"]
@@ -512,7 +512,7 @@ def bench_seeds(size: dict, in_process: bool = False) -> dict:
     out = {"vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
            "vmap_peak_rss_gb": rss, "seeds_samples_per_s": together["samples_per_s"],
            "seeds_sequential_samples_per_s": sequential["samples_per_s"], "seeds": size["seeds"],
-           "seeds_batch": size["batch"], "seeds_strategy": f"seed_group={train_seed_group()}",
+           "seeds_batch": size["batch"], "seeds_strategy": f"seed_group={train.resolve_seed_group('auto')}",
            "seeds_details": r}
     if "compare_small" in r:
         small = r["compare_small"]["modes"]
@@ -521,11 +521,6 @@ def bench_seeds(size: dict, in_process: bool = False) -> dict:
                    vmap_plain_temp_gb=r["memory"]["modes"]["memory:all"]["temp_gb"],
                    vmap_auto_temp_gb=r["memory"]["modes"]["memory:auto"]["temp_gb"])
     return out
-
-
-def train_seed_group():
-    from gesture_jax import train
-    return train.resolve_seed_group("auto")
 
 
 # ----------------------------------------------------------------------------- 3. inference
@@ -618,14 +613,9 @@ def bench_sharing(size: dict, reps: int = 5) -> dict:
     a = naive(variables, padded).block_until_ready()
     b = shared(variables, padded).block_until_ready()
     tn, ts = [], []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        naive(variables, padded).block_until_ready()
-        t1 = time.perf_counter()
-        shared(variables, padded).block_until_ready()
-        t2 = time.perf_counter()
-        tn.append(t1 - t0)
-        ts.append(t2 - t1)
+    for _ in range(reps):  # alternated
+        tn.append(_seconds(naive, variables, padded))
+        ts.append(_seconds(shared, variables, padded))
     fwd, _ = speech_flops(size["hidden"], d, size["code_size"])
     per_frame = 2 * WINDOW * (d * size["hidden"] + 2 * size["hidden"] ** 2 + 3 * size["hidden"] ** 2)
     shared_flops = frames * (fwd - per_frame) + (frames + WINDOW - 1) * per_frame / WINDOW

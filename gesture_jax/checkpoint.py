@@ -26,7 +26,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from gesture_jax.errors import WorkdirError
-from gesture_jax.fileio import write_json
+from gesture_jax.fileio import remove_stale_temporaries, write_json
 
 log = logging.getLogger(__name__)
 
@@ -131,8 +131,7 @@ class StageCheckpoints:
                                                enable_async_checkpointing=False,
                                                cleanup_tmp_directories=True)
         self._manager = ocp.CheckpointManager(self.directory, options=options)
-        for stray in self.directory.glob(f"*/.{Path(_MANIFEST).stem}.*.tmp.json"):  # a manifest write killed
-            stray.unlink(missing_ok=True)
+        remove_stale_temporaries(self.directory)  # e.g. a manifest whose write was killed
 
     def steps(self) -> list[int]:
         """Epoch counts with a saved checkpoint, oldest first."""

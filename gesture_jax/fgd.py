@@ -104,9 +104,6 @@ def frechet_distance_of_samples(a: np.ndarray, b: np.ndarray) -> float:
     return float(diff @ diff + np.sum(c1 * c1) / n1 + np.sum(c2 * c2) / n2 - 2.0 * cross)
 
 
-_fgd_of = frechet_distance_of_samples
-
-
 def _all_windows(pos_list, n, stride) -> np.ndarray:
     if not len(pos_list):
         raise DatasetError(None, "no sequences for FGD")
@@ -123,7 +120,7 @@ def raw_fgd(gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray], n: i
     if a.shape[2:] != b.shape[2:]:
         raise BvhError(None, f"ground truth has {a.shape[2] // 3} joints, "
                              f"predictions {b.shape[2] // 3}")
-    return _fgd_of(a.reshape(len(a), -1), b.reshape(len(b), -1))
+    return frechet_distance_of_samples(a.reshape(len(a), -1), b.reshape(len(b), -1))
 
 
 def _act(x):
@@ -278,7 +275,7 @@ class FGDExtractor:
 
     def fgd(self, gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray]) -> float:
         """FGD between the feature distributions of ground-truth and predicted windows."""
-        return _fgd_of(self.features(gt_list), self.features(pred_list))
+        return frechet_distance_of_samples(self.features(gt_list), self.features(pred_list))
 
     def save(self, directory: str | os.PathLike) -> None:
         """Write ``fgd_extractor.npz`` (arrays, no pickle) and ``fgd_extractor.json`` (metadata with

@@ -86,9 +86,19 @@ def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
     ``x_proj`` = x W + b, laid out [z | r | h̃] like the Keras kernel (…, 3H); ``recurrent_kernel``
     is U (H, 3H) in the same layout; ``h`` is the previous state (…, H). Returns the new state.
     """
-    n = h.shape[-1]
-    return _gru_step(recurrent_kernel[:, :2 * n], recurrent_kernel[:, 2 * n:], h,
-                     (x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]), gate)
+    return _gru_step(*_kernel_blocks(recurrent_kernel), h, _gate_parts(x_proj), gate)
+
+
+def _kernel_blocks(u: Array) -> tuple[Array, Array]:
+    """U (H, 3H) → its [z | r] (H, 2H) and h̃ (H, H) blocks."""
+    n = u.shape[0]
+    return u[:, :2 * n], u[:, 2 * n:]
+
+
+def _gate_parts(x_proj: Array) -> tuple[Array, Array, Array]:
+    """Input projections (…, 3H) → their z, r and h̃ parts, (…, H) each."""
+    n = x_proj.shape[-1] // 3
+    return x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]
 
 
 def _gru_step(u_zr: Array, u_h: Array, h: Array, x_parts: tuple[Array, Array, Array], gate: str) -> Array:
@@ -144,15 +154,13 @@ class KerasGRU(nn.Module):
         the transposes of the (B, T, 3H) projections and of their gradient.
         """
         dtype = self.dtype or x_proj.dtype
-        n = self.features
         u = self.recurrent_kernel.astype(dtype)
         xs = x_proj.astype(dtype) if time_major else jnp.moveaxis(x_proj.astype(dtype), -2, 0)
-        h0 = jnp.zeros(xs.shape[1:-1] + (n,), dtype)
+        h0 = jnp.zeros(xs.shape[1:-1] + (self.features,), dtype)
         # Both are split into their gate blocks once, outside the loop: U, so that the backward
         # pass accumulates the blocks' gradients directly instead of padding each step's slice
         # gradient to (H, 3H); the projections, so that each step reads contiguous (B, H) blocks.
-        parts = (xs[..., :n], xs[..., n:2 * n], xs[..., 2 * n:])
-        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (u[:, :2 * n], u[:, 2 * n:], h0), parts)
+        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (*_kernel_blocks(u), h0), _gate_parts(xs))
         return h_last
 
     def recur_windows(self, frame_proj: Array, starts: Array, window: int) -> Array:
@@ -163,10 +171,8 @@ class KerasGRU(nn.Module):
         (B, H) rows from the small per-frame arrays itself, so the windows are never copied out.
         """
         dtype = self.dtype or frame_proj.dtype
-        n = self.features
         u = self.recurrent_kernel.astype(dtype)
-        proj = frame_proj.astype(dtype)
-        parts = (proj[:, :n], proj[:, n:2 * n], proj[:, 2 * n:])
+        parts = _gate_parts(frame_proj.astype(dtype))
         gate = self.gate
 
         def step(carry, t):
@@ -174,9 +180,8 @@ class KerasGRU(nn.Module):
             rows = starts + t
             return (u_zr, u_h, _gru_step(u_zr, u_h, h, tuple(p[rows] for p in parts), gate)), None
 
-        h0 = jnp.zeros(starts.shape + (n,), dtype)
-        (_, _, h_last), _ = jax.lax.scan(step, (u[:, :2 * n], u[:, 2 * n:], h0),
-                                         jnp.arange(window, dtype=starts.dtype))
+        h0 = jnp.zeros(starts.shape + (self.features,), dtype)
+        (_, _, h_last), _ = jax.lax.scan(step, (*_kernel_blocks(u), h0), jnp.arange(window, dtype=starts.dtype))
         return h_last
 
     def __call__(self, x: Array) -> Array:
