@@ -141,8 +141,8 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument("--utterances", type=int, default=QUICK_UTTERANCES,
                    help=f"size of the synthetic corpus written without --data (default {QUICK_UTTERANCES})")
     p.add_argument("--fgd", action="store_true",
-                   help="also compute FGD (off by default: the raw-space FGD's matrix square root of "
-                        "n·J·3 dims takes minutes per seed on a CPU)")
+                   help="also compute FGD (off by default: it trains a feature extractor per run, "
+                        "eval.fgd_steps steps)")
     p.add_argument("--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric")
     p.add_argument("--reevaluate", action="store_true",
                    help="re-run evaluation of finished runs (training is still reused)")
