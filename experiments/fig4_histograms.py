@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 from common import FEATURE_LABELS, pm  # noqa: E402
 
-from gesture_jax import config as config_lib  # noqa: E402
+from gesture_jax import audio, config as config_lib  # noqa: E402
 from gesture_jax.fileio import write_text  # noqa: E402
 
 GROUPS = ("all", "hands", "shoulders")
@@ -130,7 +130,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     runs = [exp.run("proposed", kind) for kind in args.features]
     if args.baseline:
         runs.append(exp.run("baseline", "mfcc"))
-    fps = float(exp.config("proposed", "mfcc").data.fps)
+    fps = float(audio.FPS)
     table = hellinger_rows(runs)
     text = markdown(runs, table, exp.header())
     write_text(exp.out / "fig4.md", text)

@@ -145,8 +145,8 @@ def main(argv=None) -> int:
         report["speech_steps"] = config.speech.epochs * (n // batch)
         report["speech_samples_per_s"] = args.seeds * report["speech_steps"] * batch / report["speech_wall_s"]
         report["total_wall_s"] = report["dae_wall_s"] + report["encode_codes_s"] + report["speech_wall_s"]
-        report["final_loss"] = {"dae_val": np.asarray(dae.best_val).tolist(),
-                                "speech_val": np.asarray(speech.best_val).tolist()}
+        report["final_loss"] = {"dae_dev": np.asarray(dae.best_dev).tolist(),
+                                "speech_dev": np.asarray(speech.best_dev).tolist()}
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:

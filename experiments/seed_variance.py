@@ -38,7 +38,7 @@ def build_parser():
 
 
 def read_losses(workdir: Path) -> dict[str, dict[str, np.ndarray]]:
-    """Per stage: ``epoch`` (E,), ``train`` and ``val`` (seeds, E) from ``W/metrics.jsonl``."""
+    """Per stage: ``epoch`` (E,), ``train`` and ``dev`` (seeds, E) from ``W/metrics.jsonl``."""
     stages: dict[str, list[dict]] = {}
     for line in (workdir / "metrics.jsonl").read_text().splitlines():
         if line.strip():
@@ -49,7 +49,7 @@ def read_losses(workdir: Path) -> dict[str, dict[str, np.ndarray]]:
         entries.sort(key=lambda e: e["epoch"])
         out[name] = {"epoch": np.asarray([e["epoch"] for e in entries]),
                      "train": np.asarray([e["train_loss"] for e in entries], dtype=np.float64).T,
-                     "val": np.asarray([e["val_loss"] for e in entries], dtype=np.float64).T}
+                     "dev": np.asarray([e["dev_loss"] for e in entries], dtype=np.float64).T}
     return out
 
 
@@ -64,8 +64,8 @@ def per_seed_table(run: common.Run, losses: dict) -> tuple[list[str], list[dict]
     if rep.get("beat_alignment", {}).get("per_seed"):
         extra.append(("beat_alignment", rep["beat_alignment"]["per_seed"]))
     for stage, c in losses.items():
-        extra.append((f"{stage}_best_val_loss", np.nanmin(c["val"], axis=1).tolist()))
-        extra.append((f"{stage}_best_epoch", (c["epoch"][np.nanargmin(c["val"], axis=1)]).tolist()))
+        extra.append((f"{stage}_best_dev_loss", np.nanmin(c["dev"], axis=1).tolist()))
+        extra.append((f"{stage}_best_epoch", (c["epoch"][np.nanargmin(c["dev"], axis=1)]).tolist()))
     for key, values in extra:
         for row, v in zip(rows, values):
             row[key] = float(v)
@@ -113,11 +113,11 @@ def plot(path: Path, run: common.Run, losses: dict, rows: list[dict]) -> None:
     n = len(losses) + 1
     fig, axes = plt.subplots(1, n, figsize=(4.8 * n, 3.8))
     for ax, (stage, c) in zip(axes, losses.items()):
-        for s in range(c["val"].shape[0]):
-            ax.plot(c["epoch"], c["val"][s], color=f"C{s % 10}", label=f"seed {rows[s]['seed']} val")
+        for s in range(c["dev"].shape[0]):
+            ax.plot(c["epoch"], c["dev"][s], color=f"C{s % 10}", label=f"seed {rows[s]['seed']} dev")
             ax.plot(c["epoch"], c["train"][s], color=f"C{s % 10}", alpha=0.35, linestyle=":")
         ax.set(title=f"{stage}: validation loss per seed (dotted: train)", xlabel="epoch", ylabel="MSE")
-        if np.all(c["val"][np.isfinite(c["val"])] > 0):
+        if np.all(c["dev"][np.isfinite(c["dev"])] > 0):
             ax.set_yscale("log")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)

@@ -51,8 +51,8 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.data.features = "mfcc"             # speech features (paper Table 1 rows)
     c.data.faithful_mfcc = True          # reproduce the authors' python_speech_features quirks
     c.data.augment_noise = False         # code: train audio duplicated with white noise (vol 0.01)
-    c.data.fps = 20.0                    # paper: 20 fps features and motion
     c.data.context = 30                  # paper: 30 past + current + 30 future frames = 61
+    # (the frame rate is not a field: features and motion are always at audio.FPS = 20, the paper's)
     c.data.resample = "uniform"          # motion → 20 fps: uniform interpolation, or "delete" (code)
     c.data.root_translation = False      # code: root translation ignored (root fixed at its offset)
     c.data.workers = 0                   # feature-extraction worker processes (0 = in-process)
@@ -67,7 +67,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.dae.noise_scope = "per_feature"    # paper: per feature; code: "global" (one scalar std)
     c.dae.input_dropout = 0.0            # code: keep 0.9 on the input of both layers → 0.1
     c.dae.init = "glorot"                # code: "iva19_code" = U(±2·sqrt(6/(fan_in+fan_out)))
-    c.dae.loss_units = "normalised"      # code: "denormalised" (MSE in cm after de-normalising)
+    c.dae.loss_units = "normalized"      # code: "denormalized" (MSE in cm after de-normalising)
     c.dae.weight_decay = 0.0             # code: 0.5 · Σ‖W‖²/2 added to the loss
     c.dae.adam_eps = 1e-7                # Keras Adam epsilon
 
@@ -80,7 +80,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.speech.learning_rate = 1e-3        # paper
     c.speech.adam_eps = 1e-7             # Keras Adam epsilon
     c.speech.use_best_dae = True         # encode targets with the best-validation DAE parameters
-    c.speech.normalise_targets = False   # baseline: regress normalised pos+vel (paper/code: raw cm)
+    c.speech.normalize_targets = False   # baseline: regress normalised pos+vel (paper/code: raw cm)
 
     c.eval = ml_collections.ConfigDict()
     c.eval.use_best = True               # evaluate best-validation parameters (else the final ones)
@@ -98,7 +98,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.dae.input_dropout = 0.1        # code: keep_prob 0.9
         c.dae.noise_scope = "global"     # code
         c.dae.init = "iva19_code"        # code
-        c.dae.loss_units = "denormalised"  # code
+        c.dae.loss_units = "denormalized"  # code
         c.dae.weight_decay = 0.5         # code
         c.dae.learning_rate = 1e-4       # code
     elif variant == "smoke":             # CPU-minutes sizes for tests and the demo (not the paper's)
@@ -111,7 +111,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.speech.hidden = 32
         c.speech.epochs = 30
         c.speech.batch_size = 128
-        c.speech.normalise_targets = True  # raw-cm regression needs the paper's 120 epochs to converge
+        c.speech.normalize_targets = True  # raw-cm regression needs the paper's 120 epochs to converge
         c.eval.fgd_steps = 200
     return c
 
@@ -228,7 +228,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for key, value in floats(config):
         need(math.isfinite(value), key, f"must be finite, got {value}")
     need(config.model in MODELS, "model", f"must be one of {', '.join(MODELS)}")
-    need(config.data.fps > 0, "data.fps", "must be positive")
     need(config.data.max_length_mismatch_s >= 0, "data.max_length_mismatch_s", "must be non-negative")
     need(config.seeds >= 1, "seeds", "must be at least 1")
     need(config.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
@@ -251,8 +250,8 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.dae.noise_scope in ("per_feature", "global"), "dae.noise_scope",
          "must be per_feature or global")
     need(config.dae.init in ("glorot", "iva19_code"), "dae.init", "must be glorot or iva19_code")
-    need(config.dae.loss_units in ("normalised", "denormalised"), "dae.loss_units",
-         "must be normalised or denormalised")
+    need(config.dae.loss_units in ("normalized", "denormalized"), "dae.loss_units",
+         "must be normalized or denormalized")
     need(0 <= config.dae.input_dropout < 1, "dae.input_dropout", "must be in [0, 1)")
     need(config.speech.hidden >= 1, "speech.hidden", "must be at least 1")
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")

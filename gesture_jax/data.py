@@ -191,7 +191,7 @@ def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[st
 
 def _feature_settings(data_config) -> dict:
     return {"features": data_config.features, "faithful_mfcc": bool(data_config.faithful_mfcc),
-            "fps": float(data_config.fps), "resample": data_config.resample,
+            "fps": float(audio.FPS), "resample": data_config.resample,
             "root_translation": bool(data_config.root_translation), "version": CACHE_VERSION}
 
 

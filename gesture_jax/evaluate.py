@@ -61,7 +61,7 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
     test, train_set = dataset.splits["test"], dataset.splits["train"]
     if test is None:
         raise DatasetError(config.data.root, "the test split is empty; nothing to evaluate")
-    fps = float(config.data.fps)
+    fps = float(audio.FPS)
     predictor = Predictor(run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames))
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
     preds = [predictor.positions(speech, silence) for speech, silence in file_features(test)]  # (S, T, J, 3)

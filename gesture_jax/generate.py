@@ -93,7 +93,7 @@ class Generator:
 
     @property
     def fps(self) -> float:
-        return float(self.run.config.data.fps)
+        return float(audio.FPS)
 
     def features(self, signal: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
         """Speech features and the silence vector of this run's kind at this sample rate."""

@@ -32,7 +32,7 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from gesture_jax import bvh, data as data_lib, models, motion, sharding
+from gesture_jax import audio, bvh, data as data_lib, models, motion, sharding
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
 from gesture_jax.errors import TrainingDivergedError
@@ -51,13 +51,13 @@ class StageState:
     opt_state: Any
     best_params: Any
     best_batch_stats: Any
-    best_val: jax.Array  # () lowest validation loss so far
+    best_dev: jax.Array  # () lowest validation loss so far
     best_epoch: jax.Array  # () epoch (1-based) that reached it
     epoch: jax.Array  # () epochs completed
     step: jax.Array  # () optimiser steps taken
     key: jax.Array  # this seed's stage key
     train_loss: jax.Array  # (epochs,) mean training loss per epoch (NaN until run)
-    val_loss: jax.Array  # (epochs,) validation loss per epoch
+    dev_loss: jax.Array  # (epochs,) validation loss per epoch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,9 +92,9 @@ def _new_state(key, params, batch_stats, tx, epochs) -> StageState:
     nan = jnp.full((epochs,), jnp.nan, jnp.float32)
     return StageState(params=params, batch_stats=batch_stats, opt_state=tx.init(params),
                       best_params=params, best_batch_stats=batch_stats,
-                      best_val=jnp.array(jnp.inf, jnp.float32), best_epoch=jnp.array(0, jnp.int32),
+                      best_dev=jnp.array(jnp.inf, jnp.float32), best_epoch=jnp.array(0, jnp.int32),
                       epoch=jnp.array(0, jnp.int32), step=jnp.array(0, jnp.int32), key=key,
-                      train_loss=nan, val_loss=nan)
+                      train_loss=nan, dev_loss=nan)
 
 
 def _shuffled_batches(key: jax.Array, epoch: jax.Array, n: int, batch: int) -> jax.Array:
@@ -114,17 +114,17 @@ def _batched_mean(loss_sum: Callable[[jax.Array, jax.Array], jax.Array], n: int,
     return jnp.sum(totals) / n
 
 
-def _finish_epoch(state: StageState, train_loss, val_loss, params, batch_stats, opt_state, step) -> StageState:
+def _finish_epoch(state: StageState, train_loss, dev_loss, params, batch_stats, opt_state, step) -> StageState:
     """Record the epoch's losses and keep the best-by-validation parameters (a per-seed select)."""
-    better = val_loss < state.best_val
+    better = dev_loss < state.best_dev
     pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, old)
     epoch = state.epoch
     return state.replace(
         params=params, batch_stats=batch_stats, opt_state=opt_state, step=step,
         best_params=pick(params, state.best_params), best_batch_stats=pick(batch_stats, state.best_batch_stats),
-        best_val=jnp.where(better, val_loss, state.best_val),
+        best_dev=jnp.where(better, dev_loss, state.best_dev),
         best_epoch=jnp.where(better, epoch + 1, state.best_epoch), epoch=epoch + 1,
-        train_loss=state.train_loss.at[epoch].set(train_loss), val_loss=state.val_loss.at[epoch].set(val_loss))
+        train_loss=state.train_loss.at[epoch].set(train_loss), dev_loss=state.dev_loss.at[epoch].set(dev_loss))
 
 
 # ----------------------------------------------------------------------------- the DAE stage
@@ -146,7 +146,7 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
         rngs = {"dropout": key} if train else {}
         recon = model.apply({"params": params}, x_in, train=train, rngs=rngs)
         err = recon - x_clean
-        if c.loss_units == "denormalised":
+        if c.loss_units == "denormalized":
             err = err * scale
         return jnp.mean(jnp.square(err), axis=-1)
 
@@ -174,9 +174,9 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
         batches = _shuffled_batches(state.key, state.epoch, num_train, batch)
         (params, opt_state, n), losses = jax.lax.scan(step, (state.params, state.opt_state, state.step), batches)
         dev = d["dev"] if num_dev else d["train"]
-        val = _batched_mean(lambda idx, m: jnp.sum(m * reconstruction_error(
+        dev_loss = _batched_mean(lambda idx, m: jnp.sum(m * reconstruction_error(
             params, dev[idx], dev[idx], d["scale"], False, None)), dev.shape[0], 4096)
-        return _finish_epoch(state, jnp.mean(losses), val, params, {}, opt_state, n)
+        return _finish_epoch(state, jnp.mean(losses), dev_loss, params, {}, opt_state, n)
 
     return Stage("dae", c.epochs, init, epoch, data_axes={"train": None, "dev": None, "noise_std": None,
                                                           "scale": None}, batch_size=batch)
@@ -229,8 +229,8 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
             out = model.apply(variables, windows, train=False)
             return jnp.sum(m * jnp.mean(jnp.square(out - d[prefix + "targets"][idx]), axis=-1))
 
-        val = _batched_mean(dev_sum, d[prefix + "starts"].shape[0], min(batch, 1024))
-        return _finish_epoch(state, jnp.mean(losses), val, params, batch_stats, opt_state, n)
+        dev_loss = _batched_mean(dev_sum, d[prefix + "starts"].shape[0], min(batch, 1024))
+        return _finish_epoch(state, jnp.mean(losses), dev_loss, params, batch_stats, opt_state, n)
 
     target_axis = 0 if per_seed_targets else None
     return Stage("speech", c.epochs, init, epoch,
@@ -351,8 +351,8 @@ def _check_finite(stage_name: str, states: StageState, first: int, last: int,
                   checkpoints: StageCheckpoints | None) -> None:
     """``TrainingDivergedError`` naming the stage's checkpoint folder (or the stage) on a NaN/Inf loss."""
     train = np.asarray(states.train_loss)[:, first:last]
-    val = np.asarray(states.val_loss)[:, first:last]
-    bad = ~(np.isfinite(train) & np.isfinite(val))
+    dev = np.asarray(states.dev_loss)[:, first:last]
+    bad = ~(np.isfinite(train) & np.isfinite(dev))
     if bad.any():
         seed, epoch = np.argwhere(bad)[0]
         where = str(checkpoints.directory) if checkpoints is not None else f"stage {stage_name}"
@@ -368,7 +368,7 @@ class TrainedRun:
 
     config: ml_collections.ConfigDict
     states: dict[str, StageState]
-    norm: motion.NormStats | None  # motion normalisation (proposed; baseline with normalise_targets)
+    norm: motion.NormStats | None  # motion normalisation (proposed; baseline with normalize_targets)
     skeleton: bvh.Clip
     feature_dim: int
     motion_dim: int
@@ -403,10 +403,10 @@ def _write_log(work: Workdir, states: dict[str, StageState], plot: bool) -> None
     """Rewrite ``metrics.jsonl`` (one line per stage and epoch), and ``loss.png`` if ``plot``."""
     lines = []
     for name, s in states.items():
-        train, val = np.asarray(s.train_loss), np.asarray(s.val_loss)
+        train, dev = np.asarray(s.train_loss), np.asarray(s.dev_loss)
         for e in range(int(np.asarray(s.epoch)[0])):
             lines.append(json.dumps({"stage": name, "epoch": e + 1, "train_loss": train[:, e].tolist(),
-                                     "val_loss": val[:, e].tolist()}))
+                                     "dev_loss": dev[:, e].tolist()}))
     write_text(work.metrics_log, "\n".join(lines) + ("\n" if lines else ""))
     if plot:
         _plot_losses(work.loss_plot, states)
@@ -422,9 +422,9 @@ def _plot_losses(path: Path, states: dict[str, StageState]) -> None:
     for ax, (name, s) in zip(axes[0], states.items()):
         done = int(np.asarray(s.epoch)[0])
         epochs = np.arange(1, done + 1)
-        for k, (tr, va) in enumerate(zip(np.asarray(s.train_loss)[:, :done], np.asarray(s.val_loss)[:, :done])):
+        for k, (tr, va) in enumerate(zip(np.asarray(s.train_loss)[:, :done], np.asarray(s.dev_loss)[:, :done])):
             ax.plot(epochs, tr, color=f"C{k}", label=f"seed {k} train")
-            ax.plot(epochs, va, color=f"C{k}", linestyle="--", label=f"seed {k} val")
+            ax.plot(epochs, va, color=f"C{k}", linestyle="--", label=f"seed {k} dev")
         ax.set(title=name, xlabel="epoch", ylabel="MSE", yscale="log")
         ax.legend(fontsize=6)
     fig.tight_layout()
@@ -473,7 +473,7 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
         dev_targets = encode_codes(config, dae_vars, dev_norm) if dev is not None else targets[:, :1]
         out_dim, per_seed = config.dae.code_size, True
     else:
-        if config.speech.normalise_targets:
+        if config.speech.normalize_targets:
             norm = motion.NormStats.fit(train.motion)
             write_json(work.normalization, norm.to_dict())
         scale = (lambda y: norm.normalize(y).astype(np.float32)) if norm is not None else (lambda y: y)
@@ -500,7 +500,7 @@ def _save_artifacts(work: Workdir, config, dataset: data_lib.Dataset) -> None:
     bvh.write(dataset.skeleton, work.skeleton)
     write_json(work.dataset, {
         "features": config.data.features, "feature_dim": dataset.feature_dim, "motion_dim": dataset.motion_dim,
-        "joint_names": dataset.skeleton.joint_names, "fps": config.data.fps, "context": config.data.context,
+        "joint_names": dataset.skeleton.joint_names, "fps": audio.FPS, "context": config.data.context,
         "splits": {name: (list(s.names) if s is not None else []) for name, s in dataset.splits.items()},
         "frames": {name: (s.num_frames if s is not None else 0) for name, s in dataset.splits.items()},
     })
@@ -513,7 +513,7 @@ def load_trained(workdir: str | Path) -> TrainedRun:
     config = work.load_config()
     meta = work.read_json(work.dataset)
     skeleton = bvh.read(work.skeleton)
-    uses_norm = config.model == "proposed" or config.speech.normalise_targets
+    uses_norm = config.model == "proposed" or config.speech.normalize_targets
     norm = motion.NormStats.from_dict(work.read_json(work.normalization)) if uses_norm else None
     keys = seed_keys(config)
     feature_dim, motion_dim = meta["feature_dim"], meta["motion_dim"]

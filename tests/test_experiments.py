@@ -138,7 +138,7 @@ def test_seed_variance_reuses_and_reports_spread(table1_out, scripts):
     assert _checkpoint_mtimes(out) == before
     columns, rows = _read_csv(out / "seed_variance.csv")
     assert columns[:5] == ["seed", "ape", "mae", "acceleration", "jerk"]
-    assert "speech_best_val_loss" in columns and "dae_best_val_loss" in columns
+    assert "speech_best_dev_loss" in columns and "dae_best_dev_loss" in columns
     assert [r["seed"] for r in rows] == ["0", "1", "mean", "std", "min", "max", "range", "cv"]
     apes = [float(r["ape"]) for r in rows[:2]]
     spread = {r["seed"]: float(r["ape"]) for r in rows[2:]}

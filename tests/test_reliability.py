@@ -473,7 +473,8 @@ def test_config_overrides_unknown_key_and_wrong_type(key, value, where, what):
     ("dae.epochs", "-1", "must be at least 1"), ("speech.epochs", "0", "must be at least 1"),
     ("dae.code_size", "0", "must be at least 1"), ("seeds", "0", "must be at least 1"),
     ("dae.learning_rate", "1e999", "must be finite"), ("speech.batch_size", "0", "must be at least 1"),
-    ("data.features", "mfccc", "must be one of mfcc, pros"), ("data.fps", "0.0", "must be positive"),
+    ("data.features", "mfccc", "must be one of mfcc, pros"),
+    ("data.context", "-1", "must be non-negative"),
 ])
 def test_impossible_config_values_are_refused(key, value, what):
     config = config_lib.get_config("proposed", "smoke")
