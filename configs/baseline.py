@@ -4,6 +4,7 @@ Variants: mfcc (default), pros, spectro, mfcc_pros, spectro_pros, mfcc_spectro, 
 (speech features, paper Table 1), iva19_code (the authors' code values), smoke (tiny, for tests and
 the CPU demo). Every field, its value and its source are listed in `gesture_jax/config.py`.
 """
+
 from gesture_jax import config
 
 

@@ -17,6 +17,7 @@
   override gets a fresh folder instead of clashing with the old one;
 * tables (markdown + csv) and figures written atomically through :mod:`gesture_jax.fileio`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,8 +29,8 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -38,11 +39,21 @@ from gesture_jax.errors import ConfigError, GestureError
 from gesture_jax.fileio import atomic_path, write_json, write_text
 
 METRICS = ("ape", "mae", "acceleration", "jerk")
-METRIC_LABELS = {"ape": "APE (cm)", "mae": "MAE (cm)", "acceleration": "acceleration (cm/frame²)",
-                 "jerk": "jerk (cm/frame³)"}
-FEATURE_LABELS = {"mfcc": "MFCC", "pros": "Prosodic", "spectro": "Spectrogram", "mfcc_pros": "MFCC + Pros.",
-                  "spectro_pros": "Spectr. + Pros.", "mfcc_spectro": "MFCC + Spectr.",
-                  "mfcc_spectro_pros": "MFCC + Spectr. + Pros."}
+METRIC_LABELS = {
+    "ape": "APE (cm)",
+    "mae": "MAE (cm)",
+    "acceleration": "acceleration (cm/frame²)",
+    "jerk": "jerk (cm/frame³)",
+}
+FEATURE_LABELS = {
+    "mfcc": "MFCC",
+    "pros": "Prosodic",
+    "spectro": "Spectrogram",
+    "mfcc_pros": "MFCC + Pros.",
+    "spectro_pros": "Spectr. + Pros.",
+    "mfcc_spectro": "MFCC + Spectr.",
+    "mfcc_spectro_pros": "MFCC + Spectr. + Pros.",
+}
 
 # Quick mode: the synthetic corpus written into OUT/corpus when --data is not given.
 QUICK_UTTERANCES = 24
@@ -61,12 +72,26 @@ PAPER_TABLE1 = {  # as printed in the paper: APE, acceleration, jerk
     "ground_truth": ("0", "0.38", "0.54"),
 }
 # The paper's Fig. 3 (code-size sweep, MFCC input): the baseline's numbers and the best size.
-PAPER_FIG3 = {"baseline_ape": "8.3 ± 0.4", "baseline_jerk": "2.8 ± 0.3", "ground_truth_jerk": "0.54",
-              "best_code_size": 325, "motion_dim": 384}
+PAPER_FIG3 = {
+    "baseline_ape": "8.3 ± 0.4",
+    "baseline_jerk": "2.8 ± 0.3",
+    "ground_truth_jerk": "0.54",
+    "best_code_size": 325,
+    "motion_dim": 384,
+}
 
 
 # What the scripts read from a run's eval/metrics.json; a report missing any is re-evaluated.
-REPORT_KEYS = ("seeds", "per_seed", "mean", "std", "static_mean_pose", "ground_truth", "histograms", "hellinger")
+REPORT_KEYS = (
+    "seeds",
+    "per_seed",
+    "mean",
+    "std",
+    "static_mean_pose",
+    "ground_truth",
+    "histograms",
+    "hellinger",
+)
 
 
 def log(tag: str, message: str) -> None:
@@ -75,6 +100,7 @@ def log(tag: str, message: str) -> None:
 
 # ----------------------------------------------------------------------------- command line
 
+
 def split_overrides(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
     """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (as ``gesture-jax train``)."""
     rest, overrides, i = [], {}, 0
@@ -82,7 +108,7 @@ def split_overrides(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
     while i < len(argv):
         arg = argv[i]
         if arg.startswith("--config."):
-            key, eq, value = arg[len("--config."):].partition("=")
+            key, eq, value = arg[len("--config.") :].partition("=")
             if not eq:
                 if i + 1 >= len(argv):
                     raise ConfigError(arg, "needs a value")
@@ -105,8 +131,11 @@ def feature_list(text: str) -> list[str]:
     kinds = csv_list(text)
     bad = [k for k in kinds if k not in config_lib.FEATURE_KINDS]
     if bad or not kinds:
-        raise ConfigError("--features", f"unknown feature kind {', '.join(bad) or '(none)'} "
-                                        f"(valid: {', '.join(config_lib.FEATURE_KINDS)})")
+        raise ConfigError(
+            "--features",
+            f"unknown feature kind {', '.join(bad) or '(none)'} "
+            f"(valid: {', '.join(config_lib.FEATURE_KINDS)})",
+        )
     return list(dict.fromkeys(kinds))
 
 
@@ -128,29 +157,58 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser(description: str) -> argparse.ArgumentParser:
-    p = _Parser(description=description,
-                epilog="Any config field can be overridden for every run with --config.a.b=value "
-                       "(e.g. --config.speech.epochs=60).")
-    p.add_argument("--data", default=None, help="dataset root (default with --quick: a synthetic corpus in OUT/corpus)")
-    p.add_argument("--out", required=True, help="output folder: tables, figures and one work directory per run")
+    p = _Parser(
+        description=description,
+        epilog="Any config field can be overridden for every run with --config.a.b=value "
+        "(e.g. --config.speech.epochs=60).",
+    )
+    p.add_argument(
+        "--data",
+        default=None,
+        help="dataset root (default with --quick: a synthetic corpus in OUT/corpus)",
+    )
+    p.add_argument(
+        "--out", required=True, help="output folder: tables, figures and one work directory per run"
+    )
     p.add_argument("--layout", default="generic", choices=config_lib.LAYOUTS, help="dataset layout")
-    p.add_argument("--seeds", type=int, default=None,
-                   help="re-trainings per configuration, trained together (default 5; 3 with --quick)")
-    p.add_argument("--quick", action="store_true",
-                   help="CPU-sized: the smoke config (and, without --data, a small synthetic corpus)")
-    p.add_argument("--utterances", type=int, default=QUICK_UTTERANCES,
-                   help=f"size of the synthetic corpus written without --data (default {QUICK_UTTERANCES})")
-    p.add_argument("--fgd", action="store_true",
-                   help="also compute FGD (off by default: it trains a feature extractor per run, "
-                        "eval.fgd_steps steps)")
-    p.add_argument("--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric")
-    p.add_argument("--reevaluate", action="store_true",
-                   help="re-run evaluation of finished runs (training is still reused)")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        help="re-trainings per configuration, trained together (default 5; 3 with --quick)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="CPU-sized: the smoke config (and, without --data, a small synthetic corpus)",
+    )
+    p.add_argument(
+        "--utterances",
+        type=int,
+        default=QUICK_UTTERANCES,
+        help=f"size of the synthetic corpus written without --data (default {QUICK_UTTERANCES})",
+    )
+    p.add_argument(
+        "--fgd",
+        action="store_true",
+        help="also compute FGD (off by default: it trains a feature extractor per run, "
+        "eval.fgd_steps steps)",
+    )
+    p.add_argument(
+        "--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric"
+    )
+    p.add_argument(
+        "--reevaluate",
+        action="store_true",
+        help="re-run evaluation of finished runs (training is still reused)",
+    )
     p.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bars")
     return p
 
 
-def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> tuple[argparse.Namespace, dict]:
+def parse_args(
+    parser: argparse.ArgumentParser, argv: Sequence[str] | None
+) -> tuple[argparse.Namespace, dict]:
     argv = list(sys.argv[1:] if argv is None else argv)
     rest, overrides = split_overrides(argv)
     args = parser.parse_args(rest)
@@ -161,7 +219,9 @@ def parse_args(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> t
     return args, overrides
 
 
-def main_wrapper(main: Callable[[Sequence[str] | None], object], argv: Sequence[str] | None = None) -> int:
+def main_wrapper(
+    main: Callable[[Sequence[str] | None], object], argv: Sequence[str] | None = None
+) -> int:
     """Run ``main``; a user's mistake prints ``error: <what>: <problem>`` and returns 2."""
     try:
         main(argv)
@@ -169,12 +229,16 @@ def main_wrapper(main: Callable[[Sequence[str] | None], object], argv: Sequence[
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("error: interrupted; rerun the same command to resume (finished runs are reused)", file=sys.stderr)
+        print(
+            "error: interrupted; rerun the same command to resume (finished runs are reused)",
+            file=sys.stderr,
+        )
         return 130
     return 0
 
 
 # ----------------------------------------------------------------------------- runs
+
 
 @dataclasses.dataclass
 class Run:
@@ -229,10 +293,14 @@ class Experiment:
                 raise ConfigError("--data", f"{root} is not a folder")
             return root
         if not self.quick:
-            raise ConfigError("--data", "full mode needs a dataset folder (or use --quick for the synthetic corpus)")
+            raise ConfigError(
+                "--data",
+                "full mode needs a dataset folder (or use --quick for the synthetic corpus)",
+            )
         corpus = self.out / "corpus"
         if not (corpus / "split.json").is_file():
             from gesture_jax import synthetic
+
             log(self.tag, f"synthesising {args.utterances} utterances into {corpus}")
             synthetic.write_corpus(corpus, utterances=args.utterances, **QUICK_CORPUS)
         return corpus
@@ -254,6 +322,7 @@ class Experiment:
     def run(self, model: str, features: str, code_size: int | None = None) -> Run:
         """Train (or resume) and evaluate one configuration; a finished, evaluated run is reused."""
         from gesture_jax import evaluate, train
+
         config = self.config(model, features, code_size)
         name = run_name(config)
         work = self.out / name
@@ -263,31 +332,55 @@ class Experiment:
                 report = json.loads(metrics_file.read_text())
             except ValueError:
                 report = {}
-            needed = set(REPORT_KEYS) | ({"fgd"} if self.fgd else set()) | ({"beat_alignment"} if self.beats else set())
+            needed = (
+                set(REPORT_KEYS)
+                | ({"fgd"} if self.fgd else set())
+                | ({"beat_alignment"} if self.beats else set())
+            )
             if needed <= set(report):
                 log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
-                return Run(name, work, model, features, config.dae.code_size if model == "proposed" else None,
-                           report, True)
+                return Run(
+                    name,
+                    work,
+                    model,
+                    features,
+                    config.dae.code_size if model == "proposed" else None,
+                    report,
+                    True,
+                )
         started = time.time()
         log(self.tag, f"{name}: training {model} ({features}, {config.seeds} seeds) in {work}")
         train.fit(config, work, progress=self.progress)
         log(self.tag, f"{name}: evaluating")
         report = evaluate.evaluate(work, fgd=self.fgd, beats=self.beats)
-        log(self.tag, f"{name}: done in {time.time() - started:.0f} s "
-                      f"(APE {report['mean']['ape']:.2f} ± {report['std']['ape']:.2f})")
-        return Run(name, work, model, features, config.dae.code_size if model == "proposed" else None,
-                   report, False)
+        log(
+            self.tag,
+            f"{name}: done in {time.time() - started:.0f} s "
+            f"(APE {report['mean']['ape']:.2f} ± {report['std']['ape']:.2f})",
+        )
+        return Run(
+            name,
+            work,
+            model,
+            features,
+            config.dae.code_size if model == "proposed" else None,
+            report,
+            False,
+        )
 
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
         c = self.config("proposed", "mfcc")
         mode = "quick (smoke config)" if self.quick else "full (paper config)"
         extra = " ".join(f"--config.{k}={v}" for k, v in self.overrides.items())
-        return (f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
-                f"{c.seeds}" + (f"; overrides: `{extra}`" if extra else "") + ".")
+        return (
+            f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
+            f"{c.seeds}" + (f"; overrides: `{extra}`" if extra else "") + "."
+        )
 
 
 # ----------------------------------------------------------------------------- tables and figures
+
 
 def fmt(value: float | None, digits: int = 2) -> str:
     if value is None or (isinstance(value, float) and not math.isfinite(value)):
@@ -318,6 +411,7 @@ def write_csv(path: Path, headers: Sequence[str], rows: Iterable[dict]) -> None:
 
 def save_figure(fig, path: Path) -> None:
     import matplotlib.pyplot as plt
+
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)
@@ -325,16 +419,30 @@ def save_figure(fig, path: Path) -> None:
 
 def pyplot():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
 def write_runs_index(exp: Experiment, name: str, runs: Sequence[Run]) -> None:
     """``OUT/<name>_runs.json``: which work directory produced which row."""
-    write_json(exp.out / f"{name}_runs.json",
-               [{"name": r.name, "workdir": str(r.workdir), "model": r.model, "features": r.features,
-                 "code_size": r.code_size, "seeds": len(r.report["seeds"]), "reused": r.reused} for r in runs])
+    write_json(
+        exp.out / f"{name}_runs.json",
+        [
+            {
+                "name": r.name,
+                "workdir": str(r.workdir),
+                "model": r.model,
+                "features": r.features,
+                "code_size": r.code_size,
+                "seeds": len(r.report["seeds"]),
+                "reused": r.reused,
+            }
+            for r in runs
+        ],
+    )
 
 
 def seed_values(report: dict, key: str) -> np.ndarray:

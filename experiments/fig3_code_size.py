@@ -7,11 +7,12 @@ and the ground-truth jerk as a line.
 
 Writes OUT/fig3.png, OUT/fig3.md, OUT/fig3.csv and OUT/fig3_runs.json; one work directory per run.
 """
+
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -21,26 +22,60 @@ from common import FEATURE_LABELS, PAPER_FIG3, pm  # noqa: E402
 from gesture_jax.fileio import write_text  # noqa: E402
 
 FULL_SIZES = (8, 16, 32, 64, 128, 192, 256, 325, 384)
-QUICK_SIZES = (8, 40, 128)  # 40 is the smoke config's own size, so it shares table1's quick MFCC run
-CSV_COLUMNS = ("row", "model", "features", "code_size", "seeds", "ape_mean", "ape_std", "mae_mean", "mae_std",
-               "acceleration_mean", "acceleration_std", "jerk_mean", "jerk_std", "workdir")
+QUICK_SIZES = (
+    8,
+    40,
+    128,
+)  # 40 is the smoke config's own size, so it shares table1's quick MFCC run
+CSV_COLUMNS = (
+    "row",
+    "model",
+    "features",
+    "code_size",
+    "seeds",
+    "ape_mean",
+    "ape_std",
+    "mae_mean",
+    "mae_std",
+    "acceleration_mean",
+    "acceleration_std",
+    "jerk_mean",
+    "jerk_std",
+    "workdir",
+)
 
 
 def build_parser():
     p = common.build_parser(__doc__.split("\n\n")[0])
-    p.add_argument("--sizes", type=lambda t: common.int_list(t, "--sizes"), default=None,
-                   help=f"comma-separated code sizes (default {','.join(map(str, FULL_SIZES))}; "
-                        f"with --quick {','.join(map(str, QUICK_SIZES))})")
-    p.add_argument("--features", type=common.feature_list, default=["mfcc"],
-                   help="the speech-feature kind of every run (default mfcc, as the paper)")
-    p.add_argument("--no-baseline", dest="baseline", action="store_false", help="skip the baseline line")
+    p.add_argument(
+        "--sizes",
+        type=lambda t: common.int_list(t, "--sizes"),
+        default=None,
+        help=f"comma-separated code sizes (default {','.join(map(str, FULL_SIZES))}; "
+        f"with --quick {','.join(map(str, QUICK_SIZES))})",
+    )
+    p.add_argument(
+        "--features",
+        type=common.feature_list,
+        default=["mfcc"],
+        help="the speech-feature kind of every run (default mfcc, as the paper)",
+    )
+    p.add_argument(
+        "--no-baseline", dest="baseline", action="store_false", help="skip the baseline line"
+    )
     return p
 
 
 def _row(run: common.Run, label: str) -> dict:
     rep = run.report
-    row = {"row": label, "model": run.model, "features": run.features, "code_size": run.code_size,
-           "seeds": len(rep["seeds"]), "workdir": str(run.workdir)}
+    row = {
+        "row": label,
+        "model": run.model,
+        "features": run.features,
+        "code_size": run.code_size,
+        "seeds": len(rep["seeds"]),
+        "workdir": str(run.workdir),
+    }
     for k in common.METRICS:
         row[f"{k}_mean"], row[f"{k}_std"] = rep["mean"][k], rep["std"][k]
     return row
@@ -52,29 +87,65 @@ def rows(sweep: list[common.Run], baseline: common.Run | None) -> list[dict]:
         table.append(_row(baseline, f"baseline ({FEATURE_LABELS[baseline.features]})"))
     first = sweep[0].report
     s, g = first["static_mean_pose"], first["ground_truth"]
-    table.append({"row": "static mean pose", "model": "static", "ape_mean": s["ape"], "mae_mean": s["mae"],
-                  "acceleration_mean": 0.0, "jerk_mean": 0.0})
-    table.append({"row": "ground truth", "model": "ground_truth", "ape_mean": 0.0, "mae_mean": 0.0,
-                  "acceleration_mean": g["acceleration"], "jerk_mean": g["jerk"]})
+    table.append(
+        {
+            "row": "static mean pose",
+            "model": "static",
+            "ape_mean": s["ape"],
+            "mae_mean": s["mae"],
+            "acceleration_mean": 0.0,
+            "jerk_mean": 0.0,
+        }
+    )
+    table.append(
+        {
+            "row": "ground truth",
+            "model": "ground_truth",
+            "ape_mean": 0.0,
+            "mae_mean": 0.0,
+            "acceleration_mean": g["acceleration"],
+            "jerk_mean": g["jerk"],
+        }
+    )
     return table
 
 
 def markdown(table: list[dict], header: str, motion_dim: int | None) -> str:
-    heads = ["run", "code size", "seeds", "APE (cm)", "MAE (cm)", "acceleration (cm/frame²)", "jerk (cm/frame³)"]
-    body = [[r["row"], r.get("code_size") or "–", r.get("seeds") or "–"]
-            + [pm(r.get(f"{k}_mean"), r.get(f"{k}_std")) for k in common.METRICS] for r in table]
+    heads = [
+        "run",
+        "code size",
+        "seeds",
+        "APE (cm)",
+        "MAE (cm)",
+        "acceleration (cm/frame²)",
+        "jerk (cm/frame³)",
+    ]
+    body = [
+        [r["row"], r.get("code_size") or "–", r.get("seeds") or "–"]
+        + [pm(r.get(f"{k}_mean"), r.get(f"{k}_std")) for k in common.METRICS]
+        for r in table
+    ]
     sweep = [r for r in table if r["model"] == "proposed"]
     best = min(sweep, key=lambda r: r["ape_mean"])
     b_ape, b_jerk = PAPER_FIG3["baseline_ape"], PAPER_FIG3["baseline_jerk"]
-    return "\n".join([
-        "# Fig. 3: DAE code size (mean ± std over re-trainings)", "", header, "",
-        common.markdown(heads, body), "",
-        f"Lowest APE here: code size {best['code_size']} ({pm(best['ape_mean'], best['ape_std'])} cm)"
-        + (f"; motion dimensionality (pos + vel) {motion_dim}." if motion_dim else "."), "",
-        "The paper (Takeuchi data, MFCC): code size "
-        f"{PAPER_FIG3['best_code_size']} best (of < {PAPER_FIG3['motion_dim']}); baseline APE "
-        f"{b_ape} cm, baseline jerk {b_jerk} cm/frame³, ground-truth jerk "
-        f"{PAPER_FIG3['ground_truth_jerk']} cm/frame³.", ""])
+    return "\n".join(
+        [
+            "# Fig. 3: DAE code size (mean ± std over re-trainings)",
+            "",
+            header,
+            "",
+            common.markdown(heads, body),
+            "",
+            f"Lowest APE here: code size {best['code_size']} ({pm(best['ape_mean'], best['ape_std'])} cm)"
+            + (f"; motion dimensionality (pos + vel) {motion_dim}." if motion_dim else "."),
+            "",
+            "The paper (Takeuchi data, MFCC): code size "
+            f"{PAPER_FIG3['best_code_size']} best (of < {PAPER_FIG3['motion_dim']}); baseline APE "
+            f"{b_ape} cm, baseline jerk {b_jerk} cm/frame³, ground-truth jerk "
+            f"{PAPER_FIG3['ground_truth_jerk']} cm/frame³.",
+            "",
+        ]
+    )
 
 
 def plot(path: Path, table: list[dict]) -> None:
@@ -86,8 +157,15 @@ def plot(path: Path, table: list[dict]) -> None:
     sizes = [r["code_size"] for r in sweep]
     fig, axes = plt.subplots(2, 1, figsize=(6.5, 6.5), sharex=True)
     for ax, key in zip(axes, ("ape", "jerk")):
-        ax.errorbar(sizes, [r[f"{key}_mean"] for r in sweep], yerr=[r[f"{key}_std"] for r in sweep],
-                    marker="o", capsize=3, color="C3", label="proposed (DAE + SpeechE)")
+        ax.errorbar(
+            sizes,
+            [r[f"{key}_mean"] for r in sweep],
+            yerr=[r[f"{key}_std"] for r in sweep],
+            marker="o",
+            capsize=3,
+            color="C3",
+            label="proposed (DAE + SpeechE)",
+        )
         if base is not None:
             m, s = base[f"{key}_mean"], base[f"{key}_std"]
             ax.axhline(m, color="C0", label=f"baseline {m:.2f} ± {s:.2f}")
@@ -133,6 +211,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
 def _motion_dim(workdir: Path) -> int | None:
     import json
+
     try:
         return int(json.loads((workdir / "dataset.json").read_text())["motion_dim"])
     except (OSError, KeyError, ValueError):

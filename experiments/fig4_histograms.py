@@ -11,11 +11,12 @@ paper's caption speaks of acceleration (``--quantity acceleration`` plots ‖Δ�
 Writes OUT/fig4.png, OUT/fig4.md, OUT/fig4.csv (Hellinger distances for both quantities) and
 OUT/fig4_runs.json; one work directory per run (shared with table1_features.py under the same OUT).
 """
+
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -24,28 +25,60 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 from common import FEATURE_LABELS, pm  # noqa: E402
 
-from gesture_jax import audio, config as config_lib  # noqa: E402
+from gesture_jax import audio  # noqa: E402
+from gesture_jax import config as config_lib
 from gesture_jax.fileio import write_text  # noqa: E402
 
 GROUPS = ("all", "hands", "shoulders")
 QUANTITIES = ("speed", "acceleration")
 HAND_CROP_CM_S = 15.0  # the paper's hand plot stops at 15 cm/s
-PALETTE = ("C0", "C2", "C3", "C4", "C5", "C6", "C8", "C9", "C7")  # C1 (orange, dashed) is the baseline
-CSV_COLUMNS = ("model", "features", "label", "quantity", "group", "hellinger_mean", "hellinger_std", "seeds",
-               "workdir")
+PALETTE = (
+    "C0",
+    "C2",
+    "C3",
+    "C4",
+    "C5",
+    "C6",
+    "C8",
+    "C9",
+    "C7",
+)  # C1 (orange, dashed) is the baseline
+CSV_COLUMNS = (
+    "model",
+    "features",
+    "label",
+    "quantity",
+    "group",
+    "hellinger_mean",
+    "hellinger_std",
+    "seeds",
+    "workdir",
+)
 
 
 def build_parser():
     p = common.build_parser(__doc__.split("\n\n")[0])
-    p.add_argument("--features", type=common.feature_list, default=list(config_lib.FEATURE_KINDS),
-                   help="comma-separated feature kinds of the proposed model (default: all seven)")
-    p.add_argument("--quantity", choices=QUANTITIES, default="speed", help="what the figure histograms")
-    p.add_argument("--no-baseline", dest="baseline", action="store_false", help="leave the baseline out")
+    p.add_argument(
+        "--features",
+        type=common.feature_list,
+        default=list(config_lib.FEATURE_KINDS),
+        help="comma-separated feature kinds of the proposed model (default: all seven)",
+    )
+    p.add_argument(
+        "--quantity", choices=QUANTITIES, default="speed", help="what the figure histograms"
+    )
+    p.add_argument(
+        "--no-baseline", dest="baseline", action="store_false", help="leave the baseline out"
+    )
     return p
 
 
 def label(run: common.Run) -> str:
-    return f"Baseline ({FEATURE_LABELS[run.features]})" if run.model == "baseline" else FEATURE_LABELS[run.features]
+    return (
+        f"Baseline ({FEATURE_LABELS[run.features]})"
+        if run.model == "baseline"
+        else FEATURE_LABELS[run.features]
+    )
 
 
 def relative(counts) -> np.ndarray:
@@ -58,7 +91,7 @@ def curves(run: common.Run, quantity: str, fps: float) -> tuple[np.ndarray, dict
     """(bin centres in cm/s or cm/s², ground-truth %, generated % averaged over seeds) per group."""
     hist = run.report["histograms"]
     order = 1 if quantity == "speed" else 2
-    edges = np.asarray(hist["edges_cm_per_frame"], dtype=np.float64) * fps ** order
+    edges = np.asarray(hist["edges_cm_per_frame"], dtype=np.float64) * fps**order
     centres = (edges[:-1] + edges[1:]) / 2
     truth = {g: relative(v) for g, v in hist[quantity]["ground_truth"].items()}
     generated = {g: relative(v) for g, v in hist[quantity]["generated_mean"].items()}
@@ -73,27 +106,54 @@ def hellinger_rows(runs: list[common.Run]) -> list[dict]:
                 h = r.report.get("hellinger", {}).get(f"{q}_{g}")
                 if h is None:
                     continue
-                out.append({"model": r.model, "features": r.features, "label": label(r), "quantity": q,
-                            "group": g, "hellinger_mean": h["mean"], "hellinger_std": h["std"],
-                            "seeds": len(r.report["seeds"]), "workdir": str(r.workdir)})
+                out.append(
+                    {
+                        "model": r.model,
+                        "features": r.features,
+                        "label": label(r),
+                        "quantity": q,
+                        "group": g,
+                        "hellinger_mean": h["mean"],
+                        "hellinger_std": h["std"],
+                        "seeds": len(r.report["seeds"]),
+                        "workdir": str(r.workdir),
+                    }
+                )
     return out
 
 
 def markdown(runs: list[common.Run], table: list[dict], header: str) -> str:
-    parts = ["# Fig. 4: motion statistics per speech feature vs ground truth", "", header, "",
-             "Hellinger distance sqrt(1 − Σ sqrt(p q)) between each seed's histogram and the ground "
-             "truth's (per-frame bins of 0.05 cm/frame up to 1 cm/frame, i.e. 1 cm/s up to 20 cm/s for "
-             "speed), mean ± std over seeds; 0 = identical distributions, 1 = disjoint. Lower is better.", ""]
+    parts = [
+        "# Fig. 4: motion statistics per speech feature vs ground truth",
+        "",
+        header,
+        "",
+        "Hellinger distance sqrt(1 − Σ sqrt(p q)) between each seed's histogram and the ground "
+        "truth's (per-frame bins of 0.05 cm/frame up to 1 cm/frame, i.e. 1 cm/s up to 20 cm/s for "
+        "speed), mean ± std over seeds; 0 = identical distributions, 1 = disjoint. Lower is better.",
+        "",
+    ]
     for q in QUANTITIES:
         body = []
         for r in runs:
             cells = [label(r)]
             for g in GROUPS:
-                row = next((t for t in table if t["quantity"] == q and t["group"] == g and t["workdir"] == str(r.workdir)),
-                           None)
+                row = next(
+                    (
+                        t
+                        for t in table
+                        if t["quantity"] == q and t["group"] == g and t["workdir"] == str(r.workdir)
+                    ),
+                    None,
+                )
                 cells.append(pm(row["hellinger_mean"], row["hellinger_std"], 3) if row else "–")
             body.append(cells)
-        parts += [f"## {q}", "", common.markdown(["model / feature"] + [f"{g}" for g in GROUPS], body), ""]
+        parts += [
+            f"## {q}",
+            "",
+            common.markdown(["model / feature"] + [f"{g}" for g in GROUPS], body),
+            "",
+        ]
     return "\n".join(parts)
 
 
@@ -110,14 +170,21 @@ def plot(path: Path, runs: list[common.Run], quantity: str, fps: float) -> None:
             if not truth_drawn:
                 ax.plot(centres, truth[group], color="k", linewidth=2.2, label="ground truth")
                 truth_drawn = True
-            style = dict(color="C1", linestyle="--") if r.model == "baseline" else dict(color=PALETTE[i % len(PALETTE)])
+            style = (
+                dict(color="C1", linestyle="--")
+                if r.model == "baseline"
+                else dict(color=PALETTE[i % len(PALETTE)])
+            )
             ax.plot(centres, generated[group], linewidth=1.3, label=label(r), **style)
         if quantity == "speed" and group == "hands":
             ax.set_xlim(0, HAND_CROP_CM_S)
         else:
             ax.set_xlim(left=0)
-        ax.set(title=f"{quantity}: {group}" + (" (LeftHand + RightHand)" if group == "hands" else ""),
-               xlabel=f"{quantity} ({unit})", ylabel="relative frequency (%)")
+        ax.set(
+            title=f"{quantity}: {group}" + (" (LeftHand + RightHand)" if group == "hands" else ""),
+            xlabel=f"{quantity} ({unit})",
+            ylabel="relative frequency (%)",
+        )
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.tight_layout()

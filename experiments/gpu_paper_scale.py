@@ -14,6 +14,7 @@ prepared first (CPU minutes; its preparation time is reported too).
 It needs a GPU that JAX sees; without one it says so and exits 0 (the CPU numbers are in
 ``gesture-jax bench``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +30,7 @@ import numpy as np
 
 def _gpu_devices():
     import jax
+
     try:
         return [d for d in jax.devices() if d.platform in ("gpu", "cuda", "rocm")]
     except RuntimeError:
@@ -44,7 +46,9 @@ def _random_data(frames: int, dev_frames: int, feature_dim: int, motion_dim: int
         t = np.arange(n)[:, None] / 20.0
         phases = rng.uniform(0, 2 * np.pi, (1, motion_dim))
         freqs = rng.uniform(0.2, 2.0, (1, motion_dim))
-        moves = (np.sin(2 * np.pi * freqs * t + phases) + 0.1 * rng.standard_normal((n, motion_dim))).astype(np.float32)
+        moves = (
+            np.sin(2 * np.pi * freqs * t + phases) + 0.1 * rng.standard_normal((n, motion_dim))
+        ).astype(np.float32)
         return speech, np.arange(n, dtype=np.int32), moves
 
     return split(frames), split(dev_frames)
@@ -52,7 +56,9 @@ def _random_data(frames: int, dev_frames: int, feature_dim: int, motion_dim: int
 
 def _synthetic_data(frames: int, config, workdir: Path):
     """Write and prepare a synthetic corpus of about ``frames`` 20 fps frames (train + dev)."""
-    from gesture_jax import data as data_lib, synthetic
+    from gesture_jax import data as data_lib
+    from gesture_jax import synthetic
+
     utterances = int(math.ceil(frames / 20 / 10.0 / 0.8))  # 10 s mean, 80 % train
     t0 = time.perf_counter()
     root = synthetic.write_corpus(workdir / "corpus", utterances=utterances, seed=0)
@@ -70,25 +76,35 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--dae-epochs", type=int, default=None, help="default: the paper's 20")
     parser.add_argument("--speech-epochs", type=int, default=None, help="default: the paper's 120")
-    parser.add_argument("--synthetic", action="store_true", help="train on a synthetic corpus of that size")
-    parser.add_argument("--cpu-smoke", action="store_true", help=argparse.SUPPRESS)  # tests: run on CPU
+    parser.add_argument(
+        "--synthetic", action="store_true", help="train on a synthetic corpus of that size"
+    )
+    parser.add_argument(
+        "--cpu-smoke", action="store_true", help=argparse.SUPPRESS
+    )  # tests: run on CPU
     args = parser.parse_args(argv)
 
     gpus = _gpu_devices()
     if not gpus and args.cpu_smoke:
         import jax
+
         gpus = jax.devices()
     if not gpus:
         import jax
-        print(f"gpu_paper_scale: no GPU visible to JAX (backend: {jax.default_backend()}, devices: "
-              f"{[str(d) for d in jax.devices()]}); run this on a GPU machine with a CUDA jaxlib. "
-              "CPU measurements: gesture-jax bench.")
+
+        print(
+            f"gpu_paper_scale: no GPU visible to JAX (backend: {jax.default_backend()}, devices: "
+            f"{[str(d) for d in jax.devices()]}); run this on a GPU machine with a CUDA jaxlib. "
+            "CPU measurements: gesture-jax bench."
+        )
         return 0
 
     import jax
     import jax.numpy as jnp
 
-    from gesture_jax import config as config_lib, kinematics, motion, sharding, synthetic, train
+    from gesture_jax import config as config_lib
+    from gesture_jax import kinematics, motion, sharding, synthetic, train
+
     config = config_lib.get_config("proposed", "mfcc")
     config.seeds = args.seeds
     if args.dae_epochs:
@@ -98,20 +114,30 @@ def main(argv=None) -> int:
     feature_dim = 26
     motion_dim = 6 * kinematics.positions(synthetic.skeleton()).shape[1]
     mesh = sharding.seed_mesh(args.seeds)
-    report = {"device": str(gpus[0]), "device_kind": gpus[0].device_kind, "devices": len(gpus),
-              "seed_mesh_devices": 1 if mesh is None else int(mesh.devices.size),
-              "jax": jax.__version__, "seeds": args.seeds, "dae_epochs": config.dae.epochs,
-              "speech_epochs": config.speech.epochs, "speech_batch": config.speech.batch_size,
-              "dae_batch": config.dae.batch_size, "seed_group": str(train.resolve_seed_group("auto")),
-              "data": "synthetic corpus" if args.synthetic else "random arrays"}
+    report = {
+        "device": str(gpus[0]),
+        "device_kind": gpus[0].device_kind,
+        "devices": len(gpus),
+        "seed_mesh_devices": 1 if mesh is None else int(mesh.devices.size),
+        "jax": jax.__version__,
+        "seeds": args.seeds,
+        "dae_epochs": config.dae.epochs,
+        "speech_epochs": config.speech.epochs,
+        "speech_batch": config.speech.batch_size,
+        "dae_batch": config.dae.batch_size,
+        "seed_group": str(train.resolve_seed_group("auto")),
+        "data": "synthetic corpus" if args.synthetic else "random arrays",
+    }
     with tempfile.TemporaryDirectory(prefix="gesture-jax-gpu-") as tmp:
         if args.synthetic:
-            ((tr_speech, tr_starts, tr_motion), (dv_speech, dv_starts, dv_motion)), prep = _synthetic_data(
-                args.frames, config, Path(tmp))
+            ((tr_speech, tr_starts, tr_motion), (dv_speech, dv_starts, dv_motion)), prep = (
+                _synthetic_data(args.frames, config, Path(tmp))
+            )
             report["corpus_prepare_s"] = prep
         else:
             ((tr_speech, tr_starts, tr_motion), (dv_speech, dv_starts, dv_motion)) = _random_data(
-                args.frames, max(1, args.frames // 10), feature_dim, motion_dim)
+                args.frames, max(1, args.frames // 10), feature_dim, motion_dim
+            )
         n, nd = int(tr_starts.shape[0]), int(dv_starts.shape[0])
         report.update(train_frames=n, dev_frames=nd)
         keys = train.seed_keys(config)
@@ -120,8 +146,14 @@ def main(argv=None) -> int:
         train_norm = norm.normalize(tr_motion).astype(np.float32)
         dev_norm = norm.normalize(dv_motion).astype(np.float32)
         t0 = time.perf_counter()
-        dae = train.train_stage(train.dae_stage(config, n, nd), train.dae_data(train_norm, dev_norm, norm, config.dae),
-                                keys, config.checkpoint_every, None, progress=True)
+        dae = train.train_stage(
+            train.dae_stage(config, n, nd),
+            train.dae_data(train_norm, dev_norm, norm, config.dae),
+            keys,
+            config.checkpoint_every,
+            None,
+            progress=True,
+        )
         jax.block_until_ready(dae)
         report["dae_wall_s"] = time.perf_counter() - t0
         report["dae_steps"] = config.dae.epochs * (n // min(config.dae.batch_size, n))
@@ -130,27 +162,41 @@ def main(argv=None) -> int:
         dae_vars = {"params": dae.best_params}
         targets = train.encode_codes(config, dae_vars, train_norm)
         dev_targets = train.encode_codes(config, dae_vars, dev_norm)
-        speech_data = {"padded": jnp.asarray(tr_speech), "starts": jnp.asarray(tr_starts), "targets": targets,
-                       "dev_padded": jnp.asarray(dv_speech), "dev_starts": jnp.asarray(dv_starts),
-                       "dev_targets": dev_targets}
+        speech_data = {
+            "padded": jnp.asarray(tr_speech),
+            "starts": jnp.asarray(tr_starts),
+            "targets": targets,
+            "dev_padded": jnp.asarray(dv_speech),
+            "dev_starts": jnp.asarray(dv_starts),
+            "dev_targets": dev_targets,
+        }
         jax.block_until_ready(speech_data)
         report["encode_codes_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         stage = train.speech_stage(config, config.dae.code_size, n, nd, 61, True)
-        speech = train.train_stage(stage, speech_data, keys, config.checkpoint_every, None, progress=True)
+        speech = train.train_stage(
+            stage, speech_data, keys, config.checkpoint_every, None, progress=True
+        )
         jax.block_until_ready(speech)
         report["speech_wall_s"] = time.perf_counter() - t0
         batch = min(config.speech.batch_size, n)
         report["speech_steps"] = config.speech.epochs * (n // batch)
-        report["speech_samples_per_s"] = args.seeds * report["speech_steps"] * batch / report["speech_wall_s"]
-        report["total_wall_s"] = report["dae_wall_s"] + report["encode_codes_s"] + report["speech_wall_s"]
-        report["final_loss"] = {"dae_dev": np.asarray(dae.best_dev).tolist(),
-                                "speech_dev": np.asarray(speech.best_dev).tolist()}
+        report["speech_samples_per_s"] = (
+            args.seeds * report["speech_steps"] * batch / report["speech_wall_s"]
+        )
+        report["total_wall_s"] = (
+            report["dae_wall_s"] + report["encode_codes_s"] + report["speech_wall_s"]
+        )
+        report["final_loss"] = {
+            "dae_dev": np.asarray(dae.best_dev).tolist(),
+            "speech_dev": np.asarray(speech.best_dev).tolist(),
+        }
     text = json.dumps(report, indent=2)
     print(text)
     if args.out:
         from gesture_jax.fileio import write_json
+
         write_json(args.out, report)
     return 0
 

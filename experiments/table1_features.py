@@ -8,11 +8,12 @@ jerk (the authors' per-frame units), plus FGD when computed.
 Writes OUT/table1.md (with the paper's numbers for comparison), OUT/table1.csv, OUT/table1.png
 (APE and jerk with error bars) and OUT/table1_runs.json; one work directory per run under OUT.
 """
+
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -22,16 +23,36 @@ from common import FEATURE_LABELS, METRICS, PAPER_TABLE1, pm  # noqa: E402
 from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax.fileio import write_text  # noqa: E402
 
-CSV_COLUMNS = ("row", "model", "features", "seeds", "ape_mean", "ape_std", "mae_mean", "mae_std",
-               "acceleration_mean", "acceleration_std", "jerk_mean", "jerk_std", "fgd_mean", "fgd_std",
-               "workdir")
+CSV_COLUMNS = (
+    "row",
+    "model",
+    "features",
+    "seeds",
+    "ape_mean",
+    "ape_std",
+    "mae_mean",
+    "mae_std",
+    "acceleration_mean",
+    "acceleration_std",
+    "jerk_mean",
+    "jerk_std",
+    "fgd_mean",
+    "fgd_std",
+    "workdir",
+)
 
 
 def build_parser():
     p = common.build_parser(__doc__.split("\n\n")[0])
-    p.add_argument("--features", type=common.feature_list, default=list(config_lib.FEATURE_KINDS),
-                   help="comma-separated feature kinds of the proposed model (default: all seven)")
-    p.add_argument("--no-baseline", dest="baseline", action="store_false", help="skip the baseline row")
+    p.add_argument(
+        "--features",
+        type=common.feature_list,
+        default=list(config_lib.FEATURE_KINDS),
+        help="comma-separated feature kinds of the proposed model (default: all seven)",
+    )
+    p.add_argument(
+        "--no-baseline", dest="baseline", action="store_false", help="skip the baseline row"
+    )
     return p
 
 
@@ -40,9 +61,19 @@ def rows(runs: list[common.Run]) -> list[dict]:
     out = []
     for r in runs:
         rep = r.report
-        label = f"Baseline ({FEATURE_LABELS[r.features]})" if r.model == "baseline" else FEATURE_LABELS[r.features]
-        row = {"row": label, "model": r.model, "features": r.features, "seeds": len(rep["seeds"]),
-               "workdir": str(r.workdir), "key": "baseline" if r.model == "baseline" else r.features}
+        label = (
+            f"Baseline ({FEATURE_LABELS[r.features]})"
+            if r.model == "baseline"
+            else FEATURE_LABELS[r.features]
+        )
+        row = {
+            "row": label,
+            "model": r.model,
+            "features": r.features,
+            "seeds": len(rep["seeds"]),
+            "workdir": str(r.workdir),
+            "key": "baseline" if r.model == "baseline" else r.features,
+        }
         for k in METRICS:
             row[f"{k}_mean"], row[f"{k}_std"] = rep["mean"][k], rep["std"][k]
         fgd = rep.get("fgd", {}).get("feature_space")
@@ -51,44 +82,92 @@ def rows(runs: list[common.Run]) -> list[dict]:
         out.append(row)
     first = runs[0].report
     s, g = first["static_mean_pose"], first["ground_truth"]
-    out.append({"row": "Static mean pose", "model": "static", "features": "", "key": "static",
-                "ape_mean": s["ape"], "mae_mean": s["mae"], "acceleration_mean": 0.0, "jerk_mean": 0.0})
-    out.append({"row": "Ground truth", "model": "ground_truth", "features": "", "key": "ground_truth",
-                "ape_mean": 0.0, "mae_mean": 0.0, "acceleration_mean": g["acceleration"], "jerk_mean": g["jerk"]})
+    out.append(
+        {
+            "row": "Static mean pose",
+            "model": "static",
+            "features": "",
+            "key": "static",
+            "ape_mean": s["ape"],
+            "mae_mean": s["mae"],
+            "acceleration_mean": 0.0,
+            "jerk_mean": 0.0,
+        }
+    )
+    out.append(
+        {
+            "row": "Ground truth",
+            "model": "ground_truth",
+            "features": "",
+            "key": "ground_truth",
+            "ape_mean": 0.0,
+            "mae_mean": 0.0,
+            "acceleration_mean": g["acceleration"],
+            "jerk_mean": g["jerk"],
+        }
+    )
     return out
 
 
 def markdown(table: list[dict], header: str) -> str:
     has_fgd = any(r.get("fgd_mean") is not None for r in table)
-    heads = ["model / feature", "seeds", "APE (cm)", "MAE (cm)", "acceleration (cm/frame²)", "jerk (cm/frame³)"]
+    heads = [
+        "model / feature",
+        "seeds",
+        "APE (cm)",
+        "MAE (cm)",
+        "acceleration (cm/frame²)",
+        "jerk (cm/frame³)",
+    ]
     heads += ["FGD"] if has_fgd else []
     body = []
     for r in table:
-        cells = [r["row"], r.get("seeds") or "–"] + [pm(r.get(f"{k}_mean"), r.get(f"{k}_std")) for k in METRICS]
+        cells = [r["row"], r.get("seeds") or "–"] + [
+            pm(r.get(f"{k}_mean"), r.get(f"{k}_std")) for k in METRICS
+        ]
         if has_fgd:
             cells.append(pm(r.get("fgd_mean"), r.get("fgd_std")))
         body.append(cells)
     ours = common.markdown(heads, body)
     paper_rows = []
-    for key, label in (("static", "Static mean pose"), ("pros", "Prosodic"), ("spectro", "Spectrogram"),
-                       ("spectro_pros", "Spectr. + Pros."), ("mfcc", "MFCC"), ("mfcc_pros", "MFCC + Pros."),
-                       ("baseline", "Baseline (MFCC)"), ("ground_truth", "Ground truth")):
+    for key, label in (
+        ("static", "Static mean pose"),
+        ("pros", "Prosodic"),
+        ("spectro", "Spectrogram"),
+        ("spectro_pros", "Spectr. + Pros."),
+        ("mfcc", "MFCC"),
+        ("mfcc_pros", "MFCC + Pros."),
+        ("baseline", "Baseline (MFCC)"),
+        ("ground_truth", "Ground truth"),
+    ):
         paper_rows.append([label, *PAPER_TABLE1[key]])
-    paper = common.markdown(["model / feature", "APE (cm)", "acceleration (cm/frame²)", "jerk (cm/frame³)"],
-                            paper_rows)
-    return "\n".join([
-        "# Table 1: speech features (mean ± std over re-trainings)", "", header, "",
-        "Units as the authors': APE/MAE in cm, acceleration and jerk per frame at 20 fps (no fps scaling), "
-        "averaged over all joints, test files weighted equally. FGD (when shown) is the feature-space "
-        "Fréchet gesture distance of gesture-jax's motion autoencoder; it is not in the paper.", "",
-        ours, "",
-        "## The paper's Table 1 (Takeuchi data, 5 re-trainings) for comparison", "",
-        "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and sizes. "
-        "The paper's findings to check a full run against: every proposed variant below the static mean "
-        "pose in APE, MFCC (alone or with prosody) lowest, the baseline worse in APE and much jerkier "
-        "than the proposed model. A --quick run (smoke config, synthetic corpus) checks the pipeline; "
-        "its ordering need not match.", "",
-        paper, ""])
+    paper = common.markdown(
+        ["model / feature", "APE (cm)", "acceleration (cm/frame²)", "jerk (cm/frame³)"], paper_rows
+    )
+    return "\n".join(
+        [
+            "# Table 1: speech features (mean ± std over re-trainings)",
+            "",
+            header,
+            "",
+            "Units as the authors': APE/MAE in cm, acceleration and jerk per frame at 20 fps (no fps scaling), "
+            "averaged over all joints, test files weighted equally. FGD (when shown) is the feature-space "
+            "Fréchet gesture distance of gesture-jax's motion autoencoder; it is not in the paper.",
+            "",
+            ours,
+            "",
+            "## The paper's Table 1 (Takeuchi data, 5 re-trainings) for comparison",
+            "",
+            "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and sizes. "
+            "The paper's findings to check a full run against: every proposed variant below the static mean "
+            "pose in APE, MFCC (alone or with prosody) lowest, the baseline worse in APE and much jerkier "
+            "than the proposed model. A --quick run (smoke config, synthetic corpus) checks the pipeline; "
+            "its ordering need not match.",
+            "",
+            paper,
+            "",
+        ]
+    )
 
 
 def plot(path: Path, table: list[dict]) -> None:
@@ -100,10 +179,17 @@ def plot(path: Path, table: list[dict]) -> None:
     labels = [r["row"] for r in models]
     colours = ["C1" if r["model"] == "baseline" else "C0" for r in models]
     x = range(len(models))
-    for ax, key, ref, ref_label in ((axes[0], "ape", static["ape_mean"], "static mean pose"),
-                                    (axes[1], "jerk", truth["jerk_mean"], "ground truth")):
-        ax.bar(x, [r[f"{key}_mean"] for r in models], yerr=[r[f"{key}_std"] for r in models], capsize=3,
-               color=colours)
+    for ax, key, ref, ref_label in (
+        (axes[0], "ape", static["ape_mean"], "static mean pose"),
+        (axes[1], "jerk", truth["jerk_mean"], "ground truth"),
+    ):
+        ax.bar(
+            x,
+            [r[f"{key}_mean"] for r in models],
+            yerr=[r[f"{key}_std"] for r in models],
+            capsize=3,
+            color=colours,
+        )
         ax.axhline(ref, color="k", linestyle="--", linewidth=1, label=ref_label)
         ax.set_xticks(list(x))
         ax.set_xticklabels(labels, rotation=35, ha="right", fontsize=8)

@@ -23,6 +23,7 @@ On average the analysis windows of block ``k`` are centred at ``50 k + 22.5`` ms
 prosody) and ``50 k + 30`` ms (MFCC, whose 20 ms frames start on the grid); that 7.5 ms offset
 is in the authors' features too.
 """
+
 from __future__ import annotations
 
 import decimal
@@ -40,8 +41,15 @@ import soundfile
 from gesture_jax.errors import AudioError
 
 FPS = 20
-FEATURE_DIMS = {"mfcc": 26, "pros": 4, "spectro": 64, "mfcc_pros": 30, "spectro_pros": 68,
-                "mfcc_spectro": 90, "mfcc_spectro_pros": 94}
+FEATURE_DIMS = {
+    "mfcc": 26,
+    "pros": 4,
+    "spectro": 64,
+    "mfcc_pros": 30,
+    "spectro_pros": 68,
+    "mfcc_spectro": 90,
+    "mfcc_spectro_pros": 94,
+}
 MIN_SAMPLE_RATE = 4000  # below this Praat's 600 Hz pitch ceiling and the mel bands make no sense
 
 # python_speech_features 0.6 as the authors called it: mfcc(winlen=0.02, winstep=0.01, numcep=26).
@@ -65,16 +73,21 @@ def check_signal(signal, sr, name: str | os.PathLike = "signal") -> tuple[np.nda
     """
     x = np.asarray(signal)
     if x.ndim != 1:
-        raise AudioError(name, f"expected a 1-D mono signal, got shape {x.shape} "
-                               "(mix channels first, e.g. signal.mean(axis=1))")
+        raise AudioError(
+            name,
+            f"expected a 1-D mono signal, got shape {x.shape} "
+            "(mix channels first, e.g. signal.mean(axis=1))",
+        )
     if not np.issubdtype(x.dtype, np.floating):
-        raise AudioError(name, f"samples are {x.dtype}, expected floats in [-1, 1] "
-                               "(divide int16 data by 32768)")
+        raise AudioError(
+            name, f"samples are {x.dtype}, expected floats in [-1, 1] (divide int16 data by 32768)"
+        )
     if x.size == 0:
         raise AudioError(name, "contains no audio samples")
     if not np.isfinite(x).all():
-        raise AudioError(name, f"contains {np.count_nonzero(~np.isfinite(x))} non-finite samples "
-                               "(NaN or Inf)")
+        raise AudioError(
+            name, f"contains {np.count_nonzero(~np.isfinite(x))} non-finite samples (NaN or Inf)"
+        )
     peak = float(np.abs(x).max())
     if peak > 1.0:
         raise AudioError(name, f"peak amplitude {peak:g} is above 1: expected floats in [-1, 1]")
@@ -84,8 +97,9 @@ def check_signal(signal, sr, name: str | os.PathLike = "signal") -> tuple[np.nda
     except (TypeError, ValueError):
         integral = False
     if not integral or rate < MIN_SAMPLE_RATE:
-        raise AudioError(name, f"sample rate {sr!r} must be an integer of at least "
-                               f"{MIN_SAMPLE_RATE} Hz")
+        raise AudioError(
+            name, f"sample rate {sr!r} must be an integer of at least {MIN_SAMPLE_RATE} Hz"
+        )
     return np.ascontiguousarray(x, dtype=np.float32), rate
 
 
@@ -131,7 +145,9 @@ def _wav_declared_frames(path: Path) -> int | None:
                 fmt = f.read(size)
                 block_align = int.from_bytes(fmt[12:14], "little") if len(fmt) >= 14 else None
                 size -= len(fmt)
-            elif chunk[:4] == b"data":  # 0 / 0xFFFFFFFF: written by a streaming writer, size unknown
+            elif (
+                chunk[:4] == b"data"
+            ):  # 0 / 0xFFFFFFFF: written by a streaming writer, size unknown
                 return size // block_align if block_align and 0 < size < 0xFFFFFFFF else None
             f.seek(size + (size & 1), os.SEEK_CUR)  # chunks are word-aligned
     return None
@@ -140,9 +156,11 @@ def _wav_declared_frames(path: Path) -> int | None:
 def _warn_if_wav_truncated(path: Path, frames: int, sr: int) -> None:
     declared = _wav_declared_frames(path)
     if declared is not None and frames < declared:
-        warnings.warn(f"{path}: truncated WAV: its header declares {declared / sr:.2f} s of audio but the "
-                      f"file holds {frames / sr:.2f} s; using the {frames / sr:.2f} s that are there",
-                      stacklevel=3)
+        warnings.warn(
+            f"{path}: truncated WAV: its header declares {declared / sr:.2f} s of audio but the "
+            f"file holds {frames / sr:.2f} s; using the {frames / sr:.2f} s that are there",
+            stacklevel=3,
+        )
 
 
 def _read_with_audioread(path: Path, sf_error: Exception) -> tuple[np.ndarray, int]:
@@ -225,7 +243,7 @@ def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
     eps = np.finfo(float).eps
     out = np.empty((count, _NUM_CEP))
     for a in range(0, count, _CHUNK):
-        frames = windows[starts[a:a + _CHUNK]]
+        frames = windows[starts[a : a + _CHUNK]]
         if window is not None:
             frames = frames * window
         power = 1.0 / nfft * np.square(np.abs(np.fft.rfft(frames, nfft)))  # n < length truncates
@@ -235,7 +253,7 @@ def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
         bands[bands == 0] = eps
         cep = scipy.fft.dct(np.log(bands), type=2, axis=1, norm="ortho")[:, :_NUM_CEP] * lift
         cep[:, 0] = np.log(energy)
-        out[a:a + _CHUNK] = cep
+        out[a : a + _CHUNK] = cep
     return to_frame_rate(out, 5).astype(np.float32)
 
 
@@ -259,9 +277,17 @@ def spectrogram(signal, sr: int) -> np.ndarray:
     for a in range(0, total, _CHUNK):
         b = min(a + _CHUNK, total)
         mel[a:b] = librosa.feature.melspectrogram(
-            y=y[a * hop:(b - 1) * hop + _N_FFT], sr=sr, n_fft=_N_FFT, hop_length=hop,
-            window="hann", center=False, power=2.0, n_mels=_N_MELS, fmin=_FMIN,
-            fmax=min(_FMAX, sr / 2)).T
+            y=y[a * hop : (b - 1) * hop + _N_FFT],
+            sr=sr,
+            n_fft=_N_FFT,
+            hop_length=hop,
+            window="hann",
+            center=False,
+            power=2.0,
+            n_mels=_N_MELS,
+            fmin=_FMIN,
+            fmax=min(_FMAX, sr / 2),
+        ).T
     return np.log(to_frame_rate(mel[idx], 10) + _LOG_EPS).astype(np.float32)
 
 
@@ -315,8 +341,11 @@ def features(signal, sr: int, kind: str, faithful_mfcc: bool = True) -> np.ndarr
     mfcc, spectro, pros after cutting to their common length (all give ``n_frames(n, sr)``)."""
     parts = _components(kind)
     x, sr = check_signal(signal, sr)
-    compute = {"mfcc": lambda: mfcc(x, sr, faithful=faithful_mfcc),
-               "spectro": lambda: spectrogram(x, sr), "pros": lambda: prosody(x, sr)}
+    compute = {
+        "mfcc": lambda: mfcc(x, sr, faithful=faithful_mfcc),
+        "spectro": lambda: spectrogram(x, sr),
+        "pros": lambda: prosody(x, sr),
+    }
     blocks = [compute[p]() for p in parts]
     t = min(len(b) for b in blocks)
     return np.concatenate([b[:t] for b in blocks], axis=1)
@@ -330,8 +359,9 @@ def silence(kind: str, sr: int, faithful_mfcc: bool = True) -> np.ndarray:
     return features(np.zeros(int(sr), np.float32), sr, kind, faithful_mfcc=faithful_mfcc)[0]
 
 
-def add_white_noise(signal, rng: np.random.Generator, volume: float = 0.01,
-                    mix_gain: float = 0.5) -> np.ndarray:
+def add_white_noise(
+    signal, rng: np.random.Generator, volume: float = 0.01, mix_gain: float = 0.5
+) -> np.ndarray:
     """The authors' augmentation ``sox in.wav -p synth whitenoise vol V | sox -m in.wav - out.wav``.
 
     Adds uniform white noise in [-volume, volume]; ``sox -m`` scales each of its two inputs by

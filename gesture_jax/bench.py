@@ -33,6 +33,7 @@ speed moves with its load (``machine.load_avg_start`` / ``load_avg_end`` record 
    each timed alone at its own shape and layout (``speech_matmuls``) — what the fraction would be
    if BatchNorm, gates, dropout, Adam and the scan cost nothing.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -53,17 +54,54 @@ import numpy as np
 WINDOW = 61
 CONTEXT = 30
 
-FULL = dict(batch=2048, steps=2, hidden=256, out_dim=325, feature_dim=26, reps=3, seeds=5,
-            seed_epochs=1, seed_reps=2, diag_batch=512, diag_seeds=3, speech_s=60.0, feature_s=60.0,
-            corpus_minutes=171.0, corpus_seconds=(6.0, 14.0), matmul=3072, matmul_reps=5,
-            inference_reps=3, code_size=325, stream_chunks_ms=(10, 100, 500))
-QUICK = dict(batch=16, steps=2, hidden=16, out_dim=12, feature_dim=26, reps=1, seeds=2,
-             seed_epochs=1, seed_reps=1, diag_batch=None, diag_seeds=None, speech_s=3.0, feature_s=3.0,
-             corpus_minutes=0.1, corpus_seconds=(2.0, 3.0), matmul=256, matmul_reps=3,
-             inference_reps=1, code_size=8, stream_chunks_ms=(100,))
+FULL = dict(
+    batch=2048,
+    steps=2,
+    hidden=256,
+    out_dim=325,
+    feature_dim=26,
+    reps=3,
+    seeds=5,
+    seed_epochs=1,
+    seed_reps=2,
+    diag_batch=512,
+    diag_seeds=3,
+    speech_s=60.0,
+    feature_s=60.0,
+    corpus_minutes=171.0,
+    corpus_seconds=(6.0, 14.0),
+    matmul=3072,
+    matmul_reps=5,
+    inference_reps=3,
+    code_size=325,
+    stream_chunks_ms=(10, 100, 500),
+)
+QUICK = dict(
+    batch=16,
+    steps=2,
+    hidden=16,
+    out_dim=12,
+    feature_dim=26,
+    reps=1,
+    seeds=2,
+    seed_epochs=1,
+    seed_reps=1,
+    diag_batch=None,
+    diag_seeds=None,
+    speech_s=3.0,
+    feature_s=3.0,
+    corpus_minutes=0.1,
+    corpus_seconds=(2.0, 3.0),
+    matmul=256,
+    matmul_reps=3,
+    inference_reps=1,
+    code_size=8,
+    stream_chunks_ms=(100,),
+)
 
 
 # ----------------------------------------------------------------------------- helpers
+
 
 def _median(xs) -> float:
     return float(statistics.median(xs))
@@ -72,6 +110,7 @@ def _median(xs) -> float:
 def _seconds(fn, *args) -> float:
     """Wall time of one ``fn(*args)`` call, waiting for its JAX result."""
     import jax
+
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     return time.perf_counter() - t0
@@ -95,6 +134,7 @@ class TreeMemory:
 
     def __init__(self, interval: float = 0.1):
         import threading
+
         self.interval, self.peak_gb, self.workers_peak_gb = interval, 0.0, 0.0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True)
@@ -123,10 +163,13 @@ class TreeMemory:
     def _loop(self) -> None:
         while not self._stop.is_set():
             total, workers = self._tree()
-            self.peak_gb, self.workers_peak_gb = max(self.peak_gb, total), max(self.workers_peak_gb, workers)
+            self.peak_gb, self.workers_peak_gb = (
+                max(self.peak_gb, total),
+                max(self.workers_peak_gb, workers),
+            )
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> "TreeMemory":
+    def __enter__(self) -> TreeMemory:
         if Path("/proc/self/stat").exists():
             self._thread.start()
         return self
@@ -144,6 +187,7 @@ def machine() -> dict:
     import jaxlib
 
     from gesture_jax import models
+
     cpu = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -161,20 +205,36 @@ def machine() -> dict:
         pass
     try:
         import torch
+
         torch_version = torch.__version__
     except ImportError:
         torch_version = None
-    return {"cpu": cpu, "cores": os.cpu_count(),
-            "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-            "memory_gb": memory_gb, "platform": platform.platform(), "python": platform.python_version(),
-            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "flax": flax.__version__, "torch": torch_version,
-            "backend": jax.default_backend(), "device": str(jax.devices()[0]),
-            "device_kind": jax.devices()[0].device_kind, "device_count": jax.device_count(),
-            "xla_flags": os.environ.get("XLA_FLAGS", ""), "unrolled_threefry": bool(models.UNROLLED_THREEFRY),
-            "load_avg_start": [round(x, 2) for x in os.getloadavg()]}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "usable_cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+        "memory_gb": memory_gb,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "jax": jax.__version__,
+        "jaxlib": jaxlib.__version__,
+        "flax": flax.__version__,
+        "torch": torch_version,
+        "backend": jax.default_backend(),
+        "device": str(jax.devices()[0]),
+        "device_kind": jax.devices()[0].device_kind,
+        "device_count": jax.device_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "unrolled_threefry": bool(models.UNROLLED_THREEFRY),
+        "load_avg_start": [round(x, 2) for x in os.getloadavg()],
+    }
 
 
-def speech_flops(hidden: int, feature_dim: int, out_dim: int, window: int = WINDOW) -> tuple[float, float]:
+def speech_flops(
+    hidden: int, feature_dim: int, out_dim: int, window: int = WINDOW
+) -> tuple[float, float]:
     """(forward FLOPs per window, training FLOPs per window) of the SpeechE network's matmuls.
 
     Forward: per frame three Dense layers and the GRU input projection, per step the recurrence
@@ -194,16 +254,23 @@ def speech_flops(hidden: int, feature_dim: int, out_dim: int, window: int = WIND
 def _random_speech_data(n: int, seeds: int, feature_dim: int, out_dim: int, seed: int = 0) -> dict:
     """Arrays in the speech stage's layout: ``n`` training windows, per-seed targets, 1 dev window."""
     import jax.numpy as jnp
+
     rng = np.random.default_rng(seed)
     padded = rng.standard_normal((n + 2 * CONTEXT, feature_dim)).astype(np.float32)
     targets = (0.3 * rng.standard_normal((seeds, n, out_dim))).astype(np.float32)
-    return {"padded": jnp.asarray(padded), "starts": jnp.arange(n, dtype=jnp.int32),
-            "targets": jnp.asarray(targets), "dev_padded": jnp.asarray(padded[:WINDOW]),
-            "dev_starts": jnp.zeros((1,), jnp.int32), "dev_targets": jnp.asarray(targets[:, :1])}
+    return {
+        "padded": jnp.asarray(padded),
+        "starts": jnp.arange(n, dtype=jnp.int32),
+        "targets": jnp.asarray(targets),
+        "dev_padded": jnp.asarray(padded[:WINDOW]),
+        "dev_starts": jnp.zeros((1,), jnp.int32),
+        "dev_targets": jnp.asarray(targets[:, :1]),
+    }
 
 
 def _speech_config(size: dict, seeds: int = 1):
     from gesture_jax import config as config_lib
+
     cfg = config_lib.get_config("proposed", "mfcc")
     cfg.seeds = seeds
     cfg.speech.batch_size = size["batch"]
@@ -230,27 +297,46 @@ class JaxSpeechTrainer:
         import jax.numpy as jnp
 
         from gesture_jax import train
+
         self.n = size["batch"] * size["steps"]
         cfg = _speech_config(size, seeds)
-        self.data = data if data is not None else _random_speech_data(
-            self.n, seeds, size["feature_dim"], size["out_dim"])
-        key = (self.n, size["batch"], size["hidden"], size["out_dim"], size["feature_dim"], seeds, seed_group)
+        self.data = (
+            data
+            if data is not None
+            else _random_speech_data(self.n, seeds, size["feature_dim"], size["out_dim"])
+        )
+        key = (
+            self.n,
+            size["batch"],
+            size["hidden"],
+            size["out_dim"],
+            size["feature_dim"],
+            seeds,
+            seed_group,
+        )
         if key not in _RUNNERS:  # one compile per shape within a process
-            stage = train.speech_stage(cfg, size["out_dim"], self.n, 1, WINDOW, per_seed_targets=True)
+            stage = train.speech_stage(
+                cfg, size["out_dim"], self.n, 1, WINDOW, per_seed_targets=True
+            )
             _RUNNERS[key] = train.make_runner(stage, seed_group=seed_group)
         self.init, self.run = _RUNNERS[key]
         self.keys = train.seed_keys(cfg) if keys is None else keys
         self.states = self.init(self.keys, self.data)
         t0 = time.perf_counter()
-        self.states = jax.block_until_ready(self.run(self.states, self.data, jnp.asarray(0, jnp.int32)))
+        self.states = jax.block_until_ready(
+            self.run(self.states, self.data, jnp.asarray(0, jnp.int32))
+        )
         self.compile_s = time.perf_counter() - t0  # zero epochs: compile (and a no-op run)
 
     def epoch(self, epochs: int = 1) -> float:
         """Run ``epochs`` epochs; returns their wall time in seconds."""
         import jax
         import jax.numpy as jnp
+
         t0 = time.perf_counter()
-        self.states = jax.block_until_ready(self.run(self.states, self.data, jnp.asarray(epochs, jnp.int32)))
+        self.states = jax.block_until_ready(
+            self.run(self.states, self.data, jnp.asarray(epochs, jnp.int32))
+        )
         return time.perf_counter() - t0
 
 
@@ -262,11 +348,14 @@ class TorchSpeechTrainer:
         import torch
 
         from gesture_jax import torch_peer
+
         torch.set_num_threads(os.cpu_count() or 1)
         torch.manual_seed(0)
         self.torch = torch
         self.batch, self.n = size["batch"], size["batch"] * size["steps"]
-        self.model = torch_peer.TorchSpeechEncoder(size["feature_dim"], size["out_dim"], size["hidden"], 0.1)
+        self.model = torch_peer.TorchSpeechEncoder(
+            size["feature_dim"], size["out_dim"], size["hidden"], 0.1
+        )
         self.opt = torch.optim.Adam(self.model.parameters(), lr=1e-3, betas=(0.9, 0.999), eps=1e-7)
         self.padded = torch.from_numpy(np.array(data["padded"]))
         self.targets = torch.from_numpy(np.array(data["targets"][0]))
@@ -279,7 +368,7 @@ class TorchSpeechTrainer:
         self.model.train()
         perm = torch.randperm(self.n)
         for s in range(self.n // self.batch):
-            idx = perm[s * self.batch:(s + 1) * self.batch]
+            idx = perm[s * self.batch : (s + 1) * self.batch]
             windows = self.padded[idx[:, None] + self.offsets]
             self.opt.zero_grad(set_to_none=True)
             loss = torch.nn.functional.mse_loss(self.model(windows), self.targets[idx])
@@ -311,19 +400,31 @@ def bench_train(size: dict) -> dict:
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
     epoch_flops = n * trn + _val_windows(size["batch"]) * fwd
     jax_sps = n / _median(jax_t)
-    if torch_trainer is not None:  # context: one thread is immune to the other thread being descheduled
+    if (
+        torch_trainer is not None
+    ):  # context: one thread is immune to the other thread being descheduled
         import torch
+
         torch.set_num_threads(1)
         torch_1 = torch_trainer.epoch()
         torch.set_num_threads(os.cpu_count() or 1)
     bound = bench_matmul_bound(size)
-    out = {"train_samples_per_s": jax_sps, "train_epoch_s": jax_t, "train_compile_s": jax_trainer.compile_s,
-           "train_flop_per_s": epoch_flops / _median(jax_t), "train_flops_per_sample": trn,
-           "matmul_peak_flop_per_s": _median(peak), "matmul_best_flop_per_s": max(peak),
-           "matmul_size": size["matmul"],
-           "flops_fraction": epoch_flops / _median(jax_t) / _median(peak),
-           "flops_fraction_matmul_bound": bound["matmul_bound_flop_per_s"] / _median(peak), **bound,
-           "torch_train_samples_per_s": None, "torch_train_epoch_s": torch_t, "train_ratio": None}
+    out = {
+        "train_samples_per_s": jax_sps,
+        "train_epoch_s": jax_t,
+        "train_compile_s": jax_trainer.compile_s,
+        "train_flop_per_s": epoch_flops / _median(jax_t),
+        "train_flops_per_sample": trn,
+        "matmul_peak_flop_per_s": _median(peak),
+        "matmul_best_flop_per_s": max(peak),
+        "matmul_size": size["matmul"],
+        "flops_fraction": epoch_flops / _median(jax_t) / _median(peak),
+        "flops_fraction_matmul_bound": bound["matmul_bound_flop_per_s"] / _median(peak),
+        **bound,
+        "torch_train_samples_per_s": None,
+        "torch_train_epoch_s": torch_t,
+        "train_ratio": None,
+    }
     if torch_t:
         out["torch_train_samples_per_s"] = n / _median(torch_t)
         out["train_ratio"] = jax_sps / out["torch_train_samples_per_s"]
@@ -332,7 +433,9 @@ def bench_train(size: dict) -> dict:
         out["torch_threads"] = os.cpu_count() or 1
         # against PyTorch's better thread setting here: on a loaded machine one OpenMP thread can
         # beat two (each parallel region waits for the descheduled thread)
-        out["train_ratio_vs_best_torch"] = jax_sps / max(out["torch_train_samples_per_s"], n / torch_1)
+        out["train_ratio_vs_best_torch"] = jax_sps / max(
+            out["torch_train_samples_per_s"], n / torch_1
+        )
     return out
 
 
@@ -340,16 +443,18 @@ def _matmul_timer(n: int):
     """A function returning the float32 FLOP/s of one jitted ``n × n`` matmul in JAX here."""
     import jax
     import jax.numpy as jnp
+
     rng = np.random.default_rng(0)
     a = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
     b = jnp.asarray(rng.standard_normal((n, n)).astype(np.float32))
     f = jax.jit(jnp.matmul)
     f(a, b).block_until_ready()
-    return lambda: 2.0 * n ** 3 / _seconds(f, a, b)
+    return lambda: 2.0 * n**3 / _seconds(f, a, b)
 
 
-def speech_matmuls(batch: int, hidden: int, feature_dim: int, out_dim: int,
-                   window: int = WINDOW) -> list[tuple[str, int, tuple[int, int, int], str]]:
+def speech_matmuls(
+    batch: int, hidden: int, feature_dim: int, out_dim: int, window: int = WINDOW
+) -> list[tuple[str, int, tuple[int, int, int], str]]:
     """Every matmul of one SpeechE training step as ``(name, count, (m, k, n), layout)``.
 
     ``layout`` says which operand is read transposed, as the backward pass does: "nn" (x·W),
@@ -357,17 +462,28 @@ def speech_matmuls(batch: int, hidden: int, feature_dim: int, out_dim: int,
     ``batch ×`` :func:`speech_flops`'s training count.
     """
     b, h, d, o, n = batch, hidden, feature_dim, out_dim, batch * window
-    frame = [("frame_dense1", (n, d, h)), ("frame_dense2", (n, h, h)), ("frame_dense3", (n, h, h)),
-             ("gru_input", (n, h, 3 * h))]
+    frame = [
+        ("frame_dense1", (n, d, h)),
+        ("frame_dense2", (n, h, h)),
+        ("frame_dense3", (n, h, h)),
+        ("gru_input", (n, h, 3 * h)),
+    ]
     out = []
     for name, (m, k, c) in frame:
         out += [(name, 1, (m, k, c), "nn"), (name + "_dw", 1, (k, m, c), "tn")]
         if name != "frame_dense1":  # nothing needs the input gradient of the first layer
             out.append((name + "_dx", 1, (m, c, k), "nt"))
     for name, c in (("gru_zr", 2 * h), ("gru_h", h)):
-        out += [(name, window, (b, h, c), "nn"), (name + "_dw", window, (h, b, c), "tn"),
-                (name + "_dx", window, (b, c, h), "nt")]
-    return out + [("head", 1, (b, h, o), "nn"), ("head_dw", 1, (h, b, o), "tn"), ("head_dx", 1, (b, o, h), "nt")]
+        out += [
+            (name, window, (b, h, c), "nn"),
+            (name + "_dw", window, (h, b, c), "tn"),
+            (name + "_dx", window, (b, c, h), "nt"),
+        ]
+    return out + [
+        ("head", 1, (b, h, o), "nn"),
+        ("head_dw", 1, (h, b, o), "tn"),
+        ("head_dx", 1, (b, o, h), "nt"),
+    ]
 
 
 def bench_matmul_bound(size: dict, reps: int = 3) -> dict:
@@ -378,11 +494,17 @@ def bench_matmul_bound(size: dict, reps: int = 3) -> dict:
     """
     import jax
     import jax.numpy as jnp
+
     rng = np.random.default_rng(0)
-    dims = {"nn": (((1,), (0,)), ((), ())), "nt": (((1,), (1,)), ((), ())), "tn": (((0,), (0,)), ((), ()))}
+    dims = {
+        "nn": (((1,), (0,)), ((), ())),
+        "nt": (((1,), (1,)), ((), ())),
+        "tn": (((0,), (0,)), ((), ())),
+    }
     total_s, total_flops, per = 0.0, 0.0, {}
-    for name, count, (m, k, n), layout in speech_matmuls(size["batch"], size["hidden"], size["feature_dim"],
-                                                          size["out_dim"]):
+    for name, count, (m, k, n), layout in speech_matmuls(
+        size["batch"], size["hidden"], size["feature_dim"], size["out_dim"]
+    ):
         lhs = (k, m) if layout == "tn" else (m, k)
         rhs = (n, k) if layout == "nt" else (k, n)
         a = jnp.asarray(rng.standard_normal(lhs).astype(np.float32))
@@ -394,11 +516,15 @@ def bench_matmul_bound(size: dict, reps: int = 3) -> dict:
         per[name] = flops / _median(times)
         total_s += count * _median(times)
         total_flops += count * flops
-    return {"matmul_bound_step_s": total_s, "matmul_bound_flop_per_s": total_flops / total_s,
-            "matmul_bound_by_shape_flop_per_s": per}
+    return {
+        "matmul_bound_step_s": total_s,
+        "matmul_bound_flop_per_s": total_flops / total_s,
+        "matmul_bound_by_shape_flop_per_s": per,
+    }
 
 
 # ----------------------------------------------------------------------------- 2. seeds
+
 
 def _seed_worker(spec: dict) -> dict:
     """Seed configurations ``spec["modes"]``, alternated ``spec["reps"]`` times, in one process.
@@ -411,6 +537,7 @@ def _seed_worker(spec: dict) -> dict:
     import jax
 
     from gesture_jax import train
+
     size = spec["size"]
     seeds, epochs = spec["seeds"], spec["epochs"]
     n = size["batch"] * size["steps"]
@@ -422,12 +549,20 @@ def _seed_worker(spec: dict) -> dict:
         kind, _, group = mode.partition(":")
         group = int(group) if group.isdigit() else group
         if kind == "memory":  # compile only: the runner's buffers at this size
-            stage = train.speech_stage(_speech_config(size, seeds), size["out_dim"], n, 1, WINDOW, True)
+            stage = train.speech_stage(
+                _speech_config(size, seeds), size["out_dim"], n, 1, WINDOW, True
+            )
             init, run = train.make_runner(stage, seed_group=group)
             states = jax.eval_shape(init, keys, data)
-            mem = run.lower(states, data, jax.ShapeDtypeStruct((), "int32")).compile().memory_analysis()
-            out["modes"][mode] = {"temp_gb": getattr(mem, "temp_size_in_bytes", 0) / 1e9,
-                                  "argument_gb": getattr(mem, "argument_size_in_bytes", 0) / 1e9}
+            mem = (
+                run.lower(states, data, jax.ShapeDtypeStruct((), "int32"))
+                .compile()
+                .memory_analysis()
+            )
+            out["modes"][mode] = {
+                "temp_gb": getattr(mem, "temp_size_in_bytes", 0) / 1e9,
+                "argument_gb": getattr(mem, "argument_size_in_bytes", 0) / 1e9,
+            }
         elif kind == "sequential":
             one = {k: (v[:1] if k in ("targets", "dev_targets") else v) for k, v in data.items()}
             trainer = JaxSpeechTrainer(size, 1, keys=keys[:1], data=one)
@@ -435,11 +570,17 @@ def _seed_worker(spec: dict) -> dict:
             def run_sequential(trainer=trainer, one=one):
                 total = 0.0
                 for k in range(seeds):
-                    trainer.data = {**one, "targets": data["targets"][k:k + 1],
-                                    "dev_targets": data["dev_targets"][k:k + 1]}
-                    trainer.states = jax.block_until_ready(trainer.init(keys[k:k + 1], trainer.data))
+                    trainer.data = {
+                        **one,
+                        "targets": data["targets"][k : k + 1],
+                        "dev_targets": data["dev_targets"][k : k + 1],
+                    }
+                    trainer.states = jax.block_until_ready(
+                        trainer.init(keys[k : k + 1], trainer.data)
+                    )
                     total += trainer.epoch(epochs)
                 return total
+
             timed[mode] = (run_sequential, trainer.compile_s)
         else:
             trainer = JaxSpeechTrainer(size, seeds, seed_group=group, keys=keys, data=data)
@@ -449,8 +590,11 @@ def _seed_worker(spec: dict) -> dict:
         for mode, (fn, _) in timed.items():
             times[mode].append(fn())
     for mode, (_, compile_s) in timed.items():
-        out["modes"][mode] = {"samples_per_s": seeds * epochs * n / _median(times[mode]), "seconds": times[mode],
-                              "compile_s": compile_s}
+        out["modes"][mode] = {
+            "samples_per_s": seeds * epochs * n / _median(times[mode]),
+            "seconds": times[mode],
+            "compile_s": compile_s,
+        }
     out["peak_rss_gb"] = _peak_rss_gb()
     return out
 
@@ -463,8 +607,13 @@ class Worker:
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self.spec, self.timeout = spec, timeout
-        self.proc = subprocess.Popen([sys.executable, "-m", "gesture_jax.bench", "--worker", json.dumps(spec)],
-                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "gesture_jax.bench", "--worker", json.dumps(spec)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
 
     def result(self) -> dict:
         try:
@@ -474,22 +623,36 @@ class Worker:
             stdout, stderr = self.proc.communicate()
         lines = [l for l in stdout.splitlines() if l.startswith("BENCH_RESULT ")]
         if self.proc.returncode != 0 or not lines:
-            raise RuntimeError(f"benchmark worker {self.spec.get('kind')} {self.spec.get('modes', '')} failed "
-                               f"(exit {self.proc.returncode}):\n{stderr[-3000:]}")
-        return json.loads(lines[-1][len("BENCH_RESULT "):])
+            raise RuntimeError(
+                f"benchmark worker {self.spec.get('kind')} {self.spec.get('modes', '')} failed "
+                f"(exit {self.proc.returncode}):\n{stderr[-3000:]}"
+            )
+        return json.loads(lines[-1][len("BENCH_RESULT ") :])
 
 
 def _seed_specs(size: dict) -> dict:
     def spec(modes, reps, batch=None, seeds=None):
-        return {"kind": "seeds", "modes": modes, "reps": reps, "size": dict(size, batch=batch or size["batch"]),
-                "seeds": seeds or size["seeds"], "epochs": size["seed_epochs"]}
+        return {
+            "kind": "seeds",
+            "modes": modes,
+            "reps": reps,
+            "size": dict(size, batch=batch or size["batch"]),
+            "seeds": seeds or size["seeds"],
+            "epochs": size["seed_epochs"],
+        }
 
     specs = {"compare": spec(["sequential", "together:auto"], size["seed_reps"])}
     if size.get("diag_batch"):
-        specs.update(rss=spec(["together:auto"], 1),
-                     compare_small=spec(["sequential", "together:all", "together:auto"], size["seed_reps"],
-                                        size["diag_batch"], size["diag_seeds"]),
-                     memory=spec(["memory:all", "memory:auto"], 0))
+        specs.update(
+            rss=spec(["together:auto"], 1),
+            compare_small=spec(
+                ["sequential", "together:all", "together:auto"],
+                size["seed_reps"],
+                size["diag_batch"],
+                size["diag_seeds"],
+            ),
+            memory=spec(["memory:all", "memory:auto"], 0),
+        )
     return specs
 
 
@@ -504,26 +667,40 @@ def bench_seeds(size: dict, in_process: bool = False) -> dict:
     its RSS is then this process's.
     """
     from gesture_jax import train
+
     specs = _seed_specs(size)
-    r = {name: (_seed_worker(spec) if in_process else Worker(spec).result()) for name, spec in specs.items()}
+    r = {
+        name: (_seed_worker(spec) if in_process else Worker(spec).result())
+        for name, spec in specs.items()
+    }
     modes = r["compare"]["modes"]
     sequential, together = modes["sequential"], modes["together:auto"]
     rss = r["rss"]["peak_rss_gb"] if "rss" in r else r["compare"]["peak_rss_gb"]
-    out = {"vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
-           "vmap_peak_rss_gb": rss, "seeds_samples_per_s": together["samples_per_s"],
-           "seeds_sequential_samples_per_s": sequential["samples_per_s"], "seeds": size["seeds"],
-           "seeds_batch": size["batch"], "seeds_strategy": f"seed_group={train.resolve_seed_group('auto')}",
-           "seeds_details": r}
+    out = {
+        "vmap_ratio": together["samples_per_s"] / sequential["samples_per_s"],
+        "vmap_peak_rss_gb": rss,
+        "seeds_samples_per_s": together["samples_per_s"],
+        "seeds_sequential_samples_per_s": sequential["samples_per_s"],
+        "seeds": size["seeds"],
+        "seeds_batch": size["batch"],
+        "seeds_strategy": f"seed_group={train.resolve_seed_group('auto')}",
+        "seeds_details": r,
+    }
     if "compare_small" in r:
         small = r["compare_small"]["modes"]
-        out.update(vmap_plain_ratio_small=small["together:all"]["samples_per_s"] / small["sequential"]["samples_per_s"],
-                   vmap_auto_ratio_small=small["together:auto"]["samples_per_s"] / small["sequential"]["samples_per_s"],
-                   vmap_plain_temp_gb=r["memory"]["modes"]["memory:all"]["temp_gb"],
-                   vmap_auto_temp_gb=r["memory"]["modes"]["memory:auto"]["temp_gb"])
+        out.update(
+            vmap_plain_ratio_small=small["together:all"]["samples_per_s"]
+            / small["sequential"]["samples_per_s"],
+            vmap_auto_ratio_small=small["together:auto"]["samples_per_s"]
+            / small["sequential"]["samples_per_s"],
+            vmap_plain_temp_gb=r["memory"]["modes"]["memory:all"]["temp_gb"],
+            vmap_auto_temp_gb=r["memory"]["modes"]["memory:auto"]["temp_gb"],
+        )
     return out
 
 
 # ----------------------------------------------------------------------------- 3. inference
+
 
 def fresh_run(kind: str, hidden: int, code_size: int, dae_states=None):
     """A freshly initialised one-seed proposed run (DAE + SpeechE) on the synthetic skeleton.
@@ -532,7 +709,9 @@ def fresh_run(kind: str, hidden: int, code_size: int, dae_states=None):
     """
     import jax.numpy as jnp
 
-    from gesture_jax import audio, config as config_lib, kinematics, motion, synthetic, train
+    from gesture_jax import audio, kinematics, motion, synthetic, train
+    from gesture_jax import config as config_lib
+
     cfg = config_lib.get_config("proposed", kind)
     cfg.seeds = 1
     cfg.speech.hidden = hidden
@@ -543,21 +722,40 @@ def fresh_run(kind: str, hidden: int, code_size: int, dae_states=None):
     keys = train.seed_keys(cfg)
     if dae_states is None:
         dae_init = train.make_runner(train.dae_stage(cfg, 1, 1))[0]
-        dae_states = dae_init(keys, {"train": jnp.zeros((1, motion_dim)), "dev": jnp.zeros((1, motion_dim)),
-                                     "noise_std": jnp.zeros((motion_dim,)), "scale": jnp.ones((motion_dim,))})
+        dae_states = dae_init(
+            keys,
+            {
+                "train": jnp.zeros((1, motion_dim)),
+                "dev": jnp.zeros((1, motion_dim)),
+                "noise_std": jnp.zeros((motion_dim,)),
+                "scale": jnp.ones((motion_dim,)),
+            },
+        )
     pad = jnp.zeros((WINDOW, feature_dim), jnp.float32)
     one = jnp.zeros((1,), jnp.int32)
     targets = jnp.zeros((1, 1, code_size), jnp.float32)
     speech_init = train.make_runner(train.speech_stage(cfg, code_size, 1, 1, WINDOW, True))[0]
-    states = {"dae": dae_states,
-              "speech": speech_init(keys, {"padded": pad, "starts": one, "targets": targets,
-                                           "dev_padded": pad, "dev_starts": one, "dev_targets": targets})}
+    states = {
+        "dae": dae_states,
+        "speech": speech_init(
+            keys,
+            {
+                "padded": pad,
+                "starts": one,
+                "targets": targets,
+                "dev_padded": pad,
+                "dev_starts": one,
+                "dev_targets": targets,
+            },
+        ),
+    }
     norm = motion.NormStats(mean=np.zeros(motion_dim), max_abs=np.ones(motion_dim))
     return train.TrainedRun(cfg, states, norm, skeleton, feature_dim, motion_dim)
 
 
 def _speech_audio(seconds: float, seed: int = 0) -> tuple[np.ndarray, int]:
     from gesture_jax import synthetic
+
     sr = 16000
     signal, _ = synthetic.utterance(np.random.default_rng(seed), seconds, sr=sr)
     return signal, sr
@@ -566,6 +764,7 @@ def _speech_audio(seconds: float, seed: int = 0) -> tuple[np.ndarray, int]:
 def bench_inference(size: dict) -> dict:
     """Real-time factors of audio → positions (features included), MFCC and prosody."""
     from gesture_jax import generate
+
     signal, sr = _speech_audio(size["speech_s"])
     seconds = len(signal) / sr
     out = {"inference_audio_s": seconds}
@@ -597,7 +796,9 @@ def bench_sharing(size: dict, reps: int = 5) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from gesture_jax import data as data_lib, models
+    from gesture_jax import data as data_lib
+    from gesture_jax import models
+
     frames = int(round(size["speech_s"] * 20))
     d = size["feature_dim"]
     model = models.SpeechEncoder(size["code_size"], hidden=size["hidden"])
@@ -605,10 +806,17 @@ def bench_sharing(size: dict, reps: int = 5) -> dict:
     padded = jnp.asarray(rng.standard_normal((frames + WINDOW - 1, d)).astype(np.float32))
     variables = model.init(jax.random.key(0), padded[None, :WINDOW], train=False)
     # non-trivial BatchNorm statistics, so eval-mode normalisation is exercised
-    variables = {"params": variables["params"], "batch_stats": jax.tree_util.tree_map(
-        lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape).astype(np.float32)), variables["batch_stats"])}
+    variables = {
+        "params": variables["params"],
+        "batch_stats": jax.tree_util.tree_map(
+            lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape).astype(np.float32)),
+            variables["batch_stats"],
+        ),
+    }
     starts = jnp.arange(frames, dtype=jnp.int32)
-    naive = jax.jit(lambda v, p: model.apply(v, data_lib.gather_windows(p, starts, WINDOW), train=False))
+    naive = jax.jit(
+        lambda v, p: model.apply(v, data_lib.gather_windows(p, starts, WINDOW), train=False)
+    )
     shared = jax.jit(lambda v, p: models.encode_sequence(model, v, p, window=WINDOW))
     a = naive(variables, padded).block_until_ready()
     b = shared(variables, padded).block_until_ready()
@@ -617,11 +825,18 @@ def bench_sharing(size: dict, reps: int = 5) -> dict:
         tn.append(_seconds(naive, variables, padded))
         ts.append(_seconds(shared, variables, padded))
     fwd, _ = speech_flops(size["hidden"], d, size["code_size"])
-    per_frame = 2 * WINDOW * (d * size["hidden"] + 2 * size["hidden"] ** 2 + 3 * size["hidden"] ** 2)
+    per_frame = (
+        2 * WINDOW * (d * size["hidden"] + 2 * size["hidden"] ** 2 + 3 * size["hidden"] ** 2)
+    )
     shared_flops = frames * (fwd - per_frame) + (frames + WINDOW - 1) * per_frame / WINDOW
-    return {"sharing_speedup": _median(tn) / _median(ts), "sharing_max_abs_diff": float(jnp.max(jnp.abs(a - b))),
-            "sharing_naive_s": _median(tn), "sharing_shared_s": _median(ts),
-            "sharing_flop_ratio": frames * fwd / shared_flops, "sharing_frames": frames}
+    return {
+        "sharing_speedup": _median(tn) / _median(ts),
+        "sharing_max_abs_diff": float(jnp.max(jnp.abs(a - b))),
+        "sharing_naive_s": _median(tn),
+        "sharing_shared_s": _median(ts),
+        "sharing_flop_ratio": frames * fwd / shared_flops,
+        "sharing_frames": frames,
+    }
 
 
 def bench_streaming(size: dict) -> dict:
@@ -629,6 +844,7 @@ def bench_streaming(size: dict) -> dict:
     prosody at 100 ms): per-push compute (ms), real-time factor, worst-case latency, and the
     largest difference from offline generation of the same audio."""
     from gesture_jax import generate, streaming
+
     signal, sr = _speech_audio(size["speech_s"], seed=3)
     out = {"streaming_audio_s": len(signal) / sr, "streaming": {}}
     dae_states = None
@@ -642,24 +858,34 @@ def bench_streaming(size: dict) -> dict:
             chunk = int(sr * ms / 1000)
             stream.warmup(max(1, 20 * ms // 1000 + 2))
             stream.push_log.clear()
-            poses = [stream.push(signal[i:i + chunk]) for i in range(0, len(signal), chunk)] + [stream.flush()]
+            poses = [stream.push(signal[i : i + chunk]) for i in range(0, len(signal), chunk)] + [
+                stream.flush()
+            ]
             poses = np.concatenate(poses)
             stats = stream.stats()
-            stats["max_abs_diff_cm"] = float(np.max(np.abs(poses - offline))) if poses.shape == offline.shape else None
+            stats["max_abs_diff_cm"] = (
+                float(np.max(np.abs(poses - offline))) if poses.shape == offline.shape else None
+            )
             out["streaming"][f"{kind}_{ms}ms"] = stats
     first = out["streaming"][f"mfcc_{size['stream_chunks_ms'][0]}ms"]
-    out.update(streaming_latency_s=first["latency_s"], streaming_median_push_ms=first["median_ms"],
-               streaming_p95_push_ms=first["p95_ms"],
-               streaming_max_abs_diff_cm=max(v["max_abs_diff_cm"] for k, v in out["streaming"].items()
-                                             if k.startswith("mfcc")))
+    out.update(
+        streaming_latency_s=first["latency_s"],
+        streaming_median_push_ms=first["median_ms"],
+        streaming_p95_push_ms=first["p95_ms"],
+        streaming_max_abs_diff_cm=max(
+            v["max_abs_diff_cm"] for k, v in out["streaming"].items() if k.startswith("mfcc")
+        ),
+    )
     return out
 
 
 # ----------------------------------------------------------------------------- 4. features
 
+
 def bench_features(size: dict) -> dict:
     """Seconds of audio per second of compute, per feature kind."""
     from gesture_jax import audio
+
     signal, sr = _speech_audio(size["feature_s"], seed=1)
     seconds = len(signal) / sr
     out = {}
@@ -677,13 +903,17 @@ def bench_features(size: dict) -> dict:
 
 def _corpus_worker(spec: dict) -> dict:
     """Write a synthetic corpus of about ``minutes`` and time its feature extraction with workers."""
-    from gesture_jax import config as config_lib, data as data_lib, synthetic
+    from gesture_jax import config as config_lib
+    from gesture_jax import data as data_lib
+    from gesture_jax import synthetic
+
     minutes, (lo, hi), workers = spec["minutes"], spec["seconds"], spec["workers"]
     utterances = max(1, int(math.ceil(minutes * 60 / ((lo + hi) / 2))))
     with tempfile.TemporaryDirectory(prefix="gesture-jax-bench-") as tmp:
         t0 = time.perf_counter()
-        root = synthetic.write_corpus(Path(tmp) / "corpus", utterances=utterances, seed=0,
-                                      min_seconds=lo, max_seconds=hi)
+        root = synthetic.write_corpus(
+            Path(tmp) / "corpus", utterances=utterances, seed=0, min_seconds=lo, max_seconds=hi
+        )
         synth_s = time.perf_counter() - t0
         cfg = config_lib.get_config("proposed", "mfcc").data
         cfg.root, cfg.workers = str(root), workers
@@ -693,17 +923,31 @@ def _corpus_worker(spec: dict) -> dict:
             items = data_lib.extract_all([(p, None) for p in pairs], cfg, None, desc="bench corpus")
             prepare_s = time.perf_counter() - t0
         frames = int(sum(len(i["speech"]) for i in items))
-        held_gb = sum(a.nbytes for i in items for a in i.values() if isinstance(a, np.ndarray)) / 1e9
-    return {"corpus_minutes": frames / 20 / 60, "corpus_frames": frames, "corpus_files": len(pairs),
-            "corpus_workers": workers, "corpus_prepare_s": prepare_s, "corpus_synth_s": synth_s,
-            "corpus_audio_s_per_s": frames / 20 / prepare_s, "corpus_peak_rss_gb": memory.peak_gb,
-            "corpus_workers_peak_rss_gb": memory.workers_peak_gb, "corpus_main_peak_rss_gb": _peak_rss_gb(),
-            "corpus_features_gb": held_gb}
+        held_gb = (
+            sum(a.nbytes for i in items for a in i.values() if isinstance(a, np.ndarray)) / 1e9
+        )
+    return {
+        "corpus_minutes": frames / 20 / 60,
+        "corpus_frames": frames,
+        "corpus_files": len(pairs),
+        "corpus_workers": workers,
+        "corpus_prepare_s": prepare_s,
+        "corpus_synth_s": synth_s,
+        "corpus_audio_s_per_s": frames / 20 / prepare_s,
+        "corpus_peak_rss_gb": memory.peak_gb,
+        "corpus_workers_peak_rss_gb": memory.workers_peak_gb,
+        "corpus_main_peak_rss_gb": _peak_rss_gb(),
+        "corpus_features_gb": held_gb,
+    }
 
 
 def _corpus_spec(size: dict) -> dict:
-    return {"kind": "corpus", "minutes": size["corpus_minutes"], "seconds": list(size["corpus_seconds"]),
-            "workers": max(1, min(os.cpu_count() or 1, 8))}
+    return {
+        "kind": "corpus",
+        "minutes": size["corpus_minutes"],
+        "seconds": list(size["corpus_seconds"]),
+        "workers": max(1, min(os.cpu_count() or 1, 8)),
+    }
 
 
 def bench_corpus(size: dict) -> dict:
@@ -713,12 +957,28 @@ def bench_corpus(size: dict) -> dict:
 
 # ----------------------------------------------------------------------------- main
 
-REQUIRED = ("train_samples_per_s", "torch_train_samples_per_s", "train_ratio", "vmap_ratio", "vmap_peak_rss_gb",
-            "inference_rtf_mfcc", "inference_rtf_pros", "sharing_speedup", "sharing_max_abs_diff",
-            "flops_fraction")
-TARGETS = {"train_ratio": (">=", 1.3), "vmap_ratio": (">=", 1.0), "vmap_peak_rss_gb": ("<=", 8.0),
-           "inference_rtf_mfcc": (">=", 100.0), "inference_rtf_pros": (">=", 50.0),
-           "sharing_speedup": (">=", 2.4), "sharing_max_abs_diff": ("<=", 1e-5), "flops_fraction": (">=", 0.7)}
+REQUIRED = (
+    "train_samples_per_s",
+    "torch_train_samples_per_s",
+    "train_ratio",
+    "vmap_ratio",
+    "vmap_peak_rss_gb",
+    "inference_rtf_mfcc",
+    "inference_rtf_pros",
+    "sharing_speedup",
+    "sharing_max_abs_diff",
+    "flops_fraction",
+)
+TARGETS = {
+    "train_ratio": (">=", 1.3),
+    "vmap_ratio": (">=", 1.0),
+    "vmap_peak_rss_gb": ("<=", 8.0),
+    "inference_rtf_mfcc": (">=", 100.0),
+    "inference_rtf_pros": (">=", 50.0),
+    "sharing_speedup": (">=", 2.4),
+    "sharing_max_abs_diff": ("<=", 1e-5),
+    "flops_fraction": (">=", 0.7),
+}
 
 
 def run_all(quick: bool = False, log=print) -> dict:
@@ -726,10 +986,15 @@ def run_all(quick: bool = False, log=print) -> dict:
     size = QUICK if quick else FULL
     t_start = time.perf_counter()
     result = {"mode": "quick" if quick else "full", "machine": machine(), "sizes": size}
-    sections = [("train", bench_train), ("seeds", lambda sz: bench_seeds(sz, in_process=quick)),
-                ("inference", bench_inference), ("sharing", bench_sharing), ("streaming", bench_streaming),
-                ("features", bench_features),
-                ("corpus", bench_corpus)]
+    sections = [
+        ("train", bench_train),
+        ("seeds", lambda sz: bench_seeds(sz, in_process=quick)),
+        ("inference", bench_inference),
+        ("sharing", bench_sharing),
+        ("streaming", bench_streaming),
+        ("features", bench_features),
+        ("corpus", bench_corpus),
+    ]
     for name, fn in sections:
         t0 = time.perf_counter()
         log(f"bench: {name} ...")
@@ -740,7 +1005,9 @@ def run_all(quick: bool = False, log=print) -> dict:
     met = {}
     for key, (op, target) in TARGETS.items():
         value = result.get(key)
-        met[key] = None if value is None else bool(value >= target if op == ">=" else value <= target)
+        met[key] = (
+            None if value is None else bool(value >= target if op == ">=" else value <= target)
+        )
     result["targets"] = {k: f"{op} {t:g}" for k, (op, t) in TARGETS.items()}
     result["targets_met"] = met
     return result
@@ -749,6 +1016,7 @@ def run_all(quick: bool = False, log=print) -> dict:
 def main(quick: bool = False, out: str | None = None) -> dict:
     """Run the benchmarks, print one JSON object on stdout and write it to ``out`` (atomically)."""
     from gesture_jax.fileio import write_json
+
     result = run_all(quick, log=lambda msg: print(msg, file=sys.stderr, flush=True))
     text = json.dumps(result, indent=2, default=float)
     print(text, flush=True)
@@ -764,7 +1032,9 @@ def _worker_main(spec_json: str) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="gesture-jax benchmarks (see the module docstring)")
+    parser = argparse.ArgumentParser(
+        description="gesture-jax benchmarks (see the module docstring)"
+    )
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--out", default=None)
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)

@@ -5,6 +5,7 @@ order, tabs/CRLF/extra whitespace) and refuses malformed ones with a ``BvhError`
 file, the problem and the line. ``write(clip, path)`` writes atomically; read → write → read gives
 the same hierarchy and channel order, and values within 1e-6 (written with six decimals).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -95,11 +96,11 @@ class Clip:
                 return i
         raise KeyError(name)
 
-    def with_values(self, values: np.ndarray, frame_time: float | None = None) -> "Clip":
+    def with_values(self, values: np.ndarray, frame_time: float | None = None) -> Clip:
         """The same skeleton with new per-frame values (and optionally a new frame time)."""
         return Clip(self.joints, self.frame_time if frame_time is None else frame_time, values)
 
-    def same_skeleton(self, other: "Clip", atol: float = 1e-4) -> list[str]:
+    def same_skeleton(self, other: Clip, atol: float = 1e-4) -> list[str]:
         """Human-readable differences between the two skeletons; empty when they match.
 
         Compares node count, names, parents, End Site flags, channels (names and order) and
@@ -125,8 +126,10 @@ class Clip:
             if a.is_end_site != b.is_end_site:
                 diffs.append(f"{label}: End Site {a.is_end_site} vs {b.is_end_site}")
             if a.channels != b.channels:
-                diffs.append(f"{label}: channels {' '.join(a.channels) or '(none)'} vs "
-                             f"{' '.join(b.channels) or '(none)'}")
+                diffs.append(
+                    f"{label}: channels {' '.join(a.channels) or '(none)'} vs "
+                    f"{' '.join(b.channels) or '(none)'}"
+                )
             oa, ob = np.asarray(a.offset, np.float64), np.asarray(b.offset, np.float64)
             if not np.allclose(oa, ob, rtol=0.0, atol=atol):
                 diffs.append(f"{label}: offset {_fmt3(oa)} vs {_fmt3(ob)}")
@@ -170,8 +173,10 @@ def _number(path: Path, token: str, line: int, what: str) -> float:
 
 def _parse_hierarchy(path: Path, lines: list[str]) -> tuple[list[_Node], int]:
     """Parse HIERARCHY up to MOTION; return the nodes and the index of the MOTION line."""
-    end = next((i for i, line in enumerate(lines) if line.split()[:1] == ["MOTION"]), len(lines) - 1)
-    tokens = [(tok, i + 1) for i, line in enumerate(lines[:end + 1]) for tok in line.split()]
+    end = next(
+        (i for i, line in enumerate(lines) if line.split()[:1] == ["MOTION"]), len(lines) - 1
+    )
+    tokens = [(tok, i + 1) for i, line in enumerate(lines[: end + 1]) for tok in line.split()]
     if not tokens:
         raise BvhError(path, "empty file")
     if tokens[0][0].upper() != "HIERARCHY":
@@ -197,8 +202,11 @@ def _parse_hierarchy(path: Path, lines: list[str]) -> tuple[list[_Node], int]:
     while True:
         if pos >= len(tokens):
             if stack:
-                raise BvhError(path, f"line {tokens[-1][1]}: unbalanced braces: file ends inside "
-                                     f"{nodes[stack[-1]].name!r} (opened on line {nodes[stack[-1]].line})")
+                raise BvhError(
+                    path,
+                    f"line {tokens[-1][1]}: unbalanced braces: file ends inside "
+                    f"{nodes[stack[-1]].name!r} (opened on line {nodes[stack[-1]].line})",
+                )
             raise BvhError(path, f"line {tokens[-1][1]}: missing MOTION section")
         tok, line = take("the hierarchy")
         top = nodes[stack[-1]] if stack else None
@@ -244,24 +252,33 @@ def _parse_hierarchy(path: Path, lines: list[str]) -> tuple[list[_Node], int]:
             for k in range(count):
                 t, tline = take("channel names")
                 if t in _KEYWORDS:
-                    raise BvhError(path, f"line {line}: CHANNELS {count} lists only {k} channel names")
+                    raise BvhError(
+                        path, f"line {line}: CHANNELS {count} lists only {k} channel names"
+                    )
                 canon = CHANNEL_NAMES.get(t.lower())
                 if canon is None:
                     raise BvhError(path, f"line {tline}: unknown channel name {t!r}")
                 if canon in chans:
-                    raise BvhError(path, f"line {tline}: channel {canon} listed twice for {top.name!r}")
+                    raise BvhError(
+                        path, f"line {tline}: channel {canon} listed twice for {top.name!r}"
+                    )
                 chans.append(canon)
             top.channels = tuple(chans)
         elif tok == "}":
             if top is None:
-                raise BvhError(path, f"line {line}: unbalanced braces: '}}' without a matching '{{'")
+                raise BvhError(
+                    path, f"line {line}: unbalanced braces: '}}' without a matching '{{'"
+                )
             if top.offset is None:
                 raise BvhError(path, f"line {line}: {top.name or 'End Site'!r} has no OFFSET")
             stack.pop()
         elif tok == "MOTION":
             if stack:
-                raise BvhError(path, f"line {line}: unbalanced braces: {len(stack)} node(s) not closed "
-                                     f"before MOTION (innermost {top.name or 'End Site'!r})")
+                raise BvhError(
+                    path,
+                    f"line {line}: unbalanced braces: {len(stack)} node(s) not closed "
+                    f"before MOTION (innermost {top.name or 'End Site'!r})",
+                )
             if not nodes:
                 raise BvhError(path, f"line {line}: no ROOT before MOTION")
             return nodes, line - 1
@@ -283,9 +300,11 @@ def _name_end_sites(nodes: list[_Node]) -> None:
             used.add(name)
 
 
-def _parse_motion(path: Path, lines: list[str], start: int, num_channels: int) -> tuple[float, np.ndarray]:
+def _parse_motion(
+    path: Path, lines: list[str], start: int, num_channels: int
+) -> tuple[float, np.ndarray]:
     """Parse ``Frames:``, ``Frame Time:`` and the frame lines after the MOTION line ``start``."""
-    body = [(i + 1, line.strip()) for i, line in enumerate(lines[start + 1:], start=start + 1)]
+    body = [(i + 1, line.strip()) for i, line in enumerate(lines[start + 1 :], start=start + 1)]
     body = [(n, s) for n, s in body if s]
     if not body:
         raise BvhError(path, f"line {start + 1}: missing 'Frames:' line after MOTION")
@@ -310,21 +329,28 @@ def _parse_motion(path: Path, lines: list[str], start: int, num_channels: int) -
     for n, s in frames:
         toks = s.split()
         if len(toks) != num_channels:
-            raise BvhError(path, f"line {n}: expected {num_channels} values per frame "
-                                 f"(the hierarchy's channel count), found {len(toks)}")
+            raise BvhError(
+                path,
+                f"line {n}: expected {num_channels} values per frame "
+                f"(the hierarchy's channel count), found {len(toks)}",
+            )
         flat.extend(toks)
     if len(frames) != num_frames:
         last = frames[-1][0] if frames else body[1][0]
         problem = "truncated motion section" if len(frames) < num_frames else "too many frames"
-        raise BvhError(path, f"line {last}: {problem}: 'Frames:' says {num_frames}, "
-                             f"found {len(frames)} frame lines")
+        raise BvhError(
+            path,
+            f"line {last}: {problem}: 'Frames:' says {num_frames}, found {len(frames)} frame lines",
+        )
     try:
         values = np.array(list(map(float, flat)), dtype=np.float64)
         ok = bool(np.all(np.isfinite(values)))
     except ValueError:
         ok = False
     if not ok:  # slow path: find the offending line for the message
-        values = np.array([_number(path, t, n, "frame value") for n, s in frames for t in s.split()])
+        values = np.array(
+            [_number(path, t, n, "frame value") for n, s in frames for t in s.split()]
+        )
     return frame_time, values.reshape(num_frames, num_channels)
 
 
@@ -335,8 +361,13 @@ def read(path: str | os.PathLike) -> Clip:
     nodes, motion_line = _parse_hierarchy(path, lines)
     _name_end_sites(nodes)
     joints = tuple(
-        Joint(name=n.name, parent=n.parent, offset=n.offset,
-              channels=() if n.channels is None else n.channels, is_end_site=n.is_end_site)
+        Joint(
+            name=n.name,
+            parent=n.parent,
+            offset=n.offset,
+            channels=() if n.channels is None else n.channels,
+            is_end_site=n.is_end_site,
+        )
         for n in nodes
     )
     num_channels = sum(len(j.channels) for j in joints)
@@ -353,13 +384,17 @@ def _hierarchy_lines(clip: Clip) -> list[str]:
             open_stack.pop()
             out.append("\t" * len(open_stack) + "}")
         if joint.parent >= 0 and not open_stack:
-            raise ValueError(f"joint {i} {joint.name!r}: parent {joint.parent} is not an open ancestor "
-                             "(joints must be in depth-first file order)")
+            raise ValueError(
+                f"joint {i} {joint.name!r}: parent {joint.parent} is not an open ancestor "
+                "(joints must be in depth-first file order)"
+            )
         if joint.parent >= 0 and clip.joints[joint.parent].is_end_site:
             raise ValueError(f"joint {i} {joint.name!r}: an End Site cannot have children")
         if joint.is_end_site and (joint.parent < 0 or joint.channels):
             raise ValueError(f"End Site {i} {joint.name!r} needs a parent and no channels")
-        if not joint.is_end_site and (not joint.name.strip() or "\n" in joint.name or "{" in joint.name):
+        if not joint.is_end_site and (
+            not joint.name.strip() or "\n" in joint.name or "{" in joint.name
+        ):
             raise ValueError(f"joint {i}: name {joint.name!r} cannot be written to BVH")
         ind = "\t" * len(open_stack)
         if joint.is_end_site:
@@ -370,7 +405,9 @@ def _hierarchy_lines(clip: Clip) -> list[str]:
         off = np.asarray(joint.offset, dtype=np.float64)
         out.append(f"{ind}\tOFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
         if not joint.is_end_site:
-            out.append(f"{ind}\tCHANNELS {len(joint.channels)}" + "".join(f" {c}" for c in joint.channels))
+            out.append(
+                f"{ind}\tCHANNELS {len(joint.channels)}" + "".join(f" {c}" for c in joint.channels)
+            )
         open_stack.append(i)
     while open_stack:
         open_stack.pop()

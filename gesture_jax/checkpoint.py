@@ -10,6 +10,7 @@ threads later on. So every checkpoint also gets ``gesture_jax_files.json`` (size
 each of its files), checked *before* orbax reads anything, and a SHA-256 of its arrays in its orbax
 metadata, checked after; a checkpoint failing either counts as damaged.
 """
+
 from __future__ import annotations
 
 import gc
@@ -44,8 +45,11 @@ def _sha256(path: Path) -> str:
 
 def _file_manifest(step_dir: Path) -> dict[str, list]:
     """``{relative path: [size, sha256]}`` of every file of a checkpoint folder."""
-    return {p.relative_to(step_dir).as_posix(): [p.stat().st_size, _sha256(p)]
-            for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != _MANIFEST}
+    return {
+        p.relative_to(step_dir).as_posix(): [p.stat().st_size, _sha256(p)]
+        for p in sorted(step_dir.rglob("*"))
+        if p.is_file() and p.name != _MANIFEST
+    }
 
 
 def _check_files(step_dir: Path) -> None:
@@ -98,7 +102,10 @@ def _is_orbax_read_aftermath(unraisable) -> bool:
     code = getattr(unraisable.object, "cr_code", None)
     if code is not None and "orbax" in code.co_filename:
         return True
-    if isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed":
+    if (
+        isinstance(unraisable.exc_value, RuntimeError)
+        and str(unraisable.exc_value) == "Event loop is closed"
+    ):
         tb, names = unraisable.exc_traceback, set()
         while tb is not None:
             names.add(tb.tb_frame.f_code.co_name)
@@ -111,6 +118,7 @@ def _quiet_failed_reads() -> None:
     """After a failed restore: drop its debris from then on (see above) and collect it now."""
     hook = sys.unraisablehook
     if not getattr(hook, "_drops_orbax_read_aftermath", False):
+
         def filtered(unraisable, previous=hook):
             if not _is_orbax_read_aftermath(unraisable):
                 previous(unraisable)
@@ -127,9 +135,12 @@ class StageCheckpoints:
         self.directory = Path(directory).absolute()
         # cleanup_tmp_directories: a save killed half-way leaves an uncommitted temporary folder
         # (never listed as a step); remove it when the next run opens the stage.
-        options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True,
-                                               enable_async_checkpointing=False,
-                                               cleanup_tmp_directories=True)
+        options = ocp.CheckpointManagerOptions(
+            max_to_keep=max_to_keep,
+            create=True,
+            enable_async_checkpointing=False,
+            cleanup_tmp_directories=True,
+        )
         self._manager = ocp.CheckpointManager(self.directory, options=options)
         remove_stale_temporaries(self.directory)  # e.g. a manifest whose write was killed
 
@@ -145,8 +156,12 @@ class StageCheckpoints:
         """
         if epoch in self._manager.all_steps():
             self._manager.delete(epoch)
-        self._manager.save(epoch, args=ocp.args.StandardSave(state), force=True,
-                           custom_metadata={_DIGEST_KEY: state_digest(state)})
+        self._manager.save(
+            epoch,
+            args=ocp.args.StandardSave(state),
+            force=True,
+            custom_metadata={_DIGEST_KEY: state_digest(state)},
+        )
         self._manager.wait_until_finished()
         step_dir = self.directory / str(epoch)
         write_json(step_dir / _MANIFEST, {"files": _file_manifest(step_dir)})
@@ -177,22 +192,32 @@ class StageCheckpoints:
                 state = self._manager.restore(step, args=ocp.args.StandardRestore(abstract))
                 expected = self._expected_digest(step)
                 if expected is not None and state_digest(state) != expected:
-                    raise ValueError("array contents do not match the checksum recorded at save time")
+                    raise ValueError(
+                        "array contents do not match the checksum recorded at save time"
+                    )
             except Exception as exc:  # orbax raises many types for damaged files
-                reason = f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+                reason = (
+                    f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+                )
                 reasons.append(reason)
                 if step != steps[0]:
-                    warnings.warn(f"{self.directory / str(step)}: checkpoint unreadable ({reason}); trying an "
-                                  "older one (this one will be replaced when training passes it again)",
-                                  RuntimeWarning, stacklevel=2)
+                    warnings.warn(
+                        f"{self.directory / str(step)}: checkpoint unreadable ({reason}); trying an "
+                        "older one (this one will be replaced when training passes it again)",
+                        RuntimeWarning,
+                        stacklevel=2,
+                    )
                 continue
             return step, state
         if reasons:
             _quiet_failed_reads()
         if steps:
-            raise WorkdirError(self.directory, f"none of its {len(steps)} checkpoints (epochs "
-                               f"{', '.join(map(str, steps))}) can be restored: they are damaged or were "
-                               f"written for a different model (newest: {reasons[0]}); use a new --workdir")
+            raise WorkdirError(
+                self.directory,
+                f"none of its {len(steps)} checkpoints (epochs "
+                f"{', '.join(map(str, steps))}) can be restored: they are damaged or were "
+                f"written for a different model (newest: {reasons[0]}); use a new --workdir",
+            )
         return None
 
     def close(self) -> None:

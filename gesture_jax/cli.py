@@ -3,6 +3,7 @@
 Errors a user can cause (bad file, bad flag, bad config) print one line
 ``error: <file>: <what is wrong>`` on stderr and exit with status 2, without a traceback.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -32,7 +33,7 @@ def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]
     while i < len(argv):
         arg = argv[i]
         if arg.startswith("--config."):
-            key, eq, value = arg[len("--config."):].partition("=")
+            key, eq, value = arg[len("--config.") :].partition("=")
             if not eq:
                 if i + 1 >= len(argv):
                     raise ConfigError(arg, "needs a value")
@@ -48,6 +49,7 @@ def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]
 def resolve_config(spec: str, overrides: dict[str, str]):
     """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides, validate, lock."""
     from gesture_jax import config as config_lib
+
     config = config_lib.load(spec)
     config_lib.apply_overrides(config, overrides)
     config_lib.validate(config)
@@ -57,19 +59,26 @@ def resolve_config(spec: str, overrides: dict[str, str]):
 
 def _cmd_synth(args) -> None:
     from gesture_jax import synthetic
+
     out = synthetic.write_corpus(args.out, utterances=args.utterances, seed=args.seed)
     print(f"wrote a synthetic corpus of {args.utterances} utterances to {out}")
 
 
 def _cmd_train(args) -> None:
-    config = resolve_config(args.config, args.overrides)  # before the heavy imports: bad flags fail fast
+    config = resolve_config(
+        args.config, args.overrides
+    )  # before the heavy imports: bad flags fail fast
     from gesture_jax import train
+
     train.fit(config, args.workdir)
-    print(f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in {args.workdir}")
+    print(
+        f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in {args.workdir}"
+    )
 
 
 def _cmd_evaluate(args) -> None:
     from gesture_jax import evaluate
+
     report = evaluate.evaluate(args.workdir)
     print(evaluate.markdown_table([report]))
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
@@ -77,19 +86,29 @@ def _cmd_evaluate(args) -> None:
 
 def _cmd_generate(args) -> None:
     from gesture_jax import generate
-    paths = generate.generate_files(args.workdir, args.audio, args.out, seed_index=args.seed_index,
-                                    smooth=args.smooth, video=not args.no_video, skeleton=args.skeleton)
+
+    paths = generate.generate_files(
+        args.workdir,
+        args.audio,
+        args.out,
+        seed_index=args.seed_index,
+        smooth=args.smooth,
+        video=not args.no_video,
+        skeleton=args.skeleton,
+    )
     for p in paths:
         print(f"wrote {p}")
 
 
 def _cmd_demo(args) -> None:
     from gesture_jax import demo
+
     demo.run(args.workdir, utterances=args.utterances, seeds=args.seeds)
 
 
 def _cmd_bench(args) -> None:
     from gesture_jax import bench
+
     bench.main(quick=args.quick, out=args.out)
 
 
@@ -103,8 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_cmd_synth)
 
-    p = sub.add_parser("train", help="train a config (N seeds together); resumes an existing workdir",
-                       epilog="Override any config field with --config.a.b=value.")
+    p = sub.add_parser(
+        "train",
+        help="train a config (N seeds together); resumes an existing workdir",
+        epilog="Override any config field with --config.a.b=value.",
+    )
     p.add_argument("--config", required=True, help="FILE.py:variant, e.g. configs/proposed.py:mfcc")
     p.add_argument("--workdir", required=True)
     p.set_defaults(func=_cmd_train)
@@ -118,10 +140,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--audio", required=True)
     p.add_argument("--out", required=True, help="output prefix")
     p.add_argument("--seed-index", type=int, default=0)
-    p.add_argument("--smooth", action="store_true", help="Savitzky–Golay smoothing (as the authors' demo)")
+    p.add_argument(
+        "--smooth", action="store_true", help="Savitzky–Golay smoothing (as the authors' demo)"
+    )
     p.add_argument("--no-video", action="store_true", help="skip the MP4")
-    p.add_argument("--skeleton", default=None,
-                   help="reference BVH for the .bvh output; refused unless it matches the training skeleton")
+    p.add_argument(
+        "--skeleton",
+        default=None,
+        help="reference BVH for the .bvh output; refused unless it matches the training skeleton",
+    )
     p.set_defaults(func=_cmd_generate)
 
     p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")
@@ -143,11 +170,16 @@ def main(argv: list[str] | None = None) -> int:
         argv, overrides = _split_config_overrides(argv)
         args = build_parser().parse_args(argv)
         if overrides and args.command != "train":
-            raise ConfigError(f"--config.{next(iter(overrides))}", f"config overrides only apply to train")
+            raise ConfigError(
+                f"--config.{next(iter(overrides))}", "config overrides only apply to train"
+            )
         args.overrides = overrides
         with warnings.catch_warnings():
             warnings.simplefilter("default")  # gesture-jax's own warnings: once per message
-            for developer_only in (DeprecationWarning, PendingDeprecationWarning):  # libraries' API notes
+            for developer_only in (
+                DeprecationWarning,
+                PendingDeprecationWarning,
+            ):  # libraries' API notes
                 warnings.simplefilter("ignore", developer_only)
             warnings.showwarning = _show_warning
             args.func(args)
@@ -160,7 +192,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("error: interrupted; rerun the same command to resume from the last checkpoint", file=sys.stderr)
+        print(
+            "error: interrupted; rerun the same command to resume from the last checkpoint",
+            file=sys.stderr,
+        )
         return 130
     return 0
 

@@ -7,6 +7,7 @@ values (the demo needs them on an installed package with no repository around).
 Sources: "paper" = Kucherenko et al. IVA 2019, Sec. 4; "code" = the authors' published code at its
 IVA'19 commit (see ``shared/reference/original-implementation.md``).
 """
+
 from __future__ import annotations
 
 import ast
@@ -18,8 +19,15 @@ import ml_collections
 
 from gesture_jax.errors import ConfigError
 
-FEATURE_KINDS = ("mfcc", "pros", "spectro", "mfcc_pros", "spectro_pros", "mfcc_spectro",
-                 "mfcc_spectro_pros")
+FEATURE_KINDS = (
+    "mfcc",
+    "pros",
+    "spectro",
+    "mfcc_pros",
+    "spectro_pros",
+    "mfcc_spectro",
+    "mfcc_spectro_pros",
+)
 VARIANTS = FEATURE_KINDS + ("iva19_code", "smoke")
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
@@ -34,84 +42,88 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     if model not in MODELS:
         raise ConfigError(None, f"unknown model {model!r} (valid: {', '.join(MODELS)})")
     if variant not in VARIANTS:
-        raise ConfigError(None, f"unknown config variant {variant!r} (valid: {', '.join(VARIANTS)})")
+        raise ConfigError(
+            None, f"unknown config variant {variant!r} (valid: {', '.join(VARIANTS)})"
+        )
     c = ml_collections.ConfigDict()
-    c.model = model                      # "proposed" (DAE + SpeechE) or "baseline" (speech → pos+vel)
-    c.seeds = 5                          # paper: mean ± std over five re-trainings, vmapped together
-    c.seed = 0                           # base PRNG seed; seed k uses fold_in(PRNGKey(seed), k)
-    c.checkpoint_every = 10              # epochs per compiled chunk and per checkpoint
+    c.model = model  # "proposed" (DAE + SpeechE) or "baseline" (speech → pos+vel)
+    c.seeds = 5  # paper: mean ± std over five re-trainings, vmapped together
+    c.seed = 0  # base PRNG seed; seed k uses fold_in(PRNGKey(seed), k)
+    c.checkpoint_every = 10  # epochs per compiled chunk and per checkpoint
 
     c.data = ml_collections.ConfigDict()
-    c.data.root = ""                     # dataset folder (required)
-    c.data.layout = "generic"            # generic (NAME.wav + NAME.bvh), takeuchi, trinity
-    c.data.split_file = ""               # JSON {"train","dev","test"} lists; "" → root/split.json or ratio split
-    c.data.dev_fraction = 0.1            # ratio split (generic/trinity without a split file)
-    c.data.test_fraction = 0.1           # ratio split
-    c.data.split_seed = 0                # ratio split shuffle seed
-    c.data.features = "mfcc"             # speech features (paper Table 1 rows)
-    c.data.faithful_mfcc = True          # reproduce the authors' python_speech_features quirks
-    c.data.augment_noise = False         # code: train audio duplicated with white noise (vol 0.01)
-    c.data.context = 30                  # paper: 30 past + current + 30 future frames = 61
+    c.data.root = ""  # dataset folder (required)
+    c.data.layout = "generic"  # generic (NAME.wav + NAME.bvh), takeuchi, trinity
+    c.data.split_file = ""  # JSON {"train","dev","test"} lists; "" → root/split.json or ratio split
+    c.data.dev_fraction = 0.1  # ratio split (generic/trinity without a split file)
+    c.data.test_fraction = 0.1  # ratio split
+    c.data.split_seed = 0  # ratio split shuffle seed
+    c.data.features = "mfcc"  # speech features (paper Table 1 rows)
+    c.data.faithful_mfcc = True  # reproduce the authors' python_speech_features quirks
+    c.data.augment_noise = False  # code: train audio duplicated with white noise (vol 0.01)
+    c.data.context = 30  # paper: 30 past + current + 30 future frames = 61
     # (the frame rate is not a field: features and motion are always at audio.FPS = 20, the paper's)
-    c.data.resample = "uniform"          # motion → 20 fps: uniform interpolation, or "delete" (code)
-    c.data.root_translation = False      # code: root translation ignored (root fixed at its offset)
-    c.data.workers = 0                   # feature-extraction worker processes (0 = in-process)
-    c.data.max_length_mismatch_s = 1.0   # warn when audio and motion lengths differ by more
+    c.data.resample = "uniform"  # motion → 20 fps: uniform interpolation, or "delete" (code)
+    c.data.root_translation = False  # code: root translation ignored (root fixed at its offset)
+    c.data.workers = 0  # feature-extraction worker processes (0 = in-process)
+    c.data.max_length_mismatch_s = 1.0  # warn when audio and motion lengths differ by more
 
     c.dae = ml_collections.ConfigDict()
-    c.dae.code_size = 325                # paper Sec. 4.2: 325 best on validation
-    c.dae.epochs = 20                    # paper
-    c.dae.batch_size = 128               # paper
-    c.dae.learning_rate = 1e-3           # paper
-    c.dae.noise_std = 0.05               # paper: × each feature's std
-    c.dae.noise_scope = "per_feature"    # paper: per feature; code: "global" (one scalar std)
-    c.dae.input_dropout = 0.0            # code: keep 0.9 on the input of both layers → 0.1
-    c.dae.init = "glorot"                # code: "iva19_code" = U(±2·sqrt(6/(fan_in+fan_out)))
-    c.dae.loss_units = "normalized"      # code: "denormalized" (MSE in cm after de-normalising)
-    c.dae.weight_decay = 0.0             # code: 0.5 · Σ‖W‖²/2 added to the loss
-    c.dae.adam_eps = 1e-7                # Keras Adam epsilon
+    c.dae.code_size = 325  # paper Sec. 4.2: 325 best on validation
+    c.dae.epochs = 20  # paper
+    c.dae.batch_size = 128  # paper
+    c.dae.learning_rate = 1e-3  # paper
+    c.dae.noise_std = 0.05  # paper: × each feature's std
+    c.dae.noise_scope = "per_feature"  # paper: per feature; code: "global" (one scalar std)
+    c.dae.input_dropout = 0.0  # code: keep 0.9 on the input of both layers → 0.1
+    c.dae.init = "glorot"  # code: "iva19_code" = U(±2·sqrt(6/(fan_in+fan_out)))
+    c.dae.loss_units = "normalized"  # code: "denormalized" (MSE in cm after de-normalising)
+    c.dae.weight_decay = 0.0  # code: 0.5 · Σ‖W‖²/2 added to the loss
+    c.dae.adam_eps = 1e-7  # Keras Adam epsilon
 
     c.speech = ml_collections.ConfigDict()
-    c.speech.hidden = 256                # paper: FC and GRU width 256
-    c.speech.dropout = 0.1               # paper
-    c.speech.gate = "sigmoid"            # Keras 2.3 GRU recurrent activation (2.2: "hard_sigmoid")
-    c.speech.epochs = 120                # paper
-    c.speech.batch_size = 2048           # paper
-    c.speech.learning_rate = 1e-3        # paper
-    c.speech.adam_eps = 1e-7             # Keras Adam epsilon
-    c.speech.use_best_dae = True         # encode targets with the best-validation DAE parameters
-    c.speech.normalize_targets = False   # baseline: regress normalised pos+vel (paper/code: raw cm)
+    c.speech.hidden = 256  # paper: FC and GRU width 256
+    c.speech.dropout = 0.1  # paper
+    c.speech.gate = "sigmoid"  # Keras 2.3 GRU recurrent activation (2.2: "hard_sigmoid")
+    c.speech.epochs = 120  # paper
+    c.speech.batch_size = 2048  # paper
+    c.speech.learning_rate = 1e-3  # paper
+    c.speech.adam_eps = 1e-7  # Keras Adam epsilon
+    c.speech.use_best_dae = True  # encode targets with the best-validation DAE parameters
+    c.speech.normalize_targets = False  # baseline: regress normalised pos+vel (paper/code: raw cm)
 
     c.eval = ml_collections.ConfigDict()
-    c.eval.use_best = True               # evaluate best-validation parameters (else the final ones)
-    c.eval.histogram_width = 0.05        # code: bins arange(0, 1 + w, w) cm/frame
-    c.eval.fgd_steps = 2000              # FGD feature extractor training steps
-    c.eval.batch_frames = 4096           # frames per inference batch
+    c.eval.use_best = True  # evaluate best-validation parameters (else the final ones)
+    c.eval.histogram_width = 0.05  # code: bins arange(0, 1 + w, w) cm/frame
+    c.eval.fgd_steps = 2000  # FGD feature extractor training steps
+    c.eval.batch_frames = 4096  # frames per inference batch
 
     if variant in FEATURE_KINDS:
         c.data.features = variant
     elif variant == "iva19_code":
         c.data.augment_noise = True
         c.data.resample = "delete"
-        c.speech.batch_size = 2056       # code
-        c.speech.epochs = 100            # code
-        c.dae.input_dropout = 0.1        # code: keep_prob 0.9
-        c.dae.noise_scope = "global"     # code
-        c.dae.init = "iva19_code"        # code
+        c.speech.batch_size = 2056  # code
+        c.speech.epochs = 100  # code
+        c.dae.input_dropout = 0.1  # code: keep_prob 0.9
+        c.dae.noise_scope = "global"  # code
+        c.dae.init = "iva19_code"  # code
         c.dae.loss_units = "denormalized"  # code
-        c.dae.weight_decay = 0.5         # code
-        c.dae.learning_rate = 1e-4       # code
-    elif variant == "smoke":             # CPU-minutes sizes for tests and the demo (not the paper's)
+        c.dae.weight_decay = 0.5  # code
+        c.dae.learning_rate = 1e-4  # code
+    elif variant == "smoke":  # CPU-minutes sizes for tests and the demo (not the paper's)
         c.seeds = 3
         c.checkpoint_every = 5
-        c.data.context = 15              # 31-frame windows: the synthetic motion leads speech by < 0.5 s
+        c.data.context = 15  # 31-frame windows: the synthetic motion leads speech by < 0.5 s
         c.dae.code_size = 40
         c.dae.epochs = 10
         c.dae.batch_size = 128
         c.speech.hidden = 32
         c.speech.epochs = 30
         c.speech.batch_size = 128
-        c.speech.normalize_targets = True  # raw-cm regression needs the paper's 120 epochs to converge
+        c.speech.normalize_targets = (
+            True  # raw-cm regression needs the paper's 120 epochs to converge
+        )
         c.eval.fgd_steps = 200
     return c
 
@@ -143,9 +155,13 @@ def load(spec: str) -> ml_collections.ConfigDict:
     except ConfigError as exc:
         raise ConfigError(path, exc.problem) from None
     except Exception as exc:  # e.g. a KeyError for an unknown variant in the user's own file
-        raise ConfigError(path, f"get_config({variant!r}) failed: {type(exc).__name__}: {exc}") from exc
+        raise ConfigError(
+            path, f"get_config({variant!r}) failed: {type(exc).__name__}: {exc}"
+        ) from exc
     if not isinstance(config, ml_collections.ConfigDict):
-        raise ConfigError(path, f"get_config() returned {type(config).__name__}, not an ml_collections.ConfigDict")
+        raise ConfigError(
+            path, f"get_config() returned {type(config).__name__}, not an ml_collections.ConfigDict"
+        )
     _check_keys(config, path)
     return config
 
@@ -155,9 +171,15 @@ def _check_keys(config: ml_collections.ConfigDict, path: str) -> None:
     model = config.get("model")
     if model not in MODELS:
         raise ConfigError(path, f"config.model must be one of {', '.join(MODELS)}, got {model!r}")
+
     def leaves(c, prefix=""):
         for k, v in c.items():
-            yield from leaves(v, f"{prefix}{k}.") if isinstance(v, ml_collections.ConfigDict) else [prefix + k]
+            yield from (
+                leaves(v, f"{prefix}{k}.")
+                if isinstance(v, ml_collections.ConfigDict)
+                else [prefix + k]
+            )
+
     have, want = set(leaves(config)), set(leaves(get_config(model)))
     if want - have:
         raise ConfigError(path, f"missing config fields: {', '.join(sorted(want - have)[:8])}")
@@ -200,9 +222,15 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: dict[str, str]
         parts = key.split(".")
         for i, part in enumerate(parts):
             if not isinstance(node, ml_collections.ConfigDict) or part not in node:
-                valid = ", ".join(sorted(node.keys())) if isinstance(node, ml_collections.ConfigDict) else ""
+                valid = (
+                    ", ".join(sorted(node.keys()))
+                    if isinstance(node, ml_collections.ConfigDict)
+                    else ""
+                )
                 where = ".".join(parts[: i + 1])
-                raise ConfigError(f"--config.{key}", f"unknown config key {where!r} (valid here: {valid})")
+                raise ConfigError(
+                    f"--config.{key}", f"unknown config key {where!r} (valid here: {valid})"
+                )
             if i < len(parts) - 1:
                 node = node[part]
         leaf = parts[-1]
@@ -214,6 +242,7 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: dict[str, str]
 
 def validate(config: ml_collections.ConfigDict) -> None:
     """Refuse impossible values with a ConfigError naming the key."""
+
     def need(ok: bool, key: str, what: str) -> None:
         if not ok:
             raise ConfigError(f"config.{key}", what)
@@ -228,18 +257,29 @@ def validate(config: ml_collections.ConfigDict) -> None:
     for key, value in floats(config):
         need(math.isfinite(value), key, f"must be finite, got {value}")
     need(config.model in MODELS, "model", f"must be one of {', '.join(MODELS)}")
-    need(config.data.max_length_mismatch_s >= 0, "data.max_length_mismatch_s", "must be non-negative")
+    need(
+        config.data.max_length_mismatch_s >= 0, "data.max_length_mismatch_s", "must be non-negative"
+    )
     need(config.seeds >= 1, "seeds", "must be at least 1")
     need(config.checkpoint_every >= 1, "checkpoint_every", "must be at least 1")
     need(config.data.layout in LAYOUTS, "data.layout", f"must be one of {', '.join(LAYOUTS)}")
-    need(config.data.features in FEATURE_KINDS, "data.features",
-         f"must be one of {', '.join(FEATURE_KINDS)}")
-    need(config.data.resample in ("uniform", "delete"), "data.resample", "must be uniform or delete")
+    need(
+        config.data.features in FEATURE_KINDS,
+        "data.features",
+        f"must be one of {', '.join(FEATURE_KINDS)}",
+    )
+    need(
+        config.data.resample in ("uniform", "delete"), "data.resample", "must be uniform or delete"
+    )
     need(config.data.context >= 0, "data.context", "must be non-negative")
     need(config.data.workers >= 0, "data.workers", "must be non-negative")
-    need(0 <= config.data.dev_fraction < 1 and 0 <= config.data.test_fraction < 1
-         and config.data.dev_fraction + config.data.test_fraction < 1,
-         "data.dev_fraction", "dev and test fractions must be in [0, 1) and sum below 1")
+    need(
+        0 <= config.data.dev_fraction < 1
+        and 0 <= config.data.test_fraction < 1
+        and config.data.dev_fraction + config.data.test_fraction < 1,
+        "data.dev_fraction",
+        "dev and test fractions must be in [0, 1) and sum below 1",
+    )
     for stage in ("dae", "speech"):
         group = config[stage]
         need(group.epochs >= 1, f"{stage}.epochs", "must be at least 1")
@@ -247,16 +287,25 @@ def validate(config: ml_collections.ConfigDict) -> None:
         need(group.learning_rate > 0, f"{stage}.learning_rate", "must be positive")
     need(config.dae.code_size >= 1, "dae.code_size", "must be at least 1")
     need(config.dae.noise_std >= 0, "dae.noise_std", "must be non-negative")
-    need(config.dae.noise_scope in ("per_feature", "global"), "dae.noise_scope",
-         "must be per_feature or global")
+    need(
+        config.dae.noise_scope in ("per_feature", "global"),
+        "dae.noise_scope",
+        "must be per_feature or global",
+    )
     need(config.dae.init in ("glorot", "iva19_code"), "dae.init", "must be glorot or iva19_code")
-    need(config.dae.loss_units in ("normalized", "denormalized"), "dae.loss_units",
-         "must be normalized or denormalized")
+    need(
+        config.dae.loss_units in ("normalized", "denormalized"),
+        "dae.loss_units",
+        "must be normalized or denormalized",
+    )
     need(0 <= config.dae.input_dropout < 1, "dae.input_dropout", "must be in [0, 1)")
     need(config.speech.hidden >= 1, "speech.hidden", "must be at least 1")
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")
-    need(config.speech.gate in ("sigmoid", "hard_sigmoid"), "speech.gate",
-         "must be sigmoid or hard_sigmoid")
+    need(
+        config.speech.gate in ("sigmoid", "hard_sigmoid"),
+        "speech.gate",
+        "must be sigmoid or hard_sigmoid",
+    )
     need(config.eval.histogram_width > 0, "eval.histogram_width", "must be positive")
     need(config.eval.fgd_steps >= 1, "eval.fgd_steps", "must be at least 1")
     need(config.eval.batch_frames >= 1, "eval.batch_frames", "must be at least 1")

@@ -6,6 +6,7 @@ A training example is one motion frame and the speech features of the 61 frames 
 array, and :func:`gather_windows` slices windows by start index inside jit. Memory therefore stays
 O(frames × dims) however large the corpus.
 """
+
 from __future__ import annotations
 
 import concurrent.futures
@@ -44,10 +45,15 @@ class Pair:
     @property
     def label(self) -> str:
         """Unique name within a split: the recording name, plus its segment if any."""
-        return self.name if self.segment is None else f"{self.name}[{self.segment[0]:g}s:{self.segment[1]:g}s]"
+        return (
+            self.name
+            if self.segment is None
+            else f"{self.name}[{self.segment[0]:g}s:{self.segment[1]:g}s]"
+        )
 
 
 # ----------------------------------------------------------------------------- layouts and splits
+
 
 def _resolve_inside(root: Path, relative: str, split_file: Path) -> Path:
     """A path from a split file, refused if it escapes the dataset root."""
@@ -59,8 +65,12 @@ def _resolve_inside(root: Path, relative: str, split_file: Path) -> Path:
 
 def _pairs_by_stem(audio_dir: Path, motion_dir: Path, pattern: str = r".+") -> list[Pair]:
     """Match ``NAME.wav`` (or .flac/.mp3) with ``NAME.bvh``; a file without its partner is an error."""
-    audio_files = {p.stem: p for ext in ("wav", "flac", "mp3") for p in audio_dir.glob(f"*.{ext}")
-                   if re.fullmatch(pattern, p.stem)}
+    audio_files = {
+        p.stem: p
+        for ext in ("wav", "flac", "mp3")
+        for p in audio_dir.glob(f"*.{ext}")
+        if re.fullmatch(pattern, p.stem)
+    }
     motion_files = {p.stem: p for p in motion_dir.glob("*.bvh") if re.fullmatch(pattern, p.stem)}
     for stem in sorted(set(audio_files) - set(motion_files)):
         raise DatasetError(audio_files[stem], f"has no motion file {stem}.bvh in {motion_dir}")
@@ -71,13 +81,21 @@ def _pairs_by_stem(audio_dir: Path, motion_dir: Path, pattern: str = r".+") -> l
 
 def _takeuchi_pairs(root: Path) -> list[Pair]:
     """``speech/audio{ID}.wav`` + ``motion/gesture{ID}.bvh`` (Takeuchi et al. 2017)."""
-    audio_files = {int(m.group(1)): p for p in (root / "speech").glob("audio*.wav")
-                   if (m := re.fullmatch(r"audio(\d+)", p.stem))}
-    motion_files = {int(m.group(1)): p for p in (root / "motion").glob("gesture*.bvh")
-                    if (m := re.fullmatch(r"gesture(\d+)", p.stem))}
+    audio_files = {
+        int(m.group(1)): p
+        for p in (root / "speech").glob("audio*.wav")
+        if (m := re.fullmatch(r"audio(\d+)", p.stem))
+    }
+    motion_files = {
+        int(m.group(1)): p
+        for p in (root / "motion").glob("gesture*.bvh")
+        if (m := re.fullmatch(r"gesture(\d+)", p.stem))
+    }
     for i in sorted(set(audio_files) ^ set(motion_files)):
         have = audio_files.get(i) or motion_files.get(i)
-        raise DatasetError(have, f"recording {i} has no {'motion' if i in audio_files else 'audio'} partner")
+        raise DatasetError(
+            have, f"recording {i} has no {'motion' if i in audio_files else 'audio'} partner"
+        )
     return [Pair(str(i), audio_files[i], motion_files[i]) for i in sorted(audio_files)]
 
 
@@ -132,11 +150,16 @@ def split(pairs: list[Pair], data_config, root: str | Path) -> dict[str, list[Pa
         if len(pairs) >= 3:
             n_test, n_dev = max(n_test, 1), max(n_dev, 1)
         shuffled = [pairs[i] for i in order]
-        out = {"test": shuffled[:n_test], "dev": shuffled[n_test:n_test + n_dev],
-               "train": shuffled[n_test + n_dev:]}
+        out = {
+            "test": shuffled[:n_test],
+            "dev": shuffled[n_test : n_test + n_dev],
+            "train": shuffled[n_test + n_dev :],
+        }
     for name in ("train",):
         if not out[name]:
-            raise DatasetError(split_file if split_file.is_file() else root, f"the {name} split is empty")
+            raise DatasetError(
+                split_file if split_file.is_file() else root, f"the {name} split is empty"
+            )
     return out
 
 
@@ -164,16 +187,28 @@ def _read_split_file(split_file: Path, pairs: list[Pair], root: Path) -> dict[st
     return out
 
 
-def _split_entry(split_file: Path, split_name: str, entry) -> tuple[str, tuple[float, float] | None]:
+def _split_entry(
+    split_file: Path, split_name: str, entry
+) -> tuple[str, tuple[float, float] | None]:
     """A split entry: ``"NAME"`` or ``{"name": "NAME", "start_s": a, "end_s": b}`` (a time segment)."""
     if isinstance(entry, str):
         return entry, None
-    if isinstance(entry, dict) and set(entry) == {"name", "start_s", "end_s"} and isinstance(entry["name"], str):
+    if (
+        isinstance(entry, dict)
+        and set(entry) == {"name", "start_s", "end_s"}
+        and isinstance(entry["name"], str)
+    ):
         start, end = entry["start_s"], entry["end_s"]
-        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (start, end)) and 0 <= start < end:
+        if (
+            all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in (start, end))
+            and 0 <= start < end
+        ):
             return entry["name"], (float(start), float(end))
-    raise DatasetError(split_file, f"{split_name} entry {entry!r} must be a name or "
-                                   '{"name": ..., "start_s": a, "end_s": b} with 0 <= a < b')
+    raise DatasetError(
+        split_file,
+        f"{split_name} entry {entry!r} must be a name or "
+        '{"name": ..., "start_s": a, "end_s": b} with 0 <= a < b',
+    )
 
 
 def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[str, np.ndarray]:
@@ -182,17 +217,26 @@ def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[st
         return item
     first, last = (int(round(t * fps)) for t in pair.segment)
     if last > len(item["speech"]) or last - first < 1:
-        raise DatasetError(pair.motion, f"segment {pair.segment[0]:g}–{pair.segment[1]:g} s lies outside "
-                                        f"the recording's {len(item['speech']) / fps:.2f} s")
+        raise DatasetError(
+            pair.motion,
+            f"segment {pair.segment[0]:g}–{pair.segment[1]:g} s lies outside "
+            f"the recording's {len(item['speech']) / fps:.2f} s",
+        )
     return {**item, "speech": item["speech"][first:last], "motion": item["motion"][first:last]}
 
 
 # ----------------------------------------------------------------------------- per-file features
 
+
 def _feature_settings(data_config) -> dict:
-    return {"features": data_config.features, "faithful_mfcc": bool(data_config.faithful_mfcc),
-            "fps": float(audio.FPS), "resample": data_config.resample,
-            "root_translation": bool(data_config.root_translation), "version": CACHE_VERSION}
+    return {
+        "features": data_config.features,
+        "faithful_mfcc": bool(data_config.faithful_mfcc),
+        "fps": float(audio.FPS),
+        "resample": data_config.resample,
+        "root_translation": bool(data_config.root_translation),
+        "version": CACHE_VERSION,
+    }
 
 
 def cache_key(pair: Pair, settings: dict, noise_seed: int | None) -> str:
@@ -213,22 +257,37 @@ def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[s
     signal, sr = audio.load(pair.audio)
     if noise_seed is not None:
         signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
-    speech = audio.features(signal, sr, settings["features"], faithful_mfcc=settings["faithful_mfcc"])
+    speech = audio.features(
+        signal, sr, settings["features"], faithful_mfcc=settings["faithful_mfcc"]
+    )
     silence = audio.silence(settings["features"], sr, faithful_mfcc=settings["faithful_mfcc"])
     clip = bvh.read(pair.motion)
-    moves = motion.clip_features(clip, fps=settings["fps"], root_translation=settings["root_translation"],
-                                 method=settings["resample"])
+    moves = motion.clip_features(
+        clip,
+        fps=settings["fps"],
+        root_translation=settings["root_translation"],
+        method=settings["resample"],
+    )
     n_speech, n_motion = len(speech), len(moves)
     shorter, longer = min(n_speech, n_motion), max(n_speech, n_motion)
     if shorter < 1:
-        raise DatasetError(pair.audio if n_speech < 1 else pair.motion, "too short: no complete 50 ms frame")
+        raise DatasetError(
+            pair.audio if n_speech < 1 else pair.motion, "too short: no complete 50 ms frame"
+        )
     if shorter < 0.5 * longer:
-        raise DatasetError(pair.motion, f"audio ({n_speech / settings['fps']:.2f} s) and motion "
-                                        f"({n_motion / settings['fps']:.2f} s) lengths differ too much")
-    return {"speech": speech[:shorter].astype(np.float32), "motion": moves[:shorter].astype(np.float32),
-            "silence": silence.astype(np.float32),
-            "mismatch_s": np.float64(abs(n_speech - n_motion) / settings["fps"]),
-            "joint_names": np.array(clip.joint_names), "parents": clip.parents}
+        raise DatasetError(
+            pair.motion,
+            f"audio ({n_speech / settings['fps']:.2f} s) and motion "
+            f"({n_motion / settings['fps']:.2f} s) lengths differ too much",
+        )
+    return {
+        "speech": speech[:shorter].astype(np.float32),
+        "motion": moves[:shorter].astype(np.float32),
+        "silence": silence.astype(np.float32),
+        "mismatch_s": np.float64(abs(n_speech - n_motion) / settings["fps"]),
+        "joint_names": np.array(clip.joint_names),
+        "parents": clip.parents,
+    }
 
 
 def _extract_cached(args) -> dict[str, np.ndarray]:
@@ -242,7 +301,13 @@ def _extract_cached(args) -> dict[str, np.ndarray]:
                 item = {k: f[k] for k in f.files}
             if set(item) == _ITEM_KEYS:
                 return item
-        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile):  # truncated, bad CRC, ...
+        except (
+            OSError,
+            ValueError,
+            EOFError,
+            KeyError,
+            zipfile.BadZipFile,
+        ):  # truncated, bad CRC, ...
             pass
         path.unlink(missing_ok=True)  # a damaged cache entry is recomputed, never trusted
     item = extract(pair, settings, noise_seed)
@@ -252,26 +317,41 @@ def _extract_cached(args) -> dict[str, np.ndarray]:
     return item
 
 
-def extract_all(jobs: list[tuple[Pair, int | None]], data_config, cache_dir: Path | None,
-                desc: str = "features") -> list[dict[str, np.ndarray]]:
+def extract_all(
+    jobs: list[tuple[Pair, int | None]], data_config, cache_dir: Path | None, desc: str = "features"
+) -> list[dict[str, np.ndarray]]:
     """Extract (or load cached) features for many recordings, in worker processes if configured."""
     settings = _feature_settings(data_config)
-    args = [(pair, settings, seed, None if cache_dir is None else str(cache_dir)) for pair, seed in jobs]
+    args = [
+        (pair, settings, seed, None if cache_dir is None else str(cache_dir)) for pair, seed in jobs
+    ]
     if data_config.workers > 0 and len(args) > 1:
         ctx = multiprocessing.get_context("spawn")
         with concurrent.futures.ProcessPoolExecutor(data_config.workers, mp_context=ctx) as pool:
-            items = list(tqdm(pool.map(_extract_cached, args), total=len(args), desc=desc, leave=False,
-                              disable=None))
+            items = list(
+                tqdm(
+                    pool.map(_extract_cached, args),
+                    total=len(args),
+                    desc=desc,
+                    leave=False,
+                    disable=None,
+                )
+            )
     else:  # disable=None: no progress bar when stderr is not a terminal (logs, the CLI's error line)
         items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False, disable=None)]
     for (pair, _), item in zip(jobs, items):
         if float(item["mismatch_s"]) > data_config.max_length_mismatch_s:
-            warnings.warn(f"{pair.motion}: audio and motion lengths differ by {float(item['mismatch_s']):.2f} s; "
-                          "cut to the shorter", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"{pair.motion}: audio and motion lengths differ by {float(item['mismatch_s']):.2f} s; "
+                "cut to the shorter",
+                RuntimeWarning,
+                stacklevel=2,
+            )
     return items
 
 
 # ----------------------------------------------------------------------------- windows
+
 
 @dataclasses.dataclass(frozen=True)
 class WindowedSet:
@@ -302,7 +382,9 @@ class WindowedSet:
         return [slice(int(e - n), int(e)) for e, n in zip(ends, self.lengths)]
 
 
-def build_windowed_set(names: list[str], items: list[dict[str, np.ndarray]], context: int) -> WindowedSet:
+def build_windowed_set(
+    names: list[str], items: list[dict[str, np.ndarray]], context: int
+) -> WindowedSet:
     """Pad each file with its silence vector, concatenate, and record one window start per frame."""
     padded_parts, starts, offset = [], [], 0
     for item in items:
@@ -317,7 +399,9 @@ def build_windowed_set(names: list[str], items: list[dict[str, np.ndarray]], con
         names=tuple(names),
         padded=np.concatenate(padded_parts) if padded_parts else np.zeros((0, dim), np.float32),
         starts=np.concatenate(starts).astype(np.int32) if starts else np.zeros((0,), np.int32),
-        motion=np.concatenate([i["motion"] for i in items]) if items else np.zeros((0, motion_dim), np.float32),
+        motion=np.concatenate([i["motion"] for i in items])
+        if items
+        else np.zeros((0, motion_dim), np.float32),
         lengths=np.array([len(i["speech"]) for i in items], dtype=np.int64),
         context=context,
     )
@@ -336,6 +420,7 @@ def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Arra
 
 
 # ----------------------------------------------------------------------------- the whole dataset
+
 
 @dataclasses.dataclass(frozen=True)
 class Dataset:
@@ -366,17 +451,27 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
         if not jobs:
             sets[name] = None
             continue
-        items = [_cut_segment(item, pair, data_config.fps) for (pair, _), item in
-                 zip(jobs, extract_all(jobs, data_config, cache_dir, desc=f"{name} features"))]
+        items = [
+            _cut_segment(item, pair, data_config.fps)
+            for (pair, _), item in zip(
+                jobs, extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
+            )
+        ]
         for (pair, _), item in zip(jobs, items):
             _check_skeleton(skeleton, pair, item, parts["train"][0].motion)
         sets[name] = build_windowed_set(names, items, data_config.context)
     train = sets["train"]
-    return Dataset(splits=sets, skeleton=skeleton, feature_dim=int(train.padded.shape[1]),
-                   motion_dim=int(train.motion.shape[1]))
+    return Dataset(
+        splits=sets,
+        skeleton=skeleton,
+        feature_dim=int(train.padded.shape[1]),
+        motion_dim=int(train.motion.shape[1]),
+    )
 
 
-def _check_skeleton(skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray], source: Path) -> None:
+def _check_skeleton(
+    skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray], source: Path
+) -> None:
     """Every recording must share the training skeleton (joint names and hierarchy)."""
     names, parents = [str(n) for n in item["joint_names"]], [int(p) for p in item["parents"]]
     ref_names, ref_parents = skeleton.joint_names, [int(p) for p in skeleton.parents]
@@ -384,14 +479,22 @@ def _check_skeleton(skeleton: bvh.Clip, pair: Pair, item: dict[str, np.ndarray],
         return
     if len(names) != len(ref_names):
         extra, missing = sorted(set(names) - set(ref_names)), sorted(set(ref_names) - set(names))
-        what = f"{len(names)} nodes instead of {len(ref_names)}" + (
-            f"; not in the training skeleton: {', '.join(extra[:5])}" if extra else "") + (
-            f"; missing: {', '.join(missing[:5])}" if missing else "")
+        what = (
+            f"{len(names)} nodes instead of {len(ref_names)}"
+            + (f"; not in the training skeleton: {', '.join(extra[:5])}" if extra else "")
+            + (f"; missing: {', '.join(missing[:5])}" if missing else "")
+        )
     else:
-        i = next(k for k in range(len(names)) if names[k] != ref_names[k] or parents[k] != ref_parents[k])
+        i = next(
+            k for k in range(len(names)) if names[k] != ref_names[k] or parents[k] != ref_parents[k]
+        )
         parent = lambda ns, ps: "(root)" if ps[i] < 0 else ns[ps[i]]
-        what = (f"node {i} is {names[i]!r} instead of {ref_names[i]!r}" if names[i] != ref_names[i] else
-                f"node {i} {names[i]!r} has parent {parent(names, parents)!r} instead of "
-                f"{parent(ref_names, ref_parents)!r}")
-    raise DatasetError(pair.motion, f"has a different skeleton from the first training file "
-                                    f"{source.name}: {what}")
+        what = (
+            f"node {i} is {names[i]!r} instead of {ref_names[i]!r}"
+            if names[i] != ref_names[i]
+            else f"node {i} {names[i]!r} has parent {parent(names, parents)!r} instead of "
+            f"{parent(ref_names, ref_parents)!r}"
+        )
+    raise DatasetError(
+        pair.motion, f"has a different skeleton from the first training file {source.name}: {what}"
+    )

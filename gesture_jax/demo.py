@@ -4,13 +4,15 @@ synthesise a corpus → train the proposed model and the baseline (several seeds
 evaluate both on the held-out split → generate BVH + MP4 for one held-out utterance → print the
 results table and the paths. Sized to finish in minutes on two CPU cores (the ``smoke`` config).
 """
+
 from __future__ import annotations
 
 import json
 import time
 from pathlib import Path
 
-from gesture_jax import config as config_lib, evaluate, generate, synthetic, train
+from gesture_jax import config as config_lib
+from gesture_jax import evaluate, generate, synthetic, train
 from gesture_jax.fileio import write_text
 
 DEMO_UTTERANCES = 30
@@ -34,8 +36,14 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     started = time.time()
     if not (corpus / "split.json").is_file():
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
-        synthetic.write_corpus(corpus, utterances=utterances, seed=0, min_seconds=3.0, max_seconds=5.0,
-                               test_fraction=0.2)
+        synthetic.write_corpus(
+            corpus,
+            utterances=utterances,
+            seed=0,
+            min_seconds=3.0,
+            max_seconds=5.0,
+            test_fraction=0.2,
+        )
     reports = []
     for model in ("proposed", "baseline"):
         work = root / model
@@ -51,7 +59,10 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     write_text(root / "results.md", table + "\n")
     print("\n" + table + "\n")
     print(f"[demo] finished in {time.time() - started:.0f} s")
-    for path in [root / "results.md", *(root / m / "eval" / "metrics.json" for m in ("proposed", "baseline")),
-                 *outputs]:
+    for path in [
+        root / "results.md",
+        *(root / m / "eval" / "metrics.json" for m in ("proposed", "baseline")),
+        *outputs,
+    ]:
         print(f"  {path}")
     return {"reports": reports, "outputs": outputs}

@@ -2,6 +2,7 @@
 
 ``str(err)`` is ``"<file>: <what is wrong>"``; the CLI prints ``error: <str(err)>`` and exits 2.
 """
+
 from __future__ import annotations
 
 import os

@@ -4,6 +4,7 @@ Writes ``W/eval/metrics.json`` (mean ± std over seeds, per seed, the static mea
 truth, histograms, Hellinger distances, FGD, beat alignment), ``W/eval/metrics.md`` and the
 speed / acceleration histogram plots of the paper's Fig. 4 (``W/eval/histograms.png``).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -11,7 +12,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gesture_jax import audio, data as data_lib, fgd as fgd_lib, metrics, motion
+from gesture_jax import audio, metrics, motion
+from gesture_jax import data as data_lib
+from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
 from gesture_jax.fileio import atomic_path, read_npy, write_json, write_text
 from gesture_jax.generate import Predictor
@@ -27,7 +30,7 @@ def file_features(ws: data_lib.WindowedSet) -> list[tuple[np.ndarray, np.ndarray
     out, offset = [], 0
     for n in ws.lengths:
         n = int(n)
-        out.append((ws.padded[offset + ws.context: offset + ws.context + n], ws.padded[offset]))
+        out.append((ws.padded[offset + ws.context : offset + ws.context + n], ws.padded[offset]))
         offset += n + 2 * ws.context
     return out
 
@@ -40,7 +43,9 @@ def _mean_std(rows: list[dict[str, float]]) -> tuple[dict, dict]:
     return mean, std
 
 
-def _group_histograms(pos_list, groups: dict[str, np.ndarray], kind: str, width: float) -> dict[str, np.ndarray]:
+def _group_histograms(
+    pos_list, groups: dict[str, np.ndarray], kind: str, width: float
+) -> dict[str, np.ndarray]:
     """Counts per bin summed over files and over each group's joints."""
     fn = metrics.speed_histogram if kind == "speed" else metrics.acceleration_histogram
     per_joint = sum(fn(p, width=width) for p in pos_list)
@@ -62,17 +67,29 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
     if test is None:
         raise DatasetError(config.data.root, "the test split is empty; nothing to evaluate")
     fps = float(audio.FPS)
-    predictor = Predictor(run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames))
+    predictor = Predictor(
+        run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames)
+    )
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
-    preds = [predictor.positions(speech, silence) for speech, silence in file_features(test)]  # (S, T, J, 3)
+    preds = [
+        predictor.positions(speech, silence) for speech, silence in file_features(test)
+    ]  # (S, T, J, 3)
     seeds = list(range(predictor.num_seeds))
-    per_seed = [metrics.evaluate_files(gts, [p[s] for p in preds], fps, names=list(test.names)) for s in seeds]
+    per_seed = [
+        metrics.evaluate_files(gts, [p[s] for p in preds], fps, names=list(test.names))
+        for s in seeds
+    ]
     mean, std = _mean_std(per_seed)
     mean_pose = read_npy(work.mean_pose)
     report = {
-        "model": config.model, "features": config.data.features, "seeds": seeds,
-        "units": dict(metrics.UNITS), "test_files": list(test.names),
-        "per_seed": per_seed, "mean": mean, "std": std,
+        "model": config.model,
+        "features": config.data.features,
+        "seeds": seeds,
+        "units": dict(metrics.UNITS),
+        "test_files": list(test.names),
+        "per_seed": per_seed,
+        "mean": mean,
+        "std": std,
         "static_mean_pose": metrics.evaluate_static(gts, mean_pose),
         "ground_truth": metrics.evaluate_motion(gts, fps),
     }
@@ -84,12 +101,19 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
     for kind in ("speed", "acceleration"):
         truth = _group_histograms(gts, groups, kind, width)
         generated = [_group_histograms([p[s] for p in preds], groups, kind, width) for s in seeds]
-        hist[kind] = {"ground_truth": {g: v.tolist() for g, v in truth.items()},
-                      "generated_mean": {g: np.mean([h[g] for h in generated], axis=0).tolist() for g in truth}}
+        hist[kind] = {
+            "ground_truth": {g: v.tolist() for g, v in truth.items()},
+            "generated_mean": {
+                g: np.mean([h[g] for h in generated], axis=0).tolist() for g in truth
+            },
+        }
         for g in truth:
             values = [metrics.hellinger(truth[g], h[g]) for h in generated if h[g].sum() > 0]
             if values:
-                hellinger[f"{kind}_{g}"] = {"mean": float(np.mean(values)), "std": float(np.std(values))}
+                hellinger[f"{kind}_{g}"] = {
+                    "mean": float(np.mean(values)),
+                    "std": float(np.std(values)),
+                }
     report["histograms"] = hist
     report["hellinger"] = hellinger
     if fgd:
@@ -105,21 +129,36 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
 
 def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
     """Feature-space FGD (extractor trained on the training motion, kept in W/eval) and raw FGD."""
-    train_pos = [motion.positions_from_features(train_set.motion[s]) for s in train_set.file_slices()]
+    train_pos = [
+        motion.positions_from_features(train_set.motion[s]) for s in train_set.file_slices()
+    ]
     directory = work.eval / "fgd"
     try:
         extractor = fgd_lib.FGDExtractor.load(directory)
     except Exception:  # absent or unusable: train afresh from the training split
-        extractor = fgd_lib.train_extractor(train_pos, jax.random.PRNGKey(config.seed), int(config.eval.fgd_steps))
+        extractor = fgd_lib.train_extractor(
+            train_pos, jax.random.PRNGKey(config.seed), int(config.eval.fgd_steps)
+        )
         extractor.save(directory)
     usable = [i for i, g in enumerate(gts) if len(g) >= extractor.n]
     if not usable:
         return {}
-    feature = [extractor.fgd([gts[i] for i in usable], [preds[i][s] for i in usable]) for s in seeds]
-    raw = [fgd_lib.raw_fgd([gts[i] for i in usable], [preds[i][s] for i in usable], n=extractor.n) for s in seeds]
-    return {"feature_space": {"mean": float(np.mean(feature)), "std": float(np.std(feature)), "per_seed": feature},
-            "raw": {"mean": float(np.mean(raw)), "std": float(np.std(raw)), "per_seed": raw},
-            "window": extractor.n}
+    feature = [
+        extractor.fgd([gts[i] for i in usable], [preds[i][s] for i in usable]) for s in seeds
+    ]
+    raw = [
+        fgd_lib.raw_fgd([gts[i] for i in usable], [preds[i][s] for i in usable], n=extractor.n)
+        for s in seeds
+    ]
+    return {
+        "feature_space": {
+            "mean": float(np.mean(feature)),
+            "std": float(np.std(feature)),
+            "per_seed": feature,
+        },
+        "raw": {"mean": float(np.mean(raw)), "std": float(np.std(raw)), "per_seed": raw},
+        "window": extractor.n,
+    }
 
 
 def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
@@ -130,15 +169,27 @@ def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
         signal, sr = audio.load(pairs[name].audio)
         if pairs[name].segment is not None:
             start, end = pairs[name].segment
-            signal = signal[int(round(start * sr)): int(round(end * sr))]
+            signal = signal[int(round(start * sr)) : int(round(end * sr))]
         onsets.append(metrics.audio_beats(signal, sr, preset="beat"))
     mean_speed = metrics.mean_joint_speed(gts, fps)
-    score = lambda pos_list: float(np.mean([metrics.beat_alignment(p, o, fps, preset="beat", mask=groups["all"],
-                                                                   mean_speed=mean_speed)
-                                            for p, o in zip(pos_list, onsets)]))
+    score = lambda pos_list: float(
+        np.mean(
+            [
+                metrics.beat_alignment(
+                    p, o, fps, preset="beat", mask=groups["all"], mean_speed=mean_speed
+                )
+                for p, o in zip(pos_list, onsets)
+            ]
+        )
+    )
     generated = [score([p[s] for p in preds]) for s in seeds]
-    return {"preset": "beat", "ground_truth": score(gts), "mean": float(np.mean(generated)),
-            "std": float(np.std(generated)), "per_seed": generated}
+    return {
+        "preset": "beat",
+        "ground_truth": score(gts),
+        "mean": float(np.mean(generated)),
+        "std": float(np.std(generated)),
+        "per_seed": generated,
+    }
 
 
 def markdown_table(reports: list[dict]) -> str:
@@ -147,7 +198,9 @@ def markdown_table(reports: list[dict]) -> str:
     lines = [head, "|---|---|---|---|---|---|---|"]
     for r in reports:
         cells = [f"{r['mean'][k]:.2f} ± {r['std'][k]:.2f}" for k in KEYS]
-        lines.append(f"| {r['model']} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |")
+        lines.append(
+            f"| {r['model']} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |"
+        )
     first = reports[0]
     s, g = first["static_mean_pose"], first["ground_truth"]
     lines.append(f"| static mean pose | – | – | {s['ape']:.2f} | {s['mae']:.2f} | 0 | 0 |")
@@ -158,6 +211,7 @@ def markdown_table(reports: list[dict]) -> str:
 def plot_histograms(path: Path, report: dict) -> None:
     """Speed histograms (relative frequency, cm/s) per joint group: generated vs ground truth."""
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -168,8 +222,10 @@ def plot_histograms(path: Path, report: dict) -> None:
     generated = report["histograms"]["speed"]["generated_mean"]
     fig, axes = plt.subplots(1, len(truth), figsize=(4.5 * len(truth), 3.2), squeeze=False)
     for ax, group in zip(axes[0], truth):
-        for label, counts, style in (("ground truth", truth[group], "k-"),
-                                     (f"{report['model']} ({report['features']})", generated[group], "C0--")):
+        for label, counts, style in (
+            ("ground truth", truth[group], "k-"),
+            (f"{report['model']} ({report['features']})", generated[group], "C0--"),
+        ):
             counts = np.asarray(counts, dtype=float)
             ax.plot(centres, 100 * counts / max(counts.sum(), 1), style, label=label)
         ax.set(title=f"speed: {group}", xlabel="speed (cm/s)", ylabel="relative frequency (%)")

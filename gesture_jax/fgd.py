@@ -9,6 +9,7 @@ Differences from GENEA's PyTorch extractor: no BatchNorm (features do not depend
 composition or a train/eval mode, and there are no running statistics to keep) and
 LeakyReLU(0.2) everywhere (the original's ``LeakyReLU(True)`` is a slope of 1, i.e. linear).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -16,8 +17,9 @@ import functools
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -113,13 +115,18 @@ def _all_windows(pos_list, n, stride) -> np.ndarray:
     return np.concatenate(wins, axis=0)
 
 
-def raw_fgd(gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray], n: int = 30,
-            stride: int | None = None) -> float:
+def raw_fgd(
+    gt_list: Sequence[np.ndarray],
+    pred_list: Sequence[np.ndarray],
+    n: int = 30,
+    stride: int | None = None,
+) -> float:
     """FGD on raw flattened windows (N, n·J·3) of positions (cm), no learned features."""
     a, b = _all_windows(gt_list, n, stride), _all_windows(pred_list, n, stride)
     if a.shape[2:] != b.shape[2:]:
-        raise BvhError(None, f"ground truth has {a.shape[2] // 3} joints, "
-                             f"predictions {b.shape[2] // 3}")
+        raise BvhError(
+            None, f"ground truth has {a.shape[2] // 3} joints, predictions {b.shape[2] // 3}"
+        )
     return frechet_distance_of_samples(a.reshape(len(a), -1), b.reshape(len(b), -1))
 
 
@@ -219,7 +226,7 @@ def _host_rng(key: jax.Array) -> np.random.Generator:
     return np.random.default_rng(np.asarray(data, dtype=np.uint32).ravel())
 
 
-def _init_params(model: "WindowAutoencoder", rng: np.random.Generator) -> dict:
+def _init_params(model: WindowAutoencoder, rng: np.random.Generator) -> dict:
     """PyTorch's default init (kernels U(±1/sqrt(fan_in)), zero biases), drawn on the host.
 
     Drawing with numpy avoids compiling threefry for every parameter shape, which took longer
@@ -263,15 +270,20 @@ class FGDExtractor:
         """(N, features_dim) float64 features of all windows of all sequences."""
         wins = _all_windows(pos_list, self.n, self.stride)
         if wins.shape[2] != self.mean.shape[0]:
-            raise BvhError(None, f"positions have {wins.shape[2] // 3} joints, the FGD extractor "
-                                 f"was trained on {self.mean.shape[0] // 3}")
+            raise BvhError(
+                None,
+                f"positions have {wins.shape[2] // 3} joints, the FGD extractor "
+                f"was trained on {self.mean.shape[0] // 3}",
+            )
         x = ((wins - self.mean) / self.std).astype(np.float32)
         pad = (-len(x)) % _CHUNK
         x = np.concatenate([x, np.zeros((pad, self.n, self.mean.shape[0]), np.float32)])
-        out = [np.asarray(_encode(self.params, x[i:i + _CHUNK], model=self.model))
-               for i in range(0, len(x), _CHUNK)]
+        out = [
+            np.asarray(_encode(self.params, x[i : i + _CHUNK], model=self.model))
+            for i in range(0, len(x), _CHUNK)
+        ]
         feats = np.concatenate(out) if out else np.zeros((0, self.features_dim), np.float32)
-        return feats[:len(x) - pad].astype(np.float64)
+        return feats[: len(x) - pad].astype(np.float64)
 
     def fgd(self, gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray]) -> float:
         """FGD between the feature distributions of ground-truth and predicted windows."""
@@ -288,13 +300,22 @@ class FGDExtractor:
             with open(tmp, "wb") as f:
                 np.savez(f, **arrays)
             digest = hashlib.sha256(tmp.read_bytes()).hexdigest()
-        write_json(directory / JSON_NAME, {
-            "format": _FORMAT, "version": _VERSION, "window": self.n, "stride": self.stride,
-            "joints": self.mean.shape[0] // 3, "features": self.features_dim,
-            "steps": int(len(self.losses)), "npz_sha256": digest})
+        write_json(
+            directory / JSON_NAME,
+            {
+                "format": _FORMAT,
+                "version": _VERSION,
+                "window": self.n,
+                "stride": self.stride,
+                "joints": self.mean.shape[0] // 3,
+                "features": self.features_dim,
+                "steps": int(len(self.losses)),
+                "npz_sha256": digest,
+            },
+        )
 
     @classmethod
-    def load(cls, directory: str | os.PathLike) -> "FGDExtractor":
+    def load(cls, directory: str | os.PathLike) -> FGDExtractor:
         """Read an extractor written by ``save``; a WorkdirError if missing or inconsistent."""
         directory = Path(directory)
         meta_path, npz_path = directory / JSON_NAME, directory / NPZ_NAME
@@ -314,22 +335,32 @@ class FGDExtractor:
             with np.load(npz_path, allow_pickle=False) as data:
                 arrays = {k: data[k] for k in data.files}
             params = traverse_util.unflatten_dict(
-                {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")},
-                sep="/")
+                {k[len("params/") :]: v for k, v in arrays.items() if k.startswith("params/")},
+                sep="/",
+            )
             ext = cls(params, arrays["mean"], arrays["std"], n, stride, feats, arrays["losses"])
         except (OSError, ValueError, KeyError) as err:
             raise WorkdirError(npz_path, f"unreadable FGD extractor ({err})") from None
-        expected = jax.eval_shape(ext.model.init, jax.random.key(0),
-                                  jnp.zeros((1, n, ext.mean.shape[0])))["params"]
+        expected = jax.eval_shape(
+            ext.model.init, jax.random.key(0), jnp.zeros((1, n, ext.mean.shape[0]))
+        )["params"]
         shapes = jax.tree.map(lambda a: (a.shape, str(a.dtype)), params)
         if shapes != jax.tree.map(lambda a: (a.shape, str(a.dtype)), expected):
             raise WorkdirError(npz_path, "parameters do not fit the described extractor")
         return ext
 
 
-def train_extractor(train_positions_list: Sequence[np.ndarray], key: jax.Array, steps: int, *,
-                    n: int = 30, stride: int | None = None, batch_size: int = 64,
-                    learning_rate: float = 5e-4, features: int = 32) -> FGDExtractor:
+def train_extractor(
+    train_positions_list: Sequence[np.ndarray],
+    key: jax.Array,
+    steps: int,
+    *,
+    n: int = 30,
+    stride: int | None = None,
+    batch_size: int = 64,
+    learning_rate: float = 5e-4,
+    features: int = 32,
+) -> FGDExtractor:
     """Train the FGD window autoencoder on training motion and return the extractor.
 
     Frames are z-normalised by the training statistics; each step draws ``batch_size`` windows
@@ -360,8 +391,9 @@ def train_extractor(train_positions_list: Sequence[np.ndarray], key: jax.Array, 
     for _ in range(int(steps)):
         picks = starts[rng.integers(0, len(starts), batch_size)]
         batch = data[picks[:, None] + np.arange(n)]
-        params, opt_state, loss = _train_step(params, opt_state, batch, model=model,
-                                              learning_rate=float(learning_rate))
+        params, opt_state, loss = _train_step(
+            params, opt_state, batch, model=model, learning_rate=float(learning_rate)
+        )
         losses.append(loss)
     losses = np.asarray(jax.device_get(losses), dtype=np.float32).reshape(-1)
     if not np.isfinite(losses).all():

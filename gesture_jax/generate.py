@@ -6,6 +6,7 @@ model), or the speech network's raw pos+vel output (the baseline). Sequences are
 length bucket so files of different lengths reuse a few compiled programs; in inference mode each
 window's output depends only on its own frames, so the padding never changes the kept frames.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -18,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
-from gesture_jax import audio, bvh, data as data_lib, kinematics, models, motion
+from gesture_jax import audio, bvh, kinematics, models, motion
+from gesture_jax import data as data_lib
 from gesture_jax.errors import AudioError, BvhError, ConfigError
 from gesture_jax.fileio import atomic_path, write_npy
 from gesture_jax.train import TrainedRun, dae_model, load_trained, speech_model
@@ -28,32 +30,52 @@ SMOOTH_WINDOW, SMOOTH_ORDER = 9, 3  # Savitzky–Golay: 9 frames (0.45 s at 20 f
 
 
 @functools.partial(jax.jit, static_argnames=("speech", "dae", "window", "batch_size"))
-def _predict_padded(speech: models.SpeechEncoder, dae: models.MotionAutoencoder | None, speech_vars,
-                    dae_vars, padded: jax.Array, window: int, batch_size: int) -> jax.Array:
+def _predict_padded(
+    speech: models.SpeechEncoder,
+    dae: models.MotionAutoencoder | None,
+    speech_vars,
+    dae_vars,
+    padded: jax.Array,
+    window: int,
+    batch_size: int,
+) -> jax.Array:
     """(S, …) stacked variables, (T + window − 1, D) padded features → (S, T, out) network outputs."""
+
     def one_seed(sv, dv):
         out = models.encode_sequence(speech, sv, padded, window=window, batch_size=batch_size)
         if dae is not None:
             out = dae.apply(dv, out, train=False, method=models.MotionAutoencoder.decode)
         return out
+
     return jax.vmap(one_seed)(speech_vars, dae_vars)
 
 
 class Predictor:
     """Batched inference for all (or some) seeds of a trained run."""
 
-    def __init__(self, run: TrainedRun, seed_indices: list[int] | None = None, use_best: bool = True,
-                 batch_size: int = 4096):
+    def __init__(
+        self,
+        run: TrainedRun,
+        seed_indices: list[int] | None = None,
+        use_best: bool = True,
+        batch_size: int = 4096,
+    ):
         self.run = run
-        take = (lambda tree: tree) if seed_indices is None else (
-            lambda tree: jax.tree_util.tree_map(lambda a: a[jnp.asarray(seed_indices)], tree))
+        take = (
+            (lambda tree: tree)
+            if seed_indices is None
+            else (lambda tree: jax.tree_util.tree_map(lambda a: a[jnp.asarray(seed_indices)], tree))
+        )
         proposed = run.config.model == "proposed"
         out_dim = run.config.dae.code_size if proposed else run.motion_dim
         self.speech = speech_model(run.config, out_dim)
         self.speech_vars = take(run.variables("speech", use_best))
         self.dae = dae_model(run.config) if proposed else None
-        self.dae_vars = take(run.variables("dae", use_best)) if proposed else jnp.zeros(
-            (jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0],))
+        self.dae_vars = (
+            take(run.variables("dae", use_best))
+            if proposed
+            else jnp.zeros((jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0],))
+        )
         self.context = int(run.config.data.context)
         self.batch_size = batch_size
 
@@ -67,8 +89,15 @@ class Predictor:
         bucket = -(-n // BUCKET) * BUCKET
         tail = np.repeat(np.asarray(silence, np.float32)[None], bucket - n, axis=0)
         padded = data_lib.pad_sequence(np.concatenate([speech, tail]), silence, self.context)
-        out = _predict_padded(self.speech, self.dae, self.speech_vars, self.dae_vars, jnp.asarray(padded),
-                              2 * self.context + 1, min(self.batch_size, bucket))
+        out = _predict_padded(
+            self.speech,
+            self.dae,
+            self.speech_vars,
+            self.dae_vars,
+            jnp.asarray(padded),
+            2 * self.context + 1,
+            min(self.batch_size, bucket),
+        )
         out = np.asarray(out)[:, :n]
         if self.run.norm is not None:
             out = self.run.norm.denormalize(out)
@@ -85,7 +114,9 @@ class Generator:
 
     def __init__(self, run: TrainedRun, seed_index: int = 0, use_best: bool = True):
         if not 0 <= seed_index < run.config.seeds:
-            raise ValueError(f"seed index {seed_index} out of range (the run has {run.config.seeds} seeds)")
+            raise ValueError(
+                f"seed index {seed_index} out of range (the run has {run.config.seeds} seeds)"
+            )
         self.run = run
         self.predictor = Predictor(run, [seed_index], use_best)
         self.kind = run.config.data.features
@@ -97,8 +128,10 @@ class Generator:
 
     def features(self, signal: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
         """Speech features and the silence vector of this run's kind at this sample rate."""
-        return (audio.features(signal, sr, self.kind, faithful_mfcc=self.faithful_mfcc),
-                audio.silence(self.kind, sr, faithful_mfcc=self.faithful_mfcc))
+        return (
+            audio.features(signal, sr, self.kind, faithful_mfcc=self.faithful_mfcc),
+            audio.silence(self.kind, sr, faithful_mfcc=self.faithful_mfcc),
+        )
 
     def __call__(self, signal: np.ndarray, sr: int) -> np.ndarray:
         """Mono speech (any rate) → (T, J, 3) float32 positions at 20 fps, T = one per 50 ms frame."""
@@ -111,8 +144,9 @@ def load(workdir: str | Path, seed_index: int = 0, use_best: bool = True) -> Gen
     return Generator(load_trained(workdir), seed_index, use_best)
 
 
-def smooth_positions(positions: np.ndarray, window: int = SMOOTH_WINDOW,
-                     order: int = SMOOTH_ORDER) -> np.ndarray:
+def smooth_positions(
+    positions: np.ndarray, window: int = SMOOTH_WINDOW, order: int = SMOOTH_ORDER
+) -> np.ndarray:
     """Savitzky–Golay smoothing along time (axis 0) of (T, J, 3) positions, same dtype.
 
     A cubic fitted over 9 frames (0.45 s at 20 fps), ``mode="interp"`` at the ends: the authors'
@@ -140,9 +174,16 @@ def check_skeleton(run: TrainedRun, clip: bvh.Clip, name: str | os.PathLike | No
         raise BvhError(name, f"skeleton differs from the training skeleton: {shown}")
 
 
-def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefix: str | os.PathLike, *,
-                   seed_index: int = 0, smooth: bool = False, video: bool = True,
-                   skeleton: str | os.PathLike | None = None) -> list[Path]:
+def generate_files(
+    workdir: str | Path,
+    audio_path: str | os.PathLike,
+    out_prefix: str | os.PathLike,
+    *,
+    seed_index: int = 0,
+    smooth: bool = False,
+    video: bool = True,
+    skeleton: str | os.PathLike | None = None,
+) -> list[Path]:
     """Speech file → ``PREFIX.npy``, ``PREFIX.bvh`` (and ``PREFIX.mp4``); returns the paths written.
 
     One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
@@ -169,12 +210,18 @@ def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefi
     signal, sr = audio.load(audio_path)
     frames = audio.n_frames(len(signal), sr)
     if frames == 0:
-        raise AudioError(audio_path, f"is {1000 * len(signal) / sr:.1f} ms long: shorter than one "
-                                     "50 ms frame, so there is no gesture frame to generate")
+        raise AudioError(
+            audio_path,
+            f"is {1000 * len(signal) / sr:.1f} ms long: shorter than one "
+            "50 ms frame, so there is no gesture frame to generate",
+        )
     run = load_trained(workdir)
     if not 0 <= seed_index < run.config.seeds:
-        raise ConfigError("--seed-index", f"{seed_index} is out of range: the run in {workdir} has "
-                                          f"{run.config.seeds} seeds (valid: 0 to {run.config.seeds - 1})")
+        raise ConfigError(
+            "--seed-index",
+            f"{seed_index} is out of range: the run in {workdir} has "
+            f"{run.config.seeds} seeds (valid: 0 to {run.config.seeds - 1})",
+        )
     template = run.skeleton
     if skeleton is not None:
         template = bvh.read(skeleton)
@@ -185,13 +232,22 @@ def generate_files(workdir: str | Path, audio_path: str | os.PathLike, out_prefi
         positions = smooth_positions(positions)
     clip = kinematics.solve_rotations(template, positions, frame_time=1.0 / generator.fps)
     prefix = os.fspath(out_prefix)
-    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")] + ([Path(prefix + ".mp4")] if video else [])
+    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")] + (
+        [Path(prefix + ".mp4")] if video else []
+    )
     with contextlib.ExitStack() as stack:
         tmp = [stack.enter_context(atomic_path(p)) for p in paths]
         write_npy(tmp[0], positions.astype(np.float32))
         bvh.write(clip, tmp[1])
         if video:
             from gesture_jax import render
-            render.render_video(positions, template.parents, generator.fps, (signal, sr), tmp[2],
-                                title=f"{Path(audio_path).name} (seed index {seed_index})")
+
+            render.render_video(
+                positions,
+                template.parents,
+                generator.fps,
+                (signal, sr),
+                tmp[2],
+                title=f"{Path(audio_path).name} (seed index {seed_index})",
+            )
     return paths

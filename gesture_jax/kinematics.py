@@ -15,6 +15,7 @@ Conventions (those of the BVH format and of the authors' code):
 
 Positions cover every node, End Sites included, in file order: (T, J, 3) float64.
 """
+
 from __future__ import annotations
 
 import warnings
@@ -87,7 +88,7 @@ def positions(clip: Clip, root_translation: bool = True) -> np.ndarray:
     """Global positions (T, J, 3) float64 of every joint and End Site, in file order."""
     _check_order(clip)
     chunks = [
-        _forward_chunk(clip, clip.values[s:s + _CHUNK], root_translation)
+        _forward_chunk(clip, clip.values[s : s + _CHUNK], root_translation)
         for s in range(0, clip.num_frames, _CHUNK)
     ]
     if not chunks:
@@ -146,7 +147,7 @@ def _matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
     order = axes + "".join(a for a in "XYZ" if a not in axes)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Gimbal lock")  # still a valid solution
-        angles = Rotation.from_matrix(local).as_euler(order, degrees=True)[:, :len(axes)]
+        angles = Rotation.from_matrix(local).as_euler(order, degrees=True)[:, : len(axes)]
     return np.unwrap(angles, period=360.0, axis=0)
 
 

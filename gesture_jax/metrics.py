@@ -5,10 +5,11 @@ GENEA's later scripts scale by the frame rate. Both are offered, with the units 
 Beat alignment follows the two community conventions (AIST++ and BEAT/EMAGE).
 FGD lives in ``gesture_jax.fgd``.
 """
+
 from __future__ import annotations
 
 import re
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 from scipy.signal import argrelextrema
@@ -99,8 +100,9 @@ def _histogram_range(width, fps, max_value) -> tuple[float, float]:
     return float(width), float(max_value)
 
 
-def histogram_edges(width: float | None = None, fps: float | None = None,
-                    max_value: float | None = None) -> np.ndarray:
+def histogram_edges(
+    width: float | None = None, fps: float | None = None, max_value: float | None = None
+) -> np.ndarray:
     """Bin edges 0, w, 2w, … up to ``max_value`` (``np.arange(0, max_value + w, w)`` without
     floating-point surprises).
 
@@ -114,12 +116,14 @@ def histogram_edges(width: float | None = None, fps: float | None = None,
 def _histogram(pos, n, width, fps, max_value) -> np.ndarray:
     values = _diff_norms(pos, n) * _scale(fps, n)
     edges = histogram_edges(width, fps, max_value)
-    return np.stack([np.histogram(values[:, j], bins=edges)[0] for j in range(values.shape[1])],
-                    axis=1)
+    return np.stack(
+        [np.histogram(values[:, j], bins=edges)[0] for j in range(values.shape[1])], axis=1
+    )
 
 
-def speed_histogram(pos, width: float | None = None, fps: float | None = None,
-                    max_value: float | None = None) -> np.ndarray:
+def speed_histogram(
+    pos, width: float | None = None, fps: float | None = None, max_value: float | None = None
+) -> np.ndarray:
     """(bins, J) per-joint counts of the speed ‖Δx‖ (cm/frame) or fps·‖Δx‖ (cm/s).
 
     Bins are ``histogram_edges(width, fps, max_value)`` (len(edges) − 1 bins, the last one closed);
@@ -128,8 +132,9 @@ def speed_histogram(pos, width: float | None = None, fps: float | None = None,
     return _histogram(pos, 1, width, fps, max_value)
 
 
-def acceleration_histogram(pos, width: float | None = None, fps: float | None = None,
-                           max_value: float | None = None) -> np.ndarray:
+def acceleration_histogram(
+    pos, width: float | None = None, fps: float | None = None, max_value: float | None = None
+) -> np.ndarray:
     """(bins, J) per-joint counts of ‖Δ²x‖ (cm/frame²) or fps²·‖Δ²x‖ (cm/s²), binned as
     ``speed_histogram``."""
     return _histogram(pos, 2, width, fps, max_value)
@@ -164,8 +169,9 @@ DEFAULT_JOINT_PATTERNS: dict[str, tuple[str, ...]] = {
 }
 
 
-def joint_groups(joint_names: Sequence[str], patterns: Mapping[str, str | Sequence[str]] | None = None
-                 ) -> dict[str, np.ndarray]:
+def joint_groups(
+    joint_names: Sequence[str], patterns: Mapping[str, str | Sequence[str]] | None = None
+) -> dict[str, np.ndarray]:
     """Joint indices by group name for any skeleton: "all", "hands", "shoulders", "arms".
 
     A group is defined by regexes (``re.search``) tried in order, the first one matching any name
@@ -203,12 +209,17 @@ def _mean_of(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _motion_row(pos, fps) -> dict[str, float]:
-    return {"acceleration": acceleration(pos), "jerk": jerk(pos),
-            "acceleration_fps": acceleration(pos, fps), "jerk_fps": jerk(pos, fps)}
+    return {
+        "acceleration": acceleration(pos),
+        "jerk": jerk(pos),
+        "acceleration_fps": acceleration(pos, fps),
+        "jerk_fps": jerk(pos, fps),
+    }
 
 
-def evaluate_motion(pos_list: Sequence[np.ndarray], fps: float = 20,
-                    names: Sequence[str] | None = None) -> dict[str, float]:
+def evaluate_motion(
+    pos_list: Sequence[np.ndarray], fps: float = 20, names: Sequence[str] | None = None
+) -> dict[str, float]:
     """Acceleration and jerk of sequences (e.g. the ground-truth row), files weighted equally:
     keys acceleration, jerk (per frame) and acceleration_fps, jerk_fps (per second)."""
     labels = _labels(len(pos_list), names)
@@ -221,14 +232,19 @@ def evaluate_motion(pos_list: Sequence[np.ndarray], fps: float = 20,
     return _mean_of(rows)
 
 
-def evaluate_files(gt_list: Sequence[np.ndarray], pred_list: Sequence[np.ndarray], fps: float = 20,
-                   names: Sequence[str] | None = None) -> dict[str, float]:
+def evaluate_files(
+    gt_list: Sequence[np.ndarray],
+    pred_list: Sequence[np.ndarray],
+    fps: float = 20,
+    names: Sequence[str] | None = None,
+) -> dict[str, float]:
     """Metrics of predictions against ground truth, each pair cut to its shorter length and files
     weighted equally: ape, mae (cm), acceleration, jerk (per frame, of the predictions) and
     acceleration_fps, jerk_fps (per second). ``names`` label files in errors."""
     if len(gt_list) != len(pred_list):
-        raise DatasetError(None, f"{len(gt_list)} ground-truth files but "
-                                 f"{len(pred_list)} predictions")
+        raise DatasetError(
+            None, f"{len(gt_list)} ground-truth files but {len(pred_list)} predictions"
+        )
     labels = _labels(len(gt_list), names)
     rows = []
     for i, (gt, pred, label) in enumerate(zip(gt_list, pred_list, labels)):
@@ -272,10 +288,22 @@ def evaluate_static(gt_list: Sequence[np.ndarray], mean_pose: np.ndarray) -> dic
 # BEAT 30 fps) in seconds, so they reproduce the published numbers there and keep their
 # physical meaning at other rates.
 BEAT_PRESETS: dict[str, dict] = {
-    "aist": {"direction": "motion", "per_joint": False, "order_s": 10 / 60, "sigma": 3 / 60,
-             "threshold": None, "trim": 0.0},
-    "beat": {"direction": "audio", "per_joint": True, "order_s": 7 / 30, "sigma": 0.3,
-             "threshold": 0.3, "trim": 2.0},
+    "aist": {
+        "direction": "motion",
+        "per_joint": False,
+        "order_s": 10 / 60,
+        "sigma": 3 / 60,
+        "threshold": None,
+        "trim": 0.0,
+    },
+    "beat": {
+        "direction": "audio",
+        "per_joint": True,
+        "order_s": 7 / 30,
+        "sigma": 0.3,
+        "threshold": 0.3,
+        "trim": 2.0,
+    },
 }
 
 
@@ -299,9 +327,17 @@ def mean_joint_speed(pos_list: Sequence[np.ndarray], fps: float) -> np.ndarray:
     return np.concatenate(speeds, axis=0).mean(axis=0)
 
 
-def kinematic_beats(pos, fps: float, order: int, *, per_joint: bool = False,
-                    threshold: float | None = None, mean_speed=None, mask=None,
-                    trim: float = 0.0) -> np.ndarray | list[np.ndarray]:
+def kinematic_beats(
+    pos,
+    fps: float,
+    order: int,
+    *,
+    per_joint: bool = False,
+    threshold: float | None = None,
+    mean_speed=None,
+    mask=None,
+    trim: float = 0.0,
+) -> np.ndarray | list[np.ndarray]:
     """Motion beats: frames (int, counted from the sequence start) of strict local minima
     (``argrelextrema(np.less, order)``) of a kinematic signal, first and last ``trim`` seconds cut.
 
@@ -315,8 +351,10 @@ def kinematic_beats(pos, fps: float, order: int, *, per_joint: bool = False,
     joints = _joint_index(mask, pos.shape[1])
     if per_joint:
         speed = _joint_speed(pos, fps)
-        norm = np.broadcast_to(speed.mean(axis=0) if mean_speed is None else
-                               np.asarray(mean_speed, dtype=np.float64), speed.shape[1:])
+        norm = np.broadcast_to(
+            speed.mean(axis=0) if mean_speed is None else np.asarray(mean_speed, dtype=np.float64),
+            speed.shape[1:],
+        )
         safe = np.where(norm > 0, norm, 1.0)
         signals = (speed / safe)[:, joints].T
     else:
@@ -326,7 +364,7 @@ def kinematic_beats(pos, fps: float, order: int, *, per_joint: bool = False,
     t0 = int(round(trim * fps))
     beats = []
     for sig in signals:
-        cut = sig[t0:len(sig) - t0]
+        cut = sig[t0 : len(sig) - t0]
         idx = argrelextrema(cut, np.less, order=order)[0] if len(cut) else np.zeros(0, np.int64)
         if threshold is not None:
             idx = idx[cut[idx] > threshold]
@@ -339,14 +377,25 @@ def _alignment(sources: np.ndarray, targets: np.ndarray, sigma: float) -> float:
     if not len(sources) or not len(targets):
         return 0.0
     dist = np.abs(sources[:, None] - targets[None, :]).min(axis=1)
-    return float(np.mean(np.exp(-dist**2 / (2 * sigma**2))))
+    return float(np.mean(np.exp(-(dist**2) / (2 * sigma**2))))
 
 
-def beat_alignment(motion_pos, audio_beats, fps: float, *, preset: str = "aist",
-                   beats_in: str = "seconds", direction: str | None = None,
-                   sigma: float | None = None, order: int | None = None,
-                   threshold: float | None = None, per_joint: bool | None = None,
-                   mean_speed=None, mask=None, trim: float | None = None) -> float:
+def beat_alignment(
+    motion_pos,
+    audio_beats,
+    fps: float,
+    *,
+    preset: str = "aist",
+    beats_in: str = "seconds",
+    direction: str | None = None,
+    sigma: float | None = None,
+    order: int | None = None,
+    threshold: float | None = None,
+    per_joint: bool | None = None,
+    mean_speed=None,
+    mask=None,
+    trim: float | None = None,
+) -> float:
     """Beat alignment score in [0, 1] between a motion and audio beats.
 
     preset "aist" (AIST++): motion beats = envelope minima, score = mean over motion beats of
@@ -374,8 +423,16 @@ def beat_alignment(motion_pos, audio_beats, fps: float, *, preset: str = "aist",
     trim = cfg["trim"] if trim is None else trim
 
     pos = _positions(motion_pos)
-    beats = kinematic_beats(pos, fps, order, per_joint=per_joint, threshold=threshold,
-                            mean_speed=mean_speed, mask=mask, trim=trim)
+    beats = kinematic_beats(
+        pos,
+        fps,
+        order,
+        per_joint=per_joint,
+        threshold=threshold,
+        mean_speed=mean_speed,
+        mask=mask,
+        trim=trim,
+    )
     motion = [b / fps for b in (beats if per_joint else [beats])]
     audio = np.asarray(audio_beats, dtype=np.float64).reshape(-1)
     if beats_in == "frames":
@@ -411,9 +468,16 @@ def audio_beats(signal, sr: float, preset: str = "beat") -> np.ndarray:
         y = librosa.resample(y, orig_sr=sr, target_sr=target)
     env = librosa.onset.onset_strength(y=y, sr=target, hop_length=512)
     if preset == "beat":
-        return librosa.onset.onset_detect(onset_envelope=env, sr=target, hop_length=512,
-                                          units="time")
+        return librosa.onset.onset_detect(
+            onset_envelope=env, sr=target, hop_length=512, units="time"
+        )
     start_bpm = float(librosa.feature.tempo(onset_envelope=env, sr=target, hop_length=512)[0])
-    _, beats = librosa.beat.beat_track(onset_envelope=env, sr=target, hop_length=512,
-                                       start_bpm=start_bpm, tightness=100, units="time")
+    _, beats = librosa.beat.beat_track(
+        onset_envelope=env,
+        sr=target,
+        hop_length=512,
+        start_bpm=start_bpm,
+        tightness=100,
+        units="time",
+    )
     return np.asarray(beats, dtype=np.float64)

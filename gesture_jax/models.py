@@ -10,10 +10,12 @@ The GRU's input projection is split from its recurrence, so at inference the per
 the projection run once per frame of a sequence and only the recurrence runs per 61-frame window
 (``SpeechEncoder.frame_projections``, ``SpeechEncoder.from_projections``, ``encode_sequence``).
 """
+
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +54,9 @@ def _unrolled_threefry_on_cpu() -> bool:
     if lowering is None or primitive is None:
         return False
     try:
-        rule = mlir.lower_fun(functools.partial(lowering, use_rolled_loops=False), multiple_results=True)
+        rule = mlir.lower_fun(
+            functools.partial(lowering, use_rolled_loops=False), multiple_results=True
+        )
         mlir.register_lowering(primitive, rule, platform="cpu", inline=False)
     except (TypeError, ValueError):
         return False
@@ -79,8 +83,9 @@ def recurrent_activation(gate: str) -> Callable[[Array], Array]:
     raise ValueError(f"unknown GRU gate {gate!r} (valid: {', '.join(GATES)})")
 
 
-def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
-                   gate: str = "sigmoid") -> Array:
+def keras_gru_step(
+    recurrent_kernel: Array, h: Array, x_proj: Array, gate: str = "sigmoid"
+) -> Array:
     """One Keras GRU step (``reset_after=False``) from a precomputed input projection.
 
     ``x_proj`` = x W + b, laid out [z | r | h̃] like the Keras kernel (…, 3H); ``recurrent_kernel``
@@ -92,16 +97,18 @@ def keras_gru_step(recurrent_kernel: Array, h: Array, x_proj: Array,
 def _kernel_blocks(u: Array) -> tuple[Array, Array]:
     """U (H, 3H) → its [z | r] (H, 2H) and h̃ (H, H) blocks."""
     n = u.shape[0]
-    return u[:, :2 * n], u[:, 2 * n:]
+    return u[:, : 2 * n], u[:, 2 * n :]
 
 
 def _gate_parts(x_proj: Array) -> tuple[Array, Array, Array]:
     """Input projections (…, 3H) → their z, r and h̃ parts, (…, H) each."""
     n = x_proj.shape[-1] // 3
-    return x_proj[..., :n], x_proj[..., n:2 * n], x_proj[..., 2 * n:]
+    return x_proj[..., :n], x_proj[..., n : 2 * n], x_proj[..., 2 * n :]
 
 
-def _gru_step(u_zr: Array, u_h: Array, h: Array, x_parts: tuple[Array, Array, Array], gate: str) -> Array:
+def _gru_step(
+    u_zr: Array, u_h: Array, h: Array, x_parts: tuple[Array, Array, Array], gate: str
+) -> Array:
     """:func:`keras_gru_step` with U as its [z | r] (H, 2H) and h̃ (H, H) blocks and the input
     projection as its three (…, H) parts."""
     act = recurrent_activation(gate)
@@ -133,15 +140,24 @@ class KerasGRU(nn.Module):
 
     features: int
     gate: str = "sigmoid"
-    dtype: Optional[Dtype] = None
+    dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
 
     def setup(self):
         recurrent_activation(self.gate)  # validate the name early
-        self.input = nn.Dense(3 * self.features, kernel_init=glorot_uniform, bias_init=zeros,
-                              dtype=self.dtype, param_dtype=self.param_dtype)
-        self.recurrent_kernel = self.param("recurrent_kernel", nn.initializers.orthogonal(),
-                                           (self.features, 3 * self.features), self.param_dtype)
+        self.input = nn.Dense(
+            3 * self.features,
+            kernel_init=glorot_uniform,
+            bias_init=zeros,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+        )
+        self.recurrent_kernel = self.param(
+            "recurrent_kernel",
+            nn.initializers.orthogonal(),
+            (self.features, 3 * self.features),
+            self.param_dtype,
+        )
 
     def project(self, x: Array) -> Array:
         """Input projection x W + b for every frame at once: (…, D) → (…, 3H)."""
@@ -160,7 +176,9 @@ class KerasGRU(nn.Module):
         # Both are split into their gate blocks once, outside the loop: U, so that the backward
         # pass accumulates the blocks' gradients directly instead of padding each step's slice
         # gradient to (H, 3H); the projections, so that each step reads contiguous (B, H) blocks.
-        (_, _, h_last), _ = jax.lax.scan(_SCAN_STEPS[self.gate], (*_kernel_blocks(u), h0), _gate_parts(xs))
+        (_, _, h_last), _ = jax.lax.scan(
+            _SCAN_STEPS[self.gate], (*_kernel_blocks(u), h0), _gate_parts(xs)
+        )
         return h_last
 
     def recur_windows(self, frame_proj: Array, starts: Array, window: int) -> Array:
@@ -181,7 +199,9 @@ class KerasGRU(nn.Module):
             return (u_zr, u_h, _gru_step(u_zr, u_h, h, tuple(p[rows] for p in parts), gate)), None
 
         h0 = jnp.zeros(starts.shape + (self.features,), dtype)
-        (_, _, h_last), _ = jax.lax.scan(step, (*_kernel_blocks(u), h0), jnp.arange(window, dtype=starts.dtype))
+        (_, _, h_last), _ = jax.lax.scan(
+            step, (*_kernel_blocks(u), h0), jnp.arange(window, dtype=starts.dtype)
+        )
         return h_last
 
     def __call__(self, x: Array) -> Array:
@@ -201,17 +221,24 @@ class SpeechEncoder(nn.Module):
     hidden: int = 256
     dropout: float = 0.1
     gate: str = "sigmoid"
-    dtype: Optional[Dtype] = None
+    dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
 
     def setup(self):
         def dense(features, use_bias=True):
-            return nn.Dense(features, use_bias=use_bias, kernel_init=glorot_uniform, bias_init=zeros,
-                            dtype=self.dtype, param_dtype=self.param_dtype)
+            return nn.Dense(
+                features,
+                use_bias=use_bias,
+                kernel_init=glorot_uniform,
+                bias_init=zeros,
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+            )
 
         def batch_norm():
-            return nn.BatchNorm(momentum=0.99, epsilon=1e-3, dtype=self.dtype,
-                                param_dtype=self.param_dtype)
+            return nn.BatchNorm(
+                momentum=0.99, epsilon=1e-3, dtype=self.dtype, param_dtype=self.param_dtype
+            )
 
         # No bias before BatchNorm (Keras has one): BN cancels it, so its gradient is zero up to
         # rounding and Adam would turn that rounding noise into ±learning-rate steps.
@@ -228,8 +255,9 @@ class SpeechEncoder(nn.Module):
         if not time_major or not train or self.dropout == 0.0 or self.dropout == 1.0:
             return self.drop(x, deterministic=not train)
         keep = 1.0 - self.dropout
-        mask = jax.random.bernoulli(self.drop.make_rng("dropout"), p=keep,
-                                    shape=(x.shape[1], x.shape[0]) + x.shape[2:])
+        mask = jax.random.bernoulli(
+            self.drop.make_rng("dropout"), p=keep, shape=(x.shape[1], x.shape[0]) + x.shape[2:]
+        )
         return jax.lax.select(jnp.swapaxes(mask, 0, 1), x / keep, jnp.zeros_like(x))
 
     def _project(self, x: Array, train: bool, time_major: bool = False) -> Array:
@@ -248,13 +276,16 @@ class SpeechEncoder(nn.Module):
         """Inference-mode projections of single frames: (T, D) → (T, 3H), one per frame."""
         return self._project(frames, train=False)
 
-    def from_projections(self, proj_windows: Array, train: bool = False,
-                         time_major: bool = False) -> Array:
+    def from_projections(
+        self, proj_windows: Array, train: bool = False, time_major: bool = False
+    ) -> Array:
         """GRU recurrence and output head on projected windows: (B, 61, 3H) → (B, out_dim)
         (``time_major``: (61, B, 3H))."""
         return self._head(self.gru.recur(proj_windows, time_major=time_major), train)
 
-    def from_frame_projections(self, frame_proj: Array, starts: Array, window: int = WINDOW) -> Array:
+    def from_frame_projections(
+        self, frame_proj: Array, starts: Array, window: int = WINDOW
+    ) -> Array:
         """Inference outputs of the windows ``frame_proj[s : s + window]``, s in ``starts``:
         (T, 3H) frame projections, (B,) starts → (B, out_dim) (see ``KerasGRU.recur_windows``)."""
         return self._head(self.gru.recur_windows(frame_proj, starts, window), train=False)
@@ -271,8 +302,14 @@ class SpeechEncoder(nn.Module):
         return self.from_projections(proj, train=train, time_major=True)
 
 
-def encode_sequence(model: SpeechEncoder, variables, padded_frames: Array, *,
-                    window: int = WINDOW, batch_size: Optional[int] = None) -> Array:
+def encode_sequence(
+    model: SpeechEncoder,
+    variables,
+    padded_frames: Array,
+    *,
+    window: int = WINDOW,
+    batch_size: int | None = None,
+) -> Array:
     """Inference outputs for every window of a padded sequence: (T + window − 1, D) → (T, out_dim).
 
     Window t covers padded frames t … t + window − 1. Frame projections are computed once per
@@ -301,11 +338,11 @@ class _DropoutTanhDense(nn.Module):
 
     rate: float
     kernel_init: Callable
-    dtype: Optional[Dtype] = None
+    dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, x: Array, train: bool, features: Optional[int] = None) -> Array:
+    def __call__(self, x: Array, train: bool, features: int | None = None) -> Array:
         if features is None:
             if not self.has_variable("params", "kernel"):
                 raise ValueError("MotionAutoencoder.decode needs out_dim (or initialised params)")
@@ -328,20 +365,25 @@ class MotionAutoencoder(nn.Module):
     """
 
     code_size: int
-    out_dim: Optional[int] = None
+    out_dim: int | None = None
     input_dropout: float = 0.0
     init_scheme: str = "glorot"
-    dtype: Optional[Dtype] = None
+    dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
 
     def setup(self):
         if self.init_scheme not in DAE_INITS:
-            raise ValueError(f"unknown DAE init_scheme {self.init_scheme!r} "
-                             f"(valid: {', '.join(DAE_INITS)})")
+            raise ValueError(
+                f"unknown DAE init_scheme {self.init_scheme!r} (valid: {', '.join(DAE_INITS)})"
+            )
         scale = 1.0 if self.init_scheme == "glorot" else 4.0  # limit √(3·scale / fan_avg)
         kernel_init = nn.initializers.variance_scaling(scale, "fan_avg", "uniform")
-        layer = dict(rate=self.input_dropout, kernel_init=kernel_init, dtype=self.dtype,
-                     param_dtype=self.param_dtype)
+        layer = dict(
+            rate=self.input_dropout,
+            kernel_init=kernel_init,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+        )
         self.motion_e = _DropoutTanhDense(**layer)
         self.motion_d = _DropoutTanhDense(**layer)
 
@@ -361,6 +403,9 @@ class MotionAutoencoder(nn.Module):
 def kernel_l2(params) -> Array:
     """Σ ‖W‖² / 2 over every leaf named "kernel" (the authors' DAE weight regulariser)."""
     leaves = jax.tree_util.tree_flatten_with_path(params)[0]
-    terms = [jnp.sum(jnp.square(leaf)) / 2 for path, leaf in leaves
-             if getattr(path[-1], "key", None) == "kernel"]
+    terms = [
+        jnp.sum(jnp.square(leaf)) / 2
+        for path, leaf in leaves
+        if getattr(path[-1], "key", None) == "kernel"
+    ]
     return sum(terms, jnp.zeros(()))

@@ -3,6 +3,7 @@
 Features follow the authors' code: per joint ``[x, y, z, vx, vy, vz]`` interleaved, velocities
 per frame (``vel[t] = pos[t] - pos[t-1]``, ``vel[0] = 0``), so 64 nodes give 384 dimensions.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -27,7 +28,9 @@ def _is_rate(fps: float, rate: float) -> bool:
     return abs(fps - rate) <= 1e-3 * rate
 
 
-def resample(x: np.ndarray, fps_in: float, fps_out: float = 20.0, method: str = "uniform") -> np.ndarray:
+def resample(
+    x: np.ndarray, fps_in: float, fps_out: float = 20.0, method: str = "uniform"
+) -> np.ndarray:
     """Resample frames (axis 0 of ``x``, e.g. (T, J, 3) or (T, D)) from ``fps_in`` to ``fps_out``.
 
     ``"uniform"``: linear interpolation at t = k / fps_out for every k with t ≤ the last frame's
@@ -39,8 +42,10 @@ def resample(x: np.ndarray, fps_in: float, fps_out: float = 20.0, method: str = 
     fps_in, fps_out = _check_fps("fps_in", fps_in), _check_fps("fps_out", fps_out)
     if method == "delete":
         if not _is_rate(fps_out, 20.0) or not any(_is_rate(fps_in, r) for r in _DELETION_RATES):
-            raise ValueError(f"frame deletion supports only 20, 24 or 100 fps to 20 fps, "
-                             f"got {fps_in:g} -> {fps_out:g} fps (use method='uniform')")
+            raise ValueError(
+                f"frame deletion supports only 20, 24 or 100 fps to 20 fps, "
+                f"got {fps_in:g} -> {fps_out:g} fps (use method='uniform')"
+            )
         if _is_rate(fps_in, 24.0):
             return x[np.arange(x.shape[0]) % 6 != 5]
         if _is_rate(fps_in, 100.0):
@@ -82,7 +87,9 @@ def positions_from_features(feat: np.ndarray) -> np.ndarray:
     """Features (..., J*6) → positions (..., J, 3), dropping the velocities."""
     feat = np.asarray(feat)
     if feat.ndim < 1 or feat.shape[-1] % 6:
-        raise ValueError(f"feature size must be a multiple of 6 (x, y, z, vx, vy, vz), got {feat.shape}")
+        raise ValueError(
+            f"feature size must be a multiple of 6 (x, y, z, vx, vy, vz), got {feat.shape}"
+        )
     return feat.reshape(feat.shape[:-1] + (feat.shape[-1] // 6, 6))[..., :3].copy()
 
 
@@ -101,13 +108,14 @@ class NormStats:
         mean = np.asarray(self.mean, dtype=np.float64)
         max_abs = np.asarray(self.max_abs, dtype=np.float64)
         if mean.ndim != 1 or mean.shape != max_abs.shape:
-            raise ValueError(f"mean and max_abs must be matching vectors, "
-                             f"got {mean.shape} and {max_abs.shape}")
+            raise ValueError(
+                f"mean and max_abs must be matching vectors, got {mean.shape} and {max_abs.shape}"
+            )
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "max_abs", max_abs)
 
     @classmethod
-    def fit(cls, y: np.ndarray) -> "NormStats":
+    def fit(cls, y: np.ndarray) -> NormStats:
         """Statistics of training features ``y`` (N, D)."""
         y = np.asarray(y, dtype=np.float64)
         if y.ndim != 2 or y.shape[0] == 0:
@@ -133,14 +141,17 @@ class NormStats:
         return {"mean": self.mean.tolist(), "max_abs": self.max_abs.tolist()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "NormStats":
+    def from_dict(cls, d: dict) -> NormStats:
         """Inverse of ``to_dict``."""
-        return cls(mean=np.asarray(d["mean"], dtype=np.float64),
-                   max_abs=np.asarray(d["max_abs"], dtype=np.float64))
+        return cls(
+            mean=np.asarray(d["mean"], dtype=np.float64),
+            max_abs=np.asarray(d["max_abs"], dtype=np.float64),
+        )
 
 
-def clip_features(clip: Clip, fps: float = 20.0, root_translation: bool = False,
-                  method: str = "uniform") -> np.ndarray:
+def clip_features(
+    clip: Clip, fps: float = 20.0, root_translation: bool = False, method: str = "uniform"
+) -> np.ndarray:
     """BVH clip → (T, J*6) float32 features at ``fps``: FK → resample → positions + velocities."""
     pos = kinematics.positions(clip, root_translation=root_translation)
     return to_features(resample(pos, clip.fps, fps, method=method)).astype(np.float32)

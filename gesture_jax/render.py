@@ -9,6 +9,7 @@ exactly ``T`` frames at ``fps``; the audio track is the whole signal, so for gen
 (one frame per complete 50 ms) the durations differ by less than one frame (``-shortest`` is
 not used: nothing is cut). About 90–150 frames/s at 640×360 on two busy CPU cores.
 """
+
 from __future__ import annotations
 
 import os
@@ -55,8 +56,14 @@ class _Figure:
     """One reused figure with two views; ``frame(t)`` draws frame t and returns the (H, W, 4) RGBA
     canvas buffer (a view, valid until the next call)."""
 
-    def __init__(self, pos: np.ndarray, parents: np.ndarray, fps: float, size: tuple[int, int],
-                 title: str | None):
+    def __init__(
+        self,
+        pos: np.ndarray,
+        parents: np.ndarray,
+        fps: float,
+        size: tuple[int, int],
+        title: str | None,
+    ):
         self.pos, self.fps = pos, fps
         self.bones = np.array([(j, p) for j, p in enumerate(parents) if p >= 0], dtype=np.int64)
         width, height = size
@@ -112,9 +119,17 @@ def _speech(speech) -> tuple[np.ndarray, int]:
     return audio.check_signal(signal, sr, name="speech")
 
 
-def render_video(positions, parents, fps: float, speech, out_path: str | os.PathLike, *,
-                 title: str | None = None, size: tuple[int, int] = (640, 360),
-                 crf: int = 23) -> Path:
+def render_video(
+    positions,
+    parents,
+    fps: float,
+    speech,
+    out_path: str | os.PathLike,
+    *,
+    title: str | None = None,
+    size: tuple[int, int] = (640, 360),
+    crf: int = 23,
+) -> Path:
     """Write a stick-figure MP4 of ``positions`` (T, J, 3) with ``speech`` as its audio; return the path.
 
     ``parents`` (J,) gives each joint's parent (−1 for the root); ``speech`` is an audio file path
@@ -135,11 +150,45 @@ def render_video(positions, parents, fps: float, speech, out_path: str | os.Path
         with tempfile.TemporaryDirectory() as tmpdir, atomic_path(out_path) as tmp:
             wav = Path(tmpdir) / "speech.wav"
             soundfile.write(wav, signal, sr, subtype="FLOAT")
-            cmd = [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-loglevel", "error",
-                   "-f", "rawvideo", "-pix_fmt", "rgba", "-s", f"{width}x{height}", "-r", f"{fps:g}",
-                   "-i", "-", "-i", os.fspath(wav), "-map", "0:v:0", "-map", "1:a:0",
-                   "-c:v", "libx264", "-preset", "veryfast", "-crf", str(crf), "-pix_fmt", "yuv420p",
-                   "-c:a", "aac", "-b:a", "96k", "-movflags", "+faststart", "-f", "mp4", os.fspath(tmp)]
+            cmd = [
+                imageio_ffmpeg.get_ffmpeg_exe(),
+                "-y",
+                "-loglevel",
+                "error",
+                "-f",
+                "rawvideo",
+                "-pix_fmt",
+                "rgba",
+                "-s",
+                f"{width}x{height}",
+                "-r",
+                f"{fps:g}",
+                "-i",
+                "-",
+                "-i",
+                os.fspath(wav),
+                "-map",
+                "0:v:0",
+                "-map",
+                "1:a:0",
+                "-c:v",
+                "libx264",
+                "-preset",
+                "veryfast",
+                "-crf",
+                str(crf),
+                "-pix_fmt",
+                "yuv420p",
+                "-c:a",
+                "aac",
+                "-b:a",
+                "96k",
+                "-movflags",
+                "+faststart",
+                "-f",
+                "mp4",
+                os.fspath(tmp),
+            ]
             with subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
                 try:
                     for t in range(len(pos)):
@@ -150,14 +199,25 @@ def render_video(positions, parents, fps: float, speech, out_path: str | os.Path
                 err = proc.stderr.read().decode(errors="replace")
             if proc.returncode != 0:
                 detail = err.strip()[-500:]
-                raise RuntimeError(f"ffmpeg failed (exit status {proc.returncode})" + (f": {detail}" if detail else ""))
+                raise RuntimeError(
+                    f"ffmpeg failed (exit status {proc.returncode})"
+                    + (f": {detail}" if detail else "")
+                )
     finally:
         figure.close()
     return Path(out_path)
 
 
-def plot_positions(positions, parents, frame: int, out_path: str | os.PathLike, *, fps: float = 20.0,
-                   title: str | None = None, size: tuple[int, int] = (640, 360)) -> Path:
+def plot_positions(
+    positions,
+    parents,
+    frame: int,
+    out_path: str | os.PathLike,
+    *,
+    fps: float = 20.0,
+    title: str | None = None,
+    size: tuple[int, int] = (640, 360),
+) -> Path:
     """Write frame ``frame`` of ``positions`` (T, J, 3) as a PNG (front and side views)."""
     pos, parents = _check_positions(positions, parents)
     if not 0 <= frame < len(pos):

@@ -17,9 +17,11 @@ states and data and constrains each gathered batch to be split along its example
 (:func:`batch_constraint`); XLA partitions the step and all-reduces BatchNorm statistics and
 gradients, so results equal one device's up to the order of float sums.
 """
+
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import jax
 import numpy as np
@@ -38,8 +40,9 @@ def seed_mesh(num_seeds: int, devices: Sequence[jax.Device] | None = None) -> Me
     return _dividing_mesh(int(num_seeds), SEED_AXIS, devices)
 
 
-def shard_seeds(states: Any, data: dict, data_axes: dict | None = None,
-                mesh: Mesh | None = None) -> tuple[Any, dict]:
+def shard_seeds(
+    states: Any, data: dict, data_axes: dict | None = None, mesh: Mesh | None = None
+) -> tuple[Any, dict]:
     """Place stacked per-seed ``states`` (seed axis first on every leaf) and ``data`` on ``mesh``.
 
     States are split along the seed axis. A ``data`` entry whose ``data_axes`` value is 0 (per
@@ -58,7 +61,9 @@ def shard_seeds(states: Any, data: dict, data_axes: dict | None = None,
     replicated = NamedSharding(mesh, PartitionSpec())
     axes = data_axes or {}
     states = jax.device_put(states, seeded)
-    data = {k: jax.device_put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()}
+    data = {
+        k: jax.device_put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()
+    }
     return states, data
 
 
@@ -75,7 +80,7 @@ def _dividing_mesh(n: int, axis: str, devices: Sequence[jax.Device] | None) -> M
     """A 1-D mesh named ``axis`` over the largest number (> 1) of ``devices`` that divides ``n``."""
     devices = list(jax.devices() if devices is None else devices)
     usable = [k for k in range(2, min(len(devices), n) + 1) if n % k == 0]
-    return Mesh(np.array(devices[:max(usable)]), (axis,)) if usable else None
+    return Mesh(np.array(devices[: max(usable)]), (axis,)) if usable else None
 
 
 def batch_constraint(mesh: Mesh | None):

@@ -27,13 +27,14 @@ lags the input by context / 20 s (1.5 s with the paper's 30 frames) plus the fea
 look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at 16 kHz, ``prosody_margin_s`` for
 prosody (``latency_s``).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import functools
 import time
+from collections.abc import Callable
 from fractions import Fraction
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -63,35 +64,54 @@ def _grid(i: np.ndarray, sr: int, rate: int, step: int) -> np.ndarray:
     return (2 * i * sr + rate * step) // (2 * rate * step) * step
 
 
-def _components(kind: str, sr: int, faithful_mfcc: bool, prosody_margin_s: float) -> list[_Component]:
+def _components(
+    kind: str, sr: int, faithful_mfcc: bool, prosody_margin_s: float
+) -> list[_Component]:
     """The components of a feature kind in :func:`gesture_jax.audio.features` order."""
     out = []
     for name in kind.split("_"):
         if name == "mfcc":
             length = audio._round_half_up(audio._MFCC_WINLEN * sr)
             step = audio._round_half_up(audio._MFCC_WINSTEP * sr)
-            out.append(_Component(
-                compute=functools.partial(audio.mfcc, faithful=faithful_mfcc),
-                period=Fraction(sr, FPS * step).denominator,
-                left=lambda k, step=step: _grid(5 * k, sr, 100, step) - 1,  # pre-emphasis looks back
-                right=lambda k, step=step, length=length: _grid(5 * k + 4, sr, 100, step) + length,
-                exact=True))
+            out.append(
+                _Component(
+                    compute=functools.partial(audio.mfcc, faithful=faithful_mfcc),
+                    period=Fraction(sr, FPS * step).denominator,
+                    left=lambda k, step=step: (
+                        _grid(5 * k, sr, 100, step) - 1
+                    ),  # pre-emphasis looks back
+                    right=lambda k, step=step, length=length: (
+                        _grid(5 * k + 4, sr, 100, step) + length
+                    ),
+                    exact=True,
+                )
+            )
         elif name == "spectro":
             hop, half = sr // 200, audio._N_FFT // 2
-            out.append(_Component(
-                compute=audio.spectrogram, period=Fraction(sr, FPS * hop).denominator,
-                left=lambda k, hop=hop, half=half: _grid(10 * k, sr, 200, hop) - half,
-                right=lambda k, hop=hop, half=half: _grid(10 * k + 9, sr, 200, hop) + half,
-                exact=True))
+            out.append(
+                _Component(
+                    compute=audio.spectrogram,
+                    period=Fraction(sr, FPS * hop).denominator,
+                    left=lambda k, hop=hop, half=half: _grid(10 * k, sr, 200, hop) - half,
+                    right=lambda k, hop=hop, half=half: _grid(10 * k + 9, sr, 200, hop) + half,
+                    exact=True,
+                )
+            )
         elif name == "pros":
             m = int(round(prosody_margin_s * sr))
-            out.append(_Component(
-                compute=audio.prosody, period=Fraction(sr, FPS).denominator,
-                left=lambda k, m=m: k * sr // FPS - m,
-                right=lambda k, m=m: -(-(k + 1) * sr // FPS) + m,
-                exact=False))
+            out.append(
+                _Component(
+                    compute=audio.prosody,
+                    period=Fraction(sr, FPS).denominator,
+                    left=lambda k, m=m: k * sr // FPS - m,
+                    right=lambda k, m=m: -(-(k + 1) * sr // FPS) + m,
+                    exact=False,
+                )
+            )
         else:
-            raise ValueError(f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}")
+            raise ValueError(
+                f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}"
+            )
     return out
 
 
@@ -103,10 +123,14 @@ class IncrementalFeatures:
     ``flush`` ends the stream and resets the object for the next one.
     """
 
-    def __init__(self, kind: str, sr: int, faithful_mfcc: bool = True, prosody_margin_s: float = 0.25):
+    def __init__(
+        self, kind: str, sr: int, faithful_mfcc: bool = True, prosody_margin_s: float = 0.25
+    ):
         _, self.sr = audio.check_signal(np.zeros(1, np.float32), sr, name="sample rate")
         if kind not in audio.FEATURE_DIMS:
-            raise ValueError(f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}")
+            raise ValueError(
+                f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}"
+            )
         if not prosody_margin_s >= 0:
             raise ValueError(f"prosody_margin_s must be >= 0, got {prosody_margin_s}")
         self.kind, self.dim = kind, audio.FEATURE_DIMS[kind]
@@ -151,12 +175,12 @@ class IncrementalFeatures:
         parts = []
         for c in self.components:
             k0 = self._aligned_start(c, self.num_frames)
-            segment = self._buffer[k0 * self.sr // FPS - self._base:]
+            segment = self._buffer[k0 * self.sr // FPS - self._base :]
             frames = c.compute(segment, self.sr)
-            parts.append(frames[self.num_frames - k0:until - k0])
+            parts.append(frames[self.num_frames - k0 : until - k0])
         self.num_frames = until
         keep = min(self._aligned_start(c, until) for c in self.components) * self.sr // FPS
-        self._buffer = self._buffer[keep - self._base:]
+        self._buffer = self._buffer[keep - self._base :]
         self._base = keep
         return np.concatenate(parts, axis=1).astype(np.float32)
 
@@ -183,8 +207,15 @@ def _project(speech: models.SpeechEncoder, variables, frames: jax.Array) -> jax.
 
 
 @functools.partial(jax.jit, static_argnames=("speech", "dae", "window"))
-def _from_projections(speech: models.SpeechEncoder, dae: models.MotionAutoencoder | None, speech_vars,
-                      dae_vars, proj: jax.Array, starts: jax.Array, window: int) -> jax.Array:
+def _from_projections(
+    speech: models.SpeechEncoder,
+    dae: models.MotionAutoencoder | None,
+    speech_vars,
+    dae_vars,
+    proj: jax.Array,
+    starts: jax.Array,
+    window: int,
+) -> jax.Array:
     """Windows ``proj[s : s + window]`` for each start → (B, out) network outputs."""
     out = speech.apply(speech_vars, proj, starts, window, method="from_frame_projections")
     if dae is not None:
@@ -213,8 +244,14 @@ class StreamingGenerator:
     and resets the stream. ``push_log`` records ``(samples, frames, seconds)`` per push.
     """
 
-    def __init__(self, source: TrainedRun | Generator, sr: int, seed_index: int = 0, *,
-                 prosody_margin_s: float = 0.25):
+    def __init__(
+        self,
+        source: TrainedRun | Generator,
+        sr: int,
+        seed_index: int = 0,
+        *,
+        prosody_margin_s: float = 0.25,
+    ):
         gen = source if isinstance(source, Generator) else Generator(source, seed_index)
         pred = gen.predictor
         first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
@@ -249,9 +286,11 @@ class StreamingGenerator:
         """(N, D) feature frames → (N, 3H) projections, in batches of at most MAX_BATCH frames."""
         out = []
         for a in range(0, len(frames), MAX_BATCH):
-            batch = frames[a:a + MAX_BATCH]
-            proj = _project(self._speech, self._speech_vars, jnp.asarray(_pad_rows(batch, _bucket(len(batch)))))
-            out.append(np.asarray(proj)[:len(batch)])
+            batch = frames[a : a + MAX_BATCH]
+            proj = _project(
+                self._speech, self._speech_vars, jnp.asarray(_pad_rows(batch, _bucket(len(batch))))
+            )
+            out.append(np.asarray(proj)[: len(batch)])
         return np.concatenate(out)
 
     def _run_windows(self, proj: np.ndarray, count: int) -> np.ndarray:
@@ -261,9 +300,15 @@ class StreamingGenerator:
         for a in range(0, count, MAX_BATCH):
             n = min(MAX_BATCH, count - a)
             rows = _bucket(n) + self.window - 1  # one compiled program per bucket of window counts
-            y = _from_projections(self._speech, self._dae, self._speech_vars, self._dae_vars,
-                                  jnp.asarray(_pad_rows(proj[a:a + n + self.window - 1], rows)),
-                                  jnp.asarray(_pad_rows(np.arange(n), _bucket(n))), self.window)
+            y = _from_projections(
+                self._speech,
+                self._dae,
+                self._speech_vars,
+                self._dae_vars,
+                jnp.asarray(_pad_rows(proj[a : a + n + self.window - 1], rows)),
+                jnp.asarray(_pad_rows(np.arange(n), _bucket(n))),
+                self.window,
+            )
             out.append(np.asarray(y)[:n])
         return np.concatenate(out)
 
@@ -304,7 +349,9 @@ class StreamingGenerator:
         """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then reset."""
         self._append(self.features.flush())
         total = self.num_frames + len(self._proj) - self.context  # feature frames of the utterance
-        self._proj = np.concatenate([self._proj, np.repeat(self._silence_proj, self.context, axis=0)])
+        self._proj = np.concatenate(
+            [self._proj, np.repeat(self._silence_proj, self.context, axis=0)]
+        )
         out = self._poses(total)
         self.reset()
         return out
@@ -315,7 +362,12 @@ class StreamingGenerator:
             return {"pushes": 0}
         samples, _, seconds = (np.asarray(c, dtype=np.float64) for c in zip(*self.push_log))
         ms = 1000 * seconds
-        return {"pushes": len(ms), "mean_ms": float(ms.mean()), "median_ms": float(np.median(ms)),
-                "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
-                "real_time_factor": float(seconds.sum() / max(samples.sum() / self.features.sr, 1e-12)),
-                "latency_s": self.latency_s}
+        return {
+            "pushes": len(ms),
+            "mean_ms": float(ms.mean()),
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "max_ms": float(ms.max()),
+            "real_time_factor": float(seconds.sum() / max(samples.sum() / self.features.sr, 1e-12)),
+            "latency_s": self.latency_s,
+        }

@@ -47,6 +47,7 @@ motion is shifted by the lead: pooled r ≈ 0.55-0.62 at the best lag (0.1-0.3 s
 utterances, against ≈ 0.1-0.25 for shuffled audio/motion pairs (see tests/test_synthetic.py; the
 real ZEGGS sample in ``../shared/data/real`` gives r ≈ 0.27).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -77,22 +78,39 @@ _FINGERS = (
 _SIDES = (("Left", 1.0), ("Right", -1.0))  # mirror sign of X offsets and of Z/Y rotations
 
 # Vowel formants F1-F3 (Hz, adult male averages) and their bandwidths.
-_VOWELS = np.array([[730, 1090, 2440], [530, 1840, 2480], [270, 2290, 3010],
-                    [570, 840, 2410], [300, 870, 2240], [500, 1500, 2500]], dtype=np.float64)
+_VOWELS = np.array(
+    [
+        [730, 1090, 2440],
+        [530, 1840, 2480],
+        [270, 2290, 3010],
+        [570, 840, 2410],
+        [300, 870, 2240],
+        [500, 1500, 2500],
+    ],
+    dtype=np.float64,
+)
 _BANDWIDTHS = np.array([60.0, 90.0, 150.0])
 
 
 def _skeleton_spec() -> list[tuple[str, str | None, tuple[float, float, float]]]:
     """(name, parent, offset cm) in BVH file order; names ending in ``_End`` are End Sites."""
-    spec = [("Hips", None, (0.0, HIP_HEIGHT, 0.0)), ("Spine", "Hips", (0.0, 8.0, -1.0)),
-            ("Spine1", "Spine", (0.0, 10.0, 0.0)), ("Spine2", "Spine1", (0.0, 10.0, 0.0)),
-            ("Spine3", "Spine2", (0.0, 11.0, 0.0)), ("Neck", "Spine3", (0.0, 12.0, 1.0)),
-            ("Head", "Neck", (0.0, 9.0, 1.0)), ("Head_End", "Head", (0.0, 15.0, 1.0))]
+    spec = [
+        ("Hips", None, (0.0, HIP_HEIGHT, 0.0)),
+        ("Spine", "Hips", (0.0, 8.0, -1.0)),
+        ("Spine1", "Spine", (0.0, 10.0, 0.0)),
+        ("Spine2", "Spine1", (0.0, 10.0, 0.0)),
+        ("Spine3", "Spine2", (0.0, 11.0, 0.0)),
+        ("Neck", "Spine3", (0.0, 12.0, 1.0)),
+        ("Head", "Neck", (0.0, 9.0, 1.0)),
+        ("Head_End", "Head", (0.0, 15.0, 1.0)),
+    ]
     for side, m in _SIDES:
-        spec += [(f"{side}Shoulder", "Spine3", (3.5 * m, 9.0, 0.0)),
-                 (f"{side}Arm", f"{side}Shoulder", (14.0 * m, 0.0, 0.0)),
-                 (f"{side}ForeArm", f"{side}Arm", (28.0 * m, 0.0, 0.0)),
-                 (f"{side}Hand", f"{side}ForeArm", (25.0 * m, 0.0, 0.0))]
+        spec += [
+            (f"{side}Shoulder", "Spine3", (3.5 * m, 9.0, 0.0)),
+            (f"{side}Arm", f"{side}Shoulder", (14.0 * m, 0.0, 0.0)),
+            (f"{side}ForeArm", f"{side}Arm", (28.0 * m, 0.0, 0.0)),
+            (f"{side}Hand", f"{side}ForeArm", (25.0 * m, 0.0, 0.0)),
+        ]
         for finger, segments in _FINGERS:
             parent = f"{side}Hand"
             for i, (x, y, z) in enumerate(segments, start=1):
@@ -100,10 +118,12 @@ def _skeleton_spec() -> list[tuple[str, str | None, tuple[float, float, float]]]
                 spec.append((name, parent, (x * m, y, z)))
                 parent = name
     for side, m in _SIDES:
-        spec += [(f"{side}UpLeg", "Hips", (9.0 * m, -5.0, 0.0)),
-                 (f"{side}Leg", f"{side}UpLeg", (0.0, -42.0, 0.0)),
-                 (f"{side}Foot", f"{side}Leg", (0.0, -40.0, 0.0)),
-                 (f"{side}Foot_End", f"{side}Foot", (0.0, -7.0, 14.0))]
+        spec += [
+            (f"{side}UpLeg", "Hips", (9.0 * m, -5.0, 0.0)),
+            (f"{side}Leg", f"{side}UpLeg", (0.0, -42.0, 0.0)),
+            (f"{side}Foot", f"{side}Leg", (0.0, -40.0, 0.0)),
+            (f"{side}Foot_End", f"{side}Foot", (0.0, -7.0, 14.0)),
+        ]
     return spec
 
 
@@ -114,9 +134,15 @@ def _joints() -> tuple[bvh.Joint, ...]:
     for name, parent, offset in spec:
         end = name.endswith("_End")
         channels = () if end else ROOT_CHANNELS if parent is None else JOINT_CHANNELS
-        joints.append(bvh.Joint(name=name, parent=-1 if parent is None else index[parent],
-                                offset=np.array(offset, dtype=np.float64), channels=channels,
-                                is_end_site=end))
+        joints.append(
+            bvh.Joint(
+                name=name,
+                parent=-1 if parent is None else index[parent],
+                offset=np.array(offset, dtype=np.float64),
+                channels=channels,
+                is_end_site=end,
+            )
+        )
     return tuple(joints)
 
 
@@ -184,18 +210,31 @@ def _plan(rng: np.random.Generator, duration: float) -> _Plan:
     has_accent = stressed & (rng.random(n) < 0.85)
     accent = np.where(has_accent, f0_base * rng.uniform(0.15, 0.35, n) * (0.7 + 0.6 * arousal), 0.0)
     lengths = syllables[:, 1] - syllables[:, 0]
-    fricative = np.where(rng.random(n) < 0.3, np.minimum(rng.uniform(0.05, 0.12, n), 0.4 * lengths), 0.0)
+    fricative = np.where(
+        rng.random(n) < 0.3, np.minimum(rng.uniform(0.05, 0.12, n), 0.4 * lengths), 0.0
+    )
     voice_on = syllables[:, 0] + 0.7 * fricative
     formants = _VOWELS[rng.integers(len(_VOWELS), size=n)] * rng.uniform(0.92, 1.08, (n, 3))
     formants *= rng.uniform(0.95, 1.15)  # speaker's vocal-tract length
-    return _Plan(duration=duration, phrases=np.array(phrases), phrase_gain=phrase_gain,
-                 syllables=syllables, voice_on=voice_on, gain=gain, stressed=stressed,
-                 accent=accent, fricative=fricative, formants=formants, f0_base=f0_base,
-                 arousal=arousal)
+    return _Plan(
+        duration=duration,
+        phrases=np.array(phrases),
+        phrase_gain=phrase_gain,
+        syllables=syllables,
+        voice_on=voice_on,
+        gain=gain,
+        stressed=stressed,
+        accent=accent,
+        fricative=fricative,
+        formants=formants,
+        f0_base=f0_base,
+        arousal=arousal,
+    )
 
 
-def _sines(rng: np.random.Generator, t: np.ndarray, channels: int, fmin: float, fmax: float,
-           k: int = 4) -> np.ndarray:
+def _sines(
+    rng: np.random.Generator, t: np.ndarray, channels: int, fmin: float, fmax: float, k: int = 4
+) -> np.ndarray:
     """(T, channels) smooth noise: k random sinusoids per channel, about unit RMS."""
     freq = rng.uniform(fmin, fmax, (k, channels))
     phase = rng.uniform(0.0, 2.0 * np.pi, (k, channels))
@@ -242,9 +281,10 @@ def _audio(rng: np.random.Generator, plan: _Plan, n: int, sr: int) -> np.ndarray
             out[voice:end] += plan.gain[k] * np.sin(np.pi * u) ** 0.7 * y / (np.std(y) + 1e-12)
         burst = int(round(plan.fricative[k] * sr))
         if burst > 8:
-            seg = hiss[on:on + burst]
-            out[on:on + burst] += (0.25 * plan.gain[k] * np.hanning(len(seg)) * seg
-                                   / (np.std(seg) + 1e-12))
+            seg = hiss[on : on + burst]
+            out[on : on + burst] += (
+                0.25 * plan.gain[k] * np.hanning(len(seg)) * seg / (np.std(seg) + 1e-12)
+            )
     out /= np.max(np.abs(out))
     out += 3e-4 * rng.standard_normal(n)  # noise floor in the pauses
     return (0.5 * out / np.max(np.abs(out))).astype(np.float32)
@@ -255,8 +295,9 @@ def _bumps(t: np.ndarray, centres: np.ndarray, heights: np.ndarray, width: float
     return (heights * np.exp(-0.5 * ((t[:, None] - centres) / width) ** 2)).sum(axis=1)
 
 
-def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...], frames: int,
-            fps: float) -> np.ndarray:
+def _motion(
+    rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...], frames: int, fps: float
+) -> np.ndarray:
     """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls."""
     t = np.arange(frames) / fps
     columns = {}
@@ -270,7 +311,9 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
 
     # per-utterance style
     amp = rng.uniform(0.7, 1.2) * (0.75 + 0.5 * plan.arousal)
-    dominant = "Left" if plan.f0_base > 148.0 else "Right"  # audible: high voices gesture left-handed
+    dominant = (
+        "Left" if plan.f0_base > 148.0 else "Right"
+    )  # audible: high voices gesture left-handed
     weight = {side: 1.0 if side == dominant else rng.uniform(0.6, 0.9) for side, _ in _SIDES}
     lead = rng.uniform(0.2, 0.4)
     beat_lead = rng.uniform(0.05, 0.12)
@@ -286,7 +329,9 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
     flicks = _bumps(t, plan.nucleus - beat_lead + 0.04, strength, 0.08)
     nods = _bumps(t, plan.nucleus - 0.1, plan.accent / plan.f0_base, 0.12)
     energy = _bumps(t, plan.nucleus - lead, plan.gain, 0.12)
-    energy = np.clip(energy / max(energy.max(), 1e-9), 0.0, 1.0) * lift  # loudness, led like the lift
+    energy = (
+        np.clip(energy / max(energy.max(), 1e-9), 0.0, 1.0) * lift
+    )  # loudness, led like the lift
     idle = 1.0 - 0.7 * lift
 
     values += 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
@@ -296,21 +341,54 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
         sway = _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
         rest_down = rng.uniform(73.0, 77.0)
         add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-1.0, 1.0) + 4.0 * w * lift))
-        add(f"{side}Arm", "Zrotation",
-            m * (-rest_down + rng.uniform(22.0, 30.0) * w * lift + 15.0 * gest[:, 0] + 2.0 * sway[:, 0]))
-        add(f"{side}Arm", "Yrotation",
-            -m * (rng.uniform(8.0, 12.0) + rng.uniform(22.0, 30.0) * w * lift + 15.0 * gest[:, 1]
-                  + 2.0 * sway[:, 1]))
+        add(
+            f"{side}Arm",
+            "Zrotation",
+            m
+            * (
+                -rest_down
+                + rng.uniform(22.0, 30.0) * w * lift
+                + 15.0 * gest[:, 0]
+                + 2.0 * sway[:, 0]
+            ),
+        )
+        add(
+            f"{side}Arm",
+            "Yrotation",
+            -m
+            * (
+                rng.uniform(8.0, 12.0)
+                + rng.uniform(22.0, 30.0) * w * lift
+                + 15.0 * gest[:, 1]
+                + 2.0 * sway[:, 1]
+            ),
+        )
         add(f"{side}Arm", "Xrotation", 6.0 * gest[:, 2])
-        add(f"{side}ForeArm", "Yrotation",
-            -m * (rng.uniform(15.0, 20.0) + rng.uniform(40.0, 50.0) * w * lift
-                  + rng.uniform(40.0, 50.0) * w * beats + 15.0 * gest[:, 3]))
+        add(
+            f"{side}ForeArm",
+            "Yrotation",
+            -m
+            * (
+                rng.uniform(15.0, 20.0)
+                + rng.uniform(40.0, 50.0) * w * lift
+                + rng.uniform(40.0, 50.0) * w * beats
+                + 15.0 * gest[:, 3]
+            ),
+        )
         add(f"{side}ForeArm", "Xrotation", rng.uniform(-4.0, 4.0) + 5.0 * gest[:, 2])
-        add(f"{side}Hand", "Zrotation", m * (rng.uniform(-3.0, 3.0) + rng.uniform(20.0, 30.0) * w * flicks))
+        add(
+            f"{side}Hand",
+            "Zrotation",
+            m * (rng.uniform(-3.0, 3.0) + rng.uniform(20.0, 30.0) * w * flicks),
+        )
         curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
         for finger, segments in _FINGERS:
             for i in range(1, len(segments)):
-                add(f"{side}Hand{finger}{i}", "Zrotation", -m * curl * (0.5 if finger == "Thumb" else 1.0))
+                add(
+                    f"{side}Hand{finger}{i}",
+                    "Zrotation",
+                    -m * curl * (0.5 if finger == "Thumb" else 1.0),
+                )
     spine = _sines(rng, t, 3, 0.08, 0.3)
     twist = 1.0 if dominant == "Right" else -1.0
     for name, share in (("Spine", 0.4), ("Spine1", 0.3), ("Spine2", 0.3)):
@@ -319,7 +397,11 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
         add(name, "Xrotation", share * (2.0 * spine[:, 2] + 4.0 * amp * lift))
     head = _sines(rng, t, 3, 0.1, 0.5)
     add("Neck", "Xrotation", rng.uniform(-3.0, 3.0) + 0.3 * rng.uniform(4.0, 8.0) * amp * nods)
-    add("Head", "Xrotation", rng.uniform(-3.0, 5.0) + rng.uniform(8.0, 16.0) * amp * nods + 2.0 * head[:, 0])
+    add(
+        "Head",
+        "Xrotation",
+        rng.uniform(-3.0, 5.0) + rng.uniform(8.0, 16.0) * amp * nods + 2.0 * head[:, 0],
+    )
     add("Head", "Yrotation", 4.0 * head[:, 1])
     add("Head", "Zrotation", 2.0 * head[:, 2])
     for side, _ in _SIDES:  # legs stay (almost) put: undo most of the noise
@@ -332,8 +414,9 @@ def _motion(rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...]
     return values
 
 
-def utterance(rng: np.random.Generator, duration_s: float, sr: int = 16000,
-              fps: float = 24) -> tuple[np.ndarray, bvh.Clip]:
+def utterance(
+    rng: np.random.Generator, duration_s: float, sr: int = 16000, fps: float = 24
+) -> tuple[np.ndarray, bvh.Clip]:
     """One synthetic utterance: (float32 mono signal at ``sr``, motion Clip at ``fps``).
 
     The clip has ``round(duration_s * fps)`` frames and the signal ``round(frames * sr / fps)``
@@ -349,13 +432,21 @@ def utterance(rng: np.random.Generator, duration_s: float, sr: int = 16000,
     plan = _plan(rng, frames / fps)
     audio = _audio(rng, plan, samples, sr)
     joints = _joints()
-    return audio, bvh.Clip(joints=joints, frame_time=1.0 / fps,
-                           values=_motion(rng, plan, joints, frames, fps))
+    return audio, bvh.Clip(
+        joints=joints, frame_time=1.0 / fps, values=_motion(rng, plan, joints, frames, fps)
+    )
 
 
-def write_corpus(out_dir: str | os.PathLike, utterances: int = 100, seed: int = 0,
-                 min_seconds: float = 6.0, max_seconds: float = 14.0, sr: int = 16000,
-                 dev_fraction: float = 0.1, test_fraction: float = 0.1) -> Path:
+def write_corpus(
+    out_dir: str | os.PathLike,
+    utterances: int = 100,
+    seed: int = 0,
+    min_seconds: float = 6.0,
+    max_seconds: float = 14.0,
+    sr: int = 16000,
+    dev_fraction: float = 0.1,
+    test_fraction: float = 0.1,
+) -> Path:
     """Write ``uttNNN.wav`` + ``uttNNN.bvh`` pairs and ``split.json`` into ``out_dir``; return it.
 
     Even-numbered utterances are 24 fps, odd ones 60 fps. Utterance ``i`` depends only on
@@ -365,22 +456,35 @@ def write_corpus(out_dir: str | os.PathLike, utterances: int = 100, seed: int = 
     if utterances < 1:
         raise ConfigError("utterances", f"must be at least 1, got {utterances}")
     if not MIN_SECONDS <= min_seconds <= max_seconds:
-        raise ConfigError("min_seconds/max_seconds",
-                          f"need {MIN_SECONDS} <= min <= max, got {min_seconds} and {max_seconds}")
+        raise ConfigError(
+            "min_seconds/max_seconds",
+            f"need {MIN_SECONDS} <= min <= max, got {min_seconds} and {max_seconds}",
+        )
     if not (0.0 <= dev_fraction and 0.0 <= test_fraction and dev_fraction + test_fraction < 1.0):
-        raise ConfigError("dev_fraction/test_fraction",
-                          f"need two fractions >= 0 summing to < 1, got {dev_fraction} and {test_fraction}")
-    order = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,))).permutation(utterances)
-    n_dev, n_test = (max(1, round(f * utterances)) if utterances >= 3 and f > 0 else 0
-                     for f in (dev_fraction, test_fraction))
+        raise ConfigError(
+            "dev_fraction/test_fraction",
+            f"need two fractions >= 0 summing to < 1, got {dev_fraction} and {test_fraction}",
+        )
+    order = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1,))).permutation(
+        utterances
+    )
+    n_dev, n_test = (
+        max(1, round(f * utterances)) if utterances >= 3 and f > 0 else 0
+        for f in (dev_fraction, test_fraction)
+    )
     if n_dev + n_test >= utterances and utterances >= 3:
-        raise ConfigError("utterances", f"{utterances} leave no training utterance with "
-                          f"dev_fraction={dev_fraction} and test_fraction={test_fraction}")
+        raise ConfigError(
+            "utterances",
+            f"{utterances} leave no training utterance with "
+            f"dev_fraction={dev_fraction} and test_fraction={test_fraction}",
+        )
     out = Path(out_dir)
     names = [f"utt{i:03d}" for i in range(utterances)]
-    split = {"train": sorted(names[i] for i in order[n_dev + n_test:]),
-             "dev": sorted(names[i] for i in order[:n_dev]),
-             "test": sorted(names[i] for i in order[n_dev:n_dev + n_test])}
+    split = {
+        "train": sorted(names[i] for i in order[n_dev + n_test :]),
+        "dev": sorted(names[i] for i in order[:n_dev]),
+        "test": sorted(names[i] for i in order[n_dev : n_dev + n_test]),
+    }
     for i, name in enumerate(names):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(0, i)))
         fps = 24 if i % 2 == 0 else 60

@@ -6,6 +6,7 @@ matmul before the loop, then BatchNorm → ReLU → Dropout → Linear. Same ini
 kernels, orthogonal recurrent kernel, zero biases. BatchNorm momentum 0.01 is torch's convention
 for Keras' 0.99 (torch keeps an unbiased running variance; flax keeps the biased one).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -29,14 +30,23 @@ def _gate(gate: str):
 class TorchSpeechEncoder(nn.Module):
     """Speech network (B, T, in_dim) → (B, out_dim), identical in maths to ``SpeechEncoder``."""
 
-    def __init__(self, in_dim: int, out_dim: int, hidden: int = 256, dropout: float = 0.1,
-                 gate: str = "sigmoid"):
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        hidden: int = 256,
+        dropout: float = 0.1,
+        gate: str = "sigmoid",
+    ):
         super().__init__()
         self.hidden = hidden
         self.act = _gate(gate)
-        self.frame_dense = nn.ModuleList(nn.Linear(d, hidden, bias=False) for d in (in_dim, hidden, hidden))
-        self.frame_bn = nn.ModuleList(nn.BatchNorm1d(hidden, eps=1e-3, momentum=0.01)
-                                      for _ in range(3))
+        self.frame_dense = nn.ModuleList(
+            nn.Linear(d, hidden, bias=False) for d in (in_dim, hidden, hidden)
+        )
+        self.frame_bn = nn.ModuleList(
+            nn.BatchNorm1d(hidden, eps=1e-3, momentum=0.01) for _ in range(3)
+        )
         self.gru_input = nn.Linear(hidden, 3 * hidden)
         self.recurrent_kernel = nn.Parameter(torch.empty(hidden, 3 * hidden))
         self.head_bn = nn.BatchNorm1d(hidden, eps=1e-3, momentum=0.01)
@@ -55,7 +65,7 @@ class TorchSpeechEncoder(nn.Module):
             x = bn(dense(x).reshape(b * t, n)).reshape(b, t, n)
             x = self.drop(torch.relu(x))
         xz, xr, xh = self.gru_input(x).split(n, dim=-1)
-        u_zr, u_h = self.recurrent_kernel[:, :2 * n], self.recurrent_kernel[:, 2 * n:]
+        u_zr, u_h = self.recurrent_kernel[:, : 2 * n], self.recurrent_kernel[:, 2 * n :]
         h = x.new_zeros(b, n)
         for i in range(t):
             rec_z, rec_r = (h @ u_zr).split(n, dim=-1)

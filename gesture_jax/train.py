@@ -16,13 +16,15 @@ bitwise-identically and to rewrite the log.
 Randomness: seed k's key is ``fold_in(PRNGKey(config.seed), k)``; each stage folds in its own id;
 shuffles fold in the epoch, dropout/noise keys fold in the global step.
 """
+
 from __future__ import annotations
 
 import dataclasses
 import functools
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import flax
 import jax
@@ -32,7 +34,8 @@ import numpy as np
 import optax
 from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, data as data_lib, models, motion, sharding
+from gesture_jax import audio, bvh, models, motion, sharding
+from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
 from gesture_jax.errors import TrainingDivergedError
@@ -90,11 +93,20 @@ def _adam(learning_rate: float, eps: float) -> optax.GradientTransformation:
 
 def _new_state(key, params, batch_stats, tx, epochs) -> StageState:
     nan = jnp.full((epochs,), jnp.nan, jnp.float32)
-    return StageState(params=params, batch_stats=batch_stats, opt_state=tx.init(params),
-                      best_params=params, best_batch_stats=batch_stats,
-                      best_dev=jnp.array(jnp.inf, jnp.float32), best_epoch=jnp.array(0, jnp.int32),
-                      epoch=jnp.array(0, jnp.int32), step=jnp.array(0, jnp.int32), key=key,
-                      train_loss=nan, dev_loss=nan)
+    return StageState(
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=tx.init(params),
+        best_params=params,
+        best_batch_stats=batch_stats,
+        best_dev=jnp.array(jnp.inf, jnp.float32),
+        best_epoch=jnp.array(0, jnp.int32),
+        epoch=jnp.array(0, jnp.int32),
+        step=jnp.array(0, jnp.int32),
+        key=key,
+        train_loss=nan,
+        dev_loss=nan,
+    )
 
 
 def _shuffled_batches(key: jax.Array, epoch: jax.Array, n: int, batch: int) -> jax.Array:
@@ -104,7 +116,9 @@ def _shuffled_batches(key: jax.Array, epoch: jax.Array, n: int, batch: int) -> j
     return perm[: steps * batch].reshape(steps, batch)
 
 
-def _batched_mean(loss_sum: Callable[[jax.Array, jax.Array], jax.Array], n: int, batch: int) -> jax.Array:
+def _batched_mean(
+    loss_sum: Callable[[jax.Array, jax.Array], jax.Array], n: int, batch: int
+) -> jax.Array:
     """Mean of a per-example loss over ``n`` examples in fixed-size batches (padding masked out)."""
     steps = -(-n // batch)
     idx = jnp.arange(steps * batch).reshape(steps, batch)
@@ -114,24 +128,37 @@ def _batched_mean(loss_sum: Callable[[jax.Array, jax.Array], jax.Array], n: int,
     return jnp.sum(totals) / n
 
 
-def _finish_epoch(state: StageState, train_loss, dev_loss, params, batch_stats, opt_state, step) -> StageState:
+def _finish_epoch(
+    state: StageState, train_loss, dev_loss, params, batch_stats, opt_state, step
+) -> StageState:
     """Record the epoch's losses and keep the best-by-validation parameters (a per-seed select)."""
     better = dev_loss < state.best_dev
     pick = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, old)
     epoch = state.epoch
     return state.replace(
-        params=params, batch_stats=batch_stats, opt_state=opt_state, step=step,
-        best_params=pick(params, state.best_params), best_batch_stats=pick(batch_stats, state.best_batch_stats),
+        params=params,
+        batch_stats=batch_stats,
+        opt_state=opt_state,
+        step=step,
+        best_params=pick(params, state.best_params),
+        best_batch_stats=pick(batch_stats, state.best_batch_stats),
         best_dev=jnp.where(better, dev_loss, state.best_dev),
-        best_epoch=jnp.where(better, epoch + 1, state.best_epoch), epoch=epoch + 1,
-        train_loss=state.train_loss.at[epoch].set(train_loss), dev_loss=state.dev_loss.at[epoch].set(dev_loss))
+        best_epoch=jnp.where(better, epoch + 1, state.best_epoch),
+        epoch=epoch + 1,
+        train_loss=state.train_loss.at[epoch].set(train_loss),
+        dev_loss=state.dev_loss.at[epoch].set(dev_loss),
+    )
 
 
 # ----------------------------------------------------------------------------- the DAE stage
 
+
 def dae_model(config: ml_collections.ConfigDict) -> models.MotionAutoencoder:
-    return models.MotionAutoencoder(code_size=config.dae.code_size, input_dropout=config.dae.input_dropout,
-                                    init_scheme=config.dae.init)
+    return models.MotionAutoencoder(
+        code_size=config.dae.code_size,
+        input_dropout=config.dae.input_dropout,
+        init_scheme=config.dae.init,
+    )
 
 
 def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -> Stage:
@@ -159,38 +186,65 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
         return loss
 
     def init(key, d):
-        params = model.init({"params": jax.random.fold_in(key, 0)}, d["train"][:1], train=False)["params"]
+        params = model.init({"params": jax.random.fold_in(key, 0)}, d["train"][:1], train=False)[
+            "params"
+        ]
         return _new_state(key, params, {}, tx, c.epochs)
 
     def epoch(state, d, shard_batch):
         def step(carry, idx):
             params, opt_state, n = carry
             k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
-            loss, grads = jax.value_and_grad(loss_fn)(params, shard_batch(d["train"][idx]), d["noise_std"],
-                                                      d["scale"], k)
+            loss, grads = jax.value_and_grad(loss_fn)(
+                params, shard_batch(d["train"][idx]), d["noise_std"], d["scale"], k
+            )
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), opt_state, n + 1), loss
 
         batches = _shuffled_batches(state.key, state.epoch, num_train, batch)
-        (params, opt_state, n), losses = jax.lax.scan(step, (state.params, state.opt_state, state.step), batches)
+        (params, opt_state, n), losses = jax.lax.scan(
+            step, (state.params, state.opt_state, state.step), batches
+        )
         dev = d["dev"] if num_dev else d["train"]
-        dev_loss = _batched_mean(lambda idx, m: jnp.sum(m * reconstruction_error(
-            params, dev[idx], dev[idx], d["scale"], False, None)), dev.shape[0], 4096)
+        dev_loss = _batched_mean(
+            lambda idx, m: jnp.sum(
+                m * reconstruction_error(params, dev[idx], dev[idx], d["scale"], False, None)
+            ),
+            dev.shape[0],
+            4096,
+        )
         return _finish_epoch(state, jnp.mean(losses), dev_loss, params, {}, opt_state, n)
 
-    return Stage("dae", c.epochs, init, epoch, data_axes={"train": None, "dev": None, "noise_std": None,
-                                                          "scale": None}, batch_size=batch)
+    return Stage(
+        "dae",
+        c.epochs,
+        init,
+        epoch,
+        data_axes={"train": None, "dev": None, "noise_std": None, "scale": None},
+        batch_size=batch,
+    )
 
 
 # ----------------------------------------------------------------------------- the speech stage
 
+
 def speech_model(config: ml_collections.ConfigDict, out_dim: int) -> models.SpeechEncoder:
-    return models.SpeechEncoder(out_dim=out_dim, hidden=config.speech.hidden, dropout=config.speech.dropout,
-                                gate=config.speech.gate)
+    return models.SpeechEncoder(
+        out_dim=out_dim,
+        hidden=config.speech.hidden,
+        dropout=config.speech.dropout,
+        gate=config.speech.gate,
+    )
 
 
-def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int, num_dev: int,
-                 width: int, per_seed_targets: bool) -> Stage:
+def speech_stage(
+    config: ml_collections.ConfigDict,
+    out_dim: int,
+    num_train: int,
+    num_dev: int,
+    width: int,
+    per_seed_targets: bool,
+) -> Stage:
     """Speech network on context windows. Data: ``padded``/``starts``/``targets`` for train and
     ``dev_padded``/``dev_starts``/``dev_targets``; targets are per seed (DAE codes) or shared."""
     c = config.speech
@@ -199,8 +253,13 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
     batch = min(c.batch_size, num_train)
 
     def loss_fn(params, batch_stats, windows, targets, key):
-        out, updates = model.apply({"params": params, "batch_stats": batch_stats}, windows, train=True,
-                                   rngs={"dropout": key}, mutable=["batch_stats"])
+        out, updates = model.apply(
+            {"params": params, "batch_stats": batch_stats},
+            windows,
+            train=True,
+            rngs={"dropout": key},
+            mutable=["batch_stats"],
+        )
         return jnp.mean(jnp.square(out - targets)), updates["batch_stats"]
 
     def init(key, d):
@@ -214,7 +273,8 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
             k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
             windows = shard_batch(data_lib.gather_windows(d["padded"], d["starts"][idx], width))
             (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                params, batch_stats, windows, shard_batch(d["targets"][idx]), k)
+                params, batch_stats, windows, shard_batch(d["targets"][idx]), k
+            )
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
 
@@ -225,7 +285,9 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
         variables = {"params": params, "batch_stats": batch_stats}
 
         def dev_sum(idx, m):
-            windows = data_lib.gather_windows(d[prefix + "padded"], d[prefix + "starts"][idx], width)
+            windows = data_lib.gather_windows(
+                d[prefix + "padded"], d[prefix + "starts"][idx], width
+            )
             out = model.apply(variables, windows, train=False)
             return jnp.sum(m * jnp.mean(jnp.square(out - d[prefix + "targets"][idx]), axis=-1))
 
@@ -233,15 +295,29 @@ def speech_stage(config: ml_collections.ConfigDict, out_dim: int, num_train: int
         return _finish_epoch(state, jnp.mean(losses), dev_loss, params, batch_stats, opt_state, n)
 
     target_axis = 0 if per_seed_targets else None
-    return Stage("speech", c.epochs, init, epoch,
-                 data_axes={"padded": None, "starts": None, "targets": target_axis,
-                            "dev_padded": None, "dev_starts": None, "dev_targets": target_axis},
-                 batch_size=batch)
+    return Stage(
+        "speech",
+        c.epochs,
+        init,
+        epoch,
+        data_axes={
+            "padded": None,
+            "starts": None,
+            "targets": target_axis,
+            "dev_padded": None,
+            "dev_starts": None,
+            "dev_targets": target_axis,
+        },
+        batch_size=batch,
+    )
 
 
 # ----------------------------------------------------------------------------- running stages
 
-def resolve_seed_group(seed_group: int | str | None = "auto", backend: str | None = None) -> int | None:
+
+def resolve_seed_group(
+    seed_group: int | str | None = "auto", backend: str | None = None
+) -> int | None:
     """How many seeds one compiled call trains side by side: an int, or None for all at once.
 
     "auto" is 1 on CPU (seeds one after another in one compiled ``lax.map``: batched matmuls of
@@ -254,7 +330,9 @@ def resolve_seed_group(seed_group: int | str | None = "auto", backend: str | Non
     if seed_group is None or seed_group == "all":
         return None
     if isinstance(seed_group, bool) or not isinstance(seed_group, int) or seed_group < 1:
-        raise ValueError(f"seed_group must be a positive int, 'auto', 'all' or None, got {seed_group!r}")
+        raise ValueError(
+            f"seed_group must be a positive int, 'auto', 'all' or None, got {seed_group!r}"
+        )
     return seed_group
 
 
@@ -290,27 +368,49 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
             return jax.lax.map(lambda x: run_epochs(x[0], {**shared, **x[1]}, num_epochs), xs)
         chunks = -(-seeds // group)
         # pad with copies of the last seed to whole groups; the copies are dropped afterwards
-        stacked = jax.tree_util.tree_map(lambda a: jnp.concatenate(
-            [a, jnp.repeat(a[-1:], chunks * group - seeds, axis=0)]).reshape((chunks, group) + a.shape[1:]), xs)
+        stacked = jax.tree_util.tree_map(
+            lambda a: jnp.concatenate(
+                [a, jnp.repeat(a[-1:], chunks * group - seeds, axis=0)]
+            ).reshape((chunks, group) + a.shape[1:]),
+            xs,
+        )
         out = jax.lax.map(lambda x: vmapped(x[0], {**shared, **x[1]}, num_epochs), stacked)
-        return jax.tree_util.tree_map(lambda a: a.reshape((chunks * group,) + a.shape[2:])[:seeds], out)
+        return jax.tree_util.tree_map(
+            lambda a: a.reshape((chunks * group,) + a.shape[2:])[:seeds], out
+        )
 
     if mesh is not None:
         from jax.sharding import PartitionSpec as P
+
         axis = mesh.axis_names[0]
         data_specs = {k: P(axis) if a == 0 else P() for k, a in stage.data_axes.items()}
-        run_seeds = jax.shard_map(run_seeds, mesh=mesh, in_specs=(P(axis), data_specs, P()),
-                                  out_specs=P(axis), check_vma=False)
-    init = jax.jit(jax.vmap(lambda key, d: stage.init(jax.random.fold_in(key, STAGE_IDS[stage.name]), d),
-                            in_axes=(0, stage.data_axes)))
+        run_seeds = jax.shard_map(
+            run_seeds,
+            mesh=mesh,
+            in_specs=(P(axis), data_specs, P()),
+            out_specs=P(axis),
+            check_vma=False,
+        )
+    init = jax.jit(
+        jax.vmap(
+            lambda key, d: stage.init(jax.random.fold_in(key, STAGE_IDS[stage.name]), d),
+            in_axes=(0, stage.data_axes),
+        )
+    )
     run = jax.jit(run_seeds, donate_argnums=(0,))
     return init, run
 
 
-def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int,
-                checkpoints: StageCheckpoints | None = None,
-                on_chunk: Callable[[StageState], None] | None = None,
-                stop_after_epochs: int | None = None, progress: bool = True) -> StageState:
+def train_stage(
+    stage: Stage,
+    data: dict,
+    keys: jax.Array,
+    checkpoint_every: int,
+    checkpoints: StageCheckpoints | None = None,
+    on_chunk: Callable[[StageState], None] | None = None,
+    stop_after_epochs: int | None = None,
+    progress: bool = True,
+) -> StageState:
     """Train all seeds of ``stage`` (resuming from ``checkpoints``), a chunk of epochs per call.
 
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
@@ -329,8 +429,14 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
         states, data = sharding.shard_seeds(states, data, stage.data_axes, mesh)
     done = int(np.asarray(states.epoch)[0])
     goal = stage.epochs if stop_after_epochs is None else min(stage.epochs, stop_after_epochs)
-    bar = tqdm(total=stage.epochs, initial=done, desc=stage.name, unit="epoch", disable=not progress or None,
-               leave=False)
+    bar = tqdm(
+        total=stage.epochs,
+        initial=done,
+        desc=stage.name,
+        unit="epoch",
+        disable=not progress or None,
+        leave=False,
+    )
     while done < goal:
         n = min(checkpoint_every, goal - done)
         states = run(states, data, jnp.asarray(n, jnp.int32))
@@ -347,8 +453,9 @@ def train_stage(stage: Stage, data: dict, keys: jax.Array, checkpoint_every: int
     return states
 
 
-def _check_finite(stage_name: str, states: StageState, first: int, last: int,
-                  checkpoints: StageCheckpoints | None) -> None:
+def _check_finite(
+    stage_name: str, states: StageState, first: int, last: int, checkpoints: StageCheckpoints | None
+) -> None:
     """``TrainingDivergedError`` naming the stage's checkpoint folder (or the stage) on a NaN/Inf loss."""
     train = np.asarray(states.train_loss)[:, first:last]
     dev = np.asarray(states.dev_loss)[:, first:last]
@@ -356,11 +463,15 @@ def _check_finite(stage_name: str, states: StageState, first: int, last: int,
     if bad.any():
         seed, epoch = np.argwhere(bad)[0]
         where = str(checkpoints.directory) if checkpoints is not None else f"stage {stage_name}"
-        raise TrainingDivergedError(where, f"non-finite loss in stage {stage_name} at epoch {first + epoch + 1} "
-                                    f"for seed index {seed}; training stopped, the last good checkpoint is kept")
+        raise TrainingDivergedError(
+            where,
+            f"non-finite loss in stage {stage_name} at epoch {first + epoch + 1} "
+            f"for seed index {seed}; training stopped, the last good checkpoint is kept",
+        )
 
 
 # ----------------------------------------------------------------------------- the whole run
+
 
 @dataclasses.dataclass
 class TrainedRun:
@@ -368,7 +479,9 @@ class TrainedRun:
 
     config: ml_collections.ConfigDict
     states: dict[str, StageState]
-    norm: motion.NormStats | None  # motion normalisation (proposed; baseline with normalize_targets)
+    norm: (
+        motion.NormStats | None
+    )  # motion normalisation (proposed; baseline with normalize_targets)
     skeleton: bvh.Clip
     feature_dim: int
     motion_dim: int
@@ -381,21 +494,27 @@ class TrainedRun:
         return {"params": params, "batch_stats": stats} if stats else {"params": params}
 
 
-def dae_data(train_norm: np.ndarray, dev_norm: np.ndarray | None, norm: motion.NormStats,
-             dae_config) -> dict:
+def dae_data(
+    train_norm: np.ndarray, dev_norm: np.ndarray | None, norm: motion.NormStats, dae_config
+) -> dict:
     """Arrays the DAE stage consumes: normalised motion, the input-noise std and the de-norm scale."""
     std = train_norm.std(axis=0)
     if dae_config.noise_scope == "global":
         std = np.full_like(std, train_norm.std())
-    return {"train": jnp.asarray(train_norm), "dev": jnp.asarray(dev_norm if dev_norm is not None else train_norm[:1]),
-            "noise_std": jnp.asarray(dae_config.noise_std * std, jnp.float32),
-            "scale": jnp.asarray(np.asarray(norm.max_abs) + 1e-8, jnp.float32)}
+    return {
+        "train": jnp.asarray(train_norm),
+        "dev": jnp.asarray(dev_norm if dev_norm is not None else train_norm[:1]),
+        "noise_std": jnp.asarray(dae_config.noise_std * std, jnp.float32),
+        "scale": jnp.asarray(np.asarray(norm.max_abs) + 1e-8, jnp.float32),
+    }
 
 
 def encode_codes(config, dae_variables: dict, motion_norm: np.ndarray) -> jax.Array:
     """(S, N, code) DAE codes of normalised motion for every seed's own DAE."""
     model = dae_model(config)
-    encode = lambda v: model.apply(v, jnp.asarray(motion_norm), train=False, method=models.MotionAutoencoder.encode)
+    encode = lambda v: model.apply(
+        v, jnp.asarray(motion_norm), train=False, method=models.MotionAutoencoder.encode
+    )
     return jax.jit(jax.vmap(encode))(dae_variables)
 
 
@@ -405,8 +524,16 @@ def _write_log(work: Workdir, states: dict[str, StageState], plot: bool) -> None
     for name, s in states.items():
         train, dev = np.asarray(s.train_loss), np.asarray(s.dev_loss)
         for e in range(int(np.asarray(s.epoch)[0])):
-            lines.append(json.dumps({"stage": name, "epoch": e + 1, "train_loss": train[:, e].tolist(),
-                                     "dev_loss": dev[:, e].tolist()}))
+            lines.append(
+                json.dumps(
+                    {
+                        "stage": name,
+                        "epoch": e + 1,
+                        "train_loss": train[:, e].tolist(),
+                        "dev_loss": dev[:, e].tolist(),
+                    }
+                )
+            )
     write_text(work.metrics_log, "\n".join(lines) + ("\n" if lines else ""))
     if plot:
         _plot_losses(work.loss_plot, states)
@@ -414,15 +541,19 @@ def _write_log(work: Workdir, states: dict[str, StageState], plot: bool) -> None
 
 def _plot_losses(path: Path, states: dict[str, StageState]) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from gesture_jax.fileio import atomic_path
+
     fig, axes = plt.subplots(1, len(states), figsize=(5 * len(states), 3.5), squeeze=False)
     for ax, (name, s) in zip(axes[0], states.items()):
         done = int(np.asarray(s.epoch)[0])
         epochs = np.arange(1, done + 1)
-        for k, (tr, va) in enumerate(zip(np.asarray(s.train_loss)[:, :done], np.asarray(s.dev_loss)[:, :done])):
+        for k, (tr, va) in enumerate(
+            zip(np.asarray(s.train_loss)[:, :done], np.asarray(s.dev_loss)[:, :done])
+        ):
             ax.plot(epochs, tr, color=f"C{k}", label=f"seed {k} train")
             ax.plot(epochs, va, color=f"C{k}", linestyle="--", label=f"seed {k} dev")
         ax.set(title=name, xlabel="epoch", ylabel="MSE", yscale="log")
@@ -433,8 +564,13 @@ def _plot_losses(path: Path, states: dict[str, StageState]) -> None:
     plt.close(fig)
 
 
-def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: bool = True,
-        stop_after_epochs: dict[str, int] | None = None) -> TrainedRun:
+def fit(
+    config: ml_collections.ConfigDict,
+    workdir: str | Path,
+    *,
+    progress: bool = True,
+    stop_after_epochs: dict[str, int] | None = None,
+) -> TrainedRun:
     """Train (or resume) the system described by ``config`` in ``workdir``; returns the trained run.
 
     Proposed: DAE on normalised pos+vel, then SpeechE on each seed's own DAE codes. Baseline: the
@@ -452,9 +588,12 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
     keys = seed_keys(config)
     stop_after_epochs = stop_after_epochs or {}
     states: dict[str, StageState] = {}
+
     def log(name: str):  # the loss plot is drawn once per stage, when its last epoch is done
-        return lambda s: _write_log(work, {**states, name: s},
-                                    plot=int(np.asarray(s.epoch)[0]) >= config[name].epochs)
+        return lambda s: _write_log(
+            work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= config[name].epochs
+        )
+
     norm = None
     if config.model == "proposed":
         norm = motion.NormStats.fit(train.motion)
@@ -462,34 +601,69 @@ def fit(config: ml_collections.ConfigDict, workdir: str | Path, *, progress: boo
         train_norm = norm.normalize(train.motion).astype(np.float32)
         dev_norm = norm.normalize(dev.motion).astype(np.float32) if dev is not None else None
         stage = dae_stage(config, train.num_frames, 0 if dev is None else dev.num_frames)
-        states["dae"] = train_stage(stage, dae_data(train_norm, dev_norm, norm, config.dae), keys,
-                                    config.checkpoint_every, StageCheckpoints(work.checkpoints("dae")),
-                                    on_chunk=log("dae"), stop_after_epochs=stop_after_epochs.get("dae"),
-                                    progress=progress)
+        states["dae"] = train_stage(
+            stage,
+            dae_data(train_norm, dev_norm, norm, config.dae),
+            keys,
+            config.checkpoint_every,
+            StageCheckpoints(work.checkpoints("dae")),
+            on_chunk=log("dae"),
+            stop_after_epochs=stop_after_epochs.get("dae"),
+            progress=progress,
+        )
         if int(np.asarray(states["dae"].epoch)[0]) < config.dae.epochs:
-            return TrainedRun(config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim)
-        dae_vars = {"params": states["dae"].best_params if config.speech.use_best_dae else states["dae"].params}
+            return TrainedRun(
+                config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
+            )
+        dae_vars = {
+            "params": states["dae"].best_params
+            if config.speech.use_best_dae
+            else states["dae"].params
+        }
         targets = encode_codes(config, dae_vars, train_norm)
-        dev_targets = encode_codes(config, dae_vars, dev_norm) if dev is not None else targets[:, :1]
+        dev_targets = (
+            encode_codes(config, dae_vars, dev_norm) if dev is not None else targets[:, :1]
+        )
         out_dim, per_seed = config.dae.code_size, True
     else:
         if config.speech.normalize_targets:
             norm = motion.NormStats.fit(train.motion)
             write_json(work.normalization, norm.to_dict())
-        scale = (lambda y: norm.normalize(y).astype(np.float32)) if norm is not None else (lambda y: y)
+        scale = (
+            (lambda y: norm.normalize(y).astype(np.float32)) if norm is not None else (lambda y: y)
+        )
         targets = jnp.asarray(scale(train.motion))
         dev_targets = jnp.asarray(scale(dev.motion)) if dev is not None else targets[:1]
         out_dim, per_seed = dataset.motion_dim, False
-    speech_data = {"padded": jnp.asarray(train.padded), "starts": jnp.asarray(train.starts), "targets": targets,
-                   "dev_padded": jnp.asarray((dev or train).padded),
-                   "dev_starts": jnp.asarray(dev.starts if dev is not None else train.starts[:1]),
-                   "dev_targets": dev_targets}
-    stage = speech_stage(config, out_dim, train.num_frames, 0 if dev is None else dev.num_frames,
-                         train.width, per_seed)
-    states["speech"] = train_stage(stage, speech_data, keys, config.checkpoint_every,
-                                   StageCheckpoints(work.checkpoints("speech")), on_chunk=log("speech"),
-                                   stop_after_epochs=stop_after_epochs.get("speech"), progress=progress)
-    return TrainedRun(config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim)
+    speech_data = {
+        "padded": jnp.asarray(train.padded),
+        "starts": jnp.asarray(train.starts),
+        "targets": targets,
+        "dev_padded": jnp.asarray((dev or train).padded),
+        "dev_starts": jnp.asarray(dev.starts if dev is not None else train.starts[:1]),
+        "dev_targets": dev_targets,
+    }
+    stage = speech_stage(
+        config,
+        out_dim,
+        train.num_frames,
+        0 if dev is None else dev.num_frames,
+        train.width,
+        per_seed,
+    )
+    states["speech"] = train_stage(
+        stage,
+        speech_data,
+        keys,
+        config.checkpoint_every,
+        StageCheckpoints(work.checkpoints("speech")),
+        on_chunk=log("speech"),
+        stop_after_epochs=stop_after_epochs.get("speech"),
+        progress=progress,
+    )
+    return TrainedRun(
+        config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
+    )
 
 
 def _save_artifacts(work: Workdir, config, dataset: data_lib.Dataset) -> None:
@@ -498,17 +672,29 @@ def _save_artifacts(work: Workdir, config, dataset: data_lib.Dataset) -> None:
     positions = motion.positions_from_features(train.motion)
     write_npy(work.mean_pose, positions.mean(axis=0).astype(np.float32))
     bvh.write(dataset.skeleton, work.skeleton)
-    write_json(work.dataset, {
-        "features": config.data.features, "feature_dim": dataset.feature_dim, "motion_dim": dataset.motion_dim,
-        "joint_names": dataset.skeleton.joint_names, "fps": audio.FPS, "context": config.data.context,
-        "splits": {name: (list(s.names) if s is not None else []) for name, s in dataset.splits.items()},
-        "frames": {name: (s.num_frames if s is not None else 0) for name, s in dataset.splits.items()},
-    })
+    write_json(
+        work.dataset,
+        {
+            "features": config.data.features,
+            "feature_dim": dataset.feature_dim,
+            "motion_dim": dataset.motion_dim,
+            "joint_names": dataset.skeleton.joint_names,
+            "fps": audio.FPS,
+            "context": config.data.context,
+            "splits": {
+                name: (list(s.names) if s is not None else []) for name, s in dataset.splits.items()
+            },
+            "frames": {
+                name: (s.num_frames if s is not None else 0) for name, s in dataset.splits.items()
+            },
+        },
+    )
 
 
 def load_trained(workdir: str | Path) -> TrainedRun:
     """Rebuild a trained run from its work directory (config, artifacts, latest checkpoints)."""
     from gesture_jax.errors import WorkdirError
+
     work = Workdir(workdir)
     config = work.load_config()
     meta = work.read_json(work.dataset)
@@ -522,21 +708,39 @@ def load_trained(workdir: str | Path) -> TrainedRun:
     stages = {}
     if config.model == "proposed":
         stages["dae"] = dae_stage(config, 1, 1)
-        dummy = {"train": jnp.zeros((1, motion_dim)), "dev": jnp.zeros((1, motion_dim)),
-                 "noise_std": jnp.zeros((motion_dim,)), "scale": jnp.ones((motion_dim,))}
+        dummy = {
+            "train": jnp.zeros((1, motion_dim)),
+            "dev": jnp.zeros((1, motion_dim)),
+            "noise_std": jnp.zeros((motion_dim,)),
+            "scale": jnp.ones((motion_dim,)),
+        }
         stages["dae"] = (stages["dae"], dummy)
     out_dim = config.dae.code_size if config.model == "proposed" else motion_dim
     speech = speech_stage(config, out_dim, 1, 1, width, config.model == "proposed")
-    targets = jnp.zeros((len(keys), 1, out_dim)) if config.model == "proposed" else jnp.zeros((1, out_dim))
-    stages["speech"] = (speech, {"padded": dummy_padded, "starts": jnp.zeros((1,), jnp.int32), "targets": targets,
-                                 "dev_padded": dummy_padded, "dev_starts": jnp.zeros((1,), jnp.int32),
-                                 "dev_targets": targets})
+    targets = (
+        jnp.zeros((len(keys), 1, out_dim))
+        if config.model == "proposed"
+        else jnp.zeros((1, out_dim))
+    )
+    stages["speech"] = (
+        speech,
+        {
+            "padded": dummy_padded,
+            "starts": jnp.zeros((1,), jnp.int32),
+            "targets": targets,
+            "dev_padded": dummy_padded,
+            "dev_starts": jnp.zeros((1,), jnp.int32),
+            "dev_targets": targets,
+        },
+    )
     states = {}
     for name, (stage, dummy) in stages.items():
         init, _ = make_runner(stage)
         like = jax.eval_shape(init, keys, dummy)
         restored = StageCheckpoints(work.checkpoints(name)).restore_latest(like)
         if restored is None or restored[0] < stage.epochs:
-            raise WorkdirError(work.root, f"has no finished {name} stage; run gesture-jax train to finish it")
+            raise WorkdirError(
+                work.root, f"has no finished {name} stage; run gesture-jax train to finish it"
+            )
         states[name] = restored[1]
     return TrainedRun(config, states, norm, skeleton, feature_dim, motion_dim)

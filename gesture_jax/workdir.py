@@ -12,6 +12,7 @@ W/loss.png             loss curves
 W/eval/                metrics.json, metrics.md, histograms
 ```
 """
+
 from __future__ import annotations
 
 import json
@@ -45,8 +46,12 @@ class Workdir:
     def has_checkpoints(self) -> bool:
         """Whether any stage has a committed checkpoint (``checkpoints/<stage>/<epoch>``)."""
         root = self.root / "checkpoints"
-        return root.is_dir() and any(step.is_dir() and step.name.isdigit()
-                                     for stage in root.iterdir() if stage.is_dir() for step in stage.iterdir())
+        return root.is_dir() and any(
+            step.is_dir() and step.name.isdigit()
+            for stage in root.iterdir()
+            if stage.is_dir()
+            for step in stage.iterdir()
+        )
 
     def check_config(self, config: ml_collections.ConfigDict) -> bool:
         """Refuse (``WorkdirError``) a work directory whose checkpoints a different config made.
@@ -66,11 +71,17 @@ class Workdir:
             return True
         if self.has_checkpoints():
             if previous is None:
-                raise WorkdirError(self.config, "is not valid JSON, so the checkpoints beside it cannot "
-                                                "be matched to a config; use a new --workdir")
+                raise WorkdirError(
+                    self.config,
+                    "is not valid JSON, so the checkpoints beside it cannot "
+                    "be matched to a config; use a new --workdir",
+                )
             changed = sorted(_diff_keys(previous, resolved))
-            raise WorkdirError(self.root, "holds a run with a different config "
-                                          f"(differs in {', '.join(changed[:6])}); use a new --workdir")
+            raise WorkdirError(
+                self.root,
+                "holds a run with a different config "
+                f"(differs in {', '.join(changed[:6])}); use a new --workdir",
+            )
         return False
 
     def save_config(self, config: ml_collections.ConfigDict) -> None:
@@ -80,9 +91,13 @@ class Workdir:
 
     def load_config(self) -> ml_collections.ConfigDict:
         if not self.root.is_dir():
-            raise WorkdirError(self.root, "does not exist; run gesture-jax train --workdir there first")
+            raise WorkdirError(
+                self.root, "does not exist; run gesture-jax train --workdir there first"
+            )
         if not self.config.is_file():
-            raise WorkdirError(self.root, "has no trained run (config.json missing); run gesture-jax train first")
+            raise WorkdirError(
+                self.root, "has no trained run (config.json missing); run gesture-jax train first"
+            )
         return ml_collections.ConfigDict(self.read_json(self.config))
 
     def read_json(self, path: Path) -> dict:

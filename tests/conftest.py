@@ -1,4 +1,5 @@
 """Shared fixtures: the real recorded samples beside the project (skipped when absent)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,6 +19,7 @@ def pytest_configure(config):
     import tempfile
 
     import jax
+
     config.stash[_XLA_CACHE] = tempfile.mkdtemp(prefix="gesture-jax-xla-")
     jax.config.update("jax_compilation_cache_dir", config.stash[_XLA_CACHE])
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
@@ -25,6 +27,7 @@ def pytest_configure(config):
 
 def pytest_unconfigure(config):
     import shutil
+
     shutil.rmtree(config.stash.get(_XLA_CACHE, ""), ignore_errors=True)
 
 
@@ -40,13 +43,21 @@ def real_data() -> Path:
 def tiny_corpus(tmp_path_factory) -> Path:
     """A small synthetic corpus in the generic layout (shared by the training-level tests)."""
     from gesture_jax import synthetic
-    return synthetic.write_corpus(tmp_path_factory.mktemp("corpus"), utterances=30, seed=3,
-                                  min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)
+
+    return synthetic.write_corpus(
+        tmp_path_factory.mktemp("corpus"),
+        utterances=30,
+        seed=3,
+        min_seconds=3.0,
+        max_seconds=5.0,
+        test_fraction=0.2,
+    )
 
 
 def smoke_config(root: Path, model: str = "proposed", **overrides):
     """The smoke config pointed at ``root`` with dotted-key overrides (values already typed)."""
     from gesture_jax import config as config_lib
+
     config = config_lib.get_config(model, "smoke")
     config.data.root = str(root)
     for key, value in overrides.items():
@@ -62,6 +73,7 @@ def smoke_config(root: Path, model: str = "proposed", **overrides):
 def trained_proposed(tiny_corpus, tmp_path_factory):
     """The proposed model trained with the smoke config (2 seeds) on the tiny corpus."""
     from gesture_jax import train
+
     workdir = tmp_path_factory.mktemp("proposed")
     run = train.fit(smoke_config(tiny_corpus, seeds=2), workdir, progress=False)
     return workdir, run

@@ -1,4 +1,5 @@
 """Audio loading and speech features, checked against independent computations."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -15,8 +16,9 @@ EPS = np.finfo(float).eps
 @pytest.fixture(scope="module")
 def speech16(real_data) -> np.ndarray:
     """10 s of the real recording (from 5 s on) as the int16 samples scipy.io.wavfile would give."""
-    ints, sr = soundfile.read(real_data / "067_Speech_2_x_1_0.wav", dtype="int16",
-                              start=5 * 16000, frames=10 * 16000)
+    ints, sr = soundfile.read(
+        real_data / "067_Speech_2_x_1_0.wav", dtype="int16", start=5 * 16000, frames=10 * 16000
+    )
     assert sr == 16000
     return ints
 
@@ -73,7 +75,7 @@ def test_mfcc_c0_is_int16_scale_log_energy():
     x = harmonic_tone(200, sr, 0.5)
     y = x.astype(np.float64) * 32768
     y = np.append(y[0], y[1:] - 0.97 * y[:-1])
-    frames = [y[160 * j:160 * j + 320] for j in range(10, 15)]  # 10 ms frames of 20 fps block 2
+    frames = [y[160 * j : 160 * j + 320] for j in range(10, 15)]  # 10 ms frames of 20 fps block 2
     c0 = np.mean([np.log(np.sum(np.abs(np.fft.rfft(f, 512)) ** 2) / 512) for f in frames])
     assert c0 > 15  # [-1, 1] samples would give about 20.8 less
     assert audio.mfcc(x, sr)[2, 0] == pytest.approx(c0, abs=1e-4)
@@ -92,8 +94,10 @@ def reference_spectrogram(x: np.ndarray, sr: int) -> np.ndarray:
     idx = hop * np.arange(n_stft)[:, None] + np.arange(n_fft)[None, :]
     window = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(n_fft) / n_fft)
     power = np.abs(np.fft.rfft(y[idx] * window, axis=1)) ** 2
-    mel = power @ librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=64, fmin=20,
-                                      fmax=min(8000, sr / 2)).T
+    mel = (
+        power
+        @ librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=64, fmin=20, fmax=min(8000, sr / 2)).T
+    )
     t = len(x) * 20 // sr
     return np.log(mel[: 10 * t].reshape(t, 10, 64).mean(axis=1) + 1e-10)
 
@@ -197,8 +201,11 @@ def test_to_frame_rate_block_means_and_drops_tail():
 
 def test_features_concatenate_components_in_name_order(speech16):
     x = speech16[: 2 * 16000] / 32768.0
-    parts = {"mfcc": audio.mfcc(x, 16000), "spectro": audio.spectrogram(x, 16000),
-             "pros": audio.prosody(x, 16000)}
+    parts = {
+        "mfcc": audio.mfcc(x, 16000),
+        "spectro": audio.spectrogram(x, 16000),
+        "pros": audio.prosody(x, 16000),
+    }
     for kind, dim in audio.FEATURE_DIMS.items():
         got = audio.features(x, 16000, kind)
         assert got.dtype == np.float32 and got.shape == (40, dim)
@@ -214,8 +221,9 @@ def test_unknown_kind_lists_valid_kinds():
 def test_silence_vector(faithful):
     v = audio.silence("mfcc_spectro_pros", 16000, faithful_mfcc=faithful)
     assert v.shape == (94,) and v.dtype == np.float32
-    expected = np.concatenate([[np.log(EPS)], np.zeros(25), np.full(64, np.log(1e-10)),
-                               np.zeros(4)])
+    expected = np.concatenate(
+        [[np.log(EPS)], np.zeros(25), np.full(64, np.log(1e-10)), np.zeros(4)]
+    )
     np.testing.assert_allclose(v, expected, atol=1e-5)
     np.testing.assert_allclose(audio.silence("spectro_pros", 8000), expected[26:], atol=1e-5)
 
@@ -239,9 +247,16 @@ def test_white_noise_is_sox_style_mix():
 # ---------------------------------------------------------------- loading
 
 
-@pytest.mark.parametrize("fmt,subtype,tol", [
-    ("WAV", "PCM_16", 2 ** -15), ("WAV", "PCM_24", 2 ** -23), ("WAV", "PCM_32", 2 ** -30),
-    ("WAV", "FLOAT", 0), ("FLAC", "PCM_16", 2 ** -15)])
+@pytest.mark.parametrize(
+    "fmt,subtype,tol",
+    [
+        ("WAV", "PCM_16", 2**-15),
+        ("WAV", "PCM_24", 2**-23),
+        ("WAV", "PCM_32", 2**-30),
+        ("WAV", "FLOAT", 0),
+        ("FLAC", "PCM_16", 2**-15),
+    ],
+)
 def test_load_formats(tmp_path, fmt, subtype, tol):
     x = harmonic_tone(180, 16000, 0.5)
     path = tmp_path / f"a.{fmt.lower()}"
@@ -304,16 +319,19 @@ def _wav_bytes(tmp_path, samples, subtype="PCM_16") -> bytes:
     return tmp.read_bytes()
 
 
-@pytest.mark.parametrize("case,message", [
-    ("missing", "no such file"),
-    ("directory", "directory"),
-    ("text", "not a readable audio file"),
-    ("header_only", "no audio samples"),
-    ("no_data_chunk", "not a readable audio file"),
-    ("empty", "no audio samples"),
-    ("nan", "non-finite"),
-    ("inf", "non-finite"),
-])
+@pytest.mark.parametrize(
+    "case,message",
+    [
+        ("missing", "no such file"),
+        ("directory", "directory"),
+        ("text", "not a readable audio file"),
+        ("header_only", "no audio samples"),
+        ("no_data_chunk", "not a readable audio file"),
+        ("empty", "no audio samples"),
+        ("nan", "non-finite"),
+        ("inf", "non-finite"),
+    ],
+)
 def test_bad_files_raise_audio_error_naming_the_file(tmp_path, case, message):
     path = tmp_path / f"bad_{case}.wav"
     if case == "directory":
@@ -335,15 +353,18 @@ def test_bad_files_raise_audio_error_naming_the_file(tmp_path, case, message):
     assert str(path) in str(info.value) and info.value.path == str(path)
 
 
-@pytest.mark.parametrize("signal,sr,message", [
-    (np.zeros((100, 2), np.float32), 16000, "1-D"),
-    (np.zeros(100, np.int16), 16000, "int16"),
-    (np.zeros(0, np.float32), 16000, "no audio samples"),
-    (np.array([0.0, np.nan], np.float32), 16000, "non-finite"),
-    (np.array([0.0, 3000.0], np.float32), 16000, "above 1"),
-    (np.zeros(100, np.float32), 16000.5, "sample rate"),
-    (np.zeros(100, np.float32), 2000, "sample rate"),
-])
+@pytest.mark.parametrize(
+    "signal,sr,message",
+    [
+        (np.zeros((100, 2), np.float32), 16000, "1-D"),
+        (np.zeros(100, np.int16), 16000, "int16"),
+        (np.zeros(0, np.float32), 16000, "no audio samples"),
+        (np.array([0.0, np.nan], np.float32), 16000, "non-finite"),
+        (np.array([0.0, 3000.0], np.float32), 16000, "above 1"),
+        (np.zeros(100, np.float32), 16000.5, "sample rate"),
+        (np.zeros(100, np.float32), 2000, "sample rate"),
+    ],
+)
 def test_check_signal_refuses_bad_arrays(signal, sr, message):
     with pytest.raises(AudioError, match=message) as info:
         audio.check_signal(signal, sr, name="speech.npy")

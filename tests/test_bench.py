@@ -2,6 +2,7 @@
 
 Speed targets are measured by ``gesture-jax bench``, never asserted here.
 """
+
 from __future__ import annotations
 
 import json
@@ -29,16 +30,26 @@ def test_quick_bench_reports_every_figure(tmp_path):
     assert json.loads(out.read_text()) == json.loads(json.dumps(result, default=float))
     positive = [k for k in bench.REQUIRED if k != "sharing_max_abs_diff"]
     positive += [f"feature_speed_{kind}" for kind in ("mfcc", "pros", "spectro", "mfcc_pros")]
-    positive += ["corpus_prepare_s", "corpus_peak_rss_gb", "matmul_peak_flop_per_s", "seeds_sequential_samples_per_s",
-                 "flops_fraction_matmul_bound", "matmul_bound_step_s"]
+    positive += [
+        "corpus_prepare_s",
+        "corpus_peak_rss_gb",
+        "matmul_peak_flop_per_s",
+        "seeds_sequential_samples_per_s",
+        "flops_fraction_matmul_bound",
+        "matmul_bound_step_s",
+    ]
     for key in positive:
         value = result[key]
         assert isinstance(value, (int, float)) and math.isfinite(value) and value > 0, (key, value)
     assert 0.0 <= result["sharing_max_abs_diff"] <= 1e-5
     assert result["corpus_frames"] > 0 and result["corpus_workers"] >= 1
-    assert result["streaming_latency_s"] == pytest.approx(1.5 + 0.01)  # 30 context frames + MFCC look-ahead
+    assert result["streaming_latency_s"] == pytest.approx(
+        1.5 + 0.01
+    )  # 30 context frames + MFCC look-ahead
     assert result["streaming_median_push_ms"] > 0 and result["streaming_max_abs_diff_cm"] <= 1e-4
-    assert result["streaming"]["pros_100ms"]["pushes"] == math.ceil(result["streaming_audio_s"] / 0.1)
+    assert result["streaming"]["pros_100ms"]["pushes"] == math.ceil(
+        result["streaming_audio_s"] / 0.1
+    )
     m = result["machine"]
     for key in ("cpu", "cores", "memory_gb", "jax", "torch", "device", "backend", "load_avg_start"):
         assert m[key], key
@@ -47,14 +58,18 @@ def test_quick_bench_reports_every_figure(tmp_path):
 
 def test_listed_matmuls_are_the_counted_flops():
     from gesture_jax import bench
+
     for b, h, d, o in ((2048, 256, 26, 325), (3, 5, 7, 2)):
-        listed = sum(count * 2 * m * k * n for _, count, (m, k, n), _ in bench.speech_matmuls(b, h, d, o))
+        listed = sum(
+            count * 2 * m * k * n for _, count, (m, k, n), _ in bench.speech_matmuls(b, h, d, o)
+        )
         assert listed == b * bench.speech_flops(h, d, o)[1]
 
 
 def test_speech_flops_count_matches_xla_for_a_forward_pass():
     """The analytic FLOP count (flops_fraction's numerator) agrees with XLA's for the forward."""
     from gesture_jax import bench, models
+
     h, d, out, b = 8, 5, 3, 4
     model = models.SpeechEncoder(out, hidden=h)
     x = jnp.zeros((b, bench.WINDOW, d))
@@ -77,9 +92,11 @@ def test_unrolled_threefry_gives_the_same_bits():
     import functools
 
     from gesture_jax import models
+
     if not models.UNROLLED_THREEFRY:
         pytest.skip("this JAX keeps its own threefry lowering")
     from jax._src.interpreters import mlir
+
     try:
         from jax._src.random import threefry2x32 as impl
     except ImportError:
@@ -88,12 +105,15 @@ def test_unrolled_threefry_gives_the_same_bits():
     def draw():
         key = jax.random.key(7)
         bits = jax.jit(lambda k: jax.random.bits(k, (3, 61, 17)))(key)
-        mask = jax.jit(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), 0.9, (5, 61, 8)))(key)
+        mask = jax.jit(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), 0.9, (5, 61, 8)))(
+            key
+        )
         return np.asarray(bits), np.asarray(mask)
 
     fast = draw()
-    rolled = mlir.lower_fun(functools.partial(impl._threefry2x32_lowering, use_rolled_loops=True),
-                            multiple_results=True)
+    rolled = mlir.lower_fun(
+        functools.partial(impl._threefry2x32_lowering, use_rolled_loops=True), multiple_results=True
+    )
     mlir.register_lowering(impl.threefry2x32_p, rolled, platform="cpu")
     try:
         slow = draw()
@@ -106,17 +126,22 @@ def test_unrolled_threefry_gives_the_same_bits():
 def test_seed_groups_give_the_same_training():
     """make_runner's seed strategies (all vmapped, one at a time, groups of 2) agree."""
     from gesture_jax import bench, train
+
     size = dict(bench.QUICK, batch=8, hidden=8, out_dim=4)
     n, seeds = 24, 3
     keys = train.seed_keys(bench._speech_config(size, seeds))
     data = bench._random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
-    stage = train.speech_stage(bench._speech_config(size, seeds), size["out_dim"], n, 1, bench.WINDOW, True)
+    stage = train.speech_stage(
+        bench._speech_config(size, seeds), size["out_dim"], n, 1, bench.WINDOW, True
+    )
     results = {}
     for group in ("all", 1, 2):
         init, run = train.make_runner(stage, seed_group=group)
         results[group] = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
     for group in (1, 2):
-        for a, b in zip(jax.tree_util.tree_leaves(results["all"]), jax.tree_util.tree_leaves(results[group])):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(results["all"]), jax.tree_util.tree_leaves(results[group])
+        ):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError):
         train.make_runner(stage, seed_group=0)
@@ -175,10 +200,19 @@ _MULTI_DEVICE = textwrap.dedent("""
 
 
 def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.run([sys.executable, "-c", _MULTI_DEVICE], capture_output=True, text=True, env=env,
-                          timeout=600, cwd=REPO)
+    env = dict(
+        os.environ,
+        XLA_FLAGS="--xla_force_host_platform_device_count=4",
+        PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", _MULTI_DEVICE],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=600,
+        cwd=REPO,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
     assert report["4-all"]["mesh"] == 4 and report["4-all"]["devices"] == 4
@@ -194,6 +228,7 @@ def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results()
 
 def test_seed_mesh_and_shard_seeds_on_one_device_change_nothing():
     from gesture_jax import sharding
+
     if len(jax.devices()) > 1:
         pytest.skip("several devices present")
     assert sharding.seed_mesh(5) is None

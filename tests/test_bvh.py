@@ -1,4 +1,5 @@
 """BVH parsing and writing: real files, awkward formatting, malformed files, round trips."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -39,7 +40,9 @@ def _write(tmp_path, text, name="clip.bvh", newline="\n"):
 def _frame_rows(path, first_line, count):
     """Frame values parsed independently: plain float split of the raw lines."""
     lines = path.read_text().splitlines()
-    return np.array([[float(v) for v in lines[i].split()] for i in range(first_line, first_line + count)])
+    return np.array(
+        [[float(v) for v in lines[i].split()] for i in range(first_line, first_line + count)]
+    )
 
 
 def test_real_zeggs_file(real_data):
@@ -49,7 +52,14 @@ def test_real_zeggs_file(real_data):
     assert len(clip.joints) - len(ends) == 75 and len(ends) == 21
     root = clip.joints[0]
     assert root.name == "Hips" and root.parent == -1
-    assert root.channels == ("Xposition", "Yposition", "Zposition", "Zrotation", "Yrotation", "Xrotation")
+    assert root.channels == (
+        "Xposition",
+        "Yposition",
+        "Zposition",
+        "Zrotation",
+        "Yrotation",
+        "Xrotation",
+    )
     np.testing.assert_allclose(root.offset, [0.0, 87.035881, 0.0])
     zyx = ("Zrotation", "Yrotation", "Xrotation")
     assert all(j.channels == zyx for j in clip.joints[1:] if not j.is_end_site)
@@ -140,15 +150,42 @@ MALFORMED = {
     "too many frames": (SMALL.replace("Frames: 2", "Frames: 1"), "line 20", "too many frames"),
     "bad number": (SMALL.replace("-7 -8", "-7 abc"), "line 20", "not a number: 'abc'"),
     "nan value": (SMALL.replace("-7 -8", "-7 nan"), "line 20", "not finite"),
-    "bad offset": (SMALL.replace("OFFSET 0 5 0", "OFFSET 0 x 0"), "line 8", "OFFSET value is not a number"),
-    "unknown channel": (SMALL.replace("3 Zrotation Xrotation", "3 Zrot Xrotation"), "line 9",
-                        "unknown channel name 'Zrot'"),
-    "short channel list": (SMALL.replace("CHANNELS 3", "CHANNELS 4"), "line 9", "lists only 3 channel names"),
-    "missing close brace": (SMALL.replace("\t}\n}\nMOTION", "\t}\nMOTION"), "line 15", "unbalanced braces"),
-    "extra close brace": (SMALL.replace("}\nMOTION", "}\n}\nMOTION"), "line 16", "unbalanced braces"),
+    "bad offset": (
+        SMALL.replace("OFFSET 0 5 0", "OFFSET 0 x 0"),
+        "line 8",
+        "OFFSET value is not a number",
+    ),
+    "unknown channel": (
+        SMALL.replace("3 Zrotation Xrotation", "3 Zrot Xrotation"),
+        "line 9",
+        "unknown channel name 'Zrot'",
+    ),
+    "short channel list": (
+        SMALL.replace("CHANNELS 3", "CHANNELS 4"),
+        "line 9",
+        "lists only 3 channel names",
+    ),
+    "missing close brace": (
+        SMALL.replace("\t}\n}\nMOTION", "\t}\nMOTION"),
+        "line 15",
+        "unbalanced braces",
+    ),
+    "extra close brace": (
+        SMALL.replace("}\nMOTION", "}\n}\nMOTION"),
+        "line 16",
+        "unbalanced braces",
+    ),
     "truncated motion": (SMALL[: SMALL.index("-5 -6")], "line 20", "expected 9 values"),
-    "missing frame time": (SMALL.replace("Frame Time: 0.05\n", ""), "line 18", "missing 'Frame Time:'"),
-    "zero frame time": (SMALL.replace("Frame Time: 0.05", "Frame Time: 0"), "line 18", "must be positive"),
+    "missing frame time": (
+        SMALL.replace("Frame Time: 0.05\n", ""),
+        "line 18",
+        "missing 'Frame Time:'",
+    ),
+    "zero frame time": (
+        SMALL.replace("Frame Time: 0.05", "Frame Time: 0"),
+        "line 18",
+        "must be positive",
+    ),
     "missing motion": (SMALL[: SMALL.index("MOTION")], "line 15", "missing MOTION"),
     "no hierarchy": ("ROOT Hips\n{\n}\n", "line 1", "expected HIERARCHY"),
     "missing offset": (SMALL.replace("\t\tOFFSET 0 5 0\n", ""), "line 13", "has no OFFSET"),
@@ -174,18 +211,34 @@ def test_missing_file_is_a_bvh_error(tmp_path):
 def test_same_skeleton_lists_differences(tmp_path):
     a = bvh.read(_write(tmp_path, SMALL))
     assert a.same_skeleton(a) == []
-    b = bvh.read(_write(tmp_path, SMALL.replace("OFFSET 0 5 0", "OFFSET 0 5.1 0")
-                        .replace("3 Zrotation Xrotation Yrotation", "3 Xrotation Yrotation Zrotation")
-                        .replace("JOINT Chest", "JOINT Torso"), name="b.bvh"))
+    b = bvh.read(
+        _write(
+            tmp_path,
+            SMALL.replace("OFFSET 0 5 0", "OFFSET 0 5.1 0")
+            .replace("3 Zrotation Xrotation Yrotation", "3 Xrotation Yrotation Zrotation")
+            .replace("JOINT Chest", "JOINT Torso"),
+            name="b.bvh",
+        )
+    )
     diffs = a.same_skeleton(b)
     assert any("name 'Chest' vs 'Torso'" in d for d in diffs)
-    assert any("channels Zrotation Xrotation Yrotation vs Xrotation Yrotation Zrotation" in d for d in diffs)
+    assert any(
+        "channels Zrotation Xrotation Yrotation vs Xrotation Yrotation Zrotation" in d
+        for d in diffs
+    )
     assert any("offset (0, 5, 0) vs (0, 5.1, 0)" in d for d in diffs)
     # within tolerance is the same skeleton
-    c = bvh.read(_write(tmp_path, SMALL.replace("OFFSET 0 5 0", "OFFSET 0 5.00001 0"), name="c.bvh"))
+    c = bvh.read(
+        _write(tmp_path, SMALL.replace("OFFSET 0 5 0", "OFFSET 0 5.00001 0"), name="c.bvh")
+    )
     assert a.same_skeleton(c) == []
-    short = bvh.read(_write(tmp_path, SMALL.replace("\t\tEnd Site\n\t\t{\n\t\t\tOFFSET 0 3 0\n\t\t}\n", ""),
-                            name="d.bvh"))
+    short = bvh.read(
+        _write(
+            tmp_path,
+            SMALL.replace("\t\tEnd Site\n\t\t{\n\t\t\tOFFSET 0 3 0\n\t\t}\n", ""),
+            name="d.bvh",
+        )
+    )
     assert a.same_skeleton(short) == ["node count differs: 3 vs 2", "only in the first: Chest_End"]
 
 
@@ -201,7 +254,9 @@ def test_clip_helpers(tmp_path):
 def test_write_refuses_joints_out_of_file_order(tmp_path):
     clip = bvh.read(_write(tmp_path, SMALL))
     hips, chest, end = clip.joints
-    shuffled = bvh.Clip((hips, bvh.Joint("Leaf", 2, chest.offset, ()), chest), 0.05, np.zeros((1, 9)))
+    shuffled = bvh.Clip(
+        (hips, bvh.Joint("Leaf", 2, chest.offset, ()), chest), 0.05, np.zeros((1, 9))
+    )
     with pytest.raises(ValueError):
         bvh.write(shuffled, tmp_path / "x.bvh")
     assert not (tmp_path / "x.bvh").exists()

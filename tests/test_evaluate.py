@@ -1,11 +1,13 @@
 """``evaluate`` on a trained run: the DESIGN schema, values against an independent computation."""
+
 from __future__ import annotations
 
 import json
 
 import numpy as np
 
-from gesture_jax import data as data_lib, evaluate, generate, motion
+from gesture_jax import data as data_lib
+from gesture_jax import evaluate, generate, motion
 
 
 def test_metrics_json_schema_and_values(trained_proposed):
@@ -13,8 +15,17 @@ def test_metrics_json_schema_and_values(trained_proposed):
     report = evaluate.evaluate(workdir, beats=True)
     on_disk = json.loads((workdir / "eval" / "metrics.json").read_text())
     assert on_disk["mean"] == report["mean"]
-    for key in ("model", "features", "seeds", "units", "per_seed", "mean", "std", "static_mean_pose",
-                "ground_truth"):
+    for key in (
+        "model",
+        "features",
+        "seeds",
+        "units",
+        "per_seed",
+        "mean",
+        "std",
+        "static_mean_pose",
+        "ground_truth",
+    ):
         assert key in on_disk
     assert on_disk["seeds"] == list(range(run.config.seeds))
     assert on_disk["units"]["ape"] == "cm" and on_disk["units"]["jerk"] == "cm/frame^3"

@@ -3,6 +3,7 @@ session's tiny corpus. Trained runs are shared: table1 trains proposed (mfcc, pr
 baseline once; fig4 and seed_variance reuse them, fig3 reuses the mfcc run (code 8) and the
 baseline and trains only code 16.
 """
+
 from __future__ import annotations
 
 import csv
@@ -14,9 +15,17 @@ from pathlib import Path
 import pytest
 
 EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-TINY = ["--quick", "--no-progress", "--no-beats", "--config.seeds=2", "--config.dae.epochs=2",
-        "--config.speech.epochs=2", "--config.speech.hidden=16", "--config.dae.code_size=8",
-        "--config.eval.fgd_steps=5"]
+TINY = [
+    "--quick",
+    "--no-progress",
+    "--no-beats",
+    "--config.seeds=2",
+    "--config.dae.epochs=2",
+    "--config.speech.epochs=2",
+    "--config.speech.hidden=16",
+    "--config.dae.code_size=8",
+    "--config.eval.fgd_steps=5",
+]
 
 
 def _load(name: str):
@@ -28,8 +37,10 @@ def _load(name: str):
 
 @pytest.fixture(scope="module")
 def scripts():
-    loaded = {name: _load(name) for name in ("table1_features", "fig3_code_size", "fig4_histograms",
-                                              "seed_variance")}
+    loaded = {
+        name: _load(name)
+        for name in ("table1_features", "fig3_code_size", "fig4_histograms", "seed_variance")
+    }
     loaded["common"] = sys.modules["common"]  # the helper module the scripts themselves import
     return loaded
 
@@ -42,7 +53,11 @@ def _read_csv(path: Path) -> tuple[list[str], list[dict]]:
 
 def _checkpoint_mtimes(out: Path) -> dict[str, float]:
     """mtime of every file under every run's checkpoints/ (a retrain would rewrite them)."""
-    return {str(p.relative_to(out)): p.stat().st_mtime_ns for p in out.glob("*/checkpoints/**/*") if p.is_file()}
+    return {
+        str(p.relative_to(out)): p.stat().st_mtime_ns
+        for p in out.glob("*/checkpoints/**/*")
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
@@ -56,15 +71,37 @@ def table1_out(tmp_path_factory, tiny_corpus, scripts):
 def test_table1_outputs(table1_out):
     out, _, table = table1_out
     md = (out / "table1.md").read_text()
-    for row in ("| MFCC | 2 |", "| Prosodic | 2 |", "| Baseline (MFCC) | 2 |", "| Static mean pose |",
-                "| Ground truth |"):
+    for row in (
+        "| MFCC | 2 |",
+        "| Prosodic | 2 |",
+        "| Baseline (MFCC) | 2 |",
+        "| Static mean pose |",
+        "| Ground truth |",
+    ):
         assert row in md, row
     assert "The paper's Table 1" in md and "7.66 ± 0.2" in md  # the reference numbers
     columns, rows = _read_csv(out / "table1.csv")
-    for col in ("row", "model", "features", "seeds", "ape_mean", "ape_std", "mae_mean", "jerk_mean", "jerk_std",
-                "acceleration_mean", "workdir"):
+    for col in (
+        "row",
+        "model",
+        "features",
+        "seeds",
+        "ape_mean",
+        "ape_std",
+        "mae_mean",
+        "jerk_mean",
+        "jerk_std",
+        "acceleration_mean",
+        "workdir",
+    ):
         assert col in columns
-    assert [r["model"] for r in rows] == ["proposed", "proposed", "baseline", "static", "ground_truth"]
+    assert [r["model"] for r in rows] == [
+        "proposed",
+        "proposed",
+        "baseline",
+        "static",
+        "ground_truth",
+    ]
     assert [r["features"] for r in rows[:3]] == ["mfcc", "pros", "mfcc"]
     for r in rows[:3]:
         assert float(r["ape_mean"]) > 0 and float(r["jerk_mean"]) > 0 and float(r["ape_std"]) >= 0
@@ -95,7 +132,9 @@ def test_reevaluate_keeps_training(table1_out, scripts):
     before = _checkpoint_mtimes(out)
     mfcc = next(out.glob("proposed-mfcc-d8-*"))
     old = (mfcc / "eval" / "metrics.json").stat().st_mtime_ns
-    scripts["table1_features"].main([*args[:4], "--features", "mfcc", "--no-baseline", "--reevaluate", *TINY])
+    scripts["table1_features"].main(
+        [*args[:4], "--features", "mfcc", "--no-baseline", "--reevaluate", *TINY]
+    )
     assert _checkpoint_mtimes(out) == before
     assert (mfcc / "eval" / "metrics.json").stat().st_mtime_ns > old
 
@@ -103,11 +142,21 @@ def test_reevaluate_keeps_training(table1_out, scripts):
 def test_fig4_reuses_table1_runs(table1_out, scripts):
     out, args, _ = table1_out
     before = _checkpoint_mtimes(out)
-    table = scripts["fig4_histograms"].main(["--data", args[1], "--out", str(out), "--features", "mfcc,pros", *TINY])
+    table = scripts["fig4_histograms"].main(
+        ["--data", args[1], "--out", str(out), "--features", "mfcc,pros", *TINY]
+    )
     assert _checkpoint_mtimes(out) == before
     assert all(r["reused"] for r in json.loads((out / "fig4_runs.json").read_text()))
     columns, rows = _read_csv(out / "fig4.csv")
-    assert columns[:7] == ["model", "features", "label", "quantity", "group", "hellinger_mean", "hellinger_std"]
+    assert columns[:7] == [
+        "model",
+        "features",
+        "label",
+        "quantity",
+        "group",
+        "hellinger_mean",
+        "hellinger_std",
+    ]
     keys = {(r["features"], r["model"], r["quantity"], r["group"]) for r in rows}
     for kind, model in (("mfcc", "proposed"), ("pros", "proposed"), ("mfcc", "baseline")):
         for quantity in ("speed", "acceleration"):
@@ -124,11 +173,23 @@ def test_fig4_curves_are_percentages_in_cm_per_s(table1_out, scripts):
     out, _, _ = table1_out
     fig4, common = scripts["fig4_histograms"], scripts["common"]
     work = next(out.glob("proposed-mfcc-d8-*"))
-    run = common.Run("x", work, "proposed", "mfcc", 8, json.loads((work / "eval" / "metrics.json").read_text()), True)
+    run = common.Run(
+        "x",
+        work,
+        "proposed",
+        "mfcc",
+        8,
+        json.loads((work / "eval" / "metrics.json").read_text()),
+        True,
+    )
     centres, truth, generated = fig4.curves(run, "speed", 20.0)
-    assert centres[0] == pytest.approx(0.5) and centres[-1] == pytest.approx(19.5)  # 1 cm/s bins up to 20 cm/s
+    assert centres[0] == pytest.approx(0.5) and centres[-1] == pytest.approx(
+        19.5
+    )  # 1 cm/s bins up to 20 cm/s
     for group in ("all", "hands", "shoulders"):
-        assert truth[group].sum() == pytest.approx(100) and generated[group].sum() == pytest.approx(100)
+        assert truth[group].sum() == pytest.approx(100) and generated[group].sum() == pytest.approx(
+            100
+        )
 
 
 def test_seed_variance_reuses_and_reports_spread(table1_out, scripts):
@@ -155,12 +216,20 @@ def test_fig3_code_sizes_share_runs(table1_out, scripts):
     before = _checkpoint_mtimes(out)
     scripts["fig3_code_size"].main(["--data", args[1], "--out", str(out), "--sizes", "8,16", *TINY])
     after = _checkpoint_mtimes(out)
-    assert {k: v for k, v in after.items() if k in before} == before  # code 8 and the baseline reused
+    assert {
+        k: v for k, v in after.items() if k in before
+    } == before  # code 8 and the baseline reused
     runs = json.loads((out / "fig3_runs.json").read_text())
     assert [(r["code_size"], r["reused"]) for r in runs] == [(8, True), (16, False), (None, True)]
     columns, rows = _read_csv(out / "fig3.csv")
     assert {"code_size", "ape_mean", "ape_std", "jerk_mean", "jerk_std"} <= set(columns)
-    assert [r["model"] for r in rows] == ["proposed", "proposed", "baseline", "static", "ground_truth"]
+    assert [r["model"] for r in rows] == [
+        "proposed",
+        "proposed",
+        "baseline",
+        "static",
+        "ground_truth",
+    ]
     assert [r["code_size"] for r in rows[:2]] == ["8", "16"]
     assert all(float(r["ape_mean"]) > 0 for r in rows[:3]) and float(rows[4]["jerk_mean"]) > 0
     md = (out / "fig3.md").read_text()
@@ -173,24 +242,30 @@ def test_run_names_are_stable_and_config_specific(tmp_path, tiny_corpus, scripts
     parser = common.build_parser("x")
 
     def experiment(*extra):
-        args, overrides = common.parse_args(parser, ["--data", str(tiny_corpus), "--out", str(tmp_path),
-                                                     *TINY, *extra])
+        args, overrides = common.parse_args(
+            parser, ["--data", str(tiny_corpus), "--out", str(tmp_path), *TINY, *extra]
+        )
         return common.Experiment("t", args, overrides)
 
     a, b = experiment(), experiment()
     name = common.run_name(a.config("proposed", "mfcc"))
     assert name == common.run_name(b.config("proposed", "mfcc"))
     assert name.startswith("proposed-mfcc-d8-")
-    assert common.run_name(a.config("proposed", "mfcc", code_size=8)) == name  # the sweep's own value
+    assert (
+        common.run_name(a.config("proposed", "mfcc", code_size=8)) == name
+    )  # the sweep's own value
     assert common.run_name(a.config("proposed", "pros")) != name
-    assert common.run_name(experiment("--config.speech.epochs=3").config("proposed", "mfcc")) != name
+    assert (
+        common.run_name(experiment("--config.speech.epochs=3").config("proposed", "mfcc")) != name
+    )
     assert common.run_name(a.config("baseline", "mfcc")).startswith("baseline-mfcc-")
 
 
 def test_quick_without_data_synthesises_a_corpus(tmp_path, scripts):
     common = scripts["common"]
-    args, overrides = common.parse_args(common.build_parser("x"), ["--out", str(tmp_path), "--quick",
-                                                                   "--utterances", "3"])
+    args, overrides = common.parse_args(
+        common.build_parser("x"), ["--out", str(tmp_path), "--quick", "--utterances", "3"]
+    )
     exp = common.Experiment("t", args, overrides)
     assert exp.data == tmp_path / "corpus"
     split = json.loads((tmp_path / "corpus" / "split.json").read_text())
@@ -219,17 +294,26 @@ def test_table1_markdown_with_fgd_and_paper_reference(scripts):
     table1, common = scripts["table1_features"], scripts["common"]
 
     def report(ape, fgd=None):
-        rep = {"seeds": [0, 1], "mean": dict(ape=ape, mae=1.0, acceleration=0.5, jerk=0.8),
-               "std": dict(ape=0.1, mae=0.1, acceleration=0.05, jerk=0.08),
-               "static_mean_pose": {"ape": 9.0, "mae": 4.0}, "ground_truth": {"acceleration": 0.4, "jerk": 0.5}}
+        rep = {
+            "seeds": [0, 1],
+            "mean": dict(ape=ape, mae=1.0, acceleration=0.5, jerk=0.8),
+            "std": dict(ape=0.1, mae=0.1, acceleration=0.05, jerk=0.08),
+            "static_mean_pose": {"ape": 9.0, "mae": 4.0},
+            "ground_truth": {"acceleration": 0.4, "jerk": 0.5},
+        }
         if fgd is not None:
             rep["fgd"] = {"feature_space": {"mean": fgd, "std": 0.5}}
         return rep
 
-    runs = [common.Run("a", Path("a"), "proposed", "spectro", 8, report(7.5, fgd=3.25), True),
-            common.Run("b", Path("b"), "baseline", "mfcc", None, report(8.5), True)]
+    runs = [
+        common.Run("a", Path("a"), "proposed", "spectro", 8, report(7.5, fgd=3.25), True),
+        common.Run("b", Path("b"), "baseline", "mfcc", None, report(8.5), True),
+    ]
     rows = table1.rows(runs)
     md = table1.markdown(rows, "header")
-    assert "| Spectrogram | 2 | 7.50 ± 0.10 | 1.00 ± 0.10 | 0.50 ± 0.05 | 0.80 ± 0.08 | 3.25 ± 0.50 |" in md
+    assert (
+        "| Spectrogram | 2 | 7.50 ± 0.10 | 1.00 ± 0.10 | 0.50 ± 0.05 | 0.80 ± 0.08 | 3.25 ± 0.50 |"
+        in md
+    )
     assert "| Static mean pose | – | 9.00 | 4.00 | 0.00 | 0.00 | – |" in md
     assert "| Baseline (MFCC) | 8.07 ± 0.1 | 1.50 ± 0.03 | 2.62 ± 0.05 |" in md  # the paper's row

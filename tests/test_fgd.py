@@ -1,4 +1,5 @@
 """Fréchet distance by hand, windows, raw FGD and the learned FGD extractor."""
+
 from __future__ import annotations
 
 import json
@@ -119,6 +120,7 @@ def test_extractor_save_load_round_trip(extractor, tmp_path):
 def test_sample_space_frechet_distance_equals_covariance_route():
     """Fewer samples than dimensions: the exact sample-space formula matches sqrtm on Σ₁Σ₂."""
     from gesture_jax.fgd import frechet_distance, frechet_distance_of_samples
+
     rng = np.random.default_rng(0)
     a = rng.normal(size=(12, 20))
     b = 0.5 + 1.5 * rng.normal(size=(9, 20))

@@ -1,4 +1,5 @@
 """generate_files on a trained run: frame counts, file formats, BVH fidelity, smoothing, errors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -85,10 +86,12 @@ def test_smoothing_reduces_jerk_and_keeps_the_motion(six_seconds):
 
 def test_smooth_positions_keeps_cubics_and_handles_short_clips():
     t = np.arange(30, dtype=np.float64)
-    cubic = np.stack([t ** 3 - 4 * t, 2 * t ** 2, t], axis=-1)[:, None, :].repeat(2, axis=1)
+    cubic = np.stack([t**3 - 4 * t, 2 * t**2, t], axis=-1)[:, None, :].repeat(2, axis=1)
     np.testing.assert_allclose(generate.smooth_positions(cubic), cubic, atol=1e-6)
     noisy = cubic + np.random.default_rng(0).normal(size=cubic.shape)
-    assert np.abs(generate.smooth_positions(noisy) - cubic).mean() < 0.7 * np.abs(noisy - cubic).mean()
+    assert (
+        np.abs(generate.smooth_positions(noisy) - cubic).mean() < 0.7 * np.abs(noisy - cubic).mean()
+    )
     for n in (1, 2, 3, 4, 8):
         x = np.random.default_rng(n).normal(size=(n, 3, 3)).astype(np.float32)
         y = generate.smooth_positions(x)
@@ -121,8 +124,20 @@ def test_seed_index_out_of_range(trained_proposed, tmp_path, capsys):
     wav = _wav(tmp_path / "in.wav", 0.5)
     with pytest.raises(ConfigError, match=f"--seed-index: {n} is out of range.* {n} seeds"):
         generate.generate_files(workdir, wav, tmp_path / "out", seed_index=n)
-    code = cli.main(["generate", "--workdir", str(workdir), "--audio", str(wav),
-                     "--out", str(tmp_path / "out"), "--seed-index", "-1", "--no-video"])
+    code = cli.main(
+        [
+            "generate",
+            "--workdir",
+            str(workdir),
+            "--audio",
+            str(wav),
+            "--out",
+            str(tmp_path / "out"),
+            "--seed-index",
+            "-1",
+            "--no-video",
+        ]
+    )
     lines = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: --seed-index: -1")
     assert _leftovers(tmp_path) == []
@@ -135,6 +150,7 @@ def test_failure_leaves_no_partial_output(workdir, tmp_path, monkeypatch):
 
     def broken(*args, **kwargs):
         raise RuntimeError("ffmpeg exploded")
+
     monkeypatch.setattr(render, "render_video", broken)
     with pytest.raises(RuntimeError, match="exploded"):
         generate.generate_files(workdir, wav, tmp_path / "out", video=True)
@@ -145,16 +161,24 @@ def test_failure_leaves_no_partial_output(workdir, tmp_path, monkeypatch):
 def test_video_output(trained_proposed, tmp_path):
     workdir, run = trained_proposed
     wav = _wav(tmp_path / "in.wav", 1.0)
-    paths = generate.generate_files(workdir, wav, tmp_path / "sub" / "out", seed_index=run.config.seeds - 1)
+    paths = generate.generate_files(
+        workdir, wav, tmp_path / "sub" / "out", seed_index=run.config.seeds - 1
+    )
     assert [p.name for p in paths] == ["out.npy", "out.bvh", "out.mp4"]
-    assert paths[2].stat().st_size > 1000 and _leftovers(tmp_path / "sub") == ["out.bvh", "out.mp4", "out.npy"]
+    assert paths[2].stat().st_size > 1000 and _leftovers(tmp_path / "sub") == [
+        "out.bvh",
+        "out.mp4",
+        "out.npy",
+    ]
 
 
 def test_reference_skeleton_must_match(trained_proposed, tmp_path):
     workdir, run = trained_proposed
     generate.check_skeleton(run, bvh.read(workdir / "skeleton.bvh"))
     joints = list(run.skeleton.joints)
-    joints[5] = type(joints[5])(joints[5].name, joints[5].parent, joints[5].offset * 1.5, joints[5].channels)
+    joints[5] = type(joints[5])(
+        joints[5].name, joints[5].parent, joints[5].offset * 1.5, joints[5].channels
+    )
     other = tmp_path / "other.bvh"
     bvh.write(bvh.Clip(tuple(joints), run.skeleton.frame_time, run.skeleton.values), other)
     with pytest.raises(BvhError, match="differs from the training skeleton") as err:

@@ -1,4 +1,5 @@
 """Forward kinematics against hand-worked answers and scipy; positions → rotations round trips."""
+
 from __future__ import annotations
 
 import itertools
@@ -36,7 +37,9 @@ def _scipy_positions(clip, root_translation=True):
                 rot_cols.append(k)
         if rot_cols:
             order = "".join(joint.channels[k][0] for k in rot_cols)
-            local = Rotation.from_euler(order, clip.values[:, starts[j] + np.array(rot_cols)], degrees=True)
+            local = Rotation.from_euler(
+                order, clip.values[:, starts[j] + np.array(rot_cols)], degrees=True
+            )
         else:
             local = Rotation.identity(clip.num_frames)
         if joint.parent < 0:
@@ -48,14 +51,20 @@ def _scipy_positions(clip, root_translation=True):
     return np.stack(pos, axis=1)
 
 
-@pytest.mark.parametrize("axis, offset, expected", [
-    ("Z", [1, 0, 0], [0, 1, 0]),
-    ("X", [0, 1, 0], [0, 0, 1]),
-    ("Y", [0, 0, 1], [1, 0, 0]),
-])
+@pytest.mark.parametrize(
+    "axis, offset, expected",
+    [
+        ("Z", [1, 0, 0], [0, 1, 0]),
+        ("X", [0, 1, 0], [0, 0, 1]),
+        ("Y", [0, 0, 1], [1, 0, 0]),
+    ],
+)
 def test_quarter_turn_about_each_axis(axis, offset, expected):
-    clip = Clip((_j("root", -1, [0, 0, 0], _rot(axis)), _j("root_End", 0, offset, end=True)),
-                0.1, np.array([[90.0]]))
+    clip = Clip(
+        (_j("root", -1, [0, 0, 0], _rot(axis)), _j("root_End", 0, offset, end=True)),
+        0.1,
+        np.array([[90.0]]),
+    )
     np.testing.assert_allclose(kinematics.positions(clip)[0], [[0, 0, 0], expected], atol=1e-12)
 
 
@@ -83,15 +92,31 @@ def test_every_rotation_order_matches_scipy(order):
     # a position channel in the middle of the rotations must not disturb the rotation order
     channels = (f"{order[0]}rotation", "Yposition", f"{order[1]}rotation", f"{order[2]}rotation")
     values = np.column_stack([angles[:, 0], rng.normal(size=20), angles[:, 1], angles[:, 2]])
-    clip = Clip((_j("root", -1, [0, 4, 0], channels), _j("child", 0, [1, 2, 3], _rot("ZXY"), ),
-                 _j("child_End", 1, [0, 0, 2], end=True)),
-                0.1, np.column_stack([values, np.zeros((20, 3))]))
+    clip = Clip(
+        (
+            _j("root", -1, [0, 4, 0], channels),
+            _j(
+                "child",
+                0,
+                [1, 2, 3],
+                _rot("ZXY"),
+            ),
+            _j("child_End", 1, [0, 0, 2], end=True),
+        ),
+        0.1,
+        np.column_stack([values, np.zeros((20, 3))]),
+    )
     pos = kinematics.positions(clip)
     expected = Rotation.from_euler(order, angles, degrees=True).apply([1, 2, 3])
-    np.testing.assert_allclose(pos[:, 0], np.column_stack([np.zeros(20), values[:, 1], np.zeros(20)]))
+    np.testing.assert_allclose(
+        pos[:, 0], np.column_stack([np.zeros(20), values[:, 1], np.zeros(20)])
+    )
     np.testing.assert_allclose(pos[:, 1] - pos[:, 0], expected, atol=1e-12)
-    np.testing.assert_allclose(kinematics.euler_matrices(order, angles),
-                               Rotation.from_euler(order, angles, degrees=True).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(
+        kinematics.euler_matrices(order, angles),
+        Rotation.from_euler(order, angles, degrees=True).as_matrix(),
+        atol=1e-12,
+    )
 
 
 @pytest.mark.parametrize("name, frames", [("067_Speech_2_x_1_0.bvh", 200), ("cmu_example.bvh", 75)])
@@ -103,7 +128,9 @@ def test_real_files_match_scipy(real_data, name, frames, root_translation):
     assert pos.shape == (frames, len(clip.joints), 3) and pos.dtype == np.float64
     np.testing.assert_allclose(pos, _scipy_positions(clip, root_translation), atol=1e-9)
     if not root_translation:
-        np.testing.assert_array_equal(pos[:, 0], np.broadcast_to(clip.joints[0].offset, (frames, 3)))
+        np.testing.assert_array_equal(
+            pos[:, 0], np.broadcast_to(clip.joints[0].offset, (frames, 3))
+        )
 
 
 def test_zeggs_root_position_is_absolute(real_data):
@@ -137,7 +164,9 @@ def test_solve_rotations_survives_bvh_round_trip(zeggs_300, tmp_path):
     target = kinematics.positions(zeggs_300)
     bvh.write(kinematics.solve_rotations(zeggs_300, target), tmp_path / "solved.bvh")
     err = np.linalg.norm(kinematics.positions(bvh.read(tmp_path / "solved.bvh")) - target, axis=-1)
-    assert err.max() < 1e-3  # six written decimals of a degree over ~1 m of chain: measured ~3e-6 cm
+    assert (
+        err.max() < 1e-3
+    )  # six written decimals of a degree over ~1 m of chain: measured ~3e-6 cm
 
 
 def test_solve_rotations_error_is_bounded_by_noise(zeggs_300):
@@ -157,7 +186,9 @@ def _synthetic(values):
     """Root and spine with non-collinear children (Kabsch), single-child joints (swing), a
     one-channel hinge, a leaf whose End Site sits at zero offset, several rotation orders."""
     joints = (
-        _j("root", -1, [0, 1, 0], ("Xposition", "Yposition", "Zposition") + _rot("ZXY")),  # 0: cols 0-5
+        _j(
+            "root", -1, [0, 1, 0], ("Xposition", "Yposition", "Zposition") + _rot("ZXY")
+        ),  # 0: cols 0-5
         _j("spine", 0, [0, 2, 0], _rot("YXZ")),  # 1: cols 6-8, children head + arm
         _j("head", 1, [0, 1, 0], _rot("XZY")),  # 2: cols 9-11
         _j("head_End", 2, [0, 0.5, 0.2], end=True),  # 3
@@ -186,17 +217,22 @@ def test_solve_rotations_synthetic_skeleton():
     np.testing.assert_allclose(kinematics.positions(solved), target, atol=1e-9)
     # root and spine have non-collinear children: their rotations are determined and recovered
     for j in (0, 1):
-        s, order = solved.channel_starts[j], "".join(c[0] for c in clip.joints[j].channels if "rot" in c)
+        s, order = (
+            solved.channel_starts[j],
+            "".join(c[0] for c in clip.joints[j].channels if "rot" in c),
+        )
         cols = slice(s + len(clip.joints[j].channels) - 3, s + len(clip.joints[j].channels))
         true = Rotation.from_euler(order, values[:, cols], degrees=True)
         got = Rotation.from_euler(order, solved.values[:, cols], degrees=True)
         assert (true.inv() * got).magnitude().max() < 1e-9
     # the hinge's single channel is recovered (swing about its only axis)
-    np.testing.assert_allclose(np.cos(np.deg2rad(solved.values[:, 12] - values[:, 12])), 1.0, atol=1e-12)
+    np.testing.assert_allclose(
+        np.cos(np.deg2rad(solved.values[:, 12] - values[:, 12])), 1.0, atol=1e-12
+    )
     # single-child joints get zero twist: the local rotation axis is perpendicular to the bone
     for j, child in [(2, 3), (5, 6), (7, 8), (10, 11)]:
         s, order = solved.channel_starts[j], "".join(c[0] for c in clip.joints[j].channels)
-        local = Rotation.from_euler(order, solved.values[:, s:s + 3], degrees=True)
+        local = Rotation.from_euler(order, solved.values[:, s : s + 3], degrees=True)
         bone = clip.joints[child].offset / np.linalg.norm(clip.joints[child].offset)
         assert np.abs(local.as_rotvec() @ bone).max() < 1e-9
     # the leaf whose End Site sits on it is left unrotated

@@ -1,4 +1,5 @@
 """Metrics against hand computations on tiny arrays."""
+
 from __future__ import annotations
 
 import math
@@ -94,9 +95,25 @@ def test_hellinger_by_hand():
         metrics.hellinger([0, 0], [1, 0])
 
 
-ZEGGS = ["Hips", "Spine", "Neck", "Head", "RightShoulder", "RightArm", "RightForeArm", "RightHand",
-         "RightHandThumb1", "RightForeArmEnd", "LeftShoulder", "LeftArm", "LeftForeArm",
-         "LeftHand", "LeftHandIndex1", "LeftHand_End", "RightUpLeg"]
+ZEGGS = [
+    "Hips",
+    "Spine",
+    "Neck",
+    "Head",
+    "RightShoulder",
+    "RightArm",
+    "RightForeArm",
+    "RightHand",
+    "RightHandThumb1",
+    "RightForeArmEnd",
+    "LeftShoulder",
+    "LeftArm",
+    "LeftForeArm",
+    "LeftHand",
+    "LeftHandIndex1",
+    "LeftHand_End",
+    "RightUpLeg",
+]
 
 
 def test_joint_groups_named_skeleton():
@@ -108,8 +125,16 @@ def test_joint_groups_named_skeleton():
 
 
 def test_joint_groups_fallbacks_and_overrides():
-    names = ["pelvis", "l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow", "r_wrist",
-             "l_index1"]
+    names = [
+        "pelvis",
+        "l_shoulder",
+        "l_elbow",
+        "l_wrist",
+        "r_shoulder",
+        "r_elbow",
+        "r_wrist",
+        "l_index1",
+    ]
     g = metrics.joint_groups(names)
     np.testing.assert_array_equal(g["hands"], [3, 6])
     np.testing.assert_array_equal(g["shoulders"], [1, 4])
@@ -139,8 +164,11 @@ def test_evaluate_files_weights_files_equally():
 
 def test_evaluate_files_errors_name_the_file():
     with pytest.raises(DatasetError, match="b.npy: file 1: .*joints"):
-        metrics.evaluate_files([np.zeros((5, 2, 3))] * 2,
-                               [np.zeros((5, 2, 3)), np.zeros((5, 3, 3))], names=["a.npy", "b.npy"])
+        metrics.evaluate_files(
+            [np.zeros((5, 2, 3))] * 2,
+            [np.zeros((5, 2, 3)), np.zeros((5, 3, 3))],
+            names=["a.npy", "b.npy"],
+        )
     with pytest.raises(DatasetError, match="2 ground-truth files but 1"):
         metrics.evaluate_files([np.zeros((5, 2, 3))] * 2, [np.zeros((5, 2, 3))])
     with pytest.raises(DatasetError):
@@ -169,11 +197,13 @@ def test_aist_beats_and_score():
     score = metrics.beat_alignment(pos, audio, 20, preset="aist", sigma=0.1, order=3)
     assert score == pytest.approx((math.exp(-0.125) + 1 + math.exp(-12.5)) / 3)
     # direction "audio": over the four audio beats, distances 0.05, 0, 0.1, 0.5
-    score = metrics.beat_alignment(pos, audio, 20, preset="aist", sigma=0.1, order=3,
-                                   direction="audio")
+    score = metrics.beat_alignment(
+        pos, audio, 20, preset="aist", sigma=0.1, order=3, direction="audio"
+    )
     assert score == pytest.approx((math.exp(-0.125) + 1 + math.exp(-0.5) + math.exp(-12.5)) / 4)
-    frames = metrics.beat_alignment(pos, np.array(audio) * 20, 20, preset="aist", sigma=0.1,
-                                    order=3, beats_in="frames")
+    frames = metrics.beat_alignment(
+        pos, np.array(audio) * 20, 20, preset="aist", sigma=0.1, order=3, beats_in="frames"
+    )
     assert frames == pytest.approx((math.exp(-0.125) + 1 + math.exp(-12.5)) / 3)
     # the default σ is 3 frames at 60 fps = 0.05 s: d = 0.05 s -> exp(-0.5)
     default = metrics.beat_alignment(pos, audio, 20, order=3)
@@ -194,20 +224,23 @@ def _beat_motion():
 
 def test_beat_preset_threshold_trim_and_mask():
     pos = _beat_motion()
-    beats = metrics.kinematic_beats(pos, 20, 5, per_joint=True, mean_speed=20.0, threshold=0.3,
-                                    trim=2.0)
+    beats = metrics.kinematic_beats(
+        pos, 20, 5, per_joint=True, mean_speed=20.0, threshold=0.3, trim=2.0
+    )
     np.testing.assert_array_equal(beats[0], [60, 80, 100, 120, 140])  # 40 and 160 are trimmed edges
     assert beats[1].size == 0  # minima at 0.1 × mean speed: below the threshold
     # onsets at 1.0 and 9.0 s fall in the trimmed 2 s; 3.05, 5.0, 6.9 s vs motion beats 3..7 s
     onsets = [1.0, 3.05, 5.0, 6.9, 9.0]
-    joint0 = (math.exp(-0.05**2 / 0.18) + 1 + math.exp(-0.1**2 / 0.18)) / 3
+    joint0 = (math.exp(-(0.05**2) / 0.18) + 1 + math.exp(-(0.1**2) / 0.18)) / 3
     score = metrics.beat_alignment(pos, onsets, 20, preset="beat", order=5, mean_speed=20.0)
     assert score == pytest.approx(joint0 / 2)  # joint 1 has no beats: scores 0
-    masked = metrics.beat_alignment(pos, onsets, 20, preset="beat", order=5, mean_speed=20.0,
-                                    mask=[0])
+    masked = metrics.beat_alignment(
+        pos, onsets, 20, preset="beat", order=5, mean_speed=20.0, mask=[0]
+    )
     assert masked == pytest.approx(joint0)
-    no_threshold = metrics.beat_alignment(pos, onsets, 20, preset="beat", order=5,
-                                          mean_speed=20.0, threshold=-np.inf)
+    no_threshold = metrics.beat_alignment(
+        pos, onsets, 20, preset="beat", order=5, mean_speed=20.0, threshold=-np.inf
+    )
     assert no_threshold == pytest.approx(joint0)
 
 
@@ -221,7 +254,7 @@ def _clicks(times, sr, seconds, seed=0):
     y = np.zeros(int(sr * seconds), dtype=np.float32)
     for t in times:
         i = int(t * sr)
-        y[i:i + 160] = rng.normal(0, 0.5, 160) * np.exp(-np.arange(160) / 40)
+        y[i : i + 160] = rng.normal(0, 0.5, 160) * np.exp(-np.arange(160) / 40)
     return y
 
 

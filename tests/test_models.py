@@ -1,4 +1,5 @@
 """Models: Keras GRU maths, BatchNorm over batch × time, dropout, per-frame sharing, DAE, vmap."""
+
 from __future__ import annotations
 
 import flax
@@ -21,9 +22,9 @@ def _np_keras_gru(x, kernel, recurrent, bias, gate):
     """Keras GRUCell(reset_after=False), implementation 1, written from its equations in numpy."""
     act = _sigmoid if gate == "sigmoid" else (lambda v: np.clip(0.2 * v + 0.5, 0.0, 1.0))
     n = recurrent.shape[0]
-    w_z, w_r, w_h = kernel[:, :n], kernel[:, n:2 * n], kernel[:, 2 * n:]
-    u_z, u_r, u_h = recurrent[:, :n], recurrent[:, n:2 * n], recurrent[:, 2 * n:]
-    b_z, b_r, b_h = bias[:n], bias[n:2 * n], bias[2 * n:]
+    w_z, w_r, w_h = kernel[:, :n], kernel[:, n : 2 * n], kernel[:, 2 * n :]
+    u_z, u_r, u_h = recurrent[:, :n], recurrent[:, n : 2 * n], recurrent[:, 2 * n :]
+    b_z, b_r, b_h = bias[:n], bias[n : 2 * n], bias[2 * n :]
     h = np.zeros((x.shape[0], n))
     for t in range(x.shape[1]):
         xt = x[:, t]
@@ -41,10 +42,14 @@ def _randomise_batch_norm(variables, seed):
     stats = {}
     for name, s in variables["batch_stats"].items():
         n = s["mean"].shape[0]
-        params[name] = {"scale": rng.uniform(0.5, 1.5, n).astype(np.float32),
-                        "bias": rng.normal(0, 0.3, n).astype(np.float32)}
-        stats[name] = {"mean": rng.normal(0, 0.5, n).astype(np.float32),
-                       "var": rng.uniform(0.5, 2.0, n).astype(np.float32)}
+        params[name] = {
+            "scale": rng.uniform(0.5, 1.5, n).astype(np.float32),
+            "bias": rng.normal(0, 0.3, n).astype(np.float32),
+        }
+        stats[name] = {
+            "mean": rng.normal(0, 0.5, n).astype(np.float32),
+            "var": rng.uniform(0.5, 2.0, n).astype(np.float32),
+        }
     return {"params": params, "batch_stats": stats}
 
 
@@ -74,8 +79,9 @@ def variables(fresh):
 
 def test_hard_sigmoid_values():
     x = jnp.array([-10.0, -2.5, -1.0, 0.0, 1.0, 2.5, 10.0])
-    np.testing.assert_allclose(models.hard_sigmoid(x), [0.0, 0.0, 0.3, 0.5, 0.7, 1.0, 1.0],
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        models.hard_sigmoid(x), [0.0, 0.0, 0.3, 0.5, 0.7, 1.0, 1.0], atol=1e-7
+    )
     with pytest.raises(ValueError):
         models.recurrent_activation("relu")
 
@@ -87,8 +93,7 @@ def test_gru_matches_numpy_keras_equations(gate):
     kernel = rng.normal(size=(D, 3 * H)).astype(np.float32)
     recurrent = rng.normal(size=(H, 3 * H)).astype(np.float32)
     bias = rng.normal(size=(3 * H,)).astype(np.float32)
-    params = {"params": {"input": {"kernel": kernel, "bias": bias},
-                         "recurrent_kernel": recurrent}}
+    params = {"params": {"input": {"kernel": kernel, "bias": bias}, "recurrent_kernel": recurrent}}
     got = models.KerasGRU(H, gate).apply(params, x)
     want = _np_keras_gru(x.astype(np.float64), kernel, recurrent, bias, gate)
     np.testing.assert_allclose(got, want, atol=1e-5)
@@ -116,12 +121,19 @@ def test_speech_encoder_shapes_and_keras_init(fresh):
 
 def test_batch_norm_statistics_over_batch_and_time(variables):
     model = models.SpeechEncoder(OUT, hidden=H, dropout=0.0)
-    _, state = model.apply(variables, X, train=True, mutable=["batch_stats", "intermediates"],
-                           capture_intermediates=lambda mdl, name: True)
+    _, state = model.apply(
+        variables,
+        X,
+        train=True,
+        mutable=["batch_stats", "intermediates"],
+        capture_intermediates=lambda mdl, name: True,
+    )
     inter = state["intermediates"]
-    for name, pre_name, method, axes in [("frame_bn_0", "frame_dense_0", "__call__", (0, 1)),
-                                         ("frame_bn_2", "frame_dense_2", "__call__", (0, 1)),
-                                         ("head_bn", "gru", "recur", (0,))]:
+    for name, pre_name, method, axes in [
+        ("frame_bn_0", "frame_dense_0", "__call__", (0, 1)),
+        ("frame_bn_2", "frame_dense_2", "__call__", (0, 1)),
+        ("head_bn", "gru", "recur", (0,)),
+    ]:
         a = np.asarray(inter[pre_name][method][0], np.float64)
         mean, var = a.mean(axis=axes), a.var(axis=axes)
         p, old = variables["params"][name], variables["batch_stats"][name]
@@ -136,16 +148,20 @@ def test_dropout_only_in_train_mode(variables):
     model = models.SpeechEncoder(OUT, hidden=H, dropout=0.5)
 
     def train(key):
-        return model.apply(variables, X, train=True, rngs={"dropout": key},
-                           mutable=["batch_stats"])[0]
+        return model.apply(
+            variables, X, train=True, rngs={"dropout": key}, mutable=["batch_stats"]
+        )[0]
 
-    np.testing.assert_array_equal(model.apply(variables, X, train=False),
-                                  model.apply(variables, X, train=False))
+    np.testing.assert_array_equal(
+        model.apply(variables, X, train=False), model.apply(variables, X, train=False)
+    )
     np.testing.assert_array_equal(train(jax.random.key(2)), train(jax.random.key(2)))
     assert not np.allclose(train(jax.random.key(2)), train(jax.random.key(3)))
     no_dropout = models.SpeechEncoder(OUT, hidden=H, dropout=0.0)
-    assert not np.allclose(train(jax.random.key(2)),
-                           no_dropout.apply(variables, X, train=True, mutable=["batch_stats"])[0])
+    assert not np.allclose(
+        train(jax.random.key(2)),
+        no_dropout.apply(variables, X, train=True, mutable=["batch_stats"])[0],
+    )
     with pytest.raises(flax.errors.InvalidRngError):  # train mode demands a dropout key
         model.apply(variables, X, train=True, mutable=["batch_stats"])
 
@@ -155,10 +171,11 @@ def test_shared_frame_projections_equal_naive_windows(variables, batch_size):
     model = models.SpeechEncoder(OUT, hidden=H, gate="hard_sigmoid")
     t = 13
     padded = np.random.default_rng(4).normal(size=(t + models.WINDOW - 1, D)).astype(np.float32)
-    windows = np.stack([padded[i:i + models.WINDOW] for i in range(t)])
+    windows = np.stack([padded[i : i + models.WINDOW] for i in range(t)])
     naive = model.apply(variables, windows, train=False)
     shared = jax.jit(lambda v, f: models.encode_sequence(model, v, f, batch_size=batch_size))(
-        variables, padded)
+        variables, padded
+    )
     assert shared.shape == (t, OUT)
     np.testing.assert_allclose(shared, naive, atol=1e-5)
 
@@ -177,16 +194,22 @@ def test_dae_shapes_range_and_untied_weights():
     assert float(jnp.max(jnp.abs(z))) <= 1.0 and float(jnp.max(jnp.abs(y))) <= 1.0
     e, d = p["motion_e"], p["motion_d"]
     np.testing.assert_allclose(z, np.tanh(np.asarray(x) @ e["kernel"] + e["bias"]), atol=1e-5)
-    np.testing.assert_allclose(dae.apply(dae_vars, x, train=False),
-                               np.tanh(np.asarray(z) @ d["kernel"] + d["bias"]), atol=1e-5)
+    np.testing.assert_allclose(
+        dae.apply(dae_vars, x, train=False),
+        np.tanh(np.asarray(z) @ d["kernel"] + d["bias"]),
+        atol=1e-5,
+    )
     # untied: the decoder's gradient does not reach the encoder kernel
-    grads = jax.grad(lambda q: jnp.sum(dae.apply({"params": q}, z, train=False,
-                                                 method="decode")))(p)
+    grads = jax.grad(lambda q: jnp.sum(dae.apply({"params": q}, z, train=False, method="decode")))(
+        p
+    )
     np.testing.assert_array_equal(grads["motion_e"]["kernel"], 0.0)
     assert float(jnp.sum(jnp.abs(grads["motion_d"]["kernel"]))) > 0.0
     narrow = models.MotionAutoencoder(code, out_dim=7)
-    assert narrow.apply(narrow.init(jax.random.key(0), x, train=False), x, train=False).shape \
-        == (B, 7)
+    assert narrow.apply(narrow.init(jax.random.key(0), x, train=False), x, train=False).shape == (
+        B,
+        7,
+    )
     with pytest.raises(ValueError):
         dae.init(jax.random.key(0), z, train=False, method="decode")
 
@@ -195,10 +218,18 @@ def test_dae_input_dropout_only_in_train_mode():
     dae = models.MotionAutoencoder(4, input_dropout=0.5)
     x = jnp.ones((64, D))
     dae_vars = dae.init(jax.random.key(0), x, train=False)
-    np.testing.assert_array_equal(dae.apply(dae_vars, x, train=False),
-                                  models.MotionAutoencoder(4).apply(dae_vars, x, train=False))
-    _, state = dae.apply(dae_vars, x, train=True, rngs={"dropout": jax.random.key(1)},
-                         mutable=["intermediates"], capture_intermediates=True)
+    np.testing.assert_array_equal(
+        dae.apply(dae_vars, x, train=False),
+        models.MotionAutoencoder(4).apply(dae_vars, x, train=False),
+    )
+    _, state = dae.apply(
+        dae_vars,
+        x,
+        train=True,
+        rngs={"dropout": jax.random.key(1)},
+        mutable=["intermediates"],
+        capture_intermediates=True,
+    )
     for layer in ("motion_e", "motion_d"):
         dropped = np.asarray(state["intermediates"][layer]["Dropout_0"]["__call__"][0])
         assert 0.35 < (dropped != 0.0).mean() < 0.65
@@ -214,19 +245,23 @@ def test_dae_init_bounds(scheme, factor):
     w = np.asarray(layer["kernel"])
     limit = factor * np.sqrt(6.0 / (dim + code))
     assert np.abs(w).max() <= limit and np.abs(w).max() > 0.95 * limit
-    assert abs(w.var() / (limit ** 2 / 3) - 1.0) < 0.1  # uniform on (−limit, limit)
+    assert abs(w.var() / (limit**2 / 3) - 1.0) < 0.1  # uniform on (−limit, limit)
     np.testing.assert_array_equal(layer["bias"], 0.0)
     with pytest.raises(ValueError):
         models.MotionAutoencoder(code, init_scheme="he").init(
-            jax.random.key(0), jnp.zeros((1, dim)), train=False)
+            jax.random.key(0), jnp.zeros((1, dim)), train=False
+        )
 
 
 def test_kernel_l2_sums_kernels_only():
     rng = np.random.default_rng(0)
-    params = {"motion_e": {"kernel": rng.normal(size=(5, 3)), "bias": rng.normal(size=3)},
-              "motion_d": {"kernel": rng.normal(size=(3, 5)), "bias": rng.normal(size=5)}}
-    want = (np.sum(params["motion_e"]["kernel"] ** 2)
-            + np.sum(params["motion_d"]["kernel"] ** 2)) / 2
+    params = {
+        "motion_e": {"kernel": rng.normal(size=(5, 3)), "bias": rng.normal(size=3)},
+        "motion_d": {"kernel": rng.normal(size=(3, 5)), "bias": rng.normal(size=5)},
+    }
+    want = (
+        np.sum(params["motion_e"]["kernel"] ** 2) + np.sum(params["motion_d"]["kernel"] ** 2)
+    ) / 2
     np.testing.assert_allclose(models.kernel_l2(params), want, rtol=1e-6)
 
 
@@ -245,15 +280,20 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
     for i in range(3):
         out_i, stats_i = step(jax.tree_util.tree_map(lambda a: a[i], seeds), drop_keys[i])
         np.testing.assert_allclose(out[i], out_i, atol=1e-5)
-        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6),
-                               stats, stats_i)
+        jax.tree_util.tree_map(
+            lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6), stats, stats_i
+        )
     dae = models.MotionAutoencoder(4)
     dae_seeds = jax.vmap(lambda k: dae.init(k, X[:, 0], train=False))(drop_keys)
     codes = jax.vmap(lambda v: dae.apply(v, X[:, 0], train=False, method="encode"))(dae_seeds)
     assert not np.allclose(codes[0], codes[1])
     np.testing.assert_allclose(
-        codes[2], dae.apply(jax.tree_util.tree_map(lambda a: a[2], dae_seeds), X[:, 0],
-                            train=False, method="encode"), atol=1e-6)
+        codes[2],
+        dae.apply(
+            jax.tree_util.tree_map(lambda a: a[2], dae_seeds), X[:, 0], train=False, method="encode"
+        ),
+        atol=1e-6,
+    )
 
 
 @pytest.mark.parametrize("gate", models.GATES)
@@ -263,11 +303,13 @@ def test_torch_peer_matches_flax(variables, gate):
 
     model = models.SpeechEncoder(OUT, hidden=H, gate=gate, dropout=0.0)
     peer = torch_peer.load_from_flax(
-        torch_peer.TorchSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate), variables)
+        torch_peer.TorchSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate), variables
+    )
     with torch.no_grad():
         peer.eval()
-        np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(),
-                                   model.apply(variables, X, train=False), atol=1e-4)
+        np.testing.assert_allclose(
+            peer(torch.from_numpy(X)).numpy(), model.apply(variables, X, train=False), atol=1e-4
+        )
         peer.train()  # batch statistics over batch × time in both
         want, _ = model.apply(variables, X, train=True, mutable=["batch_stats"])
         np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(), want, atol=1e-4)

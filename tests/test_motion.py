@@ -1,4 +1,5 @@
 """Resampling, velocities, the interleaved feature layout and normalisation statistics."""
+
 from __future__ import annotations
 
 import json
@@ -11,7 +12,7 @@ from gesture_jax import bvh, kinematics, motion
 
 def _smooth(t):
     """A known smooth signal, (T, 2, 3)."""
-    base = np.stack([np.sin(2.1 * t), np.cos(0.7 * t) * 3, t ** 2 / 10], axis=-1)
+    base = np.stack([np.sin(2.1 * t), np.cos(0.7 * t) * 3, t**2 / 10], axis=-1)
     return np.stack([base, -2 * base + 1], axis=1)
 
 
@@ -26,7 +27,9 @@ def test_uniform_resampling_matches_np_interp(fps_in):
     assert out.shape == (n_out, 2, 3) and out.dtype == np.float64
     t_out = np.arange(n_out) / 20.0
     assert t_out[-1] <= last + 1e-12 and t_out[-1] + 0.05 > last
-    expected = np.stack([np.interp(t_out, t_in, x[:, j, k]) for j in range(2) for k in range(3)], axis=-1)
+    expected = np.stack(
+        [np.interp(t_out, t_in, x[:, j, k]) for j in range(2) for k in range(3)], axis=-1
+    )
     np.testing.assert_allclose(out.reshape(n_out, 6), expected, atol=1e-12)
     # and close to the function itself: linear interpolation error <= h²/8 · max|f''| (= 2 · 2.1²)
     np.testing.assert_allclose(out, _smooth(t_out), atol=(1 / fps_in) ** 2 / 8 * 9.0 + 1e-12)
@@ -55,7 +58,9 @@ def test_legacy_frame_deletion():
     hundred = motion.resample(np.arange(101), 100.0, method="delete")
     np.testing.assert_array_equal(hundred, np.arange(0, 101, 5))
     np.testing.assert_array_equal(motion.resample(x, 20.0, method="delete"), x)
-    assert len(motion.resample(np.arange(48), 1 / 0.041667, method="delete")) == 40  # rounded frame time
+    assert (
+        len(motion.resample(np.arange(48), 1 / 0.041667, method="delete")) == 40
+    )  # rounded frame time
     with pytest.raises(ValueError, match="deletion supports only 20, 24 or 100 fps"):
         motion.resample(x, 30.0, method="delete")
     with pytest.raises(ValueError, match="deletion supports only"):
@@ -71,8 +76,8 @@ def test_velocity_and_feature_layout():
     feat = motion.to_features(pos)
     assert feat.shape == (5, 24)
     for j in range(4):
-        np.testing.assert_array_equal(feat[:, 6 * j:6 * j + 3], pos[:, j])
-        np.testing.assert_array_equal(feat[:, 6 * j + 3:6 * j + 6], vel[:, j])
+        np.testing.assert_array_equal(feat[:, 6 * j : 6 * j + 3], pos[:, j])
+        np.testing.assert_array_equal(feat[:, 6 * j + 3 : 6 * j + 6], vel[:, j])
     np.testing.assert_array_equal(motion.positions_from_features(feat), pos)
     batched = np.stack([feat, feat * 2])
     np.testing.assert_array_equal(motion.positions_from_features(batched)[1], pos * 2)
@@ -109,7 +114,10 @@ def test_clip_features_real_file(real_data):
     t_in = np.arange(clip.num_frames) / clip.fps
     wrist = clip.joint_index("LeftHand")
     expected = np.stack([np.interp(t_out, t_in, pos[:, wrist, k]) for k in range(3)], axis=-1)
-    np.testing.assert_allclose(feat[:, 6 * wrist:6 * wrist + 3], expected, rtol=1e-6, atol=1e-4)
-    np.testing.assert_allclose(feat[:, 6 * wrist + 3:6 * wrist + 6],
-                               np.diff(expected, axis=0, prepend=expected[:1]), atol=1e-4)
+    np.testing.assert_allclose(feat[:, 6 * wrist : 6 * wrist + 3], expected, rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(
+        feat[:, 6 * wrist + 3 : 6 * wrist + 6],
+        np.diff(expected, axis=0, prepend=expected[:1]),
+        atol=1e-4,
+    )
     np.testing.assert_array_equal(feat[:, :3], 0.0)  # root fixed at its OFFSET (0, 0, 0)

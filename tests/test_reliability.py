@@ -5,6 +5,7 @@ written atomically; a non-finite loss stops training; runs are deterministic; no
 The command-line side of the same cases (one ``error:`` line, exit status 2) is in test_cli.py,
 which shares the helpers and the tiny trained run defined here.
 """
+
 from __future__ import annotations
 
 import json
@@ -25,12 +26,27 @@ import ml_collections
 import numpy as np
 import pytest
 import soundfile
-
 from conftest import smoke_config
-from gesture_jax import audio, bvh, config as config_lib, data as data_lib, fileio, generate, synthetic, train
+
+from gesture_jax import (
+    audio,
+    bvh,
+    fileio,
+    generate,
+    synthetic,
+    train,
+)
+from gesture_jax import config as config_lib
+from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
-from gesture_jax.errors import (AudioError, BvhError, ConfigError, DatasetError, TrainingDivergedError,
-                                WorkdirError)
+from gesture_jax.errors import (
+    AudioError,
+    BvhError,
+    ConfigError,
+    DatasetError,
+    TrainingDivergedError,
+    WorkdirError,
+)
 from gesture_jax.workdir import Workdir
 
 REPO = Path(__file__).resolve().parents[1]
@@ -39,8 +55,14 @@ GESTURE_JAX = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "ge
 SR = 16000
 
 # The tiny system every training test uses: 1 seed, 2 + 3 epochs, a checkpoint after every epoch.
-TINY = {"seeds": 1, "checkpoint_every": 1, "dae.epochs": 2, "speech.epochs": 3, "speech.hidden": 16,
-        "dae.code_size": 8}
+TINY = {
+    "seeds": 1,
+    "checkpoint_every": 1,
+    "dae.epochs": 2,
+    "speech.epochs": 3,
+    "speech.hidden": 16,
+    "dae.code_size": 8,
+}
 
 
 def tiny_config(root, **extra) -> ml_collections.ConfigDict:
@@ -66,9 +88,15 @@ def no_loss_plots(monkeypatch):
 def rel_corpus(tmp_path_factory) -> Path:
     """Four 2.5-3.5 s utterances: train 2, dev 1, test 1."""
     if "corpus" not in _SHARED:
-        _SHARED["corpus"] = synthetic.write_corpus(tmp_path_factory.mktemp("rel_corpus"), utterances=4, seed=1,
-                                                   min_seconds=2.5, max_seconds=3.5, dev_fraction=0.25,
-                                                   test_fraction=0.25)
+        _SHARED["corpus"] = synthetic.write_corpus(
+            tmp_path_factory.mktemp("rel_corpus"),
+            utterances=4,
+            seed=1,
+            min_seconds=2.5,
+            max_seconds=3.5,
+            dev_fraction=0.25,
+            test_fraction=0.25,
+        )
     return _SHARED["corpus"]
 
 
@@ -79,7 +107,10 @@ def rel_trained(rel_corpus, tmp_path_factory):
         workdir = tmp_path_factory.mktemp("rel_reference")
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(train, "_plot_losses", lambda *args, **kwargs: None, raising=False)
-            _SHARED["trained"] = workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)
+            _SHARED["trained"] = (
+                workdir,
+                train.fit(tiny_config(rel_corpus), workdir, progress=False),
+            )
     return _SHARED["trained"]
 
 
@@ -104,7 +135,9 @@ def assert_states_equal(a: dict, b: dict) -> None:
 
 def temp_files(root: Path) -> list[Path]:
     """Files left under a temporary name (fileio's ``.NAME.XXXX.tmp.EXT`` or orbax's ``*tmp*``)."""
-    return [p for p in Path(root).rglob("*") if ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name]
+    return [
+        p for p in Path(root).rglob("*") if ".tmp" in p.name or "orbax-checkpoint-tmp" in p.name
+    ]
 
 
 def subprocess_env() -> dict:
@@ -118,6 +151,7 @@ def subprocess_env() -> dict:
 
 
 # ----------------------------------------------------------------------------- bad and odd audio
+
 
 def _voice(seconds: float, sr: int = SR) -> np.ndarray:
     """A voiced, amplitude-modulated harmonic tone (float32, peak 0.5)."""
@@ -149,7 +183,9 @@ def write_audio(kind: str, directory: Path) -> Path:
     elif kind == "truncated_data_chunk":
         soundfile.write(path, voice, SR, subtype="PCM_16")
         raw = path.read_bytes()
-        path.write_bytes(raw[: len(raw) // 2 + 1])  # header says 1 s; half of it (and half a sample) is there
+        path.write_bytes(
+            raw[: len(raw) // 2 + 1]
+        )  # header says 1 s; half of it (and half a sample) is there
     elif kind == "clip_30ms":
         soundfile.write(path, voice[: int(0.03 * SR)], SR, subtype="PCM_16")
     elif kind == "clip_0_1s":
@@ -159,7 +195,9 @@ def write_audio(kind: str, directory: Path) -> Path:
     elif kind == "stereo":
         soundfile.write(path, np.stack([voice, 0.5 * voice[::-1]], axis=1), SR, subtype="PCM_16")
     elif kind == "six_channel":
-        soundfile.write(path, np.stack([voice * (k + 1) / 6 for k in range(6)], axis=1), SR, subtype="PCM_16")
+        soundfile.write(
+            path, np.stack([voice * (k + 1) / 6 for k in range(6)], axis=1), SR, subtype="PCM_16"
+        )
     elif kind == "rate_8k":
         soundfile.write(path, _voice(1.0, 8000), 8000, subtype="PCM_16")
     elif kind == "rate_96k":
@@ -184,8 +222,16 @@ BAD_AUDIO = {  # kind -> what the error must say
 }
 # Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it goes
 # (with a warning).
-GOOD_AUDIO = {"stereo": SR, "six_channel": SR, "rate_8k": 8000, "rate_96k": 96000, "mp3": SR,
-              "silence": SR, "clip_0_1s": SR, "truncated_data_chunk": SR}
+GOOD_AUDIO = {
+    "stereo": SR,
+    "six_channel": SR,
+    "rate_8k": 8000,
+    "rate_96k": 96000,
+    "mp3": SR,
+    "silence": SR,
+    "clip_0_1s": SR,
+    "truncated_data_chunk": SR,
+}
 
 
 @pytest.mark.parametrize("kind", sorted(BAD_AUDIO))
@@ -202,8 +248,11 @@ def test_bad_audio_is_a_typed_error_naming_the_file(kind, tmp_path):
 def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_path):
     path = write_audio(kind, tmp_path)
     if kind == "truncated_data_chunk":
-        with pytest.warns(UserWarning, match=rf"{re.escape(str(path))}: truncated WAV: its header declares 1\.00 s "
-                                             r"of audio but the file holds 0\.50 s"):
+        with pytest.warns(
+            UserWarning,
+            match=rf"{re.escape(str(path))}: truncated WAV: its header declares 1\.00 s "
+            r"of audio but the file holds 0\.50 s",
+        ):
             signal_, sr = audio.load(path)
     else:
         signal_, sr = audio.load(path)
@@ -212,7 +261,9 @@ def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_
     info = soundfile.info(path)
     if kind == "truncated_data_chunk":  # the samples that are there, no more (and no error)
         raw = path.read_bytes()
-        assert raw[36:40] == b"data" and int.from_bytes(raw[40:44], "little") == 2 * SR  # header: 1 s
+        assert (
+            raw[36:40] == b"data" and int.from_bytes(raw[40:44], "little") == 2 * SR
+        )  # header: 1 s
         assert len(signal_) == (path.stat().st_size - 44) // 2 < SR
         np.testing.assert_allclose(signal_, _voice(1.0)[: len(signal_)], atol=1 / 32768 + 1e-6)
     elif kind == "mp3":
@@ -233,15 +284,21 @@ def test_silence_has_undefined_pitch_and_gives_zero_prosody(tmp_path):
     pros = audio.prosody(signal_, sr)
     assert pros.shape == (20, 4)
     np.testing.assert_array_equal(pros, 0.0)  # Praat finds no pitch: defined as 0, not NaN
-    np.testing.assert_array_equal(audio.features(signal_, sr, "mfcc"), audio.silence("mfcc", sr)[None].repeat(20, 0))
+    np.testing.assert_array_equal(
+        audio.features(signal_, sr, "mfcc"), audio.silence("mfcc", sr)[None].repeat(20, 0)
+    )
 
 
-@pytest.mark.parametrize("kind,frames", [("clip_0_1s", 2), ("silence", 20), ("six_channel", 20),
-                                         ("rate_96k", 20), ("rate_8k", 20)])
+@pytest.mark.parametrize(
+    "kind,frames",
+    [("clip_0_1s", 2), ("silence", 20), ("six_channel", 20), ("rate_96k", 20), ("rate_8k", 20)],
+)
 def test_generation_on_odd_audio(rel_trained, tmp_path, kind, frames):
     """0.1 s is shorter than one 61-frame context window: it is padded with silence, one frame per 50 ms."""
     workdir, run = rel_trained
-    paths = generate.generate_files(workdir, write_audio(kind, tmp_path / "in"), tmp_path / "out", video=False)
+    paths = generate.generate_files(
+        workdir, write_audio(kind, tmp_path / "in"), tmp_path / "out", video=False
+    )
     positions = np.load(paths[0], allow_pickle=False)
     assert positions.shape == (frames, len(run.skeleton.joints), 3) and np.isfinite(positions).all()
     assert bvh.read(paths[1]).num_frames == frames
@@ -258,6 +315,7 @@ def test_audio_shorter_than_one_frame_is_refused_with_no_output(rel_trained, tmp
 
 
 # ----------------------------------------------------------------------------- bad BVH
+
 
 def break_bvh(kind: str, text: str) -> str:
     """A corpus BVH damaged in one named way."""
@@ -283,7 +341,11 @@ def break_bvh(kind: str, text: str) -> str:
     elif kind == "frames_fewer_than_data":
         lines[motion + 1] = f"Frames: {frames - 3}"
     elif kind == "unknown_channel":
-        return text.replace("CHANNELS 3 Zrotation Xrotation Yrotation", "CHANNELS 3 Zrotation Xrotation Wrotation", 1)
+        return text.replace(
+            "CHANNELS 3 Zrotation Xrotation Yrotation",
+            "CHANNELS 3 Zrotation Xrotation Wrotation",
+            1,
+        )
     elif kind == "missing_brace":
         del lines[next(i for i, s in enumerate(lines) if s.strip() == "}")]
     elif kind == "extra_brace":
@@ -296,9 +358,18 @@ def break_bvh(kind: str, text: str) -> str:
 
 BAD_BVH = {  # kind -> (line of the problem, relative to the first frame line (None: any), what it says)
     "truncated_mid_line": ("last", r"expected 156 values per frame .*found \d+"),
-    "truncated_at_line_end": ("last", r"truncated motion section: 'Frames:' says \d+, found \d+ frame lines"),
-    "too_few_values": (4, r"expected 156 values per frame \(the hierarchy's channel count\), found 155"),
-    "too_many_values": (4, r"expected 156 values per frame \(the hierarchy's channel count\), found 157"),
+    "truncated_at_line_end": (
+        "last",
+        r"truncated motion section: 'Frames:' says \d+, found \d+ frame lines",
+    ),
+    "too_few_values": (
+        4,
+        r"expected 156 values per frame \(the hierarchy's channel count\), found 155",
+    ),
+    "too_many_values": (
+        4,
+        r"expected 156 values per frame \(the hierarchy's channel count\), found 157",
+    ),
     "non_numeric": (4, r"frame value is not a number: 'abc'"),
     "non_finite": (4, r"frame value is not finite: 'inf'"),
     "frames_more_than_data": ("last", r"truncated motion section: 'Frames:' says \d+, found \d+"),
@@ -340,8 +411,11 @@ def test_dataset_mixing_skeletons_is_refused(rel_corpus, tmp_path):
     with pytest.raises(DatasetError) as err:
         data_lib.load_dataset(tiny_config(corpus).data, None)
     assert err.value.path == str(odd)
-    assert re.search(rf"different skeleton from the first training file {first_train_name(corpus)}\.bvh: "
-                     r"node \d+ is 'LeftPalm' instead of 'LeftHand'", err.value.problem), err.value.problem
+    assert re.search(
+        rf"different skeleton from the first training file {first_train_name(corpus)}\.bvh: "
+        r"node \d+ is 'LeftPalm' instead of 'LeftHand'",
+        err.value.problem,
+    ), err.value.problem
 
 
 @pytest.mark.parametrize("change", ["renamed_joint", "longer_bone"])
@@ -357,19 +431,30 @@ def test_generation_refuses_a_different_skeleton(rel_trained, rel_corpus, tmp_pa
     reference = tmp_path / "other_skeleton.bvh"
     reference.write_text(text)
     with pytest.raises(BvhError) as err:
-        generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out",
-                                video=False, skeleton=reference)
+        generate.generate_files(
+            workdir,
+            write_audio("clip_0_1s", tmp_path / "in"),
+            tmp_path / "out",
+            video=False,
+            skeleton=reference,
+        )
     assert err.value.path == str(reference)
     assert "skeleton differs from the training skeleton" in err.value.problem
     assert ("'LeftPalm'" if change == "renamed_joint" else "offset") in err.value.problem
     assert not list(tmp_path.glob("out*"))
     # the training skeleton's own recordings (another frame rate, same skeleton) are accepted
-    paths = generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "ok",
-                                    video=False, skeleton=rel_corpus / "utt001.bvh")
+    paths = generate.generate_files(
+        workdir,
+        write_audio("clip_0_1s", tmp_path / "in"),
+        tmp_path / "ok",
+        video=False,
+        skeleton=rel_corpus / "utt001.bvh",
+    )
     assert bvh.read(paths[1]).num_frames == 2
 
 
 # ----------------------------------------------------------------------------- datasets
+
 
 def test_audio_without_motion_and_motion_without_audio(rel_corpus, tmp_path):
     corpus = copy_corpus(rel_corpus, tmp_path / "a")
@@ -397,7 +482,9 @@ def test_audio_and_motion_of_very_different_lengths_are_refused(rel_corpus, tmp_
     with pytest.raises(DatasetError) as err:
         data_lib.load_dataset(tiny_config(corpus).data, None)
     assert err.value.path == str(corpus / f"{name}.bvh")
-    assert re.fullmatch(r"audio \(\d\.\d\d s\) and motion \(\d\.\d\d s\) lengths differ too much", err.value.problem)
+    assert re.fullmatch(
+        r"audio \(\d\.\d\d s\) and motion \(\d\.\d\d s\) lengths differ too much", err.value.problem
+    )
 
 
 def test_length_mismatch_above_the_threshold_warns_and_cuts(rel_corpus, tmp_path):
@@ -406,9 +493,12 @@ def test_length_mismatch_above_the_threshold_warns_and_cuts(rel_corpus, tmp_path
     _shorten_audio(corpus / f"{name}.wav", 0.6)
     pair = data_lib.Pair(name, corpus / f"{name}.wav", corpus / f"{name}.bvh")
     config = tiny_config(corpus, **{"data.max_length_mismatch_s": 0.5})
-    with pytest.warns(RuntimeWarning, match=rf"{name}\.bvh: audio and motion lengths differ by 0\.60 s; cut to the "
-                                            "shorter"):
-        item, = data_lib.extract_all([(pair, None)], config.data, None)
+    with pytest.warns(
+        RuntimeWarning,
+        match=rf"{name}\.bvh: audio and motion lengths differ by 0\.60 s; cut to the "
+        "shorter",
+    ):
+        (item,) = data_lib.extract_all([(pair, None)], config.data, None)
     signal_, sr = audio.load(pair.audio)
     assert len(item["speech"]) == len(item["motion"]) == audio.n_frames(len(signal_), sr)
     config.data.max_length_mismatch_s = 0.7
@@ -441,11 +531,14 @@ def test_empty_split_missing_folder_and_escaping_split_entries(rel_corpus, tmp_p
 def test_a_damaged_feature_cache_entry_is_recomputed(rel_corpus, tmp_path):
     config = tiny_config(rel_corpus)
     pair = data_lib.discover(rel_corpus, "generic")[0]
-    fresh, = data_lib.extract_all([(pair, None)], config.data, tmp_path)
-    entry, = tmp_path.glob("*.npz")
-    for damage in (lambda b: b[: len(b) // 2], lambda b: b[:200] + bytes([b[200] ^ 0xFF]) + b[201:]):
+    (fresh,) = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+    (entry,) = tmp_path.glob("*.npz")
+    for damage in (
+        lambda b: b[: len(b) // 2],
+        lambda b: b[:200] + bytes([b[200] ^ 0xFF]) + b[201:],
+    ):
         entry.write_bytes(damage(entry.read_bytes()))
-        again, = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+        (again,) = data_lib.extract_all([(pair, None)], config.data, tmp_path)
         for key in fresh:
             np.testing.assert_array_equal(again[key], fresh[key])
         with np.load(entry, allow_pickle=False) as f:  # rewritten whole
@@ -454,14 +547,28 @@ def test_a_damaged_feature_cache_entry_is_recomputed(rel_corpus, tmp_path):
 
 # ----------------------------------------------------------------------------- configs
 
-@pytest.mark.parametrize("key,value,where,what", [
-    ("dae.nope", "1", "--config.dae.nope", r"unknown config key 'dae\.nope' \(valid here: adam_eps, "),
-    ("nope.deeper", "1", "--config.nope.deeper", r"unknown config key 'nope'"),
-    ("seeds", "abc", "--config.seeds", r"expected a number, got 'abc'"),
-    ("seeds", "1.5", "--config.seeds", r"expected an integer, got '1\.5'"),
-    ("data.augment_noise", "maybe", "--config.data.augment_noise", r"expected true/false, got 'maybe'"),
-    ("dae", "3", "--config.dae", r"is a group, not a value"),
-])
+
+@pytest.mark.parametrize(
+    "key,value,where,what",
+    [
+        (
+            "dae.nope",
+            "1",
+            "--config.dae.nope",
+            r"unknown config key 'dae\.nope' \(valid here: adam_eps, ",
+        ),
+        ("nope.deeper", "1", "--config.nope.deeper", r"unknown config key 'nope'"),
+        ("seeds", "abc", "--config.seeds", r"expected a number, got 'abc'"),
+        ("seeds", "1.5", "--config.seeds", r"expected an integer, got '1\.5'"),
+        (
+            "data.augment_noise",
+            "maybe",
+            "--config.data.augment_noise",
+            r"expected true/false, got 'maybe'",
+        ),
+        ("dae", "3", "--config.dae", r"is a group, not a value"),
+    ],
+)
 def test_config_overrides_unknown_key_and_wrong_type(key, value, where, what):
     config = config_lib.get_config("proposed", "smoke")
     with pytest.raises(ConfigError) as err:
@@ -469,13 +576,19 @@ def test_config_overrides_unknown_key_and_wrong_type(key, value, where, what):
     assert err.value.path == where and re.search(what, err.value.problem), err.value.problem
 
 
-@pytest.mark.parametrize("key,value,what", [
-    ("dae.epochs", "-1", "must be at least 1"), ("speech.epochs", "0", "must be at least 1"),
-    ("dae.code_size", "0", "must be at least 1"), ("seeds", "0", "must be at least 1"),
-    ("dae.learning_rate", "1e999", "must be finite"), ("speech.batch_size", "0", "must be at least 1"),
-    ("data.features", "mfccc", "must be one of mfcc, pros"),
-    ("data.context", "-1", "must be non-negative"),
-])
+@pytest.mark.parametrize(
+    "key,value,what",
+    [
+        ("dae.epochs", "-1", "must be at least 1"),
+        ("speech.epochs", "0", "must be at least 1"),
+        ("dae.code_size", "0", "must be at least 1"),
+        ("seeds", "0", "must be at least 1"),
+        ("dae.learning_rate", "1e999", "must be finite"),
+        ("speech.batch_size", "0", "must be at least 1"),
+        ("data.features", "mfccc", "must be one of mfcc, pros"),
+        ("data.context", "-1", "must be non-negative"),
+    ],
+)
 def test_impossible_config_values_are_refused(key, value, what):
     config = config_lib.get_config("proposed", "smoke")
     config_lib.apply_overrides(config, {key: value})
@@ -502,9 +615,11 @@ def test_config_files_missing_broken_or_bad_variant(tmp_path):
     user.write_text("def get_config(:\n")
     with pytest.raises(ConfigError, match="cannot load config"):
         config_lib.load(str(user))
-    user.write_text("from gesture_jax import config\n"
-                    "def get_config():\n    c = config.get_config('proposed', 'smoke')\n"
-                    "    c.dae.code_sise = 3\n    return c\n")
+    user.write_text(
+        "from gesture_jax import config\n"
+        "def get_config():\n    c = config.get_config('proposed', 'smoke')\n"
+        "    c.dae.code_sise = 3\n    return c\n"
+    )
     with pytest.raises(ConfigError, match=r"unknown config fields: dae\.code_sise") as err:
         config_lib.load(str(user))
     assert err.value.path == str(user)
@@ -512,8 +627,10 @@ def test_config_files_missing_broken_or_bad_variant(tmp_path):
 
 # ----------------------------------------------------------------------------- work directories
 
+
 def test_workdir_with_no_trained_run(tmp_path):
     from gesture_jax import evaluate
+
     with pytest.raises(WorkdirError, match="does not exist"):
         train.load_trained(tmp_path / "nowhere")
     with pytest.raises(WorkdirError, match=r"has no trained run \(config.json missing\)") as err:
@@ -528,7 +645,9 @@ def test_training_refuses_a_workdir_made_by_another_config(rel_trained):
     workdir, _ = rel_trained
     before = (workdir / "config.json").read_text()
     other = tiny_config(_SHARED["corpus"], **{"dae.code_size": 9})
-    with pytest.raises(WorkdirError, match=r"holds a run with a different config \(differs in dae\.code_size\)"):
+    with pytest.raises(
+        WorkdirError, match=r"holds a run with a different config \(differs in dae\.code_size\)"
+    ):
         train.fit(other, workdir, progress=False)
     assert (workdir / "config.json").read_text() == before
 
@@ -554,11 +673,14 @@ def test_a_failed_train_leaves_no_run_files(rel_corpus, tmp_path):
     bad.write_text(break_bvh("non_numeric", bad.read_text()))
     with pytest.raises(BvhError):
         train.fit(tiny_config(corpus), tmp_path / "W", progress=False)
-    left = sorted(p.relative_to(tmp_path / "W").as_posix() for p in (tmp_path / "W").rglob("*") if p.is_file())
+    left = sorted(
+        p.relative_to(tmp_path / "W").as_posix() for p in (tmp_path / "W").rglob("*") if p.is_file()
+    )
     assert [p for p in left if not p.startswith("cache/")] == []
 
 
 # ----------------------------------------------------------------------------- crash-safe training
+
 
 def _assert_files_that_look_complete_are(work: Path) -> None:
     """After a SIGKILL every file under its real name is whole (temporary names may remain)."""
@@ -581,20 +703,33 @@ def _assert_files_that_look_complete_are(work: Path) -> None:
 def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_trained, tmp_path):
     reference_dir, _ = rel_trained
     work = tmp_path / "W"
-    cmd = [*GESTURE_JAX, "train", "--config", "proposed:smoke", "--workdir", str(work),
-           f"--config.data.root={rel_corpus}", *tiny_flags()]
+    cmd = [
+        *GESTURE_JAX,
+        "train",
+        "--config",
+        "proposed:smoke",
+        "--workdir",
+        str(work),
+        f"--config.data.root={rel_corpus}",
+        *tiny_flags(),
+    ]
     seed = random.randrange(2**32)
     rng = random.Random(seed)
-    events = [("dae", e) for e in range(1, TINY["dae.epochs"] + 1)] + \
-             [("speech", e) for e in range(1, TINY["speech.epochs"] + 1)]
-    stage, epoch = rng.choice(events[:-2])  # after that checkpoint and a random delay: at least 2 remain
+    events = [("dae", e) for e in range(1, TINY["dae.epochs"] + 1)] + [
+        ("speech", e) for e in range(1, TINY["speech.epochs"] + 1)
+    ]
+    stage, epoch = rng.choice(
+        events[:-2]
+    )  # after that checkpoint and a random delay: at least 2 remain
     delay = rng.uniform(0.0, 0.3)
     where = f"kill after checkpoint {stage}/{epoch} + {delay:.3f} s (random seed {seed})"
     with open(tmp_path / "killed.err", "wb") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=subprocess_env())
         deadline = time.monotonic() + 300
         while not (work / "checkpoints" / stage / str(epoch)).is_dir():
-            assert proc.poll() is None, f"{where}: exited early: {(tmp_path / 'killed.err').read_text()}"
+            assert proc.poll() is None, (
+                f"{where}: exited early: {(tmp_path / 'killed.err').read_text()}"
+            )
             assert time.monotonic() < deadline, where
             time.sleep(0.02)
         time.sleep(delay)
@@ -605,25 +740,40 @@ def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_tr
     with pytest.raises(WorkdirError, match="has no finished"):
         train.load_trained(work)  # a half-trained run cannot be used by mistake
 
-    (work / ".metrics.k3j4h5g6.tmp.jsonl").write_text("half a line")  # as a kill mid-write leaves it
+    (work / ".metrics.k3j4h5g6.tmp.jsonl").write_text(
+        "half a line"
+    )  # as a kill mid-write leaves it
     rerun = subprocess.run(cmd, capture_output=True, text=True, env=subprocess_env(), timeout=300)
     assert rerun.returncode == 0, f"{where}: {rerun.stderr}"
     assert "Traceback" not in rerun.stderr and "error" not in rerun.stderr, rerun.stderr
     assert_states_equal(train.load_trained(work).states, train.load_trained(reference_dir).states)
     assert (work / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
-    assert temp_files(work) == [], where  # ours swept at the start, orbax's half-written folders cleaned up
+    assert temp_files(work) == [], (
+        where
+    )  # ours swept at the start, orbax's half-written folders cleaned up
 
 
 def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
     from gesture_jax import fileio
-    stale = [tmp_path / ".config.abc_1234.tmp.json", tmp_path / "eval" / ".histograms.zz99zz99.tmp.png",
-             tmp_path / "cache" / ".entry.q1w2e3r4.tmp"]
-    kept = [tmp_path / ".hidden", tmp_path / "notes.tmp.txt", tmp_path / ".a.short.tmp.json",
-            tmp_path / "checkpoints" / "dae" / ".x.abcdefgh.tmp.json", tmp_path / "config.json"]
+
+    stale = [
+        tmp_path / ".config.abc_1234.tmp.json",
+        tmp_path / "eval" / ".histograms.zz99zz99.tmp.png",
+        tmp_path / "cache" / ".entry.q1w2e3r4.tmp",
+    ]
+    kept = [
+        tmp_path / ".hidden",
+        tmp_path / "notes.tmp.txt",
+        tmp_path / ".a.short.tmp.json",
+        tmp_path / "checkpoints" / "dae" / ".x.abcdefgh.tmp.json",
+        tmp_path / "config.json",
+    ]
     for path in stale + kept:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("x")
-    with fileio.atomic_path(tmp_path / "out.json") as live:  # a real temporary name matches the pattern
+    with fileio.atomic_path(
+        tmp_path / "out.json"
+    ) as live:  # a real temporary name matches the pattern
         assert fileio._TEMPORARY.fullmatch(live.name), live.name
     removed = fileio.remove_stale_temporaries(tmp_path, skip=("checkpoints",))
     assert sorted(removed) == sorted(stale)
@@ -632,7 +782,10 @@ def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
 
 def _damage_newest(work: Path, stage: str, how: str) -> Path:
     """Damage the largest data file inside the newest checkpoint of ``stage``; return that folder."""
-    newest = max((p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+    newest = max(
+        (p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()),
+        key=lambda p: int(p.name),
+    )
     target = max((p for p in newest.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
     raw = target.read_bytes()
     if how.startswith("truncate"):
@@ -644,18 +797,38 @@ def _damage_newest(work: Path, stage: str, how: str) -> Path:
         info = json.loads(meta.read_text())
         info["custom_metadata"]["gesture_jax_sha256"] = "0" * 64
         meta.write_text(json.dumps(info))
-    if how in ("truncate_without_manifest", "array_checksum_mismatch"):  # as if saved by an older version
+    if how in (
+        "truncate_without_manifest",
+        "array_checksum_mismatch",
+    ):  # as if saved by an older version
         (newest / "gesture_jax_files.json").unlink()
     return newest
 
 
-@pytest.mark.parametrize("how,reason", [
-    ("truncate", r"ValueError: default/\S+ has \d+ bytes instead of \d+"),  # found by the file list
-    ("flip_bytes", r"ValueError: default/\S+ does not match the checksum recorded at save time"),
-    ("truncate_without_manifest", r"Exception: Encountered error while reading"),  # found by orbax
-    ("array_checksum_mismatch", r"ValueError: array contents do not match the checksum"),  # after orbax
-])
-def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_trained, tmp_path, how, reason):
+@pytest.mark.parametrize(
+    "how,reason",
+    [
+        (
+            "truncate",
+            r"ValueError: default/\S+ has \d+ bytes instead of \d+",
+        ),  # found by the file list
+        (
+            "flip_bytes",
+            r"ValueError: default/\S+ does not match the checksum recorded at save time",
+        ),
+        (
+            "truncate_without_manifest",
+            r"Exception: Encountered error while reading",
+        ),  # found by orbax
+        (
+            "array_checksum_mismatch",
+            r"ValueError: array contents do not match the checksum",
+        ),  # after orbax
+    ],
+)
+def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(
+    rel_trained, tmp_path, how, reason
+):
     reference_dir, reference = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
     damaged = _damage_newest(work, "dae", how)
@@ -664,8 +837,11 @@ def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(rel_traine
         with pytest.raises(WorkdirError, match="has no finished dae stage; run gesture-jax train"):
             train.load_trained(work)  # generation/evaluation refuse until training has repaired it
     assert any(f"{damaged}: checkpoint unreadable" in str(w.message) for w in record)
-    with pytest.warns(RuntimeWarning, match=rf"{re.escape(str(damaged))}: checkpoint unreadable \({reason}.*\); "
-                                            r"trying an older one \(this one will be replaced"):
+    with pytest.warns(
+        RuntimeWarning,
+        match=rf"{re.escape(str(damaged))}: checkpoint unreadable \({reason}.*\); "
+        r"trying an older one \(this one will be replaced",
+    ):
         run = train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
     assert_states_equal(run.states, reference.states)
     with warnings.catch_warnings():
@@ -684,20 +860,30 @@ def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(rel_trained
     before = {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()}
     n = TINY["dae.epochs"]
     with pytest.warns(RuntimeWarning, match="checkpoint unreadable"):
-        with pytest.raises(WorkdirError, match=rf"none of its {n} checkpoints \(epochs "
-                                               rf"{', '.join(map(str, range(1, n + 1)))}\) can be restored") as err:
+        with pytest.raises(
+            WorkdirError,
+            match=rf"none of its {n} checkpoints \(epochs "
+            rf"{', '.join(map(str, range(1, n + 1)))}\) can be restored",
+        ) as err:
             train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
     assert err.value.path == str(stage_dir)
-    assert {p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()} == before  # nothing overwritten
+    assert {
+        p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()
+    } == before  # nothing overwritten
 
 
 # ----------------------------------------------------------------------------- atomic outputs
 
+
 def test_no_temporary_files_after_success(rel_trained, tmp_path):
     workdir, _ = rel_trained
     assert temp_files(workdir) == []
-    paths = generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out")
-    assert [p.suffix for p in paths] == [".npy", ".bvh", ".mp4"] and all(p.stat().st_size > 0 for p in paths)
+    paths = generate.generate_files(
+        workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out"
+    )
+    assert [p.suffix for p in paths] == [".npy", ".bvh", ".mp4"] and all(
+        p.stat().st_size > 0 for p in paths
+    )
     assert temp_files(tmp_path) == []
     mode = fileio._default_mode()
     for p in paths + [workdir / "config.json", workdir / "metrics.jsonl"]:
@@ -731,11 +917,16 @@ def test_generation_failing_half_way_leaves_no_output(rel_trained, tmp_path, mon
 
     monkeypatch.setattr(bvh, "write", broken_write)
     with pytest.raises(RuntimeError, match="disk went away"):
-        generate.generate_files(workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out" / "x")
-    assert list((tmp_path / "out").iterdir()) == []  # the .npy written before the failure is gone too
+        generate.generate_files(
+            workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out" / "x"
+        )
+    assert (
+        list((tmp_path / "out").iterdir()) == []
+    )  # the .npy written before the failure is gone too
 
 
 # ----------------------------------------------------------------------------- numerical safety
+
 
 def nan_codes(monkeypatch) -> None:
     """Make one DAE code (a speech-stage target frame) NaN: the speech stage's loss turns non-finite.
@@ -750,13 +941,18 @@ def nan_codes(monkeypatch) -> None:
     monkeypatch.setattr(train, "encode_codes", encode_codes)
 
 
-def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, rel_trained, tmp_path, monkeypatch):
+def test_non_finite_loss_stops_training_naming_epoch_and_seed(
+    rel_corpus, rel_trained, tmp_path, monkeypatch
+):
     nan_codes(monkeypatch)
     with pytest.raises(TrainingDivergedError) as err:
         train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
     assert err.value.path == str(tmp_path / "checkpoints" / "speech")
-    assert re.fullmatch(r"non-finite loss in stage speech at epoch 1 for seed index 0; training stopped, the last good "
-                        r"checkpoint is kept", err.value.problem), err.value.problem
+    assert re.fullmatch(
+        r"non-finite loss in stage speech at epoch 1 for seed index 0; training stopped, the last good "
+        r"checkpoint is kept",
+        err.value.problem,
+    ), err.value.problem
     assert not [p for p in (tmp_path / "checkpoints" / "speech").iterdir() if p.name.isdigit()]
     # the finished DAE stage's checkpoints are kept and intact
     _, reference = rel_trained
@@ -768,6 +964,7 @@ def test_non_finite_loss_stops_training_naming_epoch_and_seed(rel_corpus, rel_tr
 
 def _toy_stage(epochs: int) -> train.Stage:
     """A one-parameter stage whose seed k's loss turns NaN at epoch ``data["nan_epoch"][k]`` (1-based)."""
+
     def init(key, d):
         return train._new_state(key, {"w": jnp.ones(())}, {}, train._adam(0.1, 1e-7), epochs)
 
@@ -784,7 +981,9 @@ def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path
     data = {"nan_epoch": jnp.array([99, 4])}  # seed index 1 diverges at epoch 4
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)])
     checkpoints = StageCheckpoints(tmp_path / "dae")
-    with pytest.raises(TrainingDivergedError, match="non-finite loss in stage dae at epoch 4 for seed index 1"):
+    with pytest.raises(
+        TrainingDivergedError, match="non-finite loss in stage dae at epoch 4 for seed index 1"
+    ):
         train.train_stage(stage, data, keys, 1, checkpoints, progress=False)
     assert checkpoints.steps() == [1, 2, 3]  # nothing saved from the diverged chunk, for any seed
     init, _ = train.make_runner(stage)
@@ -795,6 +994,7 @@ def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path
 
 def test_same_config_and_seed_twice_is_bitwise_identical(rel_corpus, rel_trained, tmp_path):
     from gesture_jax import evaluate
+
     reference_dir, reference = rel_trained
     again = train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
     assert_states_equal(again.states, reference.states)
@@ -806,14 +1006,26 @@ def test_same_config_and_seed_twice_is_bitwise_identical(rel_corpus, rel_trained
 
 # ----------------------------------------------------------------------------- no pickle
 
+
 def test_no_pickle_anywhere_in_the_package():
     package = REPO / "gesture_jax"
     sources = sorted(package.rglob("*.py"))
     assert len(sources) > 10
-    bad = re.compile(r"allow_pickle\s*=\s*True|^\s*(import|from)\s+(c?pickle|dill|cloudpickle|joblib|shelve)\b"
-                     r"|\bpickle\.loads?\(|torch\.load\(", re.MULTILINE)
-    offenders = [f"{p.relative_to(REPO)}: {m.group(0).strip()}" for p in sources for m in bad.finditer(p.read_text())]
+    bad = re.compile(
+        r"allow_pickle\s*=\s*True|^\s*(import|from)\s+(c?pickle|dill|cloudpickle|joblib|shelve)\b"
+        r"|\bpickle\.loads?\(|torch\.load\(",
+        re.MULTILINE,
+    )
+    offenders = [
+        f"{p.relative_to(REPO)}: {m.group(0).strip()}"
+        for p in sources
+        for m in bad.finditer(p.read_text())
+    ]
     assert offenders == []
-    loads = [f"{p.relative_to(REPO)}:{i + 1}" for p in sources for i, line in enumerate(p.read_text().splitlines())
-             if re.search(r"\bnp\.load\(", line) and "allow_pickle=False" not in line]
+    loads = [
+        f"{p.relative_to(REPO)}:{i + 1}"
+        for p in sources
+        for i, line in enumerate(p.read_text().splitlines())
+        if re.search(r"\bnp\.load\(", line) and "allow_pickle=False" not in line
+    ]
     assert loads == []  # every np.load says allow_pickle=False explicitly

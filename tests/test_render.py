@@ -1,4 +1,5 @@
 """Stick-figure MP4 with the speech as audio: streams, frame count and durations, atomic output."""
+
 from __future__ import annotations
 
 import subprocess
@@ -24,17 +25,24 @@ def _positions(frames: int, moving: bool = True) -> np.ndarray:
 
 def _speech(seconds: float, sr: int) -> np.ndarray:
     t = np.arange(int(round(seconds * sr))) / sr
-    return (0.3 * np.sin(2 * np.pi * 180 * t) * (1 + np.sin(2 * np.pi * 3 * t)) / 2).astype(np.float32)
+    return (0.3 * np.sin(2 * np.pi * 180 * t) * (1 + np.sin(2 * np.pi * 3 * t)) / 2).astype(
+        np.float32
+    )
 
 
 def _decode(path, stream: str, args: list[str]) -> bytes:
-    out = subprocess.run([FFMPEG, "-v", "error", "-i", str(path), "-map", f"0:{stream}:0", *args, "-"],
-                         capture_output=True, check=True)
+    out = subprocess.run(
+        [FFMPEG, "-v", "error", "-i", str(path), "-map", f"0:{stream}:0", *args, "-"],
+        capture_output=True,
+        check=True,
+    )
     return out.stdout
 
 
 def _probe(path) -> str:
-    return subprocess.run([FFMPEG, "-hide_banner", "-i", str(path)], capture_output=True, text=True).stderr
+    return subprocess.run(
+        [FFMPEG, "-hide_banner", "-i", str(path)], capture_output=True, text=True
+    ).stderr
 
 
 @pytest.mark.parametrize("sr, seconds, speech_as_path", [(16000, 2.5, True), (44100, 2.03, False)])
@@ -43,9 +51,18 @@ def test_video_has_both_streams_and_matching_durations(tmp_path, sr, seconds, sp
     frames = (20 * len(signal)) // sr  # what generation produces for this audio
     wav = tmp_path / "speech.wav"
     soundfile.write(wav, signal, sr)
-    out = render.render_video(_positions(frames), PARENTS, 20, wav if speech_as_path else (signal, sr),
-                              tmp_path / "clip.mp4", title="test")
-    assert out == tmp_path / "clip.mp4" and sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4", "speech.wav"]
+    out = render.render_video(
+        _positions(frames),
+        PARENTS,
+        20,
+        wav if speech_as_path else (signal, sr),
+        tmp_path / "clip.mp4",
+        title="test",
+    )
+    assert out == tmp_path / "clip.mp4" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "clip.mp4",
+        "speech.wav",
+    ]
     info = _probe(out)
     assert "Video: h264" in info and "yuv420p" in info and "640x360" in info and "20 fps" in info
     assert "Audio: aac" in info
@@ -59,8 +76,11 @@ def test_video_has_both_streams_and_matching_durations(tmp_path, sr, seconds, sp
 def test_frames_show_the_motion(tmp_path):
     pos = _positions(20)
     pos[:10] = pos[0]  # still for 0.5 s, then moving
-    raw = _decode(render.render_video(pos, PARENTS, 20, (_speech(1.0, 16000), 16000), tmp_path / "m.mp4"),
-                  "v", ["-f", "rawvideo", "-pix_fmt", "gray"])
+    raw = _decode(
+        render.render_video(pos, PARENTS, 20, (_speech(1.0, 16000), 16000), tmp_path / "m.mp4"),
+        "v",
+        ["-f", "rawvideo", "-pix_fmt", "gray"],
+    )
     frames = np.frombuffer(raw, np.uint8).reshape(-1, 360, 640).astype(int)
     body = (slice(40, 330), slice(40, 640))  # below the clock
     still = np.abs(frames[0] - frames[7])[body].mean()
@@ -75,7 +95,9 @@ def test_bad_input_is_refused_and_nothing_is_written(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="shape"):
         render.render_video(np.zeros((20, 5, 3)), PARENTS, 20, speech, tmp_path / "a.mp4")
     with pytest.raises(ValueError, match="even"):
-        render.render_video(_positions(20), PARENTS, 20, speech, tmp_path / "a.mp4", size=(641, 360))
+        render.render_video(
+            _positions(20), PARENTS, 20, speech, tmp_path / "a.mp4", size=(641, 360)
+        )
     bad = _positions(20)
     bad[3, 2, 1] = np.nan
     with pytest.raises(ValueError, match="non-finite"):

@@ -1,4 +1,5 @@
 """Streaming generation: incremental features equal offline ones, pushed poses equal offline poses."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -14,18 +15,22 @@ SR = 16000
 @pytest.fixture(scope="module")
 def speech() -> np.ndarray:
     signal, _ = synthetic.utterance(np.random.default_rng(5), 6.0, sr=SR)
-    return signal[:int(3.5 * SR)]
+    return signal[: int(3.5 * SR)]
 
 
 def _stream(obj, signal: np.ndarray, chunk: int) -> list[np.ndarray]:
-    return [obj.push(signal[i:i + chunk]) for i in range(0, len(signal), chunk)] + [obj.flush()]
+    return [obj.push(signal[i : i + chunk]) for i in range(0, len(signal), chunk)] + [obj.flush()]
 
 
-@pytest.mark.parametrize("sr, chunk_s", [(16000, 0.01), (16000, 1.0), (16000, 10.0), (44100, 0.3), (22050, 0.7)])
+@pytest.mark.parametrize(
+    "sr, chunk_s", [(16000, 0.01), (16000, 1.0), (16000, 10.0), (44100, 0.3), (22050, 0.7)]
+)
 def test_incremental_mfcc_and_spectrogram_are_exact(speech, sr, chunk_s):
-    signal = speech[:int(2.1 * SR)]
+    signal = speech[: int(2.1 * SR)]
     if sr != SR:  # 44.1 kHz and 22.05 kHz have frame grids that only realign every 2.2 s / 22.1 s
-        signal = np.clip(scipy.signal.resample_poly(signal, sr // 50, SR // 50), -1, 1).astype(np.float32)
+        signal = np.clip(scipy.signal.resample_poly(signal, sr // 50, SR // 50), -1, 1).astype(
+            np.float32
+        )
     inc = streaming.IncrementalFeatures("mfcc_spectro", sr)
     parts = _stream(inc, signal, max(1, int(chunk_s * sr)))
     np.testing.assert_array_equal(np.concatenate(parts), audio.features(signal, sr, "mfcc_spectro"))
@@ -57,7 +62,7 @@ def test_incremental_prosody_is_close_on_synthetic_speech(speech):
 def test_incremental_prosody_bound_on_real_speech(real_data):
     signal, sr = audio.load(real_data / "067_Speech_2_x_1_0.wav")
     assert sr == SR
-    d = _prosody_difference(signal[:10 * SR], 1600)
+    d = _prosody_difference(signal[: 10 * SR], 1600)
     assert d[:, 0].max() < 0.01  # intensity: measured 7e-4 (Praat frame phase only)
     assert d[:, 2].mean() < 0.08  # pitch voicing / path decisions differ: measured 0.036
 
@@ -68,7 +73,7 @@ def offline(trained_proposed, speech):
     return gen, gen(speech, SR)
 
 
-@pytest.mark.parametrize("chunk", [160, SR, 10 ** 7])  # 10 ms, 1 s, everything at once
+@pytest.mark.parametrize("chunk", [160, SR, 10**7])  # 10 ms, 1 s, everything at once
 def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
     gen, expected = offline
     if chunk > SR:  # one push of 70 frames: run the network on several bounded batches
@@ -76,7 +81,7 @@ def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
     stream = streaming.StreamingGenerator(gen, SR)
     stream.warmup(max_frames=min(chunk, len(speech)) // 800)  # frames per push
     compiled = streaming._project._cache_size(), streaming._from_projections._cache_size()
-    parts = [stream.push(speech[i:i + chunk]) for i in range(0, len(speech), chunk)]
+    parts = [stream.push(speech[i : i + chunk]) for i in range(0, len(speech), chunk)]
     # every push runs on the programs warmup compiled (the one big push in 8-frame batches)
     assert (streaming._project._cache_size(), streaming._from_projections._cache_size()) == compiled
     parts.append(stream.flush())
@@ -94,10 +99,10 @@ def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
 def test_pose_frames_wait_for_their_future_context(trained_proposed, speech):
     stream = streaming.StreamingGenerator(trained_proposed[1], SR)
     c = stream.context
-    assert len(stream.push(speech[:c * 800])) == 0  # c frames of audio: the first pose needs c + 1
-    early = stream.push(speech[c * 800:2 * SR])
+    assert len(stream.push(speech[: c * 800])) == 0  # c frames of audio: the first pose needs c + 1
+    early = stream.push(speech[c * 800 : 2 * SR])
     assert len(early) == 39 - c  # 39 final feature frames after 2 s, minus the future context
-    first = np.concatenate([stream.push(speech[2 * SR:]), stream.flush()])
+    first = np.concatenate([stream.push(speech[2 * SR :]), stream.flush()])
     again = np.concatenate(_stream(stream, speech, 4000))  # flush started a fresh utterance
     np.testing.assert_allclose(again, np.concatenate([early, first]), rtol=5e-7, atol=1e-5)
 

@@ -1,4 +1,5 @@
 """The synthetic corpus: real formats, deterministic, speech-like audio, motion that follows it."""
+
 from __future__ import annotations
 
 import json
@@ -26,12 +27,14 @@ def _rms20(audio, sr):
     """RMS of non-overlapping 50 ms blocks (20 fps)."""
     hop = sr // 20
     n = len(audio) // hop
-    return np.sqrt((audio[:n * hop].reshape(n, hop).astype(np.float64) ** 2).mean(axis=1))
+    return np.sqrt((audio[: n * hop].reshape(n, hop).astype(np.float64) ** 2).mean(axis=1))
 
 
 def _hand_speed20(clip):
     """Summed speed (cm per 20 fps frame) of both hands, via FK and uniform resampling to 20 fps."""
-    pos = kinematics.positions(clip)[:, [clip.joint_index("LeftHand"), clip.joint_index("RightHand")]]
+    pos = kinematics.positions(clip)[
+        :, [clip.joint_index("LeftHand"), clip.joint_index("RightHand")]
+    ]
     pos = motion.resample(pos, clip.fps, 20.0)
     return np.linalg.norm(motion.velocities(pos), axis=-1).sum(axis=-1)
 
@@ -55,7 +58,7 @@ def _pooled_r(loud, speed, lag):
     for a, v in zip(loud, speed):
         n = min(len(a), len(v))
         xs.append(z(a[lag:n]))
-        ys.append(z(v[:n - lag]))
+        ys.append(z(v[: n - lag]))
     return float(np.corrcoef(np.concatenate(xs), np.concatenate(ys))[0, 1])
 
 
@@ -66,8 +69,22 @@ def test_skeleton_is_a_paper_sized_humanoid_in_t_pose():
     assert len(set(names)) == 64
     assert clip.joints[0].name == "Hips" and clip.joints[0].channels == synthetic.ROOT_CHANNELS
     assert all(j.channels == synthetic.JOINT_CHANNELS for j in clip.joints[1:] if not j.is_end_site)
-    for name in ("Spine", "Spine1", "Spine2", "Neck", "Head", "LeftShoulder", "LeftArm", "LeftForeArm",
-                 "LeftHand", "RightHand", "LeftHandIndex1", "RightHandThumb3", "LeftUpLeg", "RightFoot"):
+    for name in (
+        "Spine",
+        "Spine1",
+        "Spine2",
+        "Neck",
+        "Head",
+        "LeftShoulder",
+        "LeftArm",
+        "LeftForeArm",
+        "LeftHand",
+        "RightHand",
+        "LeftHandIndex1",
+        "RightHandThumb3",
+        "LeftUpLeg",
+        "RightFoot",
+    ):
         assert name in names
     pos = kinematics.positions(clip)[0]
     at = lambda name: pos[clip.joint_index(name)]
@@ -113,7 +130,9 @@ def test_corpus_files_formats_durations_and_split(corpus):
         assert len(clip.joints) == 64 and clip.num_channels == 156
         assert clip.fps == pytest.approx(24.0 if i % 2 == 0 else 60.0)
         assert info.frames / info.samplerate == pytest.approx(clip.num_frames / clip.fps, abs=1e-9)
-        assert CORPUS["min_seconds"] - 0.1 <= clip.num_frames / clip.fps <= CORPUS["max_seconds"] + 0.1
+        assert (
+            CORPUS["min_seconds"] - 0.1 <= clip.num_frames / clip.fps <= CORPUS["max_seconds"] + 0.1
+        )
 
 
 def test_corpus_is_deterministic(corpus, tmp_path):
@@ -142,16 +161,18 @@ def test_audio_has_pauses_and_voice_within_the_f0_range(corpus):
         edges = np.flatnonzero(np.diff(quiet.astype(int)))  # run boundaries
         runs = np.split(quiet, edges + 1)
         starts = np.concatenate([[0], edges + 1])
-        internal_pauses += sum(run.all() and len(run) >= 6 and s > 0 and s + len(run) < len(quiet)
-                               for run, s in zip(runs, starts))
+        internal_pauses += sum(
+            run.all() and len(run) >= 6 and s > 0 and s + len(run) < len(quiet)
+            for run, s in zip(runs, starts)
+        )
         # independent F0 estimate: autocorrelation peak in 50-500 Hz on loud 40 ms frames
         win = int(0.04 * sr)
-        frames = np.lib.stride_tricks.sliding_window_view(audio, win)[::win // 2]
-        energy = np.sqrt((frames ** 2).mean(axis=1))
+        frames = np.lib.stride_tricks.sliding_window_view(audio, win)[:: win // 2]
+        energy = np.sqrt((frames**2).mean(axis=1))
         lo, hi = sr // 500, sr // 50
         for frame in frames[energy > 0.3 * energy.max()]:
             frame = frame - frame.mean()
-            ac = np.correlate(frame, frame, "full")[win - 1:]
+            ac = np.correlate(frame, frame, "full")[win - 1 :]
             lag = lo + int(np.argmax(ac[lo:hi]))
             if ac[lag] > 0.5 * ac[0]:
                 estimates.append(sr / lag)
@@ -168,7 +189,9 @@ def test_motion_is_smooth_and_the_body_mostly_still(corpus):
         pos = kinematics.positions(clip)
         speed = np.linalg.norm(np.diff(pos, axis=0), axis=-1) * clip.fps  # cm/s
         assert speed.max() < 500.0  # no jumps (fingertips of a fast beat reach about 3-4 m/s)
-        assert np.abs(np.diff(clip.values[:, 3:], axis=0)).max() * clip.fps < 720.0  # deg/s, no wraps
+        assert (
+            np.abs(np.diff(clip.values[:, 3:], axis=0)).max() * clip.fps < 720.0
+        )  # deg/s, no wraps
         hands = [clip.joint_index("LeftHand"), clip.joint_index("RightHand")]
         assert np.percentile(speed[:, hands], 90) > 20.0  # but the hands do move
         for still in ("Hips", "LeftFoot_End", "RightFoot_End"):
@@ -192,9 +215,13 @@ def test_hand_speed_follows_loudness_with_motion_leading(corpus):
 
 
 def test_write_corpus_rejects_bad_arguments_without_writing(tmp_path):
-    for kwargs in (dict(utterances=0), dict(min_seconds=9.0, max_seconds=8.0), dict(min_seconds=1.0),
-                   dict(dev_fraction=0.6, test_fraction=0.5), dict(utterances=3, dev_fraction=0.5,
-                                                                   test_fraction=0.4)):
+    for kwargs in (
+        dict(utterances=0),
+        dict(min_seconds=9.0, max_seconds=8.0),
+        dict(min_seconds=1.0),
+        dict(dev_fraction=0.6, test_fraction=0.5),
+        dict(utterances=3, dev_fraction=0.5, test_fraction=0.4),
+    ):
         with pytest.raises(ConfigError):
             synthetic.write_corpus(tmp_path / "out", **kwargs)
     assert not (tmp_path / "out").exists()

@@ -1,19 +1,23 @@
 """Training: learning happens, seeds are vmapped in one compile, vmapped == alone, bitwise resume."""
+
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import smoke_config
-from gesture_jax import data as data_lib, generate, metrics, motion, train
+
+from gesture_jax import data as data_lib
+from gesture_jax import generate, metrics, motion, train
 from gesture_jax.errors import WorkdirError
 
 
 def _tree_max_diff(a, b) -> float:
-    return max(float(jnp.max(jnp.abs(x - y))) for x, y in zip(jax.tree_util.tree_leaves(a),
-                                                               jax.tree_util.tree_leaves(b)))
+    return max(
+        float(jnp.max(jnp.abs(x - y)))
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
+    )
 
 
 def _test_ape(run, corpus_root):
@@ -24,11 +28,14 @@ def _test_ape(run, corpus_root):
     mean_pose = motion.positions_from_features(train_set.motion).mean(axis=0)
     gts, preds = [], []
     for sl, (start, n) in zip(test.file_slices(), _padded_ranges(test)):
-        speech = test.padded[start + test.context: start + test.context + n]
+        speech = test.padded[start + test.context : start + test.context + n]
         silence = test.padded[start]
         preds.append(predictor.positions(speech, silence))
         gts.append(motion.positions_from_features(test.motion[sl]))
-    seed_apes = [np.mean([metrics.ape(g, p[s]) for g, p in zip(gts, preds)]) for s in range(predictor.num_seeds)]
+    seed_apes = [
+        np.mean([metrics.ape(g, p[s]) for g, p in zip(gts, preds)])
+        for s in range(predictor.num_seeds)
+    ]
     static = np.mean([metrics.ape(g, np.broadcast_to(mean_pose, g.shape)) for g in gts])
     return np.array(seed_apes), static
 
@@ -63,13 +70,22 @@ def test_baseline_learns(tiny_corpus, tmp_path):
 
 
 def _speech_setup(tiny_corpus, seeds):
-    config = smoke_config(tiny_corpus, "baseline", seeds=seeds, **{"speech.epochs": 4, "speech.hidden": 16})
+    config = smoke_config(
+        tiny_corpus, "baseline", seeds=seeds, **{"speech.epochs": 4, "speech.hidden": 16}
+    )
     dataset = data_lib.load_dataset(config.data, None)
     tr, dev = dataset.splits["train"], dataset.splits["dev"]
-    stage = train.speech_stage(config, dataset.motion_dim, tr.num_frames, dev.num_frames, tr.width, False)
-    d = {"padded": jnp.asarray(tr.padded), "starts": jnp.asarray(tr.starts), "targets": jnp.asarray(tr.motion),
-         "dev_padded": jnp.asarray(dev.padded), "dev_starts": jnp.asarray(dev.starts),
-         "dev_targets": jnp.asarray(dev.motion)}
+    stage = train.speech_stage(
+        config, dataset.motion_dim, tr.num_frames, dev.num_frames, tr.width, False
+    )
+    d = {
+        "padded": jnp.asarray(tr.padded),
+        "starts": jnp.asarray(tr.starts),
+        "targets": jnp.asarray(tr.motion),
+        "dev_padded": jnp.asarray(dev.padded),
+        "dev_starts": jnp.asarray(dev.starts),
+        "dev_targets": jnp.asarray(dev.motion),
+    }
     return config, stage, d
 
 
@@ -83,30 +99,47 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
     assert np.all(np.asarray(states.epoch) == 3)
     # seeds differ from one another ...
     p = states.params
-    assert _tree_max_diff(jax.tree_util.tree_map(lambda a: a[0], p), jax.tree_util.tree_map(lambda a: a[1], p)) > 1e-3
+    assert (
+        _tree_max_diff(
+            jax.tree_util.tree_map(lambda a: a[0], p), jax.tree_util.tree_map(lambda a: a[1], p)
+        )
+        > 1e-3
+    )
     # ... and seed 1 of the vmapped run equals seed 1 trained alone
     init1, run1 = train.make_runner(stage)
     alone = run1(init1(train.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
     vmapped_seed1 = jax.tree_util.tree_map(lambda a: a[1:2], states)
     assert _tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
     # running statistics of raw MFCC inputs reach magnitudes ~100: compare them relative to size
-    for a, b in zip(jax.tree_util.tree_leaves(vmapped_seed1.batch_stats), jax.tree_util.tree_leaves(alone.batch_stats)):
+    for a, b in zip(
+        jax.tree_util.tree_leaves(vmapped_seed1.batch_stats),
+        jax.tree_util.tree_leaves(alone.batch_stats),
+    ):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
 def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
-    config = smoke_config(tiny_corpus, seeds=2, checkpoint_every=2,
-                          **{"dae.epochs": 4, "speech.epochs": 4, "speech.hidden": 16, "dae.code_size": 16})
+    config = smoke_config(
+        tiny_corpus,
+        seeds=2,
+        checkpoint_every=2,
+        **{"dae.epochs": 4, "speech.epochs": 4, "speech.hidden": 16, "dae.code_size": 16},
+    )
     full = train.fit(config, tmp_path / "full", progress=False)
     partial = train.fit(config, tmp_path / "resumed", progress=False, stop_after_epochs={"dae": 2})
     assert int(np.asarray(partial.states["dae"].epoch)[0]) == 2 and "speech" not in partial.states
     resumed = train.fit(config, tmp_path / "resumed", progress=False)
     for stage in ("dae", "speech"):
-        for a, b in zip(jax.tree_util.tree_leaves(full.states[stage]), jax.tree_util.tree_leaves(resumed.states[stage])):
+        for a, b in zip(
+            jax.tree_util.tree_leaves(full.states[stage]),
+            jax.tree_util.tree_leaves(resumed.states[stage]),
+        ):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     loaded = train.load_trained(tmp_path / "resumed")
-    np.testing.assert_array_equal(np.asarray(loaded.states["speech"].params["out"]["kernel"]),
-                                  np.asarray(full.states["speech"].params["out"]["kernel"]))
+    np.testing.assert_array_equal(
+        np.asarray(loaded.states["speech"].params["out"]["kernel"]),
+        np.asarray(full.states["speech"].params["out"]["kernel"]),
+    )
 
 
 def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path):
