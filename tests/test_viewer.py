@@ -1,0 +1,417 @@
+"""The browser viewer: the page holds every clip and the speech, bad input is refused, and in a
+real headless Chromium (skipped where none is installed) it draws and follows the audio clock."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import os
+import re
+import shutil
+import socket
+import subprocess
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile
+
+from gesture_jax import bvh, kinematics, synthetic, viewer
+from gesture_jax.errors import AudioError, BvhError, DatasetError
+
+CHROMIUM = "/usr/bin/chromium"
+SR = 16000
+
+
+@pytest.fixture(scope="module")
+def utterance():
+    """A 3 s synthetic utterance: (signal at 16 kHz, 24 fps BVH clip)."""
+    return synthetic.utterance(np.random.default_rng(0), 3.0, sr=SR, fps=24)
+
+
+@pytest.fixture
+def files(tmp_path, utterance):
+    """speech.wav, motion.bvh (24 fps) and gen.npy + gen.bvh (20 fps positions, same skeleton)."""
+    signal, clip = utterance
+    soundfile.write(tmp_path / "speech.wav", signal, SR)
+    bvh.write(clip, tmp_path / "motion.bvh")
+    at_20_fps = np.floor(np.arange(60) * 24 / 20).astype(int)  # nearest earlier 24 fps frame
+    gen = kinematics.positions(clip)[at_20_fps].astype(np.float32)
+    np.save(tmp_path / "gen.npy", gen)
+    bvh.write(synthetic.skeleton(), tmp_path / "gen.bvh")
+    return tmp_path
+
+
+def page_data(page: Path | str) -> dict:
+    """The JSON a page (a file or its text) embeds."""
+    text = page.read_text(encoding="utf-8") if isinstance(page, Path) else page
+    found = re.search(
+        r'<script id="viewer-data" type="application/json">(.*?)</script>', text, re.S
+    )
+    return json.loads(found.group(1))
+
+
+def decoded_positions(track: dict) -> np.ndarray:
+    """What the page decodes: origin + uint16 code × step, shape (T, J, 3)."""
+    codes = np.frombuffer(base64.b64decode(track["data"]), dtype="<u2").astype(np.float64)
+    pos = np.asarray(track["origin"]) + codes.reshape(-1, 3) * track["step"]
+    return pos.reshape(track["frames"], len(track["parents"]), 3)
+
+
+def test_page_holds_every_clip_at_its_own_frame_rate_and_the_speech(files, utterance):
+    signal, clip = utterance
+    out = viewer.write(
+        files / "view.html",
+        [files / "motion.bvh", files / "gen.npy"],
+        audio_path=files / "speech.wav",
+    )
+    data = page_data(out)
+    motion, gen = data["tracks"]
+    assert (motion["frames"], motion["fps"]) == (72, pytest.approx(24.0))
+    assert (gen["frames"], gen["fps"]) == (60, 20.0)
+    assert motion["parents"] == gen["parents"] == clip.parents.tolist()
+    fk = kinematics.positions(bvh.read(files / "motion.bvh"))
+    for track, truth in [(motion, fk), (gen, np.load(files / "gen.npy"))]:
+        half_step = np.ptp(truth.reshape(-1, 3), axis=0).max() / 65535 / 2  # 16-bit codes
+        assert np.abs(decoded_positions(track) - truth).max() <= 1.01 * half_step
+    assert motion["left"][clip.joint_names.index("LeftHand")]
+    assert not motion["left"][clip.joint_names.index("RightHand")]
+    speech, sr = soundfile.read(io.BytesIO(base64.b64decode(data["audio"])), dtype="float32")
+    assert sr == SR and len(speech) == len(signal)
+    assert np.abs(speech - signal).max() < 1e-4  # 16-bit PCM of the same samples
+    assert data["audio_duration"] == pytest.approx(3.0)
+    assert "<title>gesture-jax viewer: motion.bvh, gen.npy</title>" in out.read_text()
+
+
+def test_speech_is_mixed_to_mono_and_resampled_to_16_khz(files):
+    t = np.arange(3 * 44100) / 44100
+    tone = np.sin(2 * np.pi * 440 * t)
+    soundfile.write(files / "wide.wav", np.stack([0.4 * tone, 0.2 * tone], axis=1), 44100)
+    out = viewer.write(files / "v.html", [files / "gen.npy"], audio_path=files / "wide.wav")
+    speech, sr = soundfile.read(io.BytesIO(base64.b64decode(page_data(out)["audio"])))
+    assert sr == viewer.AUDIO_RATE and speech.ndim == 1 and len(speech) == 3 * viewer.AUDIO_RATE
+    expected = 0.3 * np.sin(2 * np.pi * 440 * np.arange(len(speech)) / sr)
+    assert np.abs(speech - expected)[100:-100].max() < 0.005
+
+
+def test_npy_skeleton_from_flag_work_directory_or_sibling(files):
+    skeleton = synthetic.skeleton()
+    (files / "run").mkdir()
+    bvh.write(skeleton, files / "run" / "skeleton.bvh")
+    shutil.copy(files / "gen.npy", files / "take.raw.npy")
+    shutil.copy(files / "gen.bvh", files / "take.bvh")
+    for clip, flag in [
+        (files / "gen.npy", None),  # gen.bvh beside it
+        (files / "take.raw.npy", None),  # take.bvh: suffixes stripped
+        (files / "gen.npy", files / "run"),  # a work directory's skeleton.bvh
+        (files / "gen.npy", files / "motion.bvh"),  # any BVH with one node per joint
+    ]:
+        track = viewer.load_clip(clip, skeleton=flag)
+        assert track.parents.tolist() == skeleton.parents.tolist()
+        assert track.fps == 20.0 and track.num_frames == 60
+    (files / "gen.bvh").unlink()
+    with pytest.raises(DatasetError, match="--skeleton"):
+        viewer.load_clip(files / "gen.npy")
+    with pytest.raises(BvhError, match="not a work directory"):
+        viewer.load_clip(files / "gen.npy", skeleton=files)
+
+
+def test_names_cannot_break_out_of_the_page():
+    parents = np.array([-1, 0])
+    names = ["a</script><b>x & y", "<i>z"]
+    text = viewer.page([viewer.Track(n, np.zeros((2, 2, 3)), parents, 20.0) for n in names])
+    assert text.count("</script>") == 2  # the page's own two scripts
+    assert [t["name"] for t in page_data(text)["tracks"]] == names
+    assert "<title>gesture-jax viewer: script&gt;&lt;b&gt;x &amp; y, &lt;i&gt;z</title>" in text
+
+
+def _write_bad(files: Path, case: str) -> tuple[list[Path], Path | None, Path | None]:
+    """(clips, audio, skeleton) for one kind of bad input."""
+    wav, bvh_clip, npy = files / "speech.wav", files / "motion.bvh", files / "gen.npy"
+    if case == "clip longer than the speech":
+        soundfile.write(files / "short.wav", np.zeros(int(2.4 * SR), np.float32), SR)
+        return [bvh_clip], files / "short.wav", None
+    if case == "npy shorter than the speech":
+        np.save(files / "cut.npy", np.load(npy)[:49])
+        return [files / "cut.npy"], wav, files / "gen.bvh"
+    if case == "unreadable bvh":
+        (files / "bad.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
+        return [bvh_clip, files / "bad.bvh"], None, None
+    if case == "unreadable audio":
+        (files / "bad.wav").write_bytes(b"RIFF....WAVEjunk")
+        return [bvh_clip], files / "bad.wav", None
+    if case == "missing clip":
+        return [files / "nothing.npy"], None, None
+    if case == "npy of the wrong shape":
+        np.save(files / "flat.npy", np.zeros((60, 64 * 3), np.float32))
+        return [files / "flat.npy"], None, files / "gen.bvh"
+    if case == "npy with NaN":
+        pos = np.load(npy)
+        pos[3, 2, 1] = np.nan
+        np.save(files / "nan.npy", pos)
+        return [files / "nan.npy"], None, files / "gen.bvh"
+    if case == "skeleton with other joints":
+        np.save(files / "few.npy", np.load(npy)[:, :10])
+        return [files / "few.npy"], None, files / "gen.bvh"
+    if case == "not a clip":
+        return [wav], None, None
+    raise AssertionError(case)
+
+
+BAD = {
+    "clip longer than the speech": (
+        DatasetError,
+        "motion.bvh: lasts 3.00 s .*short.wav lasts 2.40",
+    ),
+    "npy shorter than the speech": (DatasetError, "cut.npy: lasts 2.45 s"),
+    "unreadable bvh": (BvhError, "bad.bvh"),
+    "unreadable audio": (AudioError, "bad.wav"),
+    "missing clip": (DatasetError, "nothing.npy: no such file"),
+    "npy of the wrong shape": (DatasetError, r"flat.npy: has shape \(60, 192\)"),
+    "npy with NaN": (DatasetError, "nan.npy: contains non-finite"),
+    "skeleton with other joints": (BvhError, "gen.bvh: has 64 nodes but .*few.npy has 10"),
+    "not a clip": (DatasetError, "speech.wav: is neither a .bvh nor a .npy"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_refused_and_nothing_is_written(files, case):
+    error, message = BAD[case]
+    clips, audio_path, skeleton = _write_bad(files, case)
+    before = set(files.iterdir())
+    with pytest.raises(error, match=message):
+        viewer.write(files / "out" / "view.html", clips, audio_path=audio_path, skeleton=skeleton)
+    assert set(files.iterdir()) == before  # no page, no temporary, no folder
+
+
+def test_a_clip_within_the_tolerance_of_the_speech_is_accepted(files):
+    gen = np.load(files / "gen.npy")
+    np.save(files / "long.npy", np.concatenate([gen, gen[:9]]))  # 0.45 s longer than the speech
+    out = viewer.write(
+        files / "v.html",
+        [files / "long.npy"],
+        audio_path=files / "speech.wav",
+        skeleton=files / "gen.bvh",
+    )
+    assert page_data(out)["tracks"][0]["frames"] == 69
+
+
+# --- in a real browser -------------------------------------------------------------------------
+
+needs_chromium = pytest.mark.skipif(
+    not os.access(CHROMIUM, os.X_OK), reason=f"{CHROMIUM} is not installed"
+)
+BROWSER_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--autoplay-policy=no-user-gesture-required",
+    "--window-size=1000,500",
+]
+
+
+class DevTools:
+    """Chromium driven over the DevTools protocol, with a minimal websocket client (stdlib only)."""
+
+    def __init__(self, profile: Path):
+        self.proc = subprocess.Popen(
+            [
+                CHROMIUM,
+                *BROWSER_FLAGS,
+                f"--user-data-dir={profile}",
+                "--remote-debugging-port=0",
+                "about:blank",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        port_file, deadline = profile / "DevToolsActivePort", time.monotonic() + 30
+        while not (port_file.is_file() and port_file.read_text().strip()):
+            assert self.proc.poll() is None and time.monotonic() < deadline, (
+                "chromium did not start"
+            )
+            time.sleep(0.05)
+        port = int(port_file.read_text().split()[0])
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
+            target = next(t for t in json.load(r) if t["type"] == "page")
+        path = "/" + target["webSocketDebuggerUrl"].split("/", 3)[3]
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        key = base64.b64encode(os.urandom(16)).decode()
+        request = [
+            f"GET {path} HTTP/1.1",
+            f"Host: 127.0.0.1:{port}",
+            "Upgrade: websocket",
+            "Connection: Upgrade",
+            f"Sec-WebSocket-Key: {key}",
+            "Sec-WebSocket-Version: 13",
+        ]
+        self.sock.sendall(("\r\n".join(request) + "\r\n\r\n").encode())
+        self.buffer = bytearray()
+        while b"\r\n\r\n" not in self.buffer:
+            self.buffer += self.sock.recv(4096)
+        head, _, rest = bytes(self.buffer).partition(b"\r\n\r\n")
+        assert head.startswith(b"HTTP/1.1 101"), head
+        self.buffer = bytearray(rest)
+        self.last_id, self.events = 0, []
+
+    def _read(self, n: int) -> bytes:
+        while len(self.buffer) < n:
+            chunk = self.sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("chromium closed the connection")
+            self.buffer += chunk
+        out = bytes(self.buffer[:n])
+        del self.buffer[:n]
+        return out
+
+    def _receive(self) -> dict:
+        message = bytearray()
+        while True:  # server frames are unmasked; text frames and their continuations
+            b0, b1 = self._read(2)
+            n = b1 & 0x7F
+            if n >= 126:
+                n = int.from_bytes(self._read(2 if n == 126 else 8), "big")
+            message += self._read(n)
+            if b0 & 0x80:
+                return json.loads(message)
+
+    def call(self, method: str, **params):
+        self.last_id += 1
+        payload = json.dumps({"id": self.last_id, "method": method, "params": params}).encode()
+        n, mask = len(payload), os.urandom(4)
+        size = bytes([0x80 | n]) if n < 126 else bytes([0x80 | 126]) + n.to_bytes(2, "big")
+        masked = bytes(b ^ mask[i % 4] for i, b in enumerate(payload))
+        self.sock.sendall(b"\x81" + size + mask + masked)
+        while True:
+            message = self._receive()
+            if message.get("id") == self.last_id:
+                assert "error" not in message, message
+                return message["result"]
+            self.events.append(message)
+
+    def evaluate(self, expression: str, await_promise: bool = False):
+        result = self.call(
+            "Runtime.evaluate",
+            expression=expression,
+            returnByValue=True,
+            awaitPromise=await_promise,
+        )
+        assert "exceptionDetails" not in result, result["exceptionDetails"]
+        return result["result"].get("value")
+
+    def open(self, url: str) -> None:
+        for domain in ("Page", "Runtime", "Log"):
+            self.call(f"{domain}.enable")
+        self.call("Page.navigate", url=url)
+        deadline = time.monotonic() + 20
+        while not self.evaluate("document.readyState === 'complete' && !!window.viewer"):
+            assert time.monotonic() < deadline, "the page did not load"
+            time.sleep(0.05)
+
+    def console_errors(self) -> list[dict]:
+        """Uncaught exceptions, console.error calls and error log entries seen so far."""
+        return [
+            e
+            for e in self.events
+            if e.get("method") == "Runtime.exceptionThrown"
+            or (e.get("method") == "Runtime.consoleAPICalled" and e["params"]["type"] == "error")
+            or (e.get("method") == "Log.entryAdded" and e["params"]["entry"]["level"] == "error")
+        ]
+
+    def close(self) -> None:
+        self.sock.close()
+        self.proc.terminate()
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture
+def browser(tmp_path):
+    devtools = DevTools(tmp_path / "profile")
+    yield devtools
+    devtools.close()
+
+
+# per canvas: pixels clearly darker than the white background and the light floor grid (the bones),
+# and a checksum of all pixels (changes when the picture does)
+PIXELS = """[...document.querySelectorAll('canvas')].map((c) => {
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let dark = 0, sum = 0;
+  for (let i = 0; i < d.length; i += 4) {
+    if (Math.min(d[i], d[i + 1], d[i + 2]) < 200) dark++;
+    sum = (sum * 31 + d[i] + 7 * d[i + 1] + 13 * d[i + 2]) % 1000000007;
+  }
+  return [dark, sum];
+})"""
+
+
+def expected_frame(t: float, fps: float, frames: int) -> int:
+    return min(frames - 1, max(0, math.floor(t * fps + 1e-6)))
+
+
+@needs_chromium
+def test_browser_draws_every_clip_and_follows_the_audio_clock(files, browser):
+    out = viewer.write(
+        files / "view.html",
+        [files / "motion.bvh", files / "gen.npy"],
+        audio_path=files / "speech.wav",
+    )
+    fps, frames = (24.0, 20.0), (72, 60)
+    browser.open(out.as_uri())
+    before = browser.evaluate(PIXELS)
+    assert len(before) == 2 and all(dark > 300 for dark, _ in before), before
+    assert browser.evaluate("viewer.state()")["frames"] == [0, 0]
+
+    browser.evaluate("viewer.seek(1.3)")
+    time.sleep(0.2)
+    assert browser.evaluate("viewer.state()")["frames"] == [31, 26]
+
+    browser.evaluate("viewer.seek(0)")
+    started = time.monotonic()
+    browser.evaluate("viewer.play()", await_promise=True)
+    time.sleep(1.0)
+    now = browser.evaluate(
+        "({audio: document.getElementById('speech').currentTime, state: viewer.state()})"
+    )
+    elapsed = time.monotonic() - started
+    state = now["state"]
+    assert state["playing"]
+    assert 0.5 * elapsed < now["audio"] <= elapsed + 0.1  # the speech is playing in real time
+    assert state["time"] > 0.4 and abs(state["time"] - now["audio"]) < 0.1  # picture follows it
+    assert state["frames"] == [expected_frame(state["time"], f, n) for f, n in zip(fps, frames)]
+    # the audio element's clock drives the picture: moved behind the viewer's back, it follows
+    browser.evaluate("document.getElementById('speech').currentTime = 2.0")
+    time.sleep(0.3)
+    now = browser.evaluate(
+        "({audio: document.getElementById('speech').currentTime, state: viewer.state()})"
+    )
+    state = now["state"]
+    assert 2.0 < state["time"] < 2.5 and abs(state["time"] - now["audio"]) < 0.1
+    assert state["frames"] == [expected_frame(state["time"], f, n) for f, n in zip(fps, frames)]
+    after = browser.evaluate(PIXELS)
+    assert all(dark > 300 for dark, _ in after)
+    assert all(a[1] != b[1] for a, b in zip(before, after)), "the picture did not change"
+    assert state["errors"] == [] and browser.console_errors() == []
+
+
+@needs_chromium
+def test_browser_reports_page_errors(files, browser):
+    """The error checks above can fail: an uncaught error shows in the page and on the console."""
+    out = viewer.write(files / "view.html", [files / "motion.bvh"])
+    text = out.read_text()
+    out.write_text(text.replace("\nloop();", "\nsetTimeout(() => undefinedName());\nloop();"))
+    browser.open(out.as_uri())
+    time.sleep(0.2)
+    assert "undefinedName" in browser.evaluate("viewer.errors.join()")
+    assert browser.console_errors()
+    assert browser.evaluate("document.getElementById('errors').textContent").startswith(
+        "viewer error:"
+    )
