@@ -38,7 +38,7 @@ import scipy.signal
 import soundfile
 
 from gesture_jax import audio, bvh, kinematics
-from gesture_jax.errors import BvhError, DatasetError
+from gesture_jax.errors import BvhError, DatasetError, UsageError
 from gesture_jax.fileio import read_npy, write_text
 
 MAX_MISMATCH_S = 0.5  # seconds a clip and the speech may differ in duration
@@ -244,7 +244,13 @@ def write(
     audio_path: str | os.PathLike | None = None,
     skeleton: str | os.PathLike | None = None,
 ) -> Path:
-    """Clip files (and a speech file) → one viewer page at ``out``; nothing is written on error."""
+    """Clip files (and a speech file) → one viewer page at ``out``; nothing is written on error.
+
+    ``out`` must end in ``.html`` or ``.htm``, so that a slip of the command line
+    (``view a.bvh b.bvh``) cannot overwrite a clip.
+    """
+    if Path(out).suffix.lower() not in (".html", ".htm"):
+        raise UsageError(out, "must end in .html or .htm: the viewer is written as one HTML page")
     tracks = [load_clip(c, skeleton) for c in clips]
     speech = None if audio_path is None else audio.read_audio(audio_path)
     return write_page(out, tracks, speech, audio_path)

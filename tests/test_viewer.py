@@ -21,7 +21,7 @@ import pytest
 import soundfile
 
 from gesture_jax import bvh, kinematics, synthetic, viewer
-from gesture_jax.errors import AudioError, BvhError, DatasetError
+from gesture_jax.errors import AudioError, BvhError, DatasetError, UsageError
 
 CHROMIUM = "/usr/bin/chromium"
 SR = 16000
@@ -159,6 +159,8 @@ def _write_bad(files: Path, case: str) -> tuple[list[Path], Path | None, Path | 
         return [files / "few.npy"], None, files / "gen.bvh"
     if case == "not a clip":
         return [wav], None, None
+    if case == "page not .html":
+        return [npy], None, None
     raise AssertionError(case)
 
 
@@ -175,6 +177,7 @@ BAD = {
     "npy with NaN": (DatasetError, "nan.npy: contains non-finite"),
     "skeleton with other joints": (BvhError, "gen.bvh: has 64 nodes but .*few.npy has 10"),
     "not a clip": (DatasetError, "speech.wav: is neither a .bvh nor a .npy"),
+    "page not .html": (UsageError, "motion.bvh: must end in .html"),
 }
 
 
@@ -182,10 +185,12 @@ BAD = {
 def test_bad_input_is_refused_and_nothing_is_written(files, case):
     error, message = BAD[case]
     clips, audio_path, skeleton = _write_bad(files, case)
-    before = set(files.iterdir())
+    out = files / ("motion.bvh" if case == "page not .html" else "out/view.html")
+    before = {p: p.read_bytes() for p in files.iterdir() if p.is_file()}
     with pytest.raises(error, match=message):
-        viewer.write(files / "out" / "view.html", clips, audio_path=audio_path, skeleton=skeleton)
-    assert set(files.iterdir()) == before  # no page, no temporary, no folder
+        viewer.write(out, clips, audio_path=audio_path, skeleton=skeleton)
+    after = {p: p.read_bytes() for p in files.iterdir() if p.is_file()}
+    assert after == before and not (files / "out").exists()  # no page, temporary or folder
 
 
 def test_a_clip_within_the_tolerance_of_the_speech_is_accepted(files):
@@ -198,6 +203,21 @@ def test_a_clip_within_the_tolerance_of_the_speech_is_accepted(files):
         skeleton=files / "gen.bvh",
     )
     assert page_data(out)["tracks"][0]["frames"] == 69
+
+
+def test_real_recording_with_its_speech(tmp_path, real_data):
+    take = real_data / "067_Speech_2_x_1_0"
+    out = viewer.write(
+        tmp_path / "zeggs.html", [take.with_suffix(".bvh")], audio_path=take.with_suffix(".wav")
+    )
+    (track,) = page_data(out)["tracks"]
+    assert (track["frames"], track["fps"], len(track["parents"])) == (2065, 30.0, 96)
+    signal, sr = soundfile.read(take.with_suffix(".wav"))
+    soundfile.write(tmp_path / "cut.wav", signal[: 60 * sr], sr)
+    with pytest.raises(DatasetError, match="lasts 68.83 s .* lasts 60.00 s"):
+        viewer.write(
+            tmp_path / "x.html", [take.with_suffix(".bvh")], audio_path=tmp_path / "cut.wav"
+        )
 
 
 # --- in a real browser -------------------------------------------------------------------------
