@@ -101,28 +101,6 @@ def log(tag: str, message: str) -> None:
 # ----------------------------------------------------------------------------- command line
 
 
-def split_overrides(argv: Sequence[str]) -> tuple[list[str], dict[str, str]]:
-    """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (as ``gesture-jax train``)."""
-    rest, overrides, i = [], {}, 0
-    argv = list(argv)
-    while i < len(argv):
-        arg = argv[i]
-        if arg.startswith("--config."):
-            key, eq, value = arg[len("--config.") :].partition("=")
-            if not eq:
-                if i + 1 >= len(argv):
-                    raise ConfigError(arg, "needs a value")
-                value = argv[i + 1]
-                i += 1
-            if not key:
-                raise ConfigError(arg, "names no config key")
-            overrides[key] = value
-        else:
-            rest.append(arg)
-        i += 1
-    return rest, overrides
-
-
 def csv_list(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
@@ -210,7 +188,7 @@ def parse_args(
     parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> tuple[argparse.Namespace, dict]:
     argv = list(sys.argv[1:] if argv is None else argv)
-    rest, overrides = split_overrides(argv)
+    rest, overrides = config_lib.split_overrides(argv)
     args = parser.parse_args(rest)
     if args.seeds is not None and args.seeds < 1:
         raise ConfigError("--seeds", "must be at least 1")
@@ -443,7 +421,3 @@ def write_runs_index(exp: Experiment, name: str, runs: Sequence[Run]) -> None:
             for r in runs
         ],
     )
-
-
-def seed_values(report: dict, key: str) -> np.ndarray:
-    return np.asarray([row[key] for row in report["per_seed"]], dtype=np.float64)

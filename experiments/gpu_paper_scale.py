@@ -3,8 +3,8 @@
     python experiments/gpu_paper_scale.py [--out OUT.json] [--frames 206000] [--seeds 5]
                                           [--synthetic] [--dae-epochs 20] [--speech-epochs 120]
 
-Trains both stages exactly as ``gesture-jax train`` does (``train.dae_stage`` /
-``train.speech_stage`` through ``train.train_stage``: all seeds in one compiled program per chunk
+Trains both stages exactly as ``gesture-jax train`` does (``stages.dae_stage`` /
+``stages.speech_stage`` through ``train.train_stage``: all seeds in one compiled program per chunk
 of epochs, split over the devices when there are several) and reports the wall time of each stage,
 compilation included, as JSON on stdout (and in ``--out``). The data are random arrays of the
 paper's size (26 MFCC per frame, the synthetic skeleton's positions + velocities, 10 % as much
@@ -38,18 +38,22 @@ def _gpu_devices():
 
 
 def _random_data(frames: int, dev_frames: int, feature_dim: int, motion_dim: int, seed: int = 0):
-    """Speech windows layout + motion of the paper's size (smooth random motion, noisy features)."""
+    """Train and dev splits of the paper's size (smooth random motion, noisy features), one file each."""
+    from gesture_jax import data as data_lib
+
     rng = np.random.default_rng(seed)
 
     def split(n):
-        speech = rng.standard_normal((n + 60, feature_dim)).astype(np.float32)
         t = np.arange(n)[:, None] / 20.0
         phases = rng.uniform(0, 2 * np.pi, (1, motion_dim))
         freqs = rng.uniform(0.2, 2.0, (1, motion_dim))
-        moves = (
-            np.sin(2 * np.pi * freqs * t + phases) + 0.1 * rng.standard_normal((n, motion_dim))
-        ).astype(np.float32)
-        return speech, np.arange(n, dtype=np.int32), moves
+        moves = np.sin(2 * np.pi * freqs * t + phases) + 0.1 * rng.standard_normal((n, motion_dim))
+        item = {
+            "speech": rng.standard_normal((n, feature_dim)).astype(np.float32),
+            "silence": np.zeros((feature_dim,), np.float32),
+            "motion": moves.astype(np.float32),
+        }
+        return data_lib.build_windowed_set(["random"], [item], context=30)
 
     return split(frames), split(dev_frames)
 
@@ -65,8 +69,7 @@ def _synthetic_data(frames: int, config, workdir: Path):
     config.data.root, config.data.workers = str(root), 8
     dataset = data_lib.load_dataset(config.data, None)
     prep = time.perf_counter() - t0
-    tr, dev = dataset.splits["train"], dataset.splits["dev"]
-    return ((tr.padded, tr.starts, tr.motion), (dev.padded, dev.starts, dev.motion)), prep
+    return (dataset.splits["train"], dataset.splits["dev"]), prep
 
 
 def main(argv=None) -> int:
@@ -100,10 +103,9 @@ def main(argv=None) -> int:
         return 0
 
     import jax
-    import jax.numpy as jnp
 
     from gesture_jax import config as config_lib
-    from gesture_jax import kinematics, motion, sharding, synthetic, train
+    from gesture_jax import kinematics, motion, sharding, stages, synthetic, train
 
     config = config_lib.get_config("proposed", "mfcc")
     config.seeds = args.seeds
@@ -125,30 +127,26 @@ def main(argv=None) -> int:
         "speech_epochs": config.speech.epochs,
         "speech_batch": config.speech.batch_size,
         "dae_batch": config.dae.batch_size,
-        "seed_group": str(train.resolve_seed_group("auto")),
+        "seed_group": str(stages.resolve_seed_group("auto")),
         "data": "synthetic corpus" if args.synthetic else "random arrays",
     }
     with tempfile.TemporaryDirectory(prefix="gesture-jax-gpu-") as tmp:
         if args.synthetic:
-            ((tr_speech, tr_starts, tr_motion), (dv_speech, dv_starts, dv_motion)), prep = (
-                _synthetic_data(args.frames, config, Path(tmp))
-            )
+            (tr, dv), prep = _synthetic_data(args.frames, config, Path(tmp))
             report["corpus_prepare_s"] = prep
         else:
-            ((tr_speech, tr_starts, tr_motion), (dv_speech, dv_starts, dv_motion)) = _random_data(
-                args.frames, max(1, args.frames // 10), feature_dim, motion_dim
-            )
-        n, nd = int(tr_starts.shape[0]), int(dv_starts.shape[0])
+            tr, dv = _random_data(args.frames, max(1, args.frames // 10), feature_dim, motion_dim)
+        n, nd = tr.num_frames, dv.num_frames
         report.update(train_frames=n, dev_frames=nd)
-        keys = train.seed_keys(config)
+        keys = stages.seed_keys(config)
 
-        norm = motion.NormStats.fit(tr_motion)
-        train_norm = norm.normalize(tr_motion).astype(np.float32)
-        dev_norm = norm.normalize(dv_motion).astype(np.float32)
+        norm = motion.NormStats.fit(tr.motion)
+        train_norm = norm.normalize(tr.motion).astype(np.float32)
+        dev_norm = norm.normalize(dv.motion).astype(np.float32)
         t0 = time.perf_counter()
         dae = train.train_stage(
-            train.dae_stage(config, n, nd),
-            train.dae_data(train_norm, dev_norm, norm, config.dae),
+            stages.dae_stage(config, n, nd),
+            stages.dae_data(train_norm, dev_norm, norm, config.dae),
             keys,
             config.checkpoint_every,
             None,
@@ -160,21 +158,14 @@ def main(argv=None) -> int:
 
         t0 = time.perf_counter()
         dae_vars = {"params": dae.best_params}
-        targets = train.encode_codes(config, dae_vars, train_norm)
-        dev_targets = train.encode_codes(config, dae_vars, dev_norm)
-        speech_data = {
-            "padded": jnp.asarray(tr_speech),
-            "starts": jnp.asarray(tr_starts),
-            "targets": targets,
-            "dev_padded": jnp.asarray(dv_speech),
-            "dev_starts": jnp.asarray(dv_starts),
-            "dev_targets": dev_targets,
-        }
+        targets = stages.dae_codes(config, dae_vars, train_norm)
+        dev_targets = stages.dae_codes(config, dae_vars, dev_norm)
+        speech_data = stages.speech_data(tr, targets, dv, dev_targets)
         jax.block_until_ready(speech_data)
         report["encode_codes_s"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        stage = train.speech_stage(config, config.dae.code_size, n, nd, 61, True)
+        stage = stages.speech_stage(config, config.dae.code_size, n, nd, True)
         speech = train.train_stage(
             stage, speech_data, keys, config.checkpoint_every, None, progress=True
         )

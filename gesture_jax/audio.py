@@ -103,7 +103,7 @@ def check_signal(signal, sr, name: str | os.PathLike = "signal") -> tuple[np.nda
     return np.ascontiguousarray(x, dtype=np.float32), rate
 
 
-def load(path: str | os.PathLike) -> tuple[np.ndarray, int]:
+def read_audio(path: str | os.PathLike) -> tuple[np.ndarray, int]:
     """Read an audio file as ``(mono float32 signal in [-1, 1], sample rate)``.
 
     Anything libsndfile reads (WAV PCM 16/24/32-bit and float, FLAC, MP3, OGG, ...) at any rate;
@@ -192,10 +192,25 @@ def to_frame_rate(frames: np.ndarray, block: int) -> np.ndarray:
     return frames[: n * block].reshape(n, block, frames.shape[1]).mean(axis=1)
 
 
-def _nearest_frames(count: int, sr: int, rate: int, step: int) -> np.ndarray:
-    """Indices of the frames (``step`` samples apart) nearest to ``i * sr / rate``, i < count."""
-    i = np.arange(count, dtype=np.int64)
+def nearest_frames(i, sr: int, rate: int, step: int) -> np.ndarray:
+    """Indices of the analysis frames (``step`` samples apart) nearest to ``i * sr / rate``.
+
+    The frame grid every feature shares: analysis frame ``nearest_frames(i, ...)`` is the one
+    averaged into the ``i``-th block (``i`` an int array). Streaming uses it to know which samples
+    a 20 fps frame depends on.
+    """
+    i = np.asarray(i, dtype=np.int64)
     return (2 * i * sr + rate * step) // (2 * rate * step)
+
+
+def mfcc_frame_samples(sr: int) -> tuple[int, int]:
+    """(frame length, frame step) of the MFCC analysis frames in samples at ``sr`` (20 / 10 ms)."""
+    return _round_half_up(_MFCC_WINLEN * sr), _round_half_up(_MFCC_WINSTEP * sr)
+
+
+def spectrogram_frame_samples(sr: int) -> tuple[int, int]:
+    """(hop, FFT length) of the spectrogram analysis frames in samples at ``sr`` (5 ms hop)."""
+    return sr // 200, _N_FFT
 
 
 def _round_half_up(x: float) -> int:
@@ -225,14 +240,13 @@ def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
     power of two >= the frame length and frames get a Hann window; all else is the same.
     """
     x, sr = check_signal(signal, sr)
-    length = _round_half_up(_MFCC_WINLEN * sr)
-    step = _round_half_up(_MFCC_WINSTEP * sr)
+    length, step = mfcc_frame_samples(sr)
     if faithful:
         nfft, window = _PSF_NFFT, None
     else:
         nfft, window = 1 << (length - 1).bit_length(), scipy.signal.get_window("hann", length)
     count = 5 * n_frames(len(x), sr)
-    starts = _nearest_frames(count, sr, 100, step) * step
+    starts = nearest_frames(np.arange(count), sr, 100, step) * step
     y = x.astype(np.float64) * _INT16_SCALE
     y = np.append(y[0], y[1:] - _PREEMPH * y[:-1])
     need = int(starts[-1]) + length if count else 0
@@ -269,8 +283,8 @@ def spectrogram(signal, sr: int) -> np.ndarray:
     count = 10 * n_frames(len(x), sr)
     if count == 0:
         return np.zeros((0, _N_MELS), np.float32)
-    hop = sr // 200
-    idx = _nearest_frames(count, sr, 200, hop)
+    hop, _ = spectrogram_frame_samples(sr)
+    idx = nearest_frames(np.arange(count), sr, 200, hop)
     y = np.pad(x.astype(np.float64), _N_FFT // 2, mode="reflect")
     total = int(idx[-1]) + 1
     mel = np.empty((total, _N_MELS))

@@ -11,6 +11,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from gesture_jax import config as config_lib
 from gesture_jax.errors import ConfigError, GestureError, UsageError
 
 
@@ -27,36 +28,6 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"warning: {text}", file=sys.stderr if file is None else file)
 
 
-def _split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
-    """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (flax-examples style)."""
-    rest, overrides, i = [], {}, 0
-    while i < len(argv):
-        arg = argv[i]
-        if arg.startswith("--config."):
-            key, eq, value = arg[len("--config.") :].partition("=")
-            if not eq:
-                if i + 1 >= len(argv):
-                    raise ConfigError(arg, "needs a value")
-                value = argv[i + 1]
-                i += 1
-            overrides[key] = value
-        else:
-            rest.append(arg)
-        i += 1
-    return rest, overrides
-
-
-def resolve_config(spec: str, overrides: dict[str, str]):
-    """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides, validate, lock."""
-    from gesture_jax import config as config_lib
-
-    config = config_lib.load(spec)
-    config_lib.apply_overrides(config, overrides)
-    config_lib.validate(config)
-    config.lock()
-    return config
-
-
 def _cmd_synth(args) -> None:
     from gesture_jax import synthetic
 
@@ -65,9 +36,7 @@ def _cmd_synth(args) -> None:
 
 
 def _cmd_train(args) -> None:
-    config = resolve_config(
-        args.config, args.overrides
-    )  # before the heavy imports: bad flags fail fast
+    config = config_lib.resolve(args.config, args.overrides)  # before the heavy imports
     from gesture_jax import train
 
     train.fit(config, args.workdir)
@@ -167,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        argv, overrides = _split_config_overrides(argv)
+        argv, overrides = config_lib.split_overrides(argv)
         args = build_parser().parse_args(argv)
         if overrides and args.command != "train":
             raise ConfigError(
@@ -176,11 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         args.overrides = overrides
         with warnings.catch_warnings():
             warnings.simplefilter("default")  # gesture-jax's own warnings: once per message
-            for developer_only in (
-                DeprecationWarning,
-                PendingDeprecationWarning,
-            ):  # libraries' API notes
-                warnings.simplefilter("ignore", developer_only)
+            for developer_only in (DeprecationWarning, PendingDeprecationWarning):
+                warnings.simplefilter("ignore", developer_only)  # libraries' API notes
             warnings.showwarning = _show_warning
             args.func(args)
     except GestureError as exc:

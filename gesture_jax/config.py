@@ -128,7 +128,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     return c
 
 
-def load(spec: str) -> ml_collections.ConfigDict:
+def load_spec(spec: str) -> ml_collections.ConfigDict:
     """Load ``FILE.py[:variant]`` (flax-examples style) by calling the file's ``get_config``.
 
     A bare ``proposed`` / ``baseline[:variant]`` name resolves to the built-in configs.
@@ -213,6 +213,40 @@ def _parse_value(key: str, text: str, current):
             value = tuple(v.strip() for v in text.split(",") if v.strip())
         return tuple(value) if isinstance(value, (tuple, list)) else (value,)
     return text
+
+
+def split_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
+    """Pull ``--config.a.b=value`` / ``--config.a.b value`` out of argv (flax-examples style);
+    the command line of ``gesture-jax train`` and of every experiment script."""
+    rest, overrides, i = [], {}, 0
+    argv = list(argv)
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith("--config."):
+            key, eq, value = arg[len("--config.") :].partition("=")
+            if not eq:
+                if i + 1 >= len(argv):
+                    raise ConfigError(arg, "needs a value")
+                value = argv[i + 1]
+                i += 1
+            if not key:
+                raise ConfigError(arg, "names no config key")
+            overrides[key] = value
+        else:
+            rest.append(arg)
+        i += 1
+    return rest, overrides
+
+
+def resolve(spec: str, overrides: dict[str, str]) -> ml_collections.ConfigDict:
+    """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides and lock it.
+
+    Values are checked by :func:`validate` where the config is used (``train.fit``).
+    """
+    config = load_spec(spec)
+    apply_overrides(config, overrides)
+    config.lock()
+    return config
 
 
 def apply_overrides(config: ml_collections.ConfigDict, overrides: dict[str, str]) -> None:

@@ -155,11 +155,8 @@ def split(pairs: list[Pair], data_config, root: str | Path) -> dict[str, list[Pa
             "dev": shuffled[n_test : n_test + n_dev],
             "train": shuffled[n_test + n_dev :],
         }
-    for name in ("train",):
-        if not out[name]:
-            raise DatasetError(
-                split_file if split_file.is_file() else root, f"the {name} split is empty"
-            )
+    if not out["train"]:
+        raise DatasetError(split_file if split_file.is_file() else root, "the train split is empty")
     return out
 
 
@@ -254,7 +251,7 @@ def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[s
     Both streams are cut to the shorter length; a difference above ``max_length_mismatch_s`` warns
     and one where the shorter stream is under half of the longer is refused.
     """
-    signal, sr = audio.load(pair.audio)
+    signal, sr = audio.read_audio(pair.audio)
     if noise_seed is not None:
         signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
     speech = audio.features(
@@ -374,12 +371,22 @@ class WindowedSet:
 
     @property
     def width(self) -> int:
-        return 2 * self.context + 1
+        return window_width(self.context)
 
     def file_slices(self) -> list[slice]:
         """Row ranges of each file in ``motion`` / ``starts``."""
         ends = np.cumsum(self.lengths)
         return [slice(int(e - n), int(e)) for e, n in zip(ends, self.lengths)]
+
+    def file_features(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(speech features, silence vector) of every file, read back out of ``padded``."""
+        out, offset = [], 0
+        for n in self.lengths:
+            n = int(n)
+            first = offset + self.context
+            out.append((self.padded[first : first + n], self.padded[offset]))
+            offset += n + 2 * self.context
+        return out
 
 
 def build_windowed_set(
@@ -388,9 +395,8 @@ def build_windowed_set(
     """Pad each file with its silence vector, concatenate, and record one window start per frame."""
     padded_parts, starts, offset = [], [], 0
     for item in items:
-        speech, silence = item["speech"], item["silence"]
-        pad = np.repeat(silence[None, :], context, axis=0)
-        padded_parts.append(np.concatenate([pad, speech, pad]))
+        speech = item["speech"]
+        padded_parts.append(pad_sequence(speech, item["silence"], context))
         starts.append(offset + np.arange(len(speech), dtype=np.int64))
         offset += len(speech) + 2 * context
     dim = items[0]["speech"].shape[1]
@@ -407,10 +413,28 @@ def build_windowed_set(
     )
 
 
-def pad_sequence(speech: np.ndarray, silence: np.ndarray, context: int) -> np.ndarray:
-    """One file's features padded with ``context`` silence frames on both sides."""
-    pad = np.repeat(np.asarray(silence, np.float32)[None, :], context, axis=0)
-    return np.concatenate([pad, np.asarray(speech, np.float32), pad])
+def window_width(context: int) -> int:
+    """Frames in one context window: ``context`` past + the current frame + ``context`` future."""
+    return 2 * context + 1
+
+
+def pad_rows(rows: np.ndarray, fill: np.ndarray, before: int, after: int) -> np.ndarray:
+    """``rows`` (T, ...) with ``before`` / ``after`` copies of the row ``fill`` around them.
+
+    The one padding primitive: files are padded with their silence features (training,
+    evaluation, generation) and streams with the silence projections (streaming).
+    """
+    rows = np.asarray(rows)
+    fill = np.asarray(fill, rows.dtype)[None, ...]
+    return np.concatenate([np.repeat(fill, before, axis=0), rows, np.repeat(fill, after, axis=0)])
+
+
+def pad_sequence(
+    speech: np.ndarray, silence: np.ndarray, context: int, tail: int = 0
+) -> np.ndarray:
+    """One file's features padded with ``context`` silence frames before and ``context + tail``
+    after (``tail`` extra frames round a sequence up to a fixed compiled length)."""
+    return pad_rows(np.asarray(speech, np.float32), silence, context, context + tail)
 
 
 def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Array:
@@ -452,7 +476,7 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
             sets[name] = None
             continue
         items = [
-            _cut_segment(item, pair, data_config.fps)
+            _cut_segment(item, pair, audio.FPS)
             for (pair, _), item in zip(
                 jobs, extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
             )

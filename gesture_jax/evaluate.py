@@ -18,21 +18,11 @@ from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
 from gesture_jax.fileio import atomic_path, read_npy, write_json, write_text
 from gesture_jax.generate import Predictor
-from gesture_jax.train import load_trained
+from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
 
 KEYS = ("ape", "mae", "acceleration", "jerk")
 GROUPS = ("all", "hands", "shoulders")
-
-
-def file_features(ws: data_lib.WindowedSet) -> list[tuple[np.ndarray, np.ndarray]]:
-    """(speech features, silence vector) of every file of a windowed split."""
-    out, offset = [], 0
-    for n in ws.lengths:
-        n = int(n)
-        out.append((ws.padded[offset + ws.context : offset + ws.context + n], ws.padded[offset]))
-        offset += n + 2 * ws.context
-    return out
 
 
 def _mean_std(rows: list[dict[str, float]]) -> tuple[dict, dict]:
@@ -72,7 +62,7 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
     )
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
     preds = [
-        predictor.positions(speech, silence) for speech, silence in file_features(test)
+        predictor.positions(speech, silence) for speech, silence in test.file_features()
     ]  # (S, T, J, 3)
     seeds = list(range(predictor.num_seeds))
     per_seed = [
@@ -166,7 +156,7 @@ def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
     pairs = {p.label: p for p in _test_pairs(config)}
     onsets = []
     for name in test.names:
-        signal, sr = audio.load(pairs[name].audio)
+        signal, sr = audio.read_audio(pairs[name].audio)
         if pairs[name].segment is not None:
             start, end = pairs[name].segment
             signal = signal[int(round(start * sr)) : int(round(end * sr))]

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 
-def _default_mode() -> int:
+def default_file_mode() -> int:
     """``0o666`` less the process umask (what ``open(path, "w")`` gives a new file)."""
     umask = os.umask(0o022)
     os.umask(umask)
@@ -38,7 +38,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent
     )
     try:  # mkstemp makes the file 0600: give the result the mode a plain open() would have
-        os.fchmod(fd, _default_mode())
+        os.fchmod(fd, default_file_mode())
     finally:
         os.close(fd)
     tmp = Path(tmp)
@@ -56,6 +56,11 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 _TEMPORARY = re.compile(r"\..*\.[a-z0-9_]{8}\.tmp(\.[^.]*)?")
 
 
+def is_temporary_name(name: str) -> bool:
+    """Whether a file name is one of :func:`atomic_path`'s temporaries."""
+    return _TEMPORARY.fullmatch(name) is not None
+
+
 def remove_stale_temporaries(root: str | os.PathLike, skip: tuple[str, ...] = ()) -> list[Path]:
     """Delete the temporaries :func:`atomic_path` leaves when its process is killed mid-write, in
     ``root`` and below (except folders named in ``skip``); returns what was removed.
@@ -66,7 +71,7 @@ def remove_stale_temporaries(root: str | os.PathLike, skip: tuple[str, ...] = ()
     for folder, subdirs, files in os.walk(root):
         subdirs[:] = [d for d in subdirs if d not in skip]
         for name in files:
-            if _TEMPORARY.fullmatch(name):
+            if is_temporary_name(name):
                 path = Path(folder) / name
                 path.unlink(missing_ok=True)
                 removed.append(path)

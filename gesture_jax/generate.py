@@ -1,7 +1,7 @@
 """Speech → gesture positions for trained runs: exactly one output frame per 50 ms input frame.
 
 The chain: features → SpeechE (per-frame sharing: the per-frame layers run once per frame, only
-the GRU recurrence runs per 61-frame window) → MotionD → de-normalise → positions (the proposed
+the GRU recurrence runs per context window) → MotionD → de-normalise → positions (the proposed
 model), or the speech network's raw pos+vel output (the baseline). Sequences are padded to a
 length bucket so files of different lengths reuse a few compiled programs; in inference mode each
 window's output depends only on its own frames, so the padding never changes the kept frames.
@@ -23,7 +23,7 @@ from gesture_jax import audio, bvh, kinematics, models, motion
 from gesture_jax import data as data_lib
 from gesture_jax.errors import AudioError, BvhError, ConfigError
 from gesture_jax.fileio import atomic_path, write_npy
-from gesture_jax.train import TrainedRun, dae_model, load_trained, speech_model
+from gesture_jax.run import TrainedRun, load_trained
 
 BUCKET = 256  # frames; sequence lengths are rounded up to a multiple of this before compiling
 SMOOTH_WINDOW, SMOOTH_ORDER = 9, 3  # Savitzky–Golay: 9 frames (0.45 s at 20 fps), cubic
@@ -68,9 +68,9 @@ class Predictor:
         )
         proposed = run.config.model == "proposed"
         out_dim = run.config.dae.code_size if proposed else run.motion_dim
-        self.speech = speech_model(run.config, out_dim)
+        self.speech = models.speech_model(run.config, out_dim)
         self.speech_vars = take(run.variables("speech", use_best))
-        self.dae = dae_model(run.config) if proposed else None
+        self.dae = models.dae_model(run.config) if proposed else None
         self.dae_vars = (
             take(run.variables("dae", use_best))
             if proposed
@@ -87,15 +87,14 @@ class Predictor:
         """(T, D) speech features → (S, T, J*6) de-normalised pos+vel, one frame per input frame."""
         n = len(speech)
         bucket = -(-n // BUCKET) * BUCKET
-        tail = np.repeat(np.asarray(silence, np.float32)[None], bucket - n, axis=0)
-        padded = data_lib.pad_sequence(np.concatenate([speech, tail]), silence, self.context)
+        padded = data_lib.pad_sequence(speech, silence, self.context, tail=bucket - n)
         out = _predict_padded(
             self.speech,
             self.dae,
             self.speech_vars,
             self.dae_vars,
             jnp.asarray(padded),
-            2 * self.context + 1,
+            data_lib.window_width(self.context),
             min(self.batch_size, bucket),
         )
         out = np.asarray(out)[:, :n]
@@ -139,7 +138,7 @@ class Generator:
         return self.predictor.positions(speech, silence)[0]
 
 
-def load(workdir: str | Path, seed_index: int = 0, use_best: bool = True) -> Generator:
+def load_generator(workdir: str | Path, seed_index: int = 0, use_best: bool = True) -> Generator:
     """The trained run in ``workdir`` as a :class:`Generator`."""
     return Generator(load_trained(workdir), seed_index, use_best)
 
@@ -207,7 +206,7 @@ def generate_files(
 
     All files are written under temporary names and renamed only after every one succeeded.
     """
-    signal, sr = audio.load(audio_path)
+    signal, sr = audio.read_audio(audio_path)
     frames = audio.n_frames(len(signal), sr)
     if frames == 0:
         raise AudioError(

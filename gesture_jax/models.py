@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +26,6 @@ Dtype = Any
 
 GATES = ("sigmoid", "hard_sigmoid")
 DAE_INITS = ("glorot", "iva19_code")
-WINDOW = 61  # 30 past + current + 30 future frames
 
 
 def _unrolled_threefry_on_cpu() -> bool:
@@ -283,9 +282,7 @@ class SpeechEncoder(nn.Module):
         (``time_major``: (61, B, 3H))."""
         return self._head(self.gru.recur(proj_windows, time_major=time_major), train)
 
-    def from_frame_projections(
-        self, frame_proj: Array, starts: Array, window: int = WINDOW
-    ) -> Array:
+    def from_frame_projections(self, frame_proj: Array, starts: Array, window: int) -> Array:
         """Inference outputs of the windows ``frame_proj[s : s + window]``, s in ``starts``:
         (T, 3H) frame projections, (B,) starts → (B, out_dim) (see ``KerasGRU.recur_windows``)."""
         return self._head(self.gru.recur_windows(frame_proj, starts, window), train=False)
@@ -307,7 +304,7 @@ def encode_sequence(
     variables,
     padded_frames: Array,
     *,
-    window: int = WINDOW,
+    window: int,
     batch_size: int | None = None,
 ) -> Array:
     """Inference outputs for every window of a padded sequence: (T + window − 1, D) → (T, out_dim).
@@ -409,3 +406,23 @@ def kernel_l2(params) -> Array:
         if getattr(path[-1], "key", None) == "kernel"
     ]
     return sum(terms, jnp.zeros(()))
+
+
+def dae_model(config) -> MotionAutoencoder:
+    """The MotionE / MotionD autoencoder a config describes (``config.dae``)."""
+    return MotionAutoencoder(
+        code_size=config.dae.code_size,
+        input_dropout=config.dae.input_dropout,
+        init_scheme=config.dae.init,
+    )
+
+
+def speech_model(config, out_dim: int) -> SpeechEncoder:
+    """The speech network a config describes (``config.speech``), with ``out_dim`` outputs:
+    the DAE code size (SpeechE) or the motion dimension (baseline)."""
+    return SpeechEncoder(
+        out_dim=out_dim,
+        hidden=config.speech.hidden,
+        dropout=config.speech.dropout,
+        gate=config.speech.gate,
+    )

@@ -112,9 +112,9 @@ class _Figure:
 
 
 def _speech(speech) -> tuple[np.ndarray, int]:
-    """A path (read with :func:`gesture_jax.audio.load`) or ``(signal, sr)`` → (signal, sr)."""
+    """A path (read with :func:`gesture_jax.audio.read_audio`) or ``(signal, sr)`` → (signal, sr)."""
     if isinstance(speech, (str, os.PathLike)):
-        return audio.load(speech)
+        return audio.read_audio(speech)
     signal, sr = speech
     return audio.check_signal(signal, sr, name="speech")
 

@@ -41,8 +41,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from gesture_jax import audio, models, motion
+from gesture_jax import data as data_lib
 from gesture_jax.generate import Generator
-from gesture_jax.train import TrainedRun
+from gesture_jax.run import TrainedRun
 
 FPS = audio.FPS
 MIN_BATCH, MAX_BATCH = 8, 512  # frames or windows per network call (memory bound for big chunks)
@@ -60,8 +61,8 @@ class _Component:
 
 
 def _grid(i: np.ndarray, sr: int, rate: int, step: int) -> np.ndarray:
-    """Sample start of the analysis frame nearest ``i * sr / rate`` (as ``audio._nearest_frames``)."""
-    return (2 * i * sr + rate * step) // (2 * rate * step) * step
+    """Sample start of the analysis frame nearest ``i * sr / rate``."""
+    return audio.nearest_frames(i, sr, rate, step) * step
 
 
 def _components(
@@ -71,8 +72,7 @@ def _components(
     out = []
     for name in kind.split("_"):
         if name == "mfcc":
-            length = audio._round_half_up(audio._MFCC_WINLEN * sr)
-            step = audio._round_half_up(audio._MFCC_WINSTEP * sr)
+            length, step = audio.mfcc_frame_samples(sr)
             out.append(
                 _Component(
                     compute=functools.partial(audio.mfcc, faithful=faithful_mfcc),
@@ -87,7 +87,8 @@ def _components(
                 )
             )
         elif name == "spectro":
-            hop, half = sr // 200, audio._N_FFT // 2
+            hop, n_fft = audio.spectrogram_frame_samples(sr)
+            half = n_fft // 2
             out.append(
                 _Component(
                     compute=audio.spectrogram,
@@ -201,13 +202,13 @@ class IncrementalFeatures:
 
 
 @functools.partial(jax.jit, static_argnames=("speech",))
-def _project(speech: models.SpeechEncoder, variables, frames: jax.Array) -> jax.Array:
+def project_frames(speech: models.SpeechEncoder, variables, frames: jax.Array) -> jax.Array:
     """(N, D) feature frames → (N, 3H) per-frame projections."""
     return speech.apply(variables, frames, method="frame_projections")
 
 
 @functools.partial(jax.jit, static_argnames=("speech", "dae", "window"))
-def _from_projections(
+def outputs_from_projections(
     speech: models.SpeechEncoder,
     dae: models.MotionAutoencoder | None,
     speech_vars,
@@ -230,8 +231,9 @@ def _bucket(n: int) -> int:
     return min(MAX_BATCH, max(MIN_BATCH, 1 << (int(n) - 1).bit_length()))
 
 
-def _pad_rows(x: np.ndarray, rows: int) -> np.ndarray:
-    return np.concatenate([x, np.repeat(x[-1:], rows - len(x), axis=0)]) if rows > len(x) else x
+def _fill_to(x: np.ndarray, rows: int) -> np.ndarray:
+    """``x`` padded to ``rows`` rows with copies of its last row (a compiled bucket size)."""
+    return data_lib.pad_rows(x, x[-1], 0, max(0, rows - len(x)))
 
 
 class StreamingGenerator:
@@ -258,7 +260,7 @@ class StreamingGenerator:
         self.generator = gen
         self.features = IncrementalFeatures(gen.kind, sr, gen.faithful_mfcc, prosody_margin_s)
         self.context = pred.context
-        self.window = 2 * self.context + 1
+        self.window = data_lib.window_width(self.context)
         self._speech, self._dae, self._norm = pred.speech, pred.dae, gen.run.norm
         self._speech_vars = first(pred.speech_vars)
         self._dae_vars = first(pred.dae_vars) if pred.dae is not None else None
@@ -273,7 +275,9 @@ class StreamingGenerator:
         self.features.reset()
         # projections of the padded sequence from padded frame num_frames on (padded frame p is
         # feature frame p − context; window t covers padded frames t … t + 2 context)
-        self._proj = np.repeat(self._silence_proj, self.context, axis=0)
+        self._proj = data_lib.pad_rows(
+            self._silence_proj[:0], self._silence_proj[0], self.context, 0
+        )
         self.num_frames = 0  # pose frames returned so far
 
     @property
@@ -287,8 +291,8 @@ class StreamingGenerator:
         out = []
         for a in range(0, len(frames), MAX_BATCH):
             batch = frames[a : a + MAX_BATCH]
-            proj = _project(
-                self._speech, self._speech_vars, jnp.asarray(_pad_rows(batch, _bucket(len(batch))))
+            proj = project_frames(
+                self._speech, self._speech_vars, jnp.asarray(_fill_to(batch, _bucket(len(batch))))
             )
             out.append(np.asarray(proj)[: len(batch)])
         return np.concatenate(out)
@@ -300,13 +304,13 @@ class StreamingGenerator:
         for a in range(0, count, MAX_BATCH):
             n = min(MAX_BATCH, count - a)
             rows = _bucket(n) + self.window - 1  # one compiled program per bucket of window counts
-            y = _from_projections(
+            y = outputs_from_projections(
                 self._speech,
                 self._dae,
                 self._speech_vars,
                 self._dae_vars,
-                jnp.asarray(_pad_rows(proj[a : a + n + self.window - 1], rows)),
-                jnp.asarray(_pad_rows(np.arange(n), _bucket(n))),
+                jnp.asarray(_fill_to(proj[a : a + n + self.window - 1], rows)),
+                jnp.asarray(_fill_to(np.arange(n), _bucket(n))),
                 self.window,
             )
             out.append(np.asarray(y)[:n])
@@ -318,7 +322,9 @@ class StreamingGenerator:
         for b in range(_bucket(1).bit_length() - 1, _bucket(max_frames).bit_length()):
             size = 1 << b
             self._projections(np.zeros((size, self.features.dim), np.float32))
-            self._run_windows(np.repeat(self._silence_proj, size + self.window - 1, axis=0), size)
+            rows = size + self.window - 1
+            silence = data_lib.pad_rows(self._silence_proj[:0], self._silence_proj[0], rows, 0)
+            self._run_windows(silence, size)
 
     def _poses(self, until: int) -> np.ndarray:
         """Pose frames ``num_frames … until − 1`` from the projections held."""
@@ -349,9 +355,7 @@ class StreamingGenerator:
         """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then reset."""
         self._append(self.features.flush())
         total = self.num_frames + len(self._proj) - self.context  # feature frames of the utterance
-        self._proj = np.concatenate(
-            [self._proj, np.repeat(self._silence_proj, self.context, axis=0)]
-        )
+        self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.context)
         out = self._poses(total)
         self.reset()
         return out

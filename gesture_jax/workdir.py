@@ -85,9 +85,8 @@ class Workdir:
         return False
 
     def save_config(self, config: ml_collections.ConfigDict) -> None:
-        """Record the resolved config, after :meth:`check_config`."""
-        if not self.check_config(config):
-            write_json(self.config, json.loads(config.to_json(sort_keys=True)))
+        """Record the resolved config (call :meth:`check_config` first: this overwrites)."""
+        write_json(self.config, json.loads(config.to_json(sort_keys=True)))
 
     def load_config(self) -> ml_collections.ConfigDict:
         if not self.root.is_dir():

@@ -77,3 +77,54 @@ def trained_proposed(tiny_corpus, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("proposed")
     run = train.fit(smoke_config(tiny_corpus, seeds=2), workdir, progress=False)
     return workdir, run
+
+
+# The tiny system the reliability and CLI tests train: 1 seed, 2 + 3 epochs, a checkpoint each epoch.
+TINY = {
+    "seeds": 1,
+    "checkpoint_every": 1,
+    "dae.epochs": 2,
+    "speech.epochs": 3,
+    "speech.hidden": 16,
+    "dae.code_size": 8,
+}
+
+
+def tiny_config(root, **extra):
+    return smoke_config(root, **{**TINY, **extra})
+
+
+@pytest.fixture
+def no_loss_plots(monkeypatch):
+    """In-process training skips redrawing loss.png after every epoch: with checkpoint_every=1 it is
+    most of a tiny run's CPU time, and the tests using this fixture never look at it."""
+    from gesture_jax import train
+
+    monkeypatch.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+
+
+@pytest.fixture(scope="session")
+def rel_corpus(tmp_path_factory) -> Path:
+    """Four 2.5-3.5 s utterances: train 2, dev 1, test 1."""
+    from gesture_jax import synthetic
+
+    return synthetic.write_corpus(
+        tmp_path_factory.mktemp("rel_corpus"),
+        utterances=4,
+        seed=1,
+        min_seconds=2.5,
+        max_seconds=3.5,
+        dev_fraction=0.25,
+        test_fraction=0.25,
+    )
+
+
+@pytest.fixture(scope="session")
+def rel_trained(rel_corpus, tmp_path_factory):
+    """The tiny system trained without interruption: (workdir, TrainedRun)."""
+    from gesture_jax import train
+
+    workdir = tmp_path_factory.mktemp("rel_reference")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        return workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)

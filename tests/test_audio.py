@@ -261,7 +261,7 @@ def test_load_formats(tmp_path, fmt, subtype, tol):
     x = harmonic_tone(180, 16000, 0.5)
     path = tmp_path / f"a.{fmt.lower()}"
     soundfile.write(path, x, 16000, format=fmt, subtype=subtype)
-    y, sr = audio.load(path)
+    y, sr = audio.read_audio(path)
     assert sr == 16000 and y.dtype == np.float32 and y.shape == x.shape
     np.testing.assert_allclose(y, x, rtol=0, atol=tol + 1e-7)
 
@@ -270,7 +270,7 @@ def test_load_mp3(tmp_path):
     x = harmonic_tone(180, 16000, 1.0)
     path = tmp_path / "a.mp3"
     soundfile.write(path, x, 16000, format="MP3")
-    y, sr = audio.load(path)
+    y, sr = audio.read_audio(path)
     assert sr == 16000 and y.ndim == 1 and abs(len(y) - len(x)) < 2000
     rms = lambda v: np.sqrt(np.mean(np.square(v, dtype=np.float64)))  # noqa: E731
     assert rms(y) == pytest.approx(rms(x), rel=0.1)
@@ -282,21 +282,21 @@ def test_load_mixes_channels_to_mono(tmp_path, channels):
     x = (np.round(rng.uniform(-0.5, 0.5, (4000, channels)) * 32768) / 32768).astype(np.float32)
     path = tmp_path / "multi.wav"
     soundfile.write(path, x, 16000, subtype="PCM_16")
-    y, _ = audio.load(path)
+    y, _ = audio.read_audio(path)
     np.testing.assert_allclose(y, x.astype(np.float64).mean(axis=1), rtol=0, atol=1e-7)
 
 
 def test_load_clips_float_overs(tmp_path):
     path = tmp_path / "loud.wav"
     soundfile.write(path, np.array([0.5, 1.5, -2.0, 0.25], np.float32), 16000, subtype="FLOAT")
-    np.testing.assert_array_equal(audio.load(path)[0], [0.5, 1.0, -1.0, 0.25])
+    np.testing.assert_array_equal(audio.read_audio(path)[0], [0.5, 1.0, -1.0, 0.25])
 
 
 @pytest.mark.parametrize("sr", [8000, 96000])
 def test_unusual_rates(tmp_path, sr):
     path = tmp_path / "rate.wav"
     soundfile.write(path, harmonic_tone(150, sr, 0.6), sr, subtype="PCM_16")
-    y, got = audio.load(path)
+    y, got = audio.read_audio(path)
     assert got == sr
     for kind in ("mfcc", "spectro", "pros"):
         f = audio.features(y, sr, kind, faithful_mfcc=False)
@@ -309,7 +309,7 @@ def test_truncated_wav_reads_what_is_there(tmp_path):
     soundfile.write(path, np.full(16000, 0.25, np.float32), 16000, subtype="PCM_16")
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
-    y, _ = audio.load(path)
+    y, _ = audio.read_audio(path)
     assert 7000 < len(y) < 8000 and np.all(y == 0.25)
 
 
@@ -349,7 +349,7 @@ def test_bad_files_raise_audio_error_naming_the_file(tmp_path, case, message):
         bad[50] = np.nan if case == "nan" else np.inf
         path.write_bytes(_wav_bytes(tmp_path, bad, subtype="FLOAT"))
     with pytest.raises(AudioError, match=message) as info:
-        audio.load(path)
+        audio.read_audio(path)
     assert str(path) in str(info.value) and info.value.path == str(path)
 
 

@@ -21,15 +21,12 @@ from test_reliability import (
     BAD_BVH,
     GESTURE_JAX,
     REPO,
-    _damage_newest,
-    _renamed_skeleton,  # noqa: F401 (fixtures)
     break_bvh,
     copy_corpus,
+    damage_newest,
     first_train_name,
     nan_codes,
-    no_loss_plots,
-    rel_corpus,
-    rel_trained,
+    renamed_skeleton,
     subprocess_env,
     temp_files,
     tiny_flags,
@@ -37,6 +34,8 @@ from test_reliability import (
 )
 
 from gesture_jax import cli
+
+pytestmark = pytest.mark.usefixtures("no_loss_plots")
 
 
 def run_cli(capfd, *argv) -> tuple[int, str, str]:
@@ -150,7 +149,7 @@ def test_generate_with_odd_but_valid_audio(kind, frames, video, rel_trained, tmp
 def test_generate_with_a_different_skeleton(rel_trained, rel_corpus, tmp_path, capfd):
     workdir, _ = rel_trained
     reference = tmp_path / "other.bvh"
-    reference.write_text(_renamed_skeleton((rel_corpus / "utt001.bvh").read_text()))
+    reference.write_text(renamed_skeleton((rel_corpus / "utt001.bvh").read_text()))
     rc, _, err = run_cli(
         capfd,
         "generate",
@@ -212,7 +211,7 @@ def _dataset_case(kind: str, corpus):
         )
     if kind == "mixed_skeletons":
         odd = corpus / f"{split['train'][1]}.bvh"
-        odd.write_text(_renamed_skeleton(odd.read_text()))
+        odd.write_text(renamed_skeleton(odd.read_text()))
         return (
             odd,
             rf"has a different skeleton from the first training file {name}\.bvh: node \d+ is 'LeftPalm'",
@@ -261,7 +260,7 @@ def test_subprocess_train_resuming_past_a_damaged_checkpoint_warns_in_one_line(
     """A real process: orbax's abandoned reads must not print "Exception ignored" noise at exit."""
     reference_dir, _ = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
-    damaged = _damage_newest(work, "dae", "truncate")
+    damaged = damage_newest(work, "dae", "truncate")
     rc, out, err = run_subprocess(*train_argv(work, rel_corpus))
     assert rc == 0 and "Traceback" not in err, err
     assert len(err.splitlines()) == 1, err

@@ -36,7 +36,7 @@ def test_metrics_json_schema_and_values(trained_proposed):
     test = dataset.splits["test"]
     predictor = generate.Predictor(run, [0])
     apes, jerks = [], []
-    for (speech, silence), sl in zip(evaluate.file_features(test), test.file_slices()):
+    for (speech, silence), sl in zip(test.file_features(), test.file_slices()):
         gt = motion.positions_from_features(test.motion[sl])
         pred = predictor.positions(speech, silence)[0]
         assert pred.shape == gt.shape

@@ -8,10 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gesture_jax import data as data_lib
 from gesture_jax import models
 
 D, H, OUT, B = 5, 6, 3, 4
-X = (np.random.default_rng(0).normal(size=(B, models.WINDOW, D)) * 2.0 + 0.5).astype(np.float32)
+WINDOW = data_lib.window_width(30)  # the paper's 61 frames
+X = (np.random.default_rng(0).normal(size=(B, WINDOW, D)) * 2.0 + 0.5).astype(np.float32)
 
 
 def _sigmoid(x):
@@ -116,7 +118,7 @@ def test_speech_encoder_shapes_and_keras_init(fresh):
             np.testing.assert_array_equal(leaf, 0.0)
     model = models.SpeechEncoder(OUT, hidden=H)
     assert model.apply(fresh, X, train=False).shape == (B, OUT)
-    assert model.apply(fresh, X[0], method="frame_projections").shape == (models.WINDOW, 3 * H)
+    assert model.apply(fresh, X[0], method="frame_projections").shape == (WINDOW, 3 * H)
 
 
 def test_batch_norm_statistics_over_batch_and_time(variables):
@@ -169,13 +171,13 @@ def test_dropout_only_in_train_mode(variables):
 @pytest.mark.parametrize("batch_size", [None, 5])
 def test_shared_frame_projections_equal_naive_windows(variables, batch_size):
     model = models.SpeechEncoder(OUT, hidden=H, gate="hard_sigmoid")
-    t = 13
-    padded = np.random.default_rng(4).normal(size=(t + models.WINDOW - 1, D)).astype(np.float32)
-    windows = np.stack([padded[i : i + models.WINDOW] for i in range(t)])
+    t, window = 13, WINDOW
+    padded = np.random.default_rng(4).normal(size=(t + window - 1, D)).astype(np.float32)
+    windows = np.stack([padded[i : i + window] for i in range(t)])
     naive = model.apply(variables, windows, train=False)
-    shared = jax.jit(lambda v, f: models.encode_sequence(model, v, f, batch_size=batch_size))(
-        variables, padded
-    )
+    shared = jax.jit(
+        lambda v, f: models.encode_sequence(model, v, f, window=window, batch_size=batch_size)
+    )(variables, padded)
     assert shared.shape == (t, OUT)
     np.testing.assert_allclose(shared, naive, atol=1e-5)
 

@@ -22,22 +22,22 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
 import soundfile
-from conftest import smoke_config
+from conftest import TINY, tiny_config
 
 from gesture_jax import (
     audio,
     bvh,
     fileio,
     generate,
-    synthetic,
+    stages,
     train,
 )
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
+from gesture_jax import run as run_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.errors import (
     AudioError,
@@ -54,64 +54,13 @@ _SCRIPT = Path(sys.executable).with_name("gesture-jax")  # the console script of
 GESTURE_JAX = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "gesture_jax.cli"]
 SR = 16000
 
-# The tiny system every training test uses: 1 seed, 2 + 3 epochs, a checkpoint after every epoch.
-TINY = {
-    "seeds": 1,
-    "checkpoint_every": 1,
-    "dae.epochs": 2,
-    "speech.epochs": 3,
-    "speech.hidden": 16,
-    "dae.code_size": 8,
-}
-
-
-def tiny_config(root, **extra) -> ml_collections.ConfigDict:
-    return smoke_config(root, **{**TINY, **extra})
-
 
 def tiny_flags(**extra) -> list[str]:
-    """The same config as ``gesture-jax train`` flags (after ``--config proposed:smoke``)."""
+    """The tiny config as ``gesture-jax train`` flags (after ``--config proposed:smoke``)."""
     return [f"--config.{k}={v}" for k, v in {**TINY, **extra}.items()]
 
 
-_SHARED: dict = {}  # fixtures imported by test_cli.py run twice under pytest; compute once
-
-
-@pytest.fixture(autouse=True)
-def no_loss_plots(monkeypatch):
-    """In-process training skips redrawing loss.png after every epoch: with checkpoint_every=1 it is
-    most of a tiny run's CPU time, and no test here looks at it (subprocess runs still draw it)."""
-    monkeypatch.setattr(train, "_plot_losses", lambda *args, **kwargs: None, raising=False)
-
-
-@pytest.fixture(scope="session")
-def rel_corpus(tmp_path_factory) -> Path:
-    """Four 2.5-3.5 s utterances: train 2, dev 1, test 1."""
-    if "corpus" not in _SHARED:
-        _SHARED["corpus"] = synthetic.write_corpus(
-            tmp_path_factory.mktemp("rel_corpus"),
-            utterances=4,
-            seed=1,
-            min_seconds=2.5,
-            max_seconds=3.5,
-            dev_fraction=0.25,
-            test_fraction=0.25,
-        )
-    return _SHARED["corpus"]
-
-
-@pytest.fixture(scope="session")
-def rel_trained(rel_corpus, tmp_path_factory):
-    """The tiny system trained without interruption: (workdir, TrainedRun)."""
-    if "trained" not in _SHARED:
-        workdir = tmp_path_factory.mktemp("rel_reference")
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(train, "_plot_losses", lambda *args, **kwargs: None, raising=False)
-            _SHARED["trained"] = (
-                workdir,
-                train.fit(tiny_config(rel_corpus), workdir, progress=False),
-            )
-    return _SHARED["trained"]
+pytestmark = pytest.mark.usefixtures("no_loss_plots")
 
 
 def first_train_name(corpus: Path) -> str:
@@ -238,7 +187,7 @@ GOOD_AUDIO = {
 def test_bad_audio_is_a_typed_error_naming_the_file(kind, tmp_path):
     path = write_audio(kind, tmp_path)
     with pytest.raises(AudioError) as err:
-        audio.load(path)
+        audio.read_audio(path)
     assert err.value.path == str(path)
     assert BAD_AUDIO[kind] in err.value.problem
     assert str(err.value).startswith(f"{path}: ")
@@ -253,9 +202,9 @@ def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_
             match=rf"{re.escape(str(path))}: truncated WAV: its header declares 1\.00 s "
             r"of audio but the file holds 0\.50 s",
         ):
-            signal_, sr = audio.load(path)
+            signal_, sr = audio.read_audio(path)
     else:
-        signal_, sr = audio.load(path)
+        signal_, sr = audio.read_audio(path)
     assert sr == GOOD_AUDIO[kind] and signal_.ndim == 1 and signal_.dtype == np.float32
     assert np.isfinite(signal_).all() and np.abs(signal_).max() <= 1.0
     info = soundfile.info(path)
@@ -280,7 +229,7 @@ def test_odd_but_valid_audio_loads_as_mono_with_the_right_frame_count(kind, tmp_
 
 
 def test_silence_has_undefined_pitch_and_gives_zero_prosody(tmp_path):
-    signal_, sr = audio.load(write_audio("silence", tmp_path))
+    signal_, sr = audio.read_audio(write_audio("silence", tmp_path))
     pros = audio.prosody(signal_, sr)
     assert pros.shape == (20, 4)
     np.testing.assert_array_equal(pros, 0.0)  # Praat finds no pitch: defined as 0, not NaN
@@ -398,7 +347,7 @@ def test_bad_bvh_is_a_typed_error_naming_file_line_and_problem(kind, rel_corpus,
         assert int(match.group(1)) == expected, err.value.problem
 
 
-def _renamed_skeleton(text: str) -> str:
+def renamed_skeleton(text: str) -> str:
     """The same motion on a skeleton whose joint LeftHand is called LeftPalm."""
     return re.sub(r"\bLeftHand\b", "LeftPalm", text)
 
@@ -407,7 +356,7 @@ def test_dataset_mixing_skeletons_is_refused(rel_corpus, tmp_path):
     corpus = copy_corpus(rel_corpus, tmp_path / "corpus")
     other = json.loads((corpus / "split.json").read_text())["dev"][0]
     odd = corpus / f"{other}.bvh"
-    odd.write_text(_renamed_skeleton(odd.read_text()))
+    odd.write_text(renamed_skeleton(odd.read_text()))
     with pytest.raises(DatasetError) as err:
         data_lib.load_dataset(tiny_config(corpus).data, None)
     assert err.value.path == str(odd)
@@ -423,7 +372,7 @@ def test_generation_refuses_a_different_skeleton(rel_trained, rel_corpus, tmp_pa
     workdir, _ = rel_trained
     text = (rel_corpus / "utt001.bvh").read_text()
     if change == "renamed_joint":
-        text = _renamed_skeleton(text)
+        text = renamed_skeleton(text)
     else:  # the first OFFSET after the root's: a longer spine
         offsets = [m.start() for m in re.finditer("OFFSET", text)]
         line_end = text.index("\n", offsets[1])
@@ -499,7 +448,7 @@ def test_length_mismatch_above_the_threshold_warns_and_cuts(rel_corpus, tmp_path
         "shorter",
     ):
         (item,) = data_lib.extract_all([(pair, None)], config.data, None)
-    signal_, sr = audio.load(pair.audio)
+    signal_, sr = audio.read_audio(pair.audio)
     assert len(item["speech"]) == len(item["motion"]) == audio.n_frames(len(signal_), sr)
     config.data.max_length_mismatch_s = 0.7
     with warnings.catch_warnings():
@@ -599,29 +548,29 @@ def test_impossible_config_values_are_refused(key, value, what):
 
 def test_config_files_missing_broken_or_bad_variant(tmp_path):
     with pytest.raises(ConfigError, match="config file not found") as err:
-        config_lib.load(str(tmp_path / "nope.py:mfcc"))
+        config_lib.load_spec(str(tmp_path / "nope.py:mfcc"))
     assert err.value.path == str(tmp_path / "nope.py")
     with pytest.raises(ConfigError, match=r"unknown config variant 'nope' \(valid: mfcc,") as err:
-        config_lib.load("proposed:nope")
+        config_lib.load_spec("proposed:nope")
     assert err.value.path == "--config=proposed:nope"
     with pytest.raises(ConfigError, match="unknown config variant 'nope'") as err:
-        config_lib.load(f"{REPO / 'configs' / 'proposed.py'}:nope")
+        config_lib.load_spec(f"{REPO / 'configs' / 'proposed.py'}:nope")
     assert err.value.path == str(REPO / "configs" / "proposed.py")
     user = tmp_path / "mine.py"
     user.write_text("def get_config(variant):\n    return {'a': {}}[variant]\n")
     with pytest.raises(ConfigError, match=r"get_config\('b'\) failed: KeyError") as err:
-        config_lib.load(f"{user}:b")
+        config_lib.load_spec(f"{user}:b")
     assert err.value.path == str(user)
     user.write_text("def get_config(:\n")
     with pytest.raises(ConfigError, match="cannot load config"):
-        config_lib.load(str(user))
+        config_lib.load_spec(str(user))
     user.write_text(
         "from gesture_jax import config\n"
         "def get_config():\n    c = config.get_config('proposed', 'smoke')\n"
         "    c.dae.code_sise = 3\n    return c\n"
     )
     with pytest.raises(ConfigError, match=r"unknown config fields: dae\.code_sise") as err:
-        config_lib.load(str(user))
+        config_lib.load_spec(str(user))
     assert err.value.path == str(user)
 
 
@@ -632,19 +581,19 @@ def test_workdir_with_no_trained_run(tmp_path):
     from gesture_jax import evaluate
 
     with pytest.raises(WorkdirError, match="does not exist"):
-        train.load_trained(tmp_path / "nowhere")
+        run_lib.load_trained(tmp_path / "nowhere")
     with pytest.raises(WorkdirError, match=r"has no trained run \(config.json missing\)") as err:
-        train.load_trained(tmp_path)
+        run_lib.load_trained(tmp_path)
     assert err.value.path == str(tmp_path)
     with pytest.raises(WorkdirError, match="has no trained run"):
         evaluate.evaluate(tmp_path)
     assert list(tmp_path.iterdir()) == []  # looking did not create anything
 
 
-def test_training_refuses_a_workdir_made_by_another_config(rel_trained):
+def test_training_refuses_a_workdir_made_by_another_config(rel_corpus, rel_trained):
     workdir, _ = rel_trained
     before = (workdir / "config.json").read_text()
-    other = tiny_config(_SHARED["corpus"], **{"dae.code_size": 9})
+    other = tiny_config(rel_corpus, **{"dae.code_size": 9})
     with pytest.raises(
         WorkdirError, match=r"holds a run with a different config \(differs in dae\.code_size\)"
     ):
@@ -738,7 +687,7 @@ def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_tr
     assert proc.returncode == -signal.SIGKILL, f"{where}: the run finished before the kill"
     _assert_files_that_look_complete_are(work)
     with pytest.raises(WorkdirError, match="has no finished"):
-        train.load_trained(work)  # a half-trained run cannot be used by mistake
+        run_lib.load_trained(work)  # a half-trained run cannot be used by mistake
 
     (work / ".metrics.k3j4h5g6.tmp.jsonl").write_text(
         "half a line"
@@ -746,7 +695,9 @@ def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_tr
     rerun = subprocess.run(cmd, capture_output=True, text=True, env=subprocess_env(), timeout=300)
     assert rerun.returncode == 0, f"{where}: {rerun.stderr}"
     assert "Traceback" not in rerun.stderr and "error" not in rerun.stderr, rerun.stderr
-    assert_states_equal(train.load_trained(work).states, train.load_trained(reference_dir).states)
+    assert_states_equal(
+        run_lib.load_trained(work).states, run_lib.load_trained(reference_dir).states
+    )
     assert (work / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
     assert temp_files(work) == [], (
         where
@@ -754,8 +705,6 @@ def test_sigkill_at_a_random_point_then_rerun_resumes_bitwise(rel_corpus, rel_tr
 
 
 def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
-    from gesture_jax import fileio
-
     stale = [
         tmp_path / ".config.abc_1234.tmp.json",
         tmp_path / "eval" / ".histograms.zz99zz99.tmp.png",
@@ -771,16 +720,14 @@ def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
     for path in stale + kept:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text("x")
-    with fileio.atomic_path(
-        tmp_path / "out.json"
-    ) as live:  # a real temporary name matches the pattern
-        assert fileio._TEMPORARY.fullmatch(live.name), live.name
+    with fileio.atomic_path(tmp_path / "out.json") as live:  # a real temporary name matches
+        assert fileio.is_temporary_name(live.name), live.name
     removed = fileio.remove_stale_temporaries(tmp_path, skip=("checkpoints",))
     assert sorted(removed) == sorted(stale)
     assert all(p.exists() for p in kept) and not any(p.exists() for p in stale)
 
 
-def _damage_newest(work: Path, stage: str, how: str) -> Path:
+def damage_newest(work: Path, stage: str, how: str) -> Path:
     """Damage the largest data file inside the newest checkpoint of ``stage``; return that folder."""
     newest = max(
         (p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()),
@@ -827,29 +774,33 @@ def _damage_newest(work: Path, stage: str, how: str) -> Path:
     ],
 )
 def test_damaged_latest_checkpoint_resumes_from_the_previous_good_one(
-    rel_trained, tmp_path, how, reason
+    rel_corpus, rel_trained, tmp_path, how, reason
 ):
     reference_dir, reference = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
-    damaged = _damage_newest(work, "dae", how)
+    damaged = damage_newest(work, "dae", how)
     assert damaged.name == str(TINY["dae.epochs"])
     with pytest.warns(RuntimeWarning) as record:
         with pytest.raises(WorkdirError, match="has no finished dae stage; run gesture-jax train"):
-            train.load_trained(work)  # generation/evaluation refuse until training has repaired it
+            run_lib.load_trained(
+                work
+            )  # generation/evaluation refuse until training has repaired it
     assert any(f"{damaged}: checkpoint unreadable" in str(w.message) for w in record)
     with pytest.warns(
         RuntimeWarning,
         match=rf"{re.escape(str(damaged))}: checkpoint unreadable \({reason}.*\); "
         r"trying an older one \(this one will be replaced",
     ):
-        run = train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
+        run = train.fit(tiny_config(rel_corpus), work, progress=False)
     assert_states_equal(run.states, reference.states)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # repaired: loads without falling back
-        assert_states_equal(train.load_trained(work).states, reference.states)
+        assert_states_equal(run_lib.load_trained(work).states, reference.states)
 
 
-def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(rel_trained, tmp_path):
+def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(
+    rel_corpus, rel_trained, tmp_path
+):
     reference_dir, _ = rel_trained
     work = shutil.copytree(reference_dir, tmp_path / "W")
     stage_dir = work / "checkpoints" / "dae"
@@ -865,7 +816,7 @@ def test_all_checkpoints_unreadable_is_an_error_not_a_silent_restart(rel_trained
             match=rf"none of its {n} checkpoints \(epochs "
             rf"{', '.join(map(str, range(1, n + 1)))}\) can be restored",
         ) as err:
-            train.fit(tiny_config(_SHARED["corpus"]), work, progress=False)
+            train.fit(tiny_config(rel_corpus), work, progress=False)
     assert err.value.path == str(stage_dir)
     assert {
         p: p.read_bytes() for p in stage_dir.rglob("*") if p.is_file()
@@ -885,7 +836,7 @@ def test_no_temporary_files_after_success(rel_trained, tmp_path):
         p.stat().st_size > 0 for p in paths
     )
     assert temp_files(tmp_path) == []
-    mode = fileio._default_mode()
+    mode = fileio.default_file_mode()
     for p in paths + [workdir / "config.json", workdir / "metrics.jsonl"]:
         assert p.stat().st_mode & 0o777 == mode, p  # as open() would make it, not mkstemp's 0600
 
@@ -933,12 +884,12 @@ def nan_codes(monkeypatch) -> None:
 
     (A huge learning rate does not do it: the networks' tanh layers saturate and the loss stays finite.)
     """
-    original = train.encode_codes
+    original = stages.dae_codes
 
-    def encode_codes(*args, **kwargs):
+    def dae_codes(*args, **kwargs):
         return original(*args, **kwargs).at[:, 3].set(jnp.nan)
 
-    monkeypatch.setattr(train, "encode_codes", encode_codes)
+    monkeypatch.setattr(stages, "dae_codes", dae_codes)
 
 
 def test_non_finite_loss_stops_training_naming_epoch_and_seed(
@@ -962,18 +913,18 @@ def test_non_finite_loss_stops_training_naming_epoch_and_seed(
     assert_states_equal({"dae": state}, {"dae": reference.states["dae"]})
 
 
-def _toy_stage(epochs: int) -> train.Stage:
+def _toy_stage(epochs: int) -> stages.Stage:
     """A one-parameter stage whose seed k's loss turns NaN at epoch ``data["nan_epoch"][k]`` (1-based)."""
 
     def init(key, d):
-        return train._new_state(key, {"w": jnp.ones(())}, {}, train._adam(0.1, 1e-7), epochs)
+        return stages.new_state(key, {"w": jnp.ones(())}, {}, stages.adam(0.1, 1e-7), epochs)
 
     def epoch(state, d, shard_batch):
         loss = jnp.where(state.epoch + 1 >= d["nan_epoch"], jnp.nan, jnp.square(state.params["w"]))
         params = {"w": state.params["w"] * 0.5}
-        return train._finish_epoch(state, loss, loss, params, {}, state.opt_state, state.step + 1)
+        return stages.finish_epoch(state, loss, loss, params, {}, state.opt_state, state.step + 1)
 
-    return train.Stage("dae", epochs, init, epoch, data_axes={"nan_epoch": 0}, batch_size=1)
+    return stages.Stage("dae", epochs, init, epoch, data_axes={"nan_epoch": 0}, batch_size=1)
 
 
 def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path):
@@ -986,7 +937,7 @@ def test_one_diverged_seed_stops_all_and_keeps_the_last_good_checkpoint(tmp_path
     ):
         train.train_stage(stage, data, keys, 1, checkpoints, progress=False)
     assert checkpoints.steps() == [1, 2, 3]  # nothing saved from the diverged chunk, for any seed
-    init, _ = train.make_runner(stage)
+    init, _ = stages.make_runner(stage)
     step, state = checkpoints.restore_latest(init(keys, data))
     assert step == 3 and np.isfinite(np.asarray(state.train_loss)[:, :3]).all()
     np.testing.assert_array_equal(np.asarray(state.params["w"]), [0.125, 0.125])

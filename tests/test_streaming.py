@@ -60,7 +60,7 @@ def test_incremental_prosody_is_close_on_synthetic_speech(speech):
 
 
 def test_incremental_prosody_bound_on_real_speech(real_data):
-    signal, sr = audio.load(real_data / "067_Speech_2_x_1_0.wav")
+    signal, sr = audio.read_audio(real_data / "067_Speech_2_x_1_0.wav")
     assert sr == SR
     d = _prosody_difference(signal[: 10 * SR], 1600)
     assert d[:, 0].max() < 0.01  # intensity: measured 7e-4 (Praat frame phase only)
@@ -80,10 +80,16 @@ def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
         monkeypatch.setattr(streaming, "MAX_BATCH", streaming.MIN_BATCH)
     stream = streaming.StreamingGenerator(gen, SR)
     stream.warmup(max_frames=min(chunk, len(speech)) // 800)  # frames per push
-    compiled = streaming._project._cache_size(), streaming._from_projections._cache_size()
+    compiled = (
+        streaming.project_frames._cache_size(),
+        streaming.outputs_from_projections._cache_size(),
+    )
     parts = [stream.push(speech[i : i + chunk]) for i in range(0, len(speech), chunk)]
     # every push runs on the programs warmup compiled (the one big push in 8-frame batches)
-    assert (streaming._project._cache_size(), streaming._from_projections._cache_size()) == compiled
+    assert (
+        streaming.project_frames._cache_size(),
+        streaming.outputs_from_projections._cache_size(),
+    ) == compiled
     parts.append(stream.flush())
     got = np.concatenate(parts)
     assert got.shape == expected.shape and got.dtype == np.float32

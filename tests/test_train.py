@@ -9,7 +9,8 @@ import pytest
 from conftest import smoke_config
 
 from gesture_jax import data as data_lib
-from gesture_jax import generate, metrics, motion, train
+from gesture_jax import generate, metrics, motion, stages, train
+from gesture_jax import run as run_lib
 from gesture_jax.errors import WorkdirError
 
 
@@ -75,24 +76,14 @@ def _speech_setup(tiny_corpus, seeds):
     )
     dataset = data_lib.load_dataset(config.data, None)
     tr, dev = dataset.splits["train"], dataset.splits["dev"]
-    stage = train.speech_stage(
-        config, dataset.motion_dim, tr.num_frames, dev.num_frames, tr.width, False
-    )
-    d = {
-        "padded": jnp.asarray(tr.padded),
-        "starts": jnp.asarray(tr.starts),
-        "targets": jnp.asarray(tr.motion),
-        "dev_padded": jnp.asarray(dev.padded),
-        "dev_starts": jnp.asarray(dev.starts),
-        "dev_targets": jnp.asarray(dev.motion),
-    }
-    return config, stage, d
+    stage = stages.speech_stage(config, dataset.motion_dim, tr.num_frames, dev.num_frames, False)
+    return config, stage, stages.speech_data(tr, tr.motion, dev, dev.motion)
 
 
 def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
     config, stage, d = _speech_setup(tiny_corpus, seeds=3)
-    init, run = train.make_runner(stage)
-    states = init(train.seed_keys(config), d)
+    init, run = stages.make_runner(stage)
+    states = init(stages.seed_keys(config), d)
     states = run(states, d, jnp.asarray(1, jnp.int32))
     states = run(states, d, jnp.asarray(2, jnp.int32))  # a different chunk length: no recompilation
     assert run._cache_size() == 1
@@ -106,8 +97,8 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
         > 1e-3
     )
     # ... and seed 1 of the vmapped run equals seed 1 trained alone
-    init1, run1 = train.make_runner(stage)
-    alone = run1(init1(train.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
+    init1, run1 = stages.make_runner(stage)
+    alone = run1(init1(stages.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
     vmapped_seed1 = jax.tree_util.tree_map(lambda a: a[1:2], states)
     assert _tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
     # running statistics of raw MFCC inputs reach magnitudes ~100: compare them relative to size
@@ -135,7 +126,7 @@ def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
             jax.tree_util.tree_leaves(resumed.states[stage]),
         ):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    loaded = train.load_trained(tmp_path / "resumed")
+    loaded = run_lib.load_trained(tmp_path / "resumed")
     np.testing.assert_array_equal(
         np.asarray(loaded.states["speech"].params["out"]["kernel"]),
         np.asarray(full.states["speech"].params["out"]["kernel"]),
