@@ -32,8 +32,6 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-import numpy as np
-
 from gesture_jax import config as config_lib
 from gesture_jax.errors import ConfigError, GestureError
 from gesture_jax.fileio import atomic_path, write_json, write_text
@@ -128,7 +126,8 @@ def int_list(text: str, flag: str) -> list[int]:
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad flag as a ConfigError (one line, exit 2) instead of usage text."""
+    """argparse that reports a bad flag as a ConfigError (one line, exit 2) instead of usage
+    text."""
 
     def error(self, message):  # noqa: D401 - argparse API
         raise ConfigError("arguments", message)
@@ -284,7 +283,8 @@ class Experiment:
         return corpus
 
     def config(self, model: str, features: str, code_size: int | None = None):
-        """The resolved config of one run: base → data → seeds → --config overrides → this run's settings."""
+        """The resolved config of one run: base → data → seeds → --config overrides → this run's
+        settings."""
         config = config_lib.get_config(model, "smoke" if self.quick else features)
         config.data.root = str(self.data)
         config.data.layout = self.layout

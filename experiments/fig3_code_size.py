@@ -3,7 +3,8 @@ motion representation's dimensionality), with the baseline as a horizontal line 
 and the ground-truth jerk as a line.
 
     python experiments/fig3_code_size.py --quick --out runs/fig3
-    python experiments/fig3_code_size.py --data DATA --layout takeuchi --out runs/fig3 --sizes 8,16,32,64,128,192,256,325,384
+    python experiments/fig3_code_size.py --data DATA --layout takeuchi --out runs/fig3 \
+        --sizes 8,16,32,64,128,192,256,325,384
 
 Writes OUT/fig3.png, OUT/fig3.md, OUT/fig3.csv and OUT/fig3_runs.json; one work directory per run.
 """
@@ -136,7 +137,8 @@ def markdown(table: list[dict], header: str, motion_dim: int | None) -> str:
             "",
             common.markdown(heads, body),
             "",
-            f"Lowest APE here: code size {best['code_size']} ({pm(best['ape_mean'], best['ape_std'])} cm)"
+            f"Lowest APE here: code size {best['code_size']} "
+            f"({pm(best['ape_mean'], best['ape_std'])} cm)"
             + (f"; motion dimensionality (pos + vel) {motion_dim}." if motion_dim else "."),
             "",
             "The paper (Takeuchi data, MFCC): code size "

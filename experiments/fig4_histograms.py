@@ -1,7 +1,7 @@
-"""The paper's Fig. 4: motion-statistics histograms per speech-feature kind against the ground truth,
-for all joints, the hands (LeftHand + RightHand) and the shoulders; relative frequency in %, in
-cm/s (per-frame values × 20 fps), the hands cropped at 15 cm/s as in the paper, generated
-histograms averaged over seeds; plus Hellinger distances to the ground truth per kind and group.
+"""The paper's Fig. 4: motion-statistics histograms per speech-feature kind against the
+ground truth, for all joints, the hands (LeftHand + RightHand) and the shoulders; relative
+frequency in %, in cm/s (per-frame values × 20 fps), the hands cropped at 15 cm/s as in the
+paper, generated histograms averaged over seeds; plus Hellinger distances to the ground truth per kind and group.
 
     python experiments/fig4_histograms.py --quick --out runs/table1     # reuses table1's runs
     python experiments/fig4_histograms.py --data DATA --layout takeuchi --out runs/table1
@@ -130,7 +130,8 @@ def markdown(runs: list[common.Run], table: list[dict], header: str) -> str:
         "",
         "Hellinger distance sqrt(1 − Σ sqrt(p q)) between each seed's histogram and the ground "
         "truth's (per-frame bins of 0.05 cm/frame up to 1 cm/frame, i.e. 1 cm/s up to 20 cm/s for "
-        "speed), mean ± std over seeds; 0 = identical distributions, 1 = disjoint. Lower is better.",
+        "speed), mean ± std over seeds; 0 = identical distributions, 1 = disjoint. Lower is "
+        "better.",
         "",
     ]
     for q in QUANTITIES:

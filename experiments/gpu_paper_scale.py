@@ -1,4 +1,4 @@
-"""The paper-scale experiment on a GPU: ≈ 206,000 frames, DAE + SpeechE, 5 seeds, the paper's epochs.
+"""The paper-scale experiment on a GPU: ≈ 206,000 frames, DAE + SpeechE, 5 seeds, paper epochs.
 
     python experiments/gpu_paper_scale.py [--out OUT.json] [--frames 206000] [--seeds 5]
                                           [--synthetic] [--dae-epochs 20] [--speech-epochs 120]
@@ -38,7 +38,8 @@ def _gpu_devices():
 
 
 def _random_data(frames: int, dev_frames: int, feature_dim: int, motion_dim: int, seed: int = 0):
-    """Train and dev splits of the paper's size (smooth random motion, noisy features), one file each."""
+    """Train and dev splits of the paper's size (smooth random motion, noisy features), one file
+    each."""
     from gesture_jax import data as data_lib
 
     rng = np.random.default_rng(seed)

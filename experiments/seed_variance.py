@@ -59,7 +59,8 @@ def read_losses(workdir: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def per_seed_table(run: common.Run, losses: dict) -> tuple[list[str], list[dict]]:
-    """Columns and one row per seed: evaluation metrics, FGD / beat alignment, best validation loss."""
+    """Columns and one row per seed: evaluation metrics, FGD / beat alignment, best validation
+    loss."""
     rep = run.report
     metric_keys = list(rep["per_seed"][0].keys())
     rows = [
@@ -130,8 +131,10 @@ def markdown(
             "",
             header,
             "",
-            "Seeds differ only in their PRNG key (initial weights, shuffling, dropout, DAE noise); the data, "
-            "split and config are the same. std uses ddof = 1. Units: APE/MAE cm; acceleration/jerk per "
+            "Seeds differ only in their PRNG key (initial weights, shuffling, dropout, DAE noise); "
+            "the data, "
+            "split and config are the same. std uses ddof = 1. Units: APE/MAE cm; "
+            "acceleration/jerk per "
             "frame (`*_fps`: per second); losses are each stage's validation MSE.",
             "",
             "## Per seed",
@@ -142,8 +145,10 @@ def markdown(
             "",
             spread_table,
             "",
-            f"The APE range over seeds is {fmt(ape)} cm (static mean pose APE {fmt(static)} cm). The paper reports "
-            "standard deviations of 0.1-0.4 cm APE over five re-trainings and notes that runs converge to different "
+            f"The APE range over seeds is {fmt(ape)} cm (static mean pose APE {fmt(static)} cm). "
+            "The paper reports "
+            "standard deviations of 0.1-0.4 cm APE over five re-trainings and notes that runs "
+            "converge to different "
             "local optima depending on the random initial weights.",
             "",
         ]

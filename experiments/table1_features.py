@@ -3,7 +3,7 @@ static mean pose and the ground truth; mean ± std over N re-trainings of APE, M
 jerk (the authors' per-frame units), plus FGD when computed.
 
     python experiments/table1_features.py --quick --out runs/table1            # CPU, minutes
-    python experiments/table1_features.py --data DATA --layout takeuchi --out runs/table1   # paper sizes
+    python experiments/table1_features.py --data DATA --layout takeuchi --out runs/table1  # paper
 
 Writes OUT/table1.md (with the paper's numbers for comparison), OUT/table1.csv, OUT/table1.png
 (APE and jerk with error bars) and OUT/table1_runs.json; one work directory per run under OUT.
@@ -150,18 +150,24 @@ def markdown(table: list[dict], header: str) -> str:
             "",
             header,
             "",
-            "Units as the authors': APE/MAE in cm, acceleration and jerk per frame at 20 fps (no fps scaling), "
-            "averaged over all joints, test files weighted equally. FGD (when shown) is the feature-space "
+            "Units as the authors': APE/MAE in cm, acceleration and jerk per frame at 20 fps (no "
+            "fps scaling), "
+            "averaged over all joints, test files weighted equally. FGD (when shown) is the "
+            "feature-space "
             "Fréchet gesture distance of gesture-jax's motion autoencoder; it is not in the paper.",
             "",
             ours,
             "",
             "## The paper's Table 1 (Takeuchi data, 5 re-trainings) for comparison",
             "",
-            "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and sizes. "
-            "The paper's findings to check a full run against: every proposed variant below the static mean "
-            "pose in APE, MFCC (alone or with prosody) lowest, the baseline worse in APE and much jerkier "
-            "than the proposed model. A --quick run (smoke config, synthetic corpus) checks the pipeline; "
+            "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and "
+            "sizes. "
+            "The paper's findings to check a full run against: every proposed variant below the "
+            "static mean "
+            "pose in APE, MFCC (alone or with prosody) lowest, the baseline worse in APE and much "
+            "jerkier "
+            "than the proposed model. A --quick run (smoke config, synthetic corpus) checks the "
+            "pipeline; "
             "its ordering need not match.",
             "",
             paper,

@@ -51,7 +51,8 @@ class Clip:
         values = np.asarray(self.values, dtype=np.float64)
         if values.ndim != 2 or values.shape[1] != self.num_channels:
             raise ValueError(
-                f"values must have shape (T, {self.num_channels}) for this skeleton, got {values.shape}"
+                f"values must have shape (T, {self.num_channels}) for this skeleton, got "
+                f"{values.shape}"
             )
         if not (np.isfinite(self.frame_time) and self.frame_time > 0):
             raise ValueError(f"frame_time must be positive and finite, got {self.frame_time}")
@@ -85,7 +86,8 @@ class Clip:
 
     @property
     def channel_starts(self) -> np.ndarray:
-        """Column of each joint's first channel in ``values`` (End Sites: where they would start)."""
+        """Column of each joint's first channel in ``values`` (End Sites: where they would
+        start)."""
         counts = np.array([len(j.channels) for j in self.joints], dtype=np.int64)
         return np.concatenate([[0], np.cumsum(counts)[:-1]])
 

@@ -95,7 +95,8 @@ def _is_orbax_read_aftermath(unraisable) -> bool:
     When one array of a restore fails, orbax abandons its other reads: their coroutines, once
     garbage-collected, raise from their ``except`` blocks ("Exception ignored in: <coroutine
     _read_array_index_and_device_put>"), and TensorStore reads that finish later call back into the
-    closed event loop ("Event loop is closed" from ``call_soon_threadsafe``, on a TensorStore thread).
+    closed event loop ("Event loop is closed" from ``call_soon_threadsafe``, on a TensorStore
+    thread).
     Python prints each with its tracebacks on stderr at a random moment, often after the CLI's one
     error line or at exit.
     """
@@ -202,7 +203,8 @@ class StageCheckpoints:
                 reasons.append(reason)
                 if step != steps[0]:
                     warnings.warn(
-                        f"{self.directory / str(step)}: checkpoint unreadable ({reason}); trying an "
+                        f"{self.directory / str(step)}: checkpoint unreadable ({reason}); trying "
+                        "an "
                         "older one (this one will be replaced when training passes it again)",
                         RuntimeWarning,
                         stacklevel=2,

@@ -64,7 +64,8 @@ def _resolve_inside(root: Path, relative: str, split_file: Path) -> Path:
 
 
 def _pairs_by_stem(audio_dir: Path, motion_dir: Path, pattern: str = r".+") -> list[Pair]:
-    """Match ``NAME.wav`` (or .flac/.mp3) with ``NAME.bvh``; a file without its partner is an error."""
+    """Match ``NAME.wav`` (or .flac/.mp3) with ``NAME.bvh``; a file without its partner is an
+    error."""
     audio_files = {
         p.stem: p
         for ext in ("wav", "flac", "mp3")
@@ -187,7 +188,8 @@ def _read_split_file(split_file: Path, pairs: list[Pair], root: Path) -> dict[st
 def _split_entry(
     split_file: Path, split_name: str, entry
 ) -> tuple[str, tuple[float, float] | None]:
-    """A split entry: ``"NAME"`` or ``{"name": "NAME", "start_s": a, "end_s": b}`` (a time segment)."""
+    """A split entry: ``"NAME"`` or ``{"name": "NAME", "start_s": a, "end_s": b}`` (a time
+    segment)."""
     if isinstance(entry, str):
         return entry, None
     if (
@@ -237,7 +239,8 @@ def _feature_settings(data_config) -> dict:
 
 
 def cache_key(pair: Pair, settings: dict, noise_seed: int | None) -> str:
-    """Hash of both files' bytes and every setting that changes the features: a stale cache can't match."""
+    """Hash of both files' bytes and every setting that changes the features: a stale cache can't
+    match."""
     h = hashlib.sha256()
     for path in (pair.audio, pair.motion):
         h.update(path.read_bytes())
@@ -334,12 +337,14 @@ def extract_all(
                     disable=None,
                 )
             )
-    else:  # disable=None: no progress bar when stderr is not a terminal (logs, the CLI's error line)
+    # disable=None: no progress bar when stderr is not a terminal (logs, the CLI's error line)
+    else:
         items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False, disable=None)]
     for (pair, _), item in zip(jobs, items):
         if float(item["mismatch_s"]) > data_config.max_length_mismatch_s:
             warnings.warn(
-                f"{pair.motion}: audio and motion lengths differ by {float(item['mismatch_s']):.2f} s; "
+                f"{pair.motion}: audio and motion lengths differ by "
+                f"{float(item['mismatch_s']):.2f} s; "
                 "cut to the shorter",
                 RuntimeWarning,
                 stacklevel=2,
@@ -438,7 +443,8 @@ def pad_sequence(
 
 
 def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Array:
-    """``(B,)`` window starts → ``(B, width, D)`` windows, sliced inside jit (no materialised copy)."""
+    """``(B,)`` window starts → ``(B, width, D)`` windows, sliced inside jit (no materialised
+    copy)."""
     offsets = jnp.arange(width, dtype=starts.dtype)
     return padded[starts[:, None] + offsets[None, :]]
 

@@ -28,7 +28,8 @@ def demo_config(model: str, corpus: Path, seeds: int):
 
 
 def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = None) -> dict:
-    """Run the whole demo in ``workdir`` (resumable: finished steps are reused); returns the reports."""
+    """Run the whole demo in ``workdir`` (resumable: finished steps are reused); returns the
+    reports."""
     root = Path(workdir).absolute()
     utterances = DEMO_UTTERANCES if utterances is None else utterances
     seeds = DEMO_SEEDS if seeds is None else seeds

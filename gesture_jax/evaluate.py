@@ -48,7 +48,8 @@ def _test_pairs(config) -> list[data_lib.Pair]:
 
 
 def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> dict:
-    """Evaluate every seed of the run in ``workdir`` on its test split; returns (and writes) the report."""
+    """Evaluate every seed of the run in ``workdir`` on its test split; returns (and writes) the
+    report."""
     work = Workdir(workdir)
     run = load_trained(work.root)
     config = run.config
@@ -184,7 +185,10 @@ def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
 
 def markdown_table(reports: list[dict]) -> str:
     """The paper's Table 1 layout: one row per report, then static mean pose and ground truth."""
-    head = "| model | features | seeds | APE (cm) | MAE (cm) | acceleration (cm/frame²) | jerk (cm/frame³) |"
+    head = (
+        "| model | features | seeds | APE (cm) | MAE (cm) "
+        "| acceleration (cm/frame²) | jerk (cm/frame³) |"
+    )
     lines = [head, "|---|---|---|---|---|---|---|"]
     for r in reports:
         cells = [f"{r['mean'][k]:.2f} ± {r['std'][k]:.2f}" for k in KEYS]

@@ -39,7 +39,8 @@ def _predict_padded(
     window: int,
     batch_size: int,
 ) -> jax.Array:
-    """(S, …) stacked variables, (T + window − 1, D) padded features → (S, T, out) network outputs."""
+    """(S, …) stacked variables, (T + window − 1, D) padded features → (S, T, out) network
+    outputs."""
 
     def one_seed(sv, dv):
         out = models.encode_sequence(speech, sv, padded, window=window, batch_size=batch_size)
@@ -133,7 +134,8 @@ class Generator:
         )
 
     def __call__(self, signal: np.ndarray, sr: int) -> np.ndarray:
-        """Mono speech (any rate) → (T, J, 3) float32 positions at 20 fps, T = one per 50 ms frame."""
+        """Mono speech (any rate) → (T, J, 3) float32 positions at 20 fps, T = one per 50 ms
+        frame."""
         speech, silence = self.features(signal, sr)
         return self.predictor.positions(speech, silence)[0]
 
@@ -188,7 +190,7 @@ def generate_files(
     One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
     predicted from a context padded with silence as in training); audio shorter than one frame is
     an ``AudioError``. Memory grows only linearly with the file (the network runs on chunks of
-    windows): with smoke models a 10-minute file peaked at 0.8–1.0 GB RSS, 2 minutes at 0.7 GB.
+    windows).
 
     - ``.npy``: float32 (T, J, 3) global positions in cm at 20 fps (optionally smoothed with
       :func:`smooth_positions`).
@@ -198,10 +200,7 @@ def generate_files(
       ``.npy`` only as far as the generated bone lengths match the skeleton's (a BVH cannot
       change them) and as far as one rotation per joint can match all of its children (a hand's
       five finger bases). The root is placed exactly; below a single-child joint the error is at
-      most its parent's error plus its own bone-length mismatch, so errors do not pile up. On the
-      smoke model's output (6 s of synthetic speech) the error was 5.1 cm on average, 1.6× the
-      mean bone-length mismatch of 3.2 cm, and at most 23 cm, at finger joints (an earlier smoke
-      model: 3.0 cm, 1.0×, max 16 cm).
+      most its parent's error plus its own bone-length mismatch, so errors do not pile up.
     - ``.mp4``: stick figure with the speech as audio (:func:`gesture_jax.render.render_video`).
 
     All files are written under temporary names and renamed only after every one succeeded.

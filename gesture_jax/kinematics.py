@@ -171,9 +171,7 @@ def solve_rotations(template: Clip, positions: np.ndarray, frame_time: float | N
     each joint is solved against the FK of the angles already chosen for its ancestors, so what
     a BVH player shows is what was fit.
     Only the template's fixed bone lengths (and, for joints with fewer than three rotation
-    channels, their missing axes) limit the fit: exact FK positions of the real ZEGGS clip come
-    back within 1.5e-13 cm; with N(0, σ) noise the FK lands about as far from the clean
-    positions as the noise itself (mean 0.99×, max 1.06× the noise at σ = 0.5 cm).
+    channels, their missing axes) limit the fit: exact FK positions come back exactly.
     """
     p = np.asarray(positions, dtype=np.float64)
     nj = len(template.joints)

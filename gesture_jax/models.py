@@ -29,13 +29,12 @@ DAE_INITS = ("glorot", "iva19_code")
 
 
 def _unrolled_threefry_on_cpu() -> bool:
-    """Lower JAX's threefry hash unrolled on CPU too (as on GPU/TPU): the same bits, ~4× faster.
+    """Lower JAX's threefry hash unrolled on CPU too (as on GPU/TPU): the same bits, faster.
 
     JAX emits a rolled ``fori_loop`` over the 5 × 4 rounds on CPU to save compile time; XLA then
     runs each of the 5 iterations as a separate pass over the full counter arrays, which makes
-    dropout on (B, 61, 256) activations memory-bound: the four dropout masks of one batch-2048
-    SpeechE step took 2.5–2.9 CPU-seconds rolled and 0.6 unrolled (measured on the 2-core dev
-    VM; compile time unchanged). Unrolled, the hash is one fused elementwise kernel. Returns
+    dropout on (B, 61, 256) activations memory-bound (README, Performance). Unrolled, the hash is
+    one fused elementwise kernel. Returns
     whether the lowering was installed (False on a JAX without these internals, which then
     keeps its own lowering: same bits, slower).
     """

@@ -112,7 +112,8 @@ class _Figure:
 
 
 def _speech(speech) -> tuple[np.ndarray, int]:
-    """A path (read with :func:`gesture_jax.audio.read_audio`) or ``(signal, sr)`` → (signal, sr)."""
+    """A path (read with :func:`gesture_jax.audio.read_audio`) or ``(signal, sr)`` → (signal,
+    sr)."""
     if isinstance(speech, (str, os.PathLike)):
         return audio.read_audio(speech)
     signal, sr = speech
@@ -130,7 +131,8 @@ def render_video(
     size: tuple[int, int] = (640, 360),
     crf: int = 23,
 ) -> Path:
-    """Write a stick-figure MP4 of ``positions`` (T, J, 3) with ``speech`` as its audio; return the path.
+    """Write a stick-figure MP4 of ``positions`` (T, J, 3) with ``speech`` as its audio; return the
+    path.
 
     ``parents`` (J,) gives each joint's parent (−1 for the root); ``speech`` is an audio file path
     or ``(signal, sr)``. The video has T frames at ``fps`` (duration T / fps), the audio track is

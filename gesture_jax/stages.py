@@ -41,7 +41,8 @@ STAGE_IDS = {"dae": 1, "speech": 2}
 
 @flax.struct.dataclass
 class StageState:
-    """Everything one seed's stage needs to continue: parameters, optimiser, best-so-far, history."""
+    """Everything one seed's stage needs to continue: parameters, optimiser, best-so-far,
+    history."""
 
     params: Any
     batch_stats: Any
@@ -298,9 +299,9 @@ def resolve_seed_group(
 ) -> int | None:
     """How many seeds one compiled call trains side by side: an int, or None for all at once.
 
-    "auto" is 1 on CPU (seeds one after another in one compiled ``lax.map``: batched matmuls of
-    stacked seeds ran ~1.3–1.6 × slower per seed than the same unbatched ones on XLA:CPU, and
-    memory stays at one seed's activations) and None elsewhere (GPU/TPU: one vmapped program).
+    "auto" is 1 on CPU (seeds one after another in one compiled ``lax.map``: XLA:CPU runs the
+    unbatched matmuls faster than stacked ones, and memory stays at one seed's activations; see
+    README, Performance) and None elsewhere (GPU/TPU: one vmapped program).
     "all" or None: plain ``vmap`` over all seeds.
     """
     if seed_group == "auto":
@@ -315,7 +316,8 @@ def resolve_seed_group(
 
 
 def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, batch_mesh=None):
-    """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data, num_epochs)``.
+    """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data,
+    num_epochs)``.
 
     ``seed_group`` (see :func:`resolve_seed_group`) picks how the stacked seeds run inside the one
     compiled call: all vmapped together (None / "all"), or ``lax.map`` over groups of that many
@@ -385,7 +387,8 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
 def dae_data(
     train_norm: np.ndarray, dev_norm: np.ndarray | None, norm: motion.NormStats, dae_config
 ) -> dict:
-    """Arrays the DAE stage consumes: normalised motion, the input-noise std and the de-norm scale."""
+    """Arrays the DAE stage consumes: normalised motion, the input-noise std and the de-norm
+    scale."""
     std = train_norm.std(axis=0)
     if dae_config.noise_scope == "global":
         std = np.full_like(std, train_norm.std())

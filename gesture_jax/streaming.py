@@ -15,10 +15,9 @@ margin, and only frames whose span lies inside the buffer are kept.
 * Prosody (Praat pitch and intensity) cannot be exact: Praat centres its analysis frames in the
   sound it is given, takes the voicing threshold from the sound's global peak and picks the pitch
   path over the whole sound. It is computed over ``prosody_margin_s`` (0.25 s) of audio on each
-  side of the frame. On the 68.8 s ZEGGS recording (16 kHz, 0.1 s chunks) intensity stays within
-  2e-3 of offline (features span 0–1.4), but pitch differs by 0.10 on average (max 1.6; offline
-  mean 0.63): the shorter sounds' lower peaks let more frames pass as voiced (56 % vs 47 %).
-  Larger margins barely help (1 s: 0.09) and cost Praat time on every frame.
+  side of the frame: intensity stays close to offline, pitch less so, because the shorter
+  sounds' lower peaks let more frames pass as voiced (README, Streaming, has the measured
+  differences).
 
 The network side reuses per-frame sharing: each new feature frame goes through the per-frame
 layers (``SpeechEncoder.frame_projections``) once; only the GRU recurrence and the heads run per
@@ -226,8 +225,7 @@ def outputs_from_projections(
 
 def _bucket(n: int) -> int:
     """Power of two ≥ n, clipped to MIN_BATCH … MAX_BATCH: the array sizes given to jit, so that
-    few programs get compiled while a 10 ms push still runs one small batch (8 windows: 1.4 ms on
-    the smoke model, 32 windows: 2.9 ms)."""
+    few programs get compiled while a 10 ms push still runs one small batch."""
     return min(MAX_BATCH, max(MIN_BATCH, 1 << (int(n) - 1).bit_length()))
 
 
@@ -282,7 +280,8 @@ class StreamingGenerator:
 
     @property
     def latency_s(self) -> float:
-        """Seconds from the end of a 50 ms block's audio until its pose frame is returned (worst case,
+        """Seconds from the end of a 50 ms block's audio until its pose frame is returned (worst
+        case,
         compute time excluded)."""
         return self.context / FPS + self.features.lookahead_s
 
@@ -352,7 +351,8 @@ class StreamingGenerator:
         return out
 
     def flush(self) -> np.ndarray:
-        """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then reset."""
+        """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then
+        reset."""
         self._append(self.features.flush())
         total = self.num_frames + len(self._proj) - self.context  # feature frames of the utterance
         self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.context)

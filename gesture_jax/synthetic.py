@@ -42,10 +42,9 @@ Everything that moves the arms and head is audible: phrase onsets and offsets ar
 changes, stressed syllables are louder, accents are pitch peaks, and the lead (≤ 0.4 s) lies inside
 the model's 1.5 s future context. What is not audible - gesticulation paths, handedness, rest-pose
 offsets, noise - is irreducible error, as in real data, so a model can beat the static mean pose
-without reaching zero error. Hand speed correlates clearly with the loudness envelope once the
-motion is shifted by the lead: pooled r ≈ 0.55-0.62 at the best lag (0.1-0.3 s) over six 6-8 s
-utterances, against ≈ 0.1-0.25 for shuffled audio/motion pairs (see tests/test_synthetic.py; the
-real ZEGGS sample in ``../shared/data/real`` gives r ≈ 0.27).
+without reaching zero error. Hand speed correlates with the loudness envelope once the motion
+is shifted by the lead, far more than for shuffled audio/motion pairs (tests/test_synthetic.py
+checks it; README, "The synthetic corpus", has the measured correlations).
 """
 
 from __future__ import annotations
@@ -147,7 +146,8 @@ def _joints() -> tuple[bvh.Joint, ...]:
 
 
 def skeleton() -> bvh.Clip:
-    """The corpus skeleton as a one-frame clip in its T-pose (zero rotations, hips at 95 cm), 20 fps."""
+    """The corpus skeleton as a one-frame clip in its T-pose (zero rotations, hips at 95 cm), 20
+    fps."""
     joints = _joints()
     values = np.zeros((1, sum(len(j.channels) for j in joints)))
     values[0, 1] = HIP_HEIGHT

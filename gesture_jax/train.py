@@ -90,7 +90,8 @@ def train_stage(
 def _check_finite(
     stage_name: str, states: StageState, first: int, last: int, checkpoints: StageCheckpoints | None
 ) -> None:
-    """``TrainingDivergedError`` naming the stage's checkpoint folder (or the stage) on a NaN/Inf loss."""
+    """``TrainingDivergedError`` naming the stage's checkpoint folder (or the stage) on a NaN/Inf
+    loss."""
     train = np.asarray(states.train_loss)[:, first:last]
     dev = np.asarray(states.dev_loss)[:, first:last]
     bad = ~(np.isfinite(train) & np.isfinite(dev))

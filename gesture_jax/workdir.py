@@ -58,7 +58,8 @@ class Workdir:
 
         Returns whether ``config.json`` already records exactly this config. A ``config.json``
         without any checkpoint (a run that stopped before its first one, e.g. on a bad dataset
-        file) protects nothing: it does not lock the directory and is replaced by :meth:`save_config`.
+        file) protects nothing: it does not lock the directory and is replaced by
+        :meth:`save_config`.
         """
         if not self.config.is_file():
             return False

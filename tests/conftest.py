@@ -79,7 +79,8 @@ def trained_proposed(tiny_corpus, tmp_path_factory):
     return workdir, run
 
 
-# The tiny system the reliability and CLI tests train: 1 seed, 2 + 3 epochs, a checkpoint each epoch.
+# The tiny system the reliability and CLI tests train: 1 seed, 2 + 3 epochs, a checkpoint each
+# epoch.
 TINY = {
     "seeds": 1,
     "checkpoint_every": 1,

@@ -39,7 +39,8 @@ pytestmark = pytest.mark.usefixtures("no_loss_plots")
 
 
 def run_cli(capfd, *argv) -> tuple[int, str, str]:
-    """``gesture-jax ARGV`` in this process: (exit status, stdout, stderr) at the descriptor level."""
+    """``gesture-jax ARGV`` in this process: (exit status, stdout, stderr) at the descriptor
+    level."""
     capfd.readouterr()
     rc = cli.main([str(a) for a in argv])
     out, err = capfd.readouterr()
@@ -59,7 +60,8 @@ def run_subprocess(*argv, timeout: int = 300) -> tuple[int, str, str]:
 
 
 def assert_error_line(rc: int, err: str, *fragments: str) -> str:
-    """Exit 2 and one ``error: `` line on stderr containing every fragment (the file, the problem)."""
+    """Exit 2 and one ``error: `` line on stderr containing every fragment (the file, the
+    problem)."""
     assert "Traceback" not in err, err
     assert rc == 2, (rc, err)
     lines = err.splitlines()
@@ -82,7 +84,8 @@ def train_argv(workdir, root, **extra) -> list[str]:
 
 
 def assert_no_run_files(workdir) -> None:
-    """A refused ``train`` wrote no checkpoints and no run artifacts (a feature cache may remain)."""
+    """A refused ``train`` wrote no checkpoints and no run artifacts (a feature cache may
+    remain)."""
     if not workdir.exists():
         return
     made = sorted(p.relative_to(workdir).as_posix() for p in workdir.rglob("*") if p.is_file())
@@ -132,7 +135,8 @@ def test_generate_with_odd_but_valid_audio(kind, frames, video, rel_trained, tmp
     )
     warning = (
         (
-            f"warning: {path}: truncated WAV: its header declares 1.00 s of audio but the file holds 0.50 s; "
+            f"warning: {path}: truncated WAV: its header declares 1.00 s of audio but the file "
+            "holds 0.50 s; "
             "using the 0.50 s that are there\n"
         )
         if kind == "truncated_data_chunk"
@@ -168,7 +172,8 @@ def test_generate_with_a_different_skeleton(rel_trained, rel_corpus, tmp_path, c
     assert not (tmp_path / "out").exists()
 
 
-# ----------------------------------------------------------------------------- BVH and datasets (train)
+# ----------------------------------------------------------------------------- BVH and datasets
+# (train)
 
 
 @pytest.mark.parametrize("kind", sorted(BAD_BVH))
@@ -182,7 +187,8 @@ def test_train_with_a_bad_bvh(kind, rel_corpus, tmp_path, capfd):
 
 
 def _dataset_case(kind: str, corpus):
-    """Damage a corpus copy one way; return (file the error must name, a regex of what it must say)."""
+    """Damage a corpus copy one way; return (file the error must name, a regex of what it must
+    say)."""
     name = first_train_name(corpus)
     split = json.loads((corpus / "split.json").read_text())
     if kind == "audio_without_motion":
@@ -214,7 +220,8 @@ def _dataset_case(kind: str, corpus):
         odd.write_text(renamed_skeleton(odd.read_text()))
         return (
             odd,
-            rf"has a different skeleton from the first training file {name}\.bvh: node \d+ is 'LeftPalm'",
+            rf"has a different skeleton from the first training file {name}\.bvh: node \d+ is "
+            r"'LeftPalm'",
         )
     if kind == "missing_folder":
         shutil.rmtree(corpus)
@@ -327,7 +334,8 @@ CONFIG_CASES = {  # flags after `train --workdir W` -> what the error line must 
 
 @pytest.mark.parametrize("case", sorted(CONFIG_CASES))
 def test_train_with_a_bad_config_or_flag(case, tmp_path):
-    """Real subprocesses: these fail before the heavy imports, so each costs a fraction of a second."""
+    """Real subprocesses: these fail before the heavy imports, so each costs a fraction of a
+    second."""
     flags, expected = CONFIG_CASES[case]
     rc, out, err = run_subprocess("train", "--workdir", tmp_path / "W", *flags)
     assert_error_line(rc, err, expected)
@@ -413,7 +421,8 @@ def test_output_to_an_unwritable_place(rel_trained, tmp_path, capfd):
     assert blocker.read_text() == "not a folder"
 
 
-# ----------------------------------------------------------------------------- real subprocesses, heavy path
+# ----------------------------------------------------------------------------- real subprocesses,
+# heavy path
 
 
 def test_subprocess_generate_with_a_text_file_named_wav(rel_trained, tmp_path):

@@ -280,10 +280,10 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
     out, stats = jax.jit(jax.vmap(step))(seeds, drop_keys)
     seeds = jax.tree_util.tree_map(np.asarray, seeds)
     for i in range(3):
-        out_i, stats_i = step(jax.tree_util.tree_map(lambda a: a[i], seeds), drop_keys[i])
+        out_i, stats_i = step(jax.tree_util.tree_map(lambda a, i=i: a[i], seeds), drop_keys[i])
         np.testing.assert_allclose(out[i], out_i, atol=1e-5)
         jax.tree_util.tree_map(
-            lambda a, b: np.testing.assert_allclose(a[i], b, atol=1e-6), stats, stats_i
+            lambda a, b, i=i: np.testing.assert_allclose(a[i], b, atol=1e-6), stats, stats_i
         )
     dae = models.MotionAutoencoder(4)
     dae_seeds = jax.vmap(lambda k: dae.init(k, X[:, 0], train=False))(drop_keys)

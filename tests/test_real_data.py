@@ -1,4 +1,5 @@
-"""The real ZEGGS pair (``../shared/data/real``): one recording split 80/20 in time by a split file."""
+"""The real ZEGGS pair (``../shared/data/real``): one recording split 80/20 in time by a split
+file."""
 
 from __future__ import annotations
 

@@ -169,7 +169,8 @@ BAD_AUDIO = {  # kind -> what the error must say
     "text_named_wav": "not a readable audio file",
     "truncated_header": "not a readable audio file",
 }
-# Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it goes
+# Accepted: mixed to mono, any rate >= 4 kHz, MP3, and a truncated data chunk is read as far as it
+# goes
 # (with a warning).
 GOOD_AUDIO = {
     "stereo": SR,
@@ -243,7 +244,8 @@ def test_silence_has_undefined_pitch_and_gives_zero_prosody(tmp_path):
     [("clip_0_1s", 2), ("silence", 20), ("six_channel", 20), ("rate_96k", 20), ("rate_8k", 20)],
 )
 def test_generation_on_odd_audio(rel_trained, tmp_path, kind, frames):
-    """0.1 s is shorter than one 61-frame context window: it is padded with silence, one frame per 50 ms."""
+    """0.1 s is shorter than one 61-frame context window: it is padded with silence, one frame per
+    50 ms."""
     workdir, run = rel_trained
     paths = generate.generate_files(
         workdir, write_audio(kind, tmp_path / "in"), tmp_path / "out", video=False
@@ -305,7 +307,8 @@ def break_bvh(kind: str, text: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-BAD_BVH = {  # kind -> (line of the problem, relative to the first frame line (None: any), what it says)
+# kind -> (line of the problem, relative to the first frame line (None: any), what it says)
+BAD_BVH = {
     "truncated_mid_line": ("last", r"expected 156 values per frame .*found \d+"),
     "truncated_at_line_end": (
         "last",
@@ -602,7 +605,8 @@ def test_training_refuses_a_workdir_made_by_another_config(rel_corpus, rel_train
 
 
 def test_a_config_without_checkpoints_is_replaced_not_defended(rel_corpus, tmp_path):
-    """A run that failed before its first checkpoint (e.g. on a bad file) must not lock the workdir."""
+    """A run that failed before its first checkpoint (e.g. on a bad file) must not lock the
+    workdir."""
     work = Workdir(tmp_path)
     work.save_config(tiny_config(tmp_path / "wrong_folder"))
     work.save_config(tiny_config(rel_corpus))  # corrected command: accepted
@@ -728,7 +732,8 @@ def test_stale_temporaries_are_removed_and_nothing_else(tmp_path):
 
 
 def damage_newest(work: Path, stage: str, how: str) -> Path:
-    """Damage the largest data file inside the newest checkpoint of ``stage``; return that folder."""
+    """Damage the largest data file inside the newest checkpoint of ``stage``; return that
+    folder."""
     newest = max(
         (p for p in (work / "checkpoints" / stage).iterdir() if p.name.isdigit()),
         key=lambda p: int(p.name),
@@ -880,9 +885,11 @@ def test_generation_failing_half_way_leaves_no_output(rel_trained, tmp_path, mon
 
 
 def nan_codes(monkeypatch) -> None:
-    """Make one DAE code (a speech-stage target frame) NaN: the speech stage's loss turns non-finite.
+    """Make one DAE code (a speech-stage target frame) NaN: the speech stage's loss turns
+    non-finite.
 
-    (A huge learning rate does not do it: the networks' tanh layers saturate and the loss stays finite.)
+    (A huge learning rate does not do it: the networks' tanh layers saturate and the loss stays
+    finite.)
     """
     original = stages.dae_codes
 
@@ -900,7 +907,8 @@ def test_non_finite_loss_stops_training_naming_epoch_and_seed(
         train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
     assert err.value.path == str(tmp_path / "checkpoints" / "speech")
     assert re.fullmatch(
-        r"non-finite loss in stage speech at epoch 1 for seed index 0; training stopped, the last good "
+        r"non-finite loss in stage speech at epoch 1 for seed index 0; training stopped, the last "
+        r"good "
         r"checkpoint is kept",
         err.value.problem,
     ), err.value.problem
@@ -914,7 +922,8 @@ def test_non_finite_loss_stops_training_naming_epoch_and_seed(
 
 
 def _toy_stage(epochs: int) -> stages.Stage:
-    """A one-parameter stage whose seed k's loss turns NaN at epoch ``data["nan_epoch"][k]`` (1-based)."""
+    """A one-parameter stage whose seed k's loss turns NaN at epoch ``data["nan_epoch"][k]``
+    (1-based)."""
 
     def init(key, d):
         return stages.new_state(key, {"w": jnp.ones(())}, {}, stages.adam(0.1, 1e-7), epochs)

@@ -1,4 +1,5 @@
-"""Streaming generation: incremental features equal offline ones, pushed poses equal offline poses."""
+"""Streaming generation: incremental features equal offline ones, pushed poses equal offline
+poses."""
 
 from __future__ import annotations
 
@@ -95,7 +96,8 @@ def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
     assert got.shape == expected.shape and got.dtype == np.float32
     # float32 positions reach ~175 cm, where one ulp is 1.5e-5 cm: measured max difference 2.3e-5
     np.testing.assert_allclose(got, expected, rtol=5e-7, atol=1e-5)
-    # the last context + 1 frames wait for flush (the MFCC frame of the last block looks 10 ms ahead)
+    # the last context + 1 frames wait for flush (the MFCC frame of the last block looks 10 ms
+    # ahead)
     assert sum(len(p) for p in parts[:-1]) == len(expected) - stream.context - 1
     stats = stream.stats()
     assert stats["pushes"] == len(parts) - 1 and stats["max_ms"] > 0

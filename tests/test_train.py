@@ -1,4 +1,5 @@
-"""Training: learning happens, seeds are vmapped in one compile, vmapped == alone, bitwise resume."""
+"""Training: learning happens, seeds are vmapped in one compile, vmapped == alone, bitwise
+resume."""
 
 from __future__ import annotations
 
