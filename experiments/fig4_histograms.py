@@ -1,7 +1,8 @@
 """The paper's Fig. 4: motion-statistics histograms per speech-feature kind against the
 ground truth, for all joints, the hands (LeftHand + RightHand) and the shoulders; relative
 frequency in %, in cm/s (per-frame values × 20 fps), the hands cropped at 15 cm/s as in the
-paper, generated histograms averaged over seeds; plus Hellinger distances to the ground truth per kind and group.
+paper, generated histograms averaged over seeds; plus Hellinger distances to the ground truth
+per kind and group.
 
     python experiments/fig4_histograms.py --quick --out runs/table1     # reuses table1's runs
     python experiments/fig4_histograms.py --data DATA --layout takeuchi --out runs/table1
