@@ -32,8 +32,9 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
+from gesture_jax import cli
 from gesture_jax import config as config_lib
-from gesture_jax.errors import ConfigError, GestureError
+from gesture_jax.errors import ConfigError
 from gesture_jax.fileio import atomic_path, write_json, write_text
 
 METRICS = ("ape", "mae", "acceleration", "jerk")
@@ -199,19 +200,11 @@ def parse_args(
 def main_wrapper(
     main: Callable[[Sequence[str] | None], object], argv: Sequence[str] | None = None
 ) -> int:
-    """Run ``main``; a user's mistake prints ``error: <what>: <problem>`` and returns 2."""
-    try:
-        main(argv)
-    except GestureError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(
-            "error: interrupted; rerun the same command to resume (finished runs are reused)",
-            file=sys.stderr,
-        )
-        return 130
-    return 0
+    """Run ``main`` under the CLI's error contract (one ``error:`` line and status 2)."""
+    return cli.run_reporting_errors(
+        lambda: main(argv),
+        interrupted="rerun the same command to resume (finished runs are reused)",
+    )
 
 
 # ----------------------------------------------------------------------------- runs

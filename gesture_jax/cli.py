@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 from gesture_jax import config as config_lib
@@ -133,22 +134,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def run_reporting_errors(
+    command: Callable[[], object],
+    interrupted: str = "rerun the same command to resume from the last checkpoint",
+) -> int:
+    """Run ``command`` under the CLI's error contract; returns the exit status.
+
+    A user's mistake (a ``GestureError``, or an ``OSError`` about a path) prints one
+    ``error: <file>: <problem>`` line and gives 2; warnings print as one ``warning:`` line each;
+    Ctrl-C prints ``interrupted`` and gives 130. Shared by ``gesture-jax`` and the experiment
+    scripts.
+    """
     try:
-        argv, overrides = config_lib.split_overrides(argv)
-        args = build_parser().parse_args(argv)
-        if overrides and args.command != "train":
-            raise ConfigError(
-                f"--config.{next(iter(overrides))}", "config overrides only apply to train"
-            )
-        args.overrides = overrides
         with warnings.catch_warnings():
             warnings.simplefilter("default")  # gesture-jax's own warnings: once per message
             for developer_only in (DeprecationWarning, PendingDeprecationWarning):
                 warnings.simplefilter("ignore", developer_only)  # libraries' API notes
             warnings.showwarning = _show_warning
-            args.func(args)
+            command()
     except GestureError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -158,12 +161,25 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc.filename}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(
-            "error: interrupted; rerun the same command to resume from the last checkpoint",
-            file=sys.stderr,
-        )
+        print(f"error: interrupted; {interrupted}", file=sys.stderr)
         return 130
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+
+    def command() -> None:
+        rest, overrides = config_lib.split_overrides(argv)
+        args = build_parser().parse_args(rest)
+        if overrides and args.command != "train":
+            raise ConfigError(
+                f"--config.{next(iter(overrides))}", "config overrides only apply to train"
+            )
+        args.overrides = overrides
+        args.func(args)
+
+    return run_reporting_errors(command)
 
 
 if __name__ == "__main__":

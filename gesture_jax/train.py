@@ -174,9 +174,20 @@ def fit(
     stop_after_epochs = stop_after_epochs or {}
     states: dict[str, StageState] = {}
 
-    def log(name: str):  # the loss plot is drawn once per stage, when its last epoch is done
-        return lambda s: _write_log(
-            work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= config[name].epochs
+    def run(stage: Stage, data: dict) -> StageState:
+        """Train one stage in ``work``; the loss plot is drawn when its last epoch is done."""
+        name = stage.name
+        return train_stage(
+            stage,
+            data,
+            keys,
+            config.checkpoint_every,
+            StageCheckpoints(work.checkpoints(name)),
+            on_chunk=lambda s: _write_log(
+                work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= stage.epochs
+            ),
+            stop_after_epochs=stop_after_epochs.get(name),
+            progress=progress,
         )
 
     norm = None
@@ -186,16 +197,7 @@ def fit(
         train_norm = norm.normalize(train.motion).astype(np.float32)
         dev_norm = norm.normalize(dev.motion).astype(np.float32) if dev is not None else None
         stage = stages.dae_stage(config, train.num_frames, 0 if dev is None else dev.num_frames)
-        states["dae"] = train_stage(
-            stage,
-            stages.dae_data(train_norm, dev_norm, norm, config.dae),
-            keys,
-            config.checkpoint_every,
-            StageCheckpoints(work.checkpoints("dae")),
-            on_chunk=log("dae"),
-            stop_after_epochs=stop_after_epochs.get("dae"),
-            progress=progress,
-        )
+        states["dae"] = run(stage, stages.dae_data(train_norm, dev_norm, norm, config.dae))
         if int(np.asarray(states["dae"].epoch)[0]) < config.dae.epochs:
             return TrainedRun(
                 config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
@@ -221,16 +223,7 @@ def fit(
     stage = stages.speech_stage(
         config, out_dim, train.num_frames, 0 if dev is None else dev.num_frames, per_seed
     )
-    states["speech"] = train_stage(
-        stage,
-        stages.speech_data(train, targets, dev, dev_targets),
-        keys,
-        config.checkpoint_every,
-        StageCheckpoints(work.checkpoints("speech")),
-        on_chunk=log("speech"),
-        stop_after_epochs=stop_after_epochs.get("speech"),
-        progress=progress,
-    )
+    states["speech"] = run(stage, stages.speech_data(train, targets, dev, dev_targets))
     return TrainedRun(
         config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
     )
