@@ -70,6 +70,13 @@ def _cmd_generate(args) -> None:
         print(f"wrote {p}")
 
 
+def _cmd_view(args) -> None:
+    from gesture_jax import viewer
+
+    out = viewer.write(args.out, args.clips, audio_path=args.audio, skeleton=args.skeleton)
+    print(f"wrote {out}")
+
+
 def _cmd_demo(args) -> None:
     from gesture_jax import demo
 
@@ -120,6 +127,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="reference BVH for the .bvh output; refused unless it matches the training skeleton",
     )
     p.set_defaults(func=_cmd_generate)
+
+    p = sub.add_parser(
+        "view",
+        help="clips side by side as 3D skeletons with the speech → one self-contained HTML page",
+    )
+    p.add_argument("out", help="the page to write (.html)")
+    p.add_argument("clips", nargs="+", help=".bvh (at its own frame rate) or .npy (20 fps) clips")
+    p.add_argument(
+        "--audio", default=None, help="speech played in sync; each clip must last as long ±0.5 s"
+    )
+    p.add_argument(
+        "--skeleton",
+        default=None,
+        help="BVH or work directory giving .npy clips their bones (default: the same-named .bvh "
+        "beside each .npy)",
+    )
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")
     p.add_argument("--workdir", default="demo_run")

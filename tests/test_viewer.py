@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import soundfile
 
-from gesture_jax import bvh, kinematics, synthetic, viewer
+from gesture_jax import bvh, cli, kinematics, synthetic, viewer
 from gesture_jax.errors import AudioError, BvhError, DatasetError, UsageError
 
 CHROMIUM = "/usr/bin/chromium"
@@ -181,16 +181,40 @@ BAD = {
 }
 
 
+def run_cli(capfd, *argv) -> tuple[int, str, str]:
+    """``gesture-jax ARGV`` in this process: (exit status, stdout, stderr)."""
+    capfd.readouterr()
+    rc = cli.main([str(a) for a in argv])
+    out, err = capfd.readouterr()
+    return rc, out, err
+
+
 @pytest.mark.parametrize("case", sorted(BAD))
-def test_bad_input_is_refused_and_nothing_is_written(files, case):
+def test_bad_input_is_refused_and_nothing_is_written(files, case, capfd):
     error, message = BAD[case]
     clips, audio_path, skeleton = _write_bad(files, case)
     out = files / ("motion.bvh" if case == "page not .html" else "out/view.html")
     before = {p: p.read_bytes() for p in files.iterdir() if p.is_file()}
     with pytest.raises(error, match=message):
         viewer.write(out, clips, audio_path=audio_path, skeleton=skeleton)
+    flags = [
+        *(["--audio", audio_path] if audio_path else []),
+        *(["--skeleton", skeleton] if skeleton else []),
+    ]
+    rc, stdout, stderr = run_cli(capfd, "view", out, *clips, *flags)
+    assert rc == 2 and stdout == ""
+    assert len(stderr.splitlines()) == 1 and re.match(f"error: .*{message}", stderr), stderr
     after = {p: p.read_bytes() for p in files.iterdir() if p.is_file()}
     assert after == before and not (files / "out").exists()  # no page, temporary or folder
+
+
+def test_cli_writes_the_page(files, capfd):
+    out = files / "page" / "view.html"
+    rc, stdout, stderr = run_cli(
+        capfd, "view", out, files / "gen.npy", files / "motion.bvh", "--audio", files / "speech.wav"
+    )
+    assert (rc, stdout, stderr) == (0, f"wrote {out}\n", "")
+    assert [t["frames"] for t in page_data(out)["tracks"]] == [60, 72]
 
 
 def test_a_clip_within_the_tolerance_of_the_speech_is_accepted(files):
