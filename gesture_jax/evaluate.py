@@ -3,21 +3,26 @@
 Writes ``W/eval/metrics.json`` (mean ± std over seeds, per seed, the static mean pose, ground
 truth, histograms, Hellinger distances, FGD, beat alignment), ``W/eval/metrics.md`` and the
 speed / acceleration histogram plots of the paper's Fig. 4 (``W/eval/histograms.png``).
+:func:`write_viewer` writes a browser page of one test file: its ground truth and the output of
+this run and of others beside it, with the speech.
 """
 
 from __future__ import annotations
 
+import re
+import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from gesture_jax import audio, metrics, motion
+from gesture_jax import audio, bvh, kinematics, metrics, motion, viewer
 from gesture_jax import data as data_lib
 from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
 from gesture_jax.fileio import atomic_path, read_npy, write_json, write_text
-from gesture_jax.generate import Predictor
+from gesture_jax.generate import Generator, Predictor
 from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
 
@@ -181,6 +186,64 @@ def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
         "std": float(np.std(generated)),
         "per_seed": generated,
     }
+
+
+def write_viewer(
+    workdir: str | Path,
+    out: str | Path | None = None,
+    *,
+    test_file: str | None = None,
+    compare: Sequence[str | Path] = (),
+) -> Path:
+    """A :mod:`gesture_jax.viewer` page of one test file: its ground truth, then the output of this
+    run and of every ``compare`` run (seed 0 of each, from the same speech); returns its path.
+
+    ``test_file`` is a name of the run's test split (default: the first); the page goes to
+    ``W/eval/view_<name>.html`` unless ``out`` is given. The ground truth is the recording's BVH
+    at its own frame rate (with the run's ``data.root_translation``); it and the speech are cut to
+    the shorter of the two, as for training. A ``compare`` run whose test split lacks the file
+    gets a warning: its output may not be held out.
+    """
+    work = Workdir(workdir)
+    run = load_trained(work.root)
+    pairs = {p.label: p for p in _test_pairs(run.config)}
+    if not pairs:
+        raise DatasetError(run.config.data.root, "the test split is empty; nothing to view")
+    label = next(iter(pairs)) if test_file is None else test_file
+    if label not in pairs:
+        raise DatasetError(
+            label, f"is not a test file of {work.root} (its test files: {', '.join(pairs)})"
+        )
+    pair = pairs[label]
+    signal, sr = audio.read_audio(pair.audio)
+    clip = bvh.read(pair.motion)
+    truth = kinematics.positions(clip, root_translation=bool(run.config.data.root_translation))
+    if pair.segment is not None:
+        start, end = pair.segment
+        signal = signal[int(round(start * sr)) : int(round(end * sr))]
+        truth = truth[int(round(start * clip.fps)) : int(round(end * clip.fps))]
+    seconds = min(len(signal) / sr, len(truth) / clip.fps)
+    signal, truth = signal[: int(round(seconds * sr))], truth[: int(round(seconds * clip.fps))]
+    tracks = [
+        viewer.Track(f"ground truth: {label}", truth, clip.parents, clip.fps, clip.joint_names)
+    ]
+    runs = [(work.root, run)] + [(Path(w), load_trained(w)) for w in compare]
+    for path, other in runs:
+        if other is not run and label not in {p.label for p in _test_pairs(other.config)}:
+            warnings.warn(f"{path}: {label} is not in this run's test split", stacklevel=2)
+        skeleton = other.skeleton
+        tracks.append(
+            viewer.Track(
+                f"{other.config.model} ({other.config.data.features}, seed 0): {path.name}",
+                Generator(other)(signal, sr),
+                skeleton.parents,
+                float(audio.FPS),
+                skeleton.joint_names,
+            )
+        )
+    if out is None:
+        out = work.eval / f"view_{re.sub(r'[^A-Za-z0-9._-]+', '_', label)}.html"
+    return viewer.write_page(out, tracks, (signal, sr), pair.audio)
 
 
 def markdown_table(reports: list[dict]) -> str:

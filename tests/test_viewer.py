@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile
+from conftest import TINY, smoke_config
 
-from gesture_jax import bvh, cli, kinematics, synthetic, viewer
+from gesture_jax import audio, bvh, cli, evaluate, generate, kinematics, synthetic, viewer
 from gesture_jax.errors import AudioError, BvhError, DatasetError, UsageError
 
 CHROMIUM = "/usr/bin/chromium"
@@ -242,6 +243,74 @@ def test_real_recording_with_its_speech(tmp_path, real_data):
         viewer.write(
             tmp_path / "x.html", [take.with_suffix(".bvh")], audio_path=tmp_path / "cut.wav"
         )
+
+
+# --- evaluate's page: ground truth, this run and the runs it is compared with ------------------
+
+
+@pytest.fixture(scope="module")
+def rel_baseline(rel_corpus, tmp_path_factory) -> Path:
+    """The tiny baseline trained on the same corpus as ``rel_trained``."""
+    from gesture_jax import train
+
+    workdir = tmp_path_factory.mktemp("rel_baseline")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        train.fit(smoke_config(rel_corpus, "baseline", **TINY), workdir, progress=False)
+    return workdir
+
+
+def test_evaluate_page_shows_truth_proposed_and_baseline(
+    rel_trained, rel_baseline, rel_corpus, tmp_path
+):
+    workdir = shutil.copytree(rel_trained[0], tmp_path / "run")  # the page goes into W/eval
+    run = rel_trained[1]
+    (name,) = json.loads((rel_corpus / "split.json").read_text())["test"]
+    out = evaluate.write_viewer(workdir, compare=[rel_baseline])
+    assert out == workdir / "eval" / f"view_{name}.html"
+    data = page_data(out)
+    truth, proposed, baseline = data["tracks"]
+    clip = bvh.read(rel_corpus / f"{name}.bvh")
+    signal, sr = audio.read_audio(rel_corpus / f"{name}.wav")
+    assert truth["name"] == f"ground truth: {name}"
+    assert (truth["fps"], truth["frames"]) == (pytest.approx(clip.fps), clip.num_frames)
+    fk = kinematics.positions(clip, root_translation=bool(run.config.data.root_translation))
+    assert np.abs(decoded_positions(truth) - fk).max() < 0.01
+    assert proposed["name"].startswith("proposed (mfcc, seed 0)")
+    assert baseline["name"].startswith("baseline (mfcc, seed 0)")
+    for track, w in [(proposed, workdir), (baseline, rel_baseline)]:
+        expected = generate.load_generator(w)(signal, sr)
+        assert track["fps"] == 20.0 and track["frames"] == audio.n_frames(len(signal), sr)
+        assert np.abs(decoded_positions(track) - expected).max() < 0.01
+    assert data["audio_duration"] == pytest.approx(len(signal) / sr)
+
+
+def test_evaluate_page_warns_when_a_compared_run_did_not_hold_the_file_out(
+    rel_trained, rel_baseline, rel_corpus, tmp_path
+):
+    corpus = shutil.copytree(rel_corpus, tmp_path / "corpus")
+    split = json.loads((corpus / "split.json").read_text())
+    split["train"], split["test"] = split["test"], split["train"]
+    (corpus / "split.json").write_text(json.dumps(split))
+    other = shutil.copytree(rel_baseline, tmp_path / "baseline")
+    config = json.loads((other / "config.json").read_text())
+    config["data"]["root"] = str(corpus)
+    (other / "config.json").write_text(json.dumps(config))
+    with pytest.warns(UserWarning, match=f"{split['train'][0]} is not in this run's test split"):
+        evaluate.write_viewer(rel_trained[0], tmp_path / "v.html", compare=[other])
+
+
+def test_evaluate_cli_view_flags(rel_trained, rel_baseline, tmp_path, capfd, monkeypatch):
+    workdir, _ = rel_trained
+    monkeypatch.setattr(evaluate, "evaluate", lambda w: pytest.fail("evaluated after an error"))
+    rc, _, err = run_cli(capfd, "evaluate", "--workdir", workdir, "--view", "nope")
+    assert rc == 2 and re.fullmatch(r"error: nope: is not a test file of .*\n", err), err
+    rc, _, err = run_cli(capfd, "evaluate", "--workdir", workdir, "--compare", rel_baseline)
+    assert (
+        rc == 2
+        and err == "error: evaluate: --compare adds runs to the viewer page: it needs --view\n"
+    )
+    assert not list((workdir / "eval").glob("view_*"))
 
 
 # --- in a real browser -------------------------------------------------------------------------
