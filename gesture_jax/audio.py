@@ -306,7 +306,7 @@ def spectrogram(signal, sr: int) -> np.ndarray:
 
 
 def prosody_contour(signal, sr: int) -> np.ndarray:
-    """(floor(200 n / sr), 2) normalised [intensity, pitch] on the 5 ms grid ``t_i = i * 5 ms``.
+    """(floor(200 n / sr), 2) normalized [intensity, pitch] on the 5 ms grid ``t_i = i * 5 ms``.
 
     Praat (parselmouth) on the [-1, 1] signal with its defaults, 5 ms time step, read at each grid
     time with Praat's own interpolation (pitch: linear, intensity: cubic) as the authors did.

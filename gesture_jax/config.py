@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ast
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -31,6 +32,12 @@ FEATURE_KINDS = (
 VARIANTS = FEATURE_KINDS + ("iva19_code", "smoke")
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
+BATCHINGS = ("windows", "runs")
+# Fields added after work directories were first recorded, with the value a config recorded
+# without them means: such configs load with these values, and at these values the fields are
+# left out of comparisons and hashes (:func:`comparable`), so earlier work directories resume and
+# experiment folders keep their names.
+ADDED_FIELDS = {"speech.batching": "windows", "speech.run_length": 64}
 
 
 def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections.ConfigDict:
@@ -77,7 +84,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.dae.noise_scope = "per_feature"  # paper: per feature; code: "global" (one scalar std)
     c.dae.input_dropout = 0.0  # code: keep 0.9 on the input of both layers → 0.1
     c.dae.init = "glorot"  # code: "iva19_code" = U(±2·sqrt(6/(fan_in+fan_out)))
-    c.dae.loss_units = "normalized"  # code: "denormalized" (MSE in cm after de-normalising)
+    c.dae.loss_units = "normalized"  # code: "denormalized" (MSE in cm after de-normalizing)
     c.dae.weight_decay = 0.0  # code: 0.5 · Σ‖W‖²/2 added to the loss
     c.dae.adam_eps = 1e-7  # Keras Adam epsilon
 
@@ -90,7 +97,15 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.speech.learning_rate = 1e-3  # paper
     c.speech.adam_eps = 1e-7  # Keras Adam epsilon
     c.speech.use_best_dae = True  # encode targets with the best-validation DAE parameters
-    c.speech.normalize_targets = False  # baseline: regress normalised pos+vel (paper/code: raw cm)
+    c.speech.normalize_targets = False  # baseline: regress normalized pos+vel (paper/code: raw cm)
+    # Training batches: "windows" = i.i.d. 61-frame windows (paper); "runs" = batch_size /
+    # run_length runs of run_length consecutive windows, per-frame layers once per distinct frame
+    # (faster). Runs differ: windows of a run share dropout masks on shared frames and are
+    # correlated; BatchNorm statistics are over the distinct frames (not batch × 61); frames within
+    # run_length of a file end are drawn 0.5–1.5 × as often; same steps per epoch; dev loss on
+    # i.i.d. windows either way. README: "Overlapping-window batches".
+    c.speech.batching = "windows"
+    c.speech.run_length = 64  # "runs": consecutive windows per run; must divide batch_size
 
     c.eval = ml_collections.ConfigDict()
     c.eval.use_best = True  # evaluate best-validation parameters (else the final ones)
@@ -162,8 +177,36 @@ def load_spec(spec: str) -> ml_collections.ConfigDict:
         raise ConfigError(
             path, f"get_config() returned {type(config).__name__}, not an ml_collections.ConfigDict"
         )
+    with_added_fields(config)
     _check_keys(config, path)
     return config
+
+
+def with_added_fields(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """Fill the :data:`ADDED_FIELDS` a config lacks (one recorded before they existed), in place."""
+    for key, value in ADDED_FIELDS.items():
+        *groups, leaf = key.split(".")
+        node = config
+        for g in groups:
+            node = node.get(g) if isinstance(node, ml_collections.ConfigDict) else None
+        if isinstance(node, ml_collections.ConfigDict) and leaf not in node:
+            with node.unlocked():
+                node[leaf] = value
+    return config
+
+
+def comparable(resolved: dict) -> dict:
+    """A resolved config's JSON dict without the :data:`ADDED_FIELDS` at their recorded-before
+    values: equal for the same run whether it was recorded before or after they were added."""
+    out = json.loads(json.dumps(resolved))
+    for key, value in ADDED_FIELDS.items():
+        *groups, leaf = key.split(".")
+        node = out
+        for g in groups:
+            node = node.get(g) if isinstance(node, dict) else None
+        if isinstance(node, dict) and node.get(leaf, value) == value:
+            node.pop(leaf, None)
+    return out
 
 
 def _check_keys(config: ml_collections.ConfigDict, path: str) -> None:
@@ -340,6 +383,20 @@ def validate(config: ml_collections.ConfigDict) -> None:
         "speech.gate",
         "must be sigmoid or hard_sigmoid",
     )
+    need(
+        config.speech.batching in BATCHINGS,
+        "speech.batching",
+        f"must be one of {', '.join(BATCHINGS)}",
+    )
+    need(config.speech.run_length >= 1, "speech.run_length", "must be at least 1")
+    if config.speech.batching == "runs":
+        batch, k = config.speech.batch_size, config.speech.run_length
+        need(k <= batch, "speech.run_length", f"must be at most speech.batch_size ({batch})")
+        need(
+            batch % k == 0,
+            "speech.run_length",
+            f"must divide speech.batch_size ({batch}) into whole runs",
+        )
     need(config.eval.histogram_width > 0, "eval.histogram_width", "must be positive")
     need(config.eval.fgd_steps >= 1, "eval.fgd_steps", "must be at least 1")
     need(config.eval.batch_frames >= 1, "eval.batch_frames", "must be at least 1")

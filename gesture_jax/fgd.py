@@ -3,7 +3,7 @@
 ``raw_fgd`` compares flattened windows directly; ``train_extractor`` fits a small GENEA-style
 Conv1d autoencoder on training motion and ``FGDExtractor.fgd`` compares its 32-D window
 features. Feature-space FGD values are comparable only under the same extractor weights,
-skeleton, frame rate and normalisation.
+skeleton, frame rate and normalization.
 
 Differences from GENEA's PyTorch extractor: no BatchNorm (features do not depend on batch
 composition or a train/eval mode, and there are no running statistics to keep) and
@@ -210,7 +210,7 @@ def _adam(learning_rate: float) -> optax.GradientTransformation:
 
 @functools.partial(jax.jit, static_argnames=("model", "learning_rate"), donate_argnums=(0, 1))
 def _train_step(params, opt_state, batch, *, model, learning_rate):
-    """One Adam step on a batch of normalised windows (B, n, D).
+    """One Adam step on a batch of normalized windows (B, n, D).
 
     Called from a Python loop: on CPU, XLA ran this step about 4x slower inside ``lax.scan``.
     The optimiser is built inside so that repeated trainings reuse the compiled step.
@@ -252,7 +252,7 @@ def _encode(params, x, *, model):
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class FGDExtractor:
-    """A trained window encoder with its normalisation (ground-truth training statistics)."""
+    """A trained window encoder with its normalization (ground-truth training statistics)."""
 
     params: Any  # flax params of WindowAutoencoder (numpy leaves)
     mean: np.ndarray  # (J·3,) per-dimension mean of the training frames (cm)
@@ -363,7 +363,7 @@ def train_extractor(
 ) -> FGDExtractor:
     """Train the FGD window autoencoder on training motion and return the extractor.
 
-    Frames are z-normalised by the training statistics; each step draws ``batch_size`` windows
+    Frames are z-normalized by the training statistics; each step draws ``batch_size`` windows
     of n frames at random start frames (never crossing files); loss = L1 on poses + L1 on frame
     differences; Adam(lr, β 0.5/0.999). ``stride`` (default n // 2) is the hop ``features`` uses.
     Per-step losses are kept in ``extractor.losses``.

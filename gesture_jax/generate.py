@@ -1,7 +1,7 @@
 """Speech → gesture positions for trained runs: exactly one output frame per 50 ms input frame.
 
 The chain: features → SpeechE (per-frame sharing: the per-frame layers run once per frame, only
-the GRU recurrence runs per context window) → MotionD → de-normalise → positions (the proposed
+the GRU recurrence runs per context window) → MotionD → de-normalize → positions (the proposed
 model), or the speech network's raw pos+vel output (the baseline). Sequences are padded to a
 length bucket so files of different lengths reuse a few compiled programs; in inference mode each
 window's output depends only on its own frames, so the padding never changes the kept frames.
@@ -85,7 +85,7 @@ class Predictor:
         return int(jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0])
 
     def motion_features(self, speech: np.ndarray, silence: np.ndarray) -> np.ndarray:
-        """(T, D) speech features → (S, T, J*6) de-normalised pos+vel, one frame per input frame."""
+        """(T, D) speech features → (S, T, J*6) de-normalized pos+vel, one frame per input frame."""
         n = len(speech)
         bucket = -(-n // BUCKET) * BUCKET
         padded = data_lib.pad_sequence(speech, silence, self.context, tail=bucket - n)

@@ -143,7 +143,7 @@ def acceleration_histogram(
 def hellinger(p, q) -> float:
     """Hellinger distance sqrt(1 − Σ sqrt(p̄ q̄)) between two histograms of the same shape.
 
-    Both are normalised to sum to 1 over all their entries (sum (bins, J) histograms over the
+    Both are normalized to sum to 1 over all their entries (sum (bins, J) histograms over the
     joints first for GENEA's figure).
     """
     p, q = np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64)
@@ -322,7 +322,7 @@ def _joint_speed(pos: np.ndarray, fps: float) -> np.ndarray:
 
 
 def mean_joint_speed(pos_list: Sequence[np.ndarray], fps: float) -> np.ndarray:
-    """(J,) dataset mean speed per joint (cm/s), the BEAT normaliser for ``kinematic_beats``."""
+    """(J,) dataset mean speed per joint (cm/s), the BEAT normalizer for ``kinematic_beats``."""
     speeds = [_joint_speed(_positions(p), fps) for p in pos_list]
     return np.concatenate(speeds, axis=0).mean(axis=0)
 
@@ -400,7 +400,7 @@ def beat_alignment(
 
     preset "aist" (AIST++): motion beats = envelope minima, score = mean over motion beats of
     exp(−min_a |b − a|² / 2σ²), σ = 3 frames at 60 fps (0.05 s), order 10 frames at 60 fps.
-    preset "beat" (BEAT/EMAGE BC): per-joint normalised-speed minima above 0.3 (order 7 at 30 fps),
+    preset "beat" (BEAT/EMAGE BC): per-joint normalized-speed minima above 0.3 (order 7 at 30 fps),
     score = mean over audio onsets of exp(−min_m |a − m|² / 2σ²), σ = 0.3 s, averaged over the
     joints in ``mask`` (pass the upper body), first and last 2 s of motion and audio excluded.
     Any field can be overridden: ``direction`` "motion"/"audio" (which beats are averaged over),

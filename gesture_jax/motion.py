@@ -1,4 +1,4 @@
-"""Motion features: resampling to 20 fps, velocities, the authors' feature layout, normalisation.
+"""Motion features: resampling to 20 fps, velocities, the authors' feature layout, normalization.
 
 Features follow the authors' code: per joint ``[x, y, z, vx, vy, vz]`` interleaved, velocities
 per frame (``vel[t] = pos[t] - pos[t-1]``, ``vel[0] = 0``), so 64 nodes give 384 dimensions.
@@ -97,7 +97,7 @@ def positions_from_features(feat: np.ndarray) -> np.ndarray:
 class NormStats:
     """Per-dimension statistics of the DAE path: ``(Y - mean) / (max_abs + 1e-8)``.
 
-    As in the authors' code ``max_abs = max|Y|`` is taken before centring, so normalised
+    As in the authors' code ``max_abs = max|Y|`` is taken before centring, so normalized
     values lie in [-2, 2] rather than [-1, 1]. ``denormalize`` is the exact inverse.
     """
 

@@ -1,4 +1,4 @@
-"""A finished training run: its config, per-seed parameters, normalisation and skeleton.
+"""A finished training run: its config, per-seed parameters, normalization and skeleton.
 
 What inference (``generate``, ``evaluate``, ``streaming``) needs from a work directory, without
 the trainer: :func:`load_trained` restores the latest checkpoints of every stage.
@@ -20,13 +20,13 @@ from gesture_jax.workdir import Workdir
 
 @dataclasses.dataclass
 class TrainedRun:
-    """A trained system: config, stacked per-seed states per stage, normalisation, skeleton."""
+    """A trained system: config, stacked per-seed states per stage, normalization, skeleton."""
 
     config: ml_collections.ConfigDict
     states: dict[str, stages.StageState]
     norm: (
         motion.NormStats | None
-    )  # motion normalisation (proposed; baseline with normalize_targets)
+    )  # motion normalization (proposed; baseline with normalize_targets)
     skeleton: bvh.Clip
     feature_dim: int
     motion_dim: int

@@ -63,8 +63,9 @@ class Stage:
     """A training stage for one seed, in pure functions; ``data_axes`` says which data is per-seed.
 
     ``epoch(state, data, shard_batch)`` passes every training batch it gathers (leading axis:
-    examples) through ``shard_batch``: the identity on one device, a sharding constraint that
-    splits the batch over the devices otherwise (see :func:`make_runner`).
+    examples, ``batch_size`` of them: windows, or runs of windows) through ``shard_batch``: the
+    identity on one device, a sharding constraint that splits the batch over the devices
+    otherwise (see :func:`make_runner`).
     """
 
     name: str
@@ -149,8 +150,8 @@ def finish_epoch(
 
 
 def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -> Stage:
-    """Denoising autoencoder on normalised pos+vel. Data: ``train`` (N, D), ``dev`` (Nd, D),
-    ``noise_std`` (D,) input-noise std, ``scale`` (D,) max-abs for de-normalised losses."""
+    """Denoising autoencoder on normalized pos+vel. Data: ``train`` (N, D), ``dev`` (Nd, D),
+    ``noise_std`` (D,) input-noise std, ``scale`` (D,) max-abs for de-normalized losses."""
     c = config.dae
     model = models.dae_model(config)
     tx = adam(c.learning_rate, c.adam_eps)
@@ -223,13 +224,22 @@ def speech_stage(
     per_seed_targets: bool,
 ) -> Stage:
     """Speech network on ``config.data.context`` windows. Data (:func:`speech_data`):
-    ``padded``/``starts``/``targets`` for train and ``dev_padded``/``dev_starts``/``dev_targets``;
-    targets are per seed (DAE codes) or shared."""
+    ``padded``/``starts``/``targets``/``file_first``/``file_last`` for train and
+    ``dev_padded``/``dev_starts``/``dev_targets``; targets are per seed (DAE codes) or shared.
+
+    ``config.speech.batching = "runs"`` trains on runs of ``run_length`` consecutive windows
+    (:func:`gesture_jax.data.gather_runs`, ``SpeechEncoder.runs``) instead of i.i.d. windows;
+    the dev loss is over i.i.d. windows either way."""
     c = config.speech
     width = data_lib.window_width(config.data.context)
     model = models.speech_model(config, out_dim)
     tx = adam(c.learning_rate, c.adam_eps)
     batch = min(c.batch_size, num_train)
+    runs = c.batching == "runs"
+    if runs:  # R runs of K windows; as many steps per epoch as i.i.d. windows of the same batch
+        k = c.run_length
+        runs_per_batch = max(1, batch // k)
+        steps = max(1, num_train // (runs_per_batch * k))
 
     def loss_fn(params, batch_stats, windows, targets, key):
         out, updates = model.apply(
@@ -240,6 +250,21 @@ def speech_stage(
             mutable=["batch_stats"],
         )
         return jnp.mean(jnp.square(out - targets)), updates["batch_stats"]
+
+    def runs_loss_fn(params, batch_stats, frames, targets, frame_mask, window_mask, key):
+        out, updates = model.apply(
+            {"params": params, "batch_stats": batch_stats},
+            frames,
+            k,
+            train=True,
+            frame_mask=frame_mask,
+            window_mask=window_mask,
+            rngs={"dropout": key},
+            mutable=["batch_stats"],
+            method="runs",
+        )
+        err = jnp.mean(jnp.square(out - targets), axis=-1)  # (R, K); unreal windows masked out
+        return jnp.sum(window_mask * err) / jnp.sum(window_mask), updates["batch_stats"]
 
     def init(key, d):
         windows = data_lib.gather_windows(d["padded"], d["starts"][:1], width)
@@ -257,9 +282,32 @@ def speech_stage(
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
 
-        batches = shuffled_batches(state.key, state.epoch, num_train, batch)
+        def runs_step(carry, centres):
+            params, batch_stats, opt_state, n = carry
+            k_drop = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
+            frames, windows, frame_mask, window_mask = data_lib.gather_runs(
+                d["padded"], d["starts"], d["file_first"], d["file_last"], centres, k, width
+            )
+            (loss, batch_stats), grads = jax.value_and_grad(runs_loss_fn, has_aux=True)(
+                params,
+                batch_stats,
+                shard_batch(frames),
+                shard_batch(d["targets"][windows]),
+                frame_mask,
+                window_mask,
+                k_drop,
+            )
+            updates, opt_state = tx.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
+
         carry = (state.params, state.batch_stats, state.opt_state, state.step)
-        (params, batch_stats, opt_state, n), losses = jax.lax.scan(step, carry, batches)
+        if runs:  # each epoch's run centres: a prefix of a permutation of the training frames
+            batches = shuffled_batches(state.key, state.epoch, num_train, num_train)[0]
+            batches = batches[: steps * runs_per_batch].reshape(steps, runs_per_batch)
+            (params, batch_stats, opt_state, n), losses = jax.lax.scan(runs_step, carry, batches)
+        else:
+            batches = shuffled_batches(state.key, state.epoch, num_train, batch)
+            (params, batch_stats, opt_state, n), losses = jax.lax.scan(step, carry, batches)
         prefix = "dev_" if num_dev else ""
         variables = {"params": params, "batch_stats": batch_stats}
 
@@ -283,11 +331,13 @@ def speech_stage(
             "padded": None,
             "starts": None,
             "targets": target_axis,
+            "file_first": None,
+            "file_last": None,
             "dev_padded": None,
             "dev_starts": None,
             "dev_targets": target_axis,
         },
-        batch_size=batch,
+        batch_size=runs_per_batch if runs else batch,
     )
 
 
@@ -387,7 +437,7 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
 def dae_data(
     train_norm: np.ndarray, dev_norm: np.ndarray | None, norm: motion.NormStats, dae_config
 ) -> dict:
-    """Arrays the DAE stage consumes: normalised motion, the input-noise std and the de-norm
+    """Arrays the DAE stage consumes: normalized motion, the input-noise std and the de-norm
     scale."""
     std = train_norm.std(axis=0)
     if dae_config.noise_scope == "global":
@@ -413,7 +463,8 @@ def speech_data(
     dev: data_lib.WindowedSet | None = None,
     dev_targets: jax.Array | None = None,
 ) -> dict:
-    """Arrays the speech stage consumes: padded features, window starts and targets per split.
+    """Arrays the speech stage consumes: padded features, window starts and targets per split,
+    and each training frame's file bounds (``WindowedSet.file_bounds``, for runs batching).
 
     Targets are (N, out) shared or (S, N, out) per seed (DAE codes). Without a dev split the
     first training window stands in (the stage then reports the training loss as dev loss).
@@ -423,10 +474,13 @@ def speech_data(
         dev_starts = train.starts[:1]
     else:
         dev_starts = dev.starts
+    file_first, file_last = train.file_bounds()
     return {
         "padded": jnp.asarray(train.padded),
         "starts": jnp.asarray(train.starts),
         "targets": jnp.asarray(targets),
+        "file_first": jnp.asarray(file_first),
+        "file_last": jnp.asarray(file_last),
         "dev_padded": jnp.asarray(dev.padded),
         "dev_starts": jnp.asarray(dev_starts),
         "dev_targets": jnp.asarray(dev_targets),
@@ -449,7 +503,7 @@ def speech_data_like(
 
 
 def dae_codes(config, dae_variables: dict, motion_norm: np.ndarray) -> jax.Array:
-    """(S, N, code) DAE codes of normalised motion for every seed's own DAE."""
+    """(S, N, code) DAE codes of normalized motion for every seed's own DAE."""
     model = models.dae_model(config)
     encode = lambda v: model.apply(
         v, jnp.asarray(motion_norm), train=False, method=models.MotionAutoencoder.encode

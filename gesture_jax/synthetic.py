@@ -21,7 +21,7 @@ pose of the motion comes from the rotation channels (arm Zrotation about ∓75°
 (speaker base 100-160 Hz, phrase declination, pitch accents, kept within 92-245 Hz); each syllable
 (3-6 per second) gets its own vowel formants (three resonances) and a rise-fall amplitude envelope;
 some syllables start with a band-passed noise burst (a fricative). Phrases last 1-4 s and are
-separated by 0.3-1.0 s pauses (only a faint noise floor). Peak-normalised to 0.5.
+separated by 0.3-1.0 s pauses (only a faint noise floor). Peak-normalized to 0.5.
 
 *Motion*: generated from the **same latent plan** that made the sound, never from audio features:
 

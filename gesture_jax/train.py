@@ -18,11 +18,11 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, motion, sharding, stages
+from gesture_jax import audio, bvh, distributed, motion, sharding, stages
 from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
-from gesture_jax.errors import TrainingDivergedError
+from gesture_jax.errors import ConfigError, TrainingDivergedError
 from gesture_jax.fileio import (
     atomic_path,
     remove_stale_temporaries,
@@ -49,19 +49,39 @@ def train_stage(
 
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
     checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption).
+
+    With several processes (see :mod:`gesture_jax.distributed`) every process calls this with the
+    same arguments; the returned states are global arrays over the processes' devices, and
+    ``on_chunk`` gets them gathered whole on every process.
     """
     # one device: both None and nothing changes; several: split the seeds, else each batch
     mesh = sharding.seed_mesh(int(keys.shape[0]))
     batch_mesh = None if mesh is not None else sharding.batch_mesh(stage.batch_size)
     init, run = stages.make_runner(stage, mesh=mesh, batch_mesh=batch_mesh)
-    states = init(keys, data)
+
+    def place(tree, d: dict):
+        if batch_mesh is not None:
+            return sharding.replicate((tree, d), batch_mesh)
+        return sharding.shard_seeds(tree, d, stage.data_axes, mesh)
+
+    several = jax.process_count() > 1
+    if several:  # global arrays from the start: init and the restore run on the mesh as well
+        if mesh is None and batch_mesh is None:
+            raise ConfigError(
+                "config.seeds",
+                f"neither the {keys.shape[0]} seeds nor the {stage.name} batch of "
+                f"{stage.batch_size} split evenly over the {jax.device_count()} devices of "
+                f"{jax.process_count()} processes",
+            )
+        keys, data = place(keys, data)
+        states = place(init(keys, data), {})[0]
+    else:
+        states = init(keys, data)
     if checkpoints is not None and (restored := checkpoints.restore_latest(states)) is not None:
         states = restored[1]
-    if batch_mesh is not None:
-        states, data = sharding.replicate((states, data), batch_mesh)
-    else:
-        states, data = sharding.shard_seeds(states, data, stage.data_axes, mesh)
-    done = int(np.asarray(states.epoch)[0])
+    if not several:
+        states, data = place(states, data)
+    done = int(np.asarray(distributed.gather(states.epoch))[0])
     goal = stage.epochs if stop_after_epochs is None else min(stage.epochs, stop_after_epochs)
     bar = tqdm(
         total=stage.epochs,
@@ -74,13 +94,14 @@ def train_stage(
     while done < goal:
         n = min(checkpoint_every, goal - done)
         states = run(states, data, jnp.asarray(n, jnp.int32))
-        _check_finite(stage.name, states, done, done + n, checkpoints)
+        seen = distributed.gather(states)  # ``states`` itself in one process
+        _check_finite(stage.name, seen, done, done + n, checkpoints)
         done += n
         if checkpoints is not None:
             checkpoints.save(done, states)
         if on_chunk is not None:
-            on_chunk(states)
-        losses = np.asarray(states.train_loss)[:, done - 1]
+            on_chunk(seen)
+        losses = np.asarray(seen.train_loss)[:, done - 1]
         bar.update(n)
         bar.set_postfix(loss=f"{np.mean(losses):.4g}")
     bar.close()
@@ -158,62 +179,82 @@ def fit(
 ) -> TrainedRun:
     """Train (or resume) the system described by ``config`` in ``workdir``; returns the trained run.
 
-    Proposed: DAE on normalised pos+vel, then SpeechE on each seed's own DAE codes. Baseline: the
+    Proposed: DAE on normalized pos+vel, then SpeechE on each seed's own DAE codes. Baseline: the
     speech network on raw pos+vel (cm). All ``config.seeds`` seeds train together per stage.
+
+    With several processes (:func:`gesture_jax.distributed.initialize` first, then this on every
+    process with the same config and a work directory they share): each process loads the
+    dataset (features through the shared cache) and computes the DAE codes of the seeds on its
+    own devices only; process 0 alone writes the run's files (orbax writes each process's
+    shards of a checkpoint); every process returns the same run, its states as NumPy arrays.
     """
     validate(config)
+    if not distributed.agree(config.to_json(sort_keys=True)):
+        raise ConfigError(
+            "--config", "the processes of this run were given different configs or overrides"
+        )
+    primary = distributed.is_primary()  # the one process that writes (always, in one process)
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
     work.check_config(config)  # refuse a different run's workdir before any work ...
-    remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-written files
+    if primary:
+        remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-writes
+    distributed.barrier("gesture_jax.fit: workdir cleaned")  # before anyone writes the cache
     dataset = data_lib.load_dataset(config.data, work.cache)
-    work.save_config(config)  # ... but record the config only once its data has loaded
+    if primary:
+        work.save_config(config)  # ... but record the config only once its data has loaded
     train, dev = dataset.splits["train"], dataset.splits["dev"]
-    _save_artifacts(work, config, dataset)
+    if primary:
+        _save_artifacts(work, config, dataset)
     keys = stages.seed_keys(config)
     stop_after_epochs = stop_after_epochs or {}
-    states: dict[str, StageState] = {}
+    states: dict[str, StageState] = {}  # finished stages, readable on this host
 
     def run(stage: Stage, data: dict) -> StageState:
         """Train one stage in ``work``; the loss plot is drawn when its last epoch is done."""
         name = stage.name
-        return train_stage(
+        trained = train_stage(
             stage,
             data,
             keys,
             config.checkpoint_every,
             StageCheckpoints(work.checkpoints(name)),
-            on_chunk=lambda s: _write_log(
-                work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= stage.epochs
-            ),
+            on_chunk=(
+                lambda s: _write_log(
+                    work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= stage.epochs
+                )
+            )
+            if primary
+            else None,
             stop_after_epochs=stop_after_epochs.get(name),
-            progress=progress,
+            progress=progress and primary,
         )
+        states[name] = distributed.gather(trained)  # ``trained`` itself in one process
+        return trained
 
     norm = None
     if config.model == "proposed":
         norm = motion.NormStats.fit(train.motion)
-        write_json(work.normalization, norm.to_dict())
+        if primary:
+            write_json(work.normalization, norm.to_dict())
         train_norm = norm.normalize(train.motion).astype(np.float32)
         dev_norm = norm.normalize(dev.motion).astype(np.float32) if dev is not None else None
         stage = stages.dae_stage(config, train.num_frames, 0 if dev is None else dev.num_frames)
-        states["dae"] = run(stage, stages.dae_data(train_norm, dev_norm, norm, config.dae))
+        dae = run(stage, stages.dae_data(train_norm, dev_norm, norm, config.dae))
         if int(np.asarray(states["dae"].epoch)[0]) < config.dae.epochs:
             return TrainedRun(
                 config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
             )
-        dae_vars = {
-            "params": states["dae"].best_params
-            if config.speech.use_best_dae
-            else states["dae"].params
-        }
+        # several processes: ``dae`` is split over them, so each computes its own seeds' codes
+        dae_vars = {"params": dae.best_params if config.speech.use_best_dae else dae.params}
         targets = stages.dae_codes(config, dae_vars, train_norm)
         dev_targets = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
         out_dim, per_seed = config.dae.code_size, True
     else:
         if config.speech.normalize_targets:
             norm = motion.NormStats.fit(train.motion)
-            write_json(work.normalization, norm.to_dict())
+            if primary:
+                write_json(work.normalization, norm.to_dict())
         scale = (
             (lambda y: norm.normalize(y).astype(np.float32)) if norm is not None else (lambda y: y)
         )
@@ -223,7 +264,7 @@ def fit(
     stage = stages.speech_stage(
         config, out_dim, train.num_frames, 0 if dev is None else dev.num_frames, per_seed
     )
-    states["speech"] = run(stage, stages.speech_data(train, targets, dev, dev_targets))
+    run(stage, stages.speech_data(train, targets, dev, dev_targets))
     return TrainedRun(
         config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
     )

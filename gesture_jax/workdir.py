@@ -3,7 +3,7 @@
 ```
 W/config.json          resolved config (a run refuses to resume under a different one)
 W/dataset.json         feature kind and width, joint names, fps, context, split file names
-W/normalization.json   motion normalisation statistics (mean, max-abs) from the training split
+W/normalization.json   motion normalization statistics (mean, max-abs) from the training split
 W/skeleton.bvh         the training skeleton (one frame) for BVH export
 W/mean_pose.npy        static mean pose of the training split, (J, 3)
 W/checkpoints/<stage>/ orbax checkpoints of stacked per-seed states (dae, speech)
@@ -20,6 +20,7 @@ from pathlib import Path
 
 import ml_collections
 
+from gesture_jax.config import comparable, with_added_fields
 from gesture_jax.errors import WorkdirError
 from gesture_jax.fileio import write_json
 
@@ -63,9 +64,9 @@ class Workdir:
         """
         if not self.config.is_file():
             return False
-        resolved = json.loads(config.to_json(sort_keys=True))
+        resolved = comparable(json.loads(config.to_json(sort_keys=True)))
         try:
-            previous = json.loads(self.config.read_text())
+            previous = comparable(json.loads(self.config.read_text()))
         except (json.JSONDecodeError, UnicodeDecodeError):
             previous = None
         if previous == resolved:
@@ -98,7 +99,7 @@ class Workdir:
             raise WorkdirError(
                 self.root, "has no trained run (config.json missing); run gesture-jax train first"
             )
-        return ml_collections.ConfigDict(self.read_json(self.config))
+        return with_added_fields(ml_collections.ConfigDict(self.read_json(self.config)))
 
     def read_json(self, path: Path) -> dict:
         if not path.is_file():

@@ -1,4 +1,4 @@
-"""Resampling, velocities, the interleaved feature layout and normalisation statistics."""
+"""Resampling, velocities, the interleaved feature layout and normalization statistics."""
 
 from __future__ import annotations
 
