@@ -383,6 +383,12 @@ class WindowedSet:
         ends = np.cumsum(self.lengths)
         return [slice(int(e - n), int(e)) for e, n in zip(ends, self.lengths)]
 
+    def file_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N,) int32 indices of the first and of the last frame of each frame's file."""
+        ends = np.cumsum(self.lengths)
+        first = np.repeat(ends - self.lengths, self.lengths)
+        return first.astype(np.int32), np.repeat(ends - 1, self.lengths).astype(np.int32)
+
     def file_features(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(speech features, silence vector) of every file, read back out of ``padded``."""
         out, offset = [], 0
@@ -447,6 +453,34 @@ def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Arra
     copy)."""
     offsets = jnp.arange(width, dtype=starts.dtype)
     return padded[starts[:, None] + offsets[None, :]]
+
+
+def gather_runs(
+    padded: jax.Array,
+    starts: jax.Array,
+    file_first: jax.Array,
+    file_last: jax.Array,
+    centres: jax.Array,
+    run_length: int,
+    width: int,
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Runs of ``run_length`` consecutive windows, one around each of the ``(R,)`` training frames
+    ``centres``, moved inside its file (``WindowedSet.file_bounds``), sliced inside jit.
+
+    Returns ``frames`` (R, L, D), each run's L = run_length + width − 1 distinct padded frames;
+    ``windows`` (R, run_length), the training frame of each window; and the masks of real frames
+    (R, L) and real windows (R, run_length). Only a file shorter than ``run_length`` has unreal
+    ones: its run's extra windows repeat its last frame and its extra frames its last padding
+    row. No row outside the run's file is read.
+    """
+    lo, hi = file_first[centres], file_last[centres]
+    first = jnp.clip(centres - (run_length - 1) // 2, lo, jnp.maximum(hi - run_length + 1, lo))
+    real = jnp.minimum(hi - first + 1, run_length)[:, None]  # windows of the run in its file
+    j = jnp.arange(run_length, dtype=centres.dtype)[None, :]
+    rows = jnp.arange(run_length + width - 1, dtype=centres.dtype)[None, :]
+    frame_rows = jnp.minimum(starts[first][:, None] + rows, (starts[hi] + width - 1)[:, None])
+    windows = jnp.minimum(first[:, None] + j, hi[:, None])
+    return padded[frame_rows], windows, rows < real + width - 1, j < real
 
 
 # ----------------------------------------------------------------------------- the whole dataset

@@ -8,7 +8,8 @@ n = batch ≥ 128 the difference is below 1 %.)
 
 The GRU's input projection is split from its recurrence, so at inference the per-frame stack and
 the projection run once per frame of a sequence and only the recurrence runs per 61-frame window
-(``SpeechEncoder.frame_projections``, ``SpeechEncoder.from_projections``, ``encode_sequence``).
+(``SpeechEncoder.frame_projections``, ``SpeechEncoder.from_projections``, ``encode_sequence``);
+training batches of runs of consecutive windows share them the same way (``SpeechEncoder.runs``).
 """
 
 from __future__ import annotations
@@ -202,6 +203,28 @@ class KerasGRU(nn.Module):
         )
         return h_last
 
+    def recur_runs(self, frame_proj: Array, run_length: int, window: int) -> Array:
+        """The recurrence over runs of consecutive windows: (L, R, 3H) time-major projected
+        frames, L = run_length + window − 1 → (run_length, R, H) last states; window j of run r
+        covers frames j … j + window − 1.
+
+        Step t reads the contiguous slice ``frame_proj[t : t + run_length]``, so no window is
+        copied out and the backward pass adds each step's gradient into that slice.
+        """
+        dtype = self.dtype or frame_proj.dtype
+        u = self.recurrent_kernel.astype(dtype)
+        parts = _gate_parts(frame_proj.astype(dtype))
+        gate = self.gate
+
+        def step(carry, t):
+            u_zr, u_h, h = carry
+            x = tuple(jax.lax.dynamic_slice_in_dim(p, t, run_length, axis=0) for p in parts)
+            return (u_zr, u_h, _gru_step(u_zr, u_h, h, x, gate)), None
+
+        h0 = jnp.zeros((run_length,) + frame_proj.shape[1:-1] + (self.features,), dtype)
+        (_, _, h_last), _ = jax.lax.scan(step, (*_kernel_blocks(u), h0), jnp.arange(window))
+        return h_last
+
     def __call__(self, x: Array) -> Array:
         """Sequence (B, T, D) → last state (B, H)."""
         return self.recur(self.project(x))
@@ -258,15 +281,18 @@ class SpeechEncoder(nn.Module):
         )
         return jax.lax.select(jnp.swapaxes(mask, 0, 1), x / keep, jnp.zeros_like(x))
 
-    def _project(self, x: Array, train: bool, time_major: bool = False) -> Array:
-        """Per-frame stack and GRU input projection: (…, D) → (…, 3H)."""
+    def _project(
+        self, x: Array, train: bool, time_major: bool = False, mask: Array | None = None
+    ) -> Array:
+        """Per-frame stack and GRU input projection: (…, D) → (…, 3H); training BatchNorm
+        statistics over the frames where ``mask`` (broadcastable to x; None: all)."""
         for dense, bn in zip(self.frame_dense, self.frame_bn):
-            x = bn(dense(x), use_running_average=not train)
+            x = bn(dense(x), use_running_average=not train, mask=mask)
             x = self._dropout(nn.relu(x), train, time_major)
         return self.gru.project(x)
 
-    def _head(self, h: Array, train: bool) -> Array:
-        h = self.head_bn(h, use_running_average=not train)
+    def _head(self, h: Array, train: bool, mask: Array | None = None) -> Array:
+        h = self.head_bn(h, use_running_average=not train, mask=mask)
         h = self.drop(nn.relu(h), deterministic=not train)
         return self.out(h)
 
@@ -285,6 +311,29 @@ class SpeechEncoder(nn.Module):
         """Inference outputs of the windows ``frame_proj[s : s + window]``, s in ``starts``:
         (T, 3H) frame projections, (B,) starts → (B, out_dim) (see ``KerasGRU.recur_windows``)."""
         return self._head(self.gru.recur_windows(frame_proj, starts, window), train=False)
+
+    def runs(
+        self,
+        frames: Array,
+        run_length: int,
+        train: bool,
+        frame_mask: Array | None = None,
+        window_mask: Array | None = None,
+    ) -> Array:
+        """Outputs of runs of consecutive windows from their distinct frames: (R, L, D) frames,
+        L = run_length + window − 1 → (R, run_length, out_dim); window j of run r covers
+        ``frames[r, j : j + window]`` (training with ``speech.batching = "runs"``).
+
+        The per-frame stack and the GRU input projection run once per frame: in training its
+        BatchNorm statistics are over the frames where ``frame_mask`` (R, L), and each frame gets
+        one dropout mask, shared by every window that reads it. The recurrence and the head run
+        per window, the head's statistics over the windows where ``window_mask`` (R, run_length).
+        Time-major inside, like ``__call__``.
+        """
+        time_major_mask = lambda m: None if m is None else jnp.swapaxes(m, 0, 1)[..., None]
+        proj = self._project(jnp.swapaxes(frames, 0, 1), train, mask=time_major_mask(frame_mask))
+        h = self.gru.recur_runs(proj, run_length, frames.shape[1] - run_length + 1)
+        return jnp.swapaxes(self._head(h, train, mask=time_major_mask(window_mask)), 0, 1)
 
     def __call__(self, x: Array, train: bool) -> Array:
         """Context windows (B, 61, D) → outputs (B, out_dim).
