@@ -1,10 +1,16 @@
-"""PyTorch peer of ``models.SpeechEncoder`` for benchmarks (needs the optional [bench] extra).
+"""PyTorch peers of ``models.SpeechEncoder`` for the training benchmark (the [bench] extra).
 
-Same maths: 3 × [Linear → BatchNorm1d over batch × time → ReLU → Dropout], a hand-written Keras GRU
-(``reset_after=False``; ``torch.nn.GRU`` is ``reset_after=True``) with the input projection as one
-matmul before the loop, then BatchNorm → ReLU → Dropout → Linear. Same init: xavier-uniform
-kernels, orthogonal recurrent kernel, zero biases. BatchNorm momentum 0.01 is torch's convention
-for Keras' 0.99 (torch keeps an unbiased running variance; flax keeps the biased one).
+Two networks of the same layer sizes: 3 × [Linear → BatchNorm1d over batch × time → ReLU →
+Dropout], a GRU whose last state goes through BatchNorm → ReLU → Dropout → Linear.
+
+- :class:`StockSpeechEncoder` is what a PyTorch user writes: stock modules with their default
+  init, ``torch.nn.GRU`` (one fused kernel; its gates are ``reset_after=True`` maths, a user's
+  pick). The headline comparison.
+- :class:`KerasMathsSpeechEncoder` has gesture-jax's maths exactly: a hand-written Keras GRU
+  (``reset_after=False``) stepped in Python with the input projection as one matmul before the
+  loop, the same init (xavier-uniform kernels, orthogonal recurrent kernel, zero biases, no bias
+  before BatchNorm); :func:`load_from_flax` copies a flax model into it. BatchNorm momentum 0.01 is
+  torch's convention for Keras' 0.99 (torch keeps an unbiased running variance; flax the biased).
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ def _gate(gate: str):
     raise ValueError(f"unknown GRU gate {gate!r} (valid: sigmoid, hard_sigmoid)")
 
 
-class TorchSpeechEncoder(nn.Module):
+class KerasMathsSpeechEncoder(nn.Module):
     """Speech network (B, T, in_dim) → (B, out_dim), identical in maths to ``SpeechEncoder``."""
 
     def __init__(
@@ -76,12 +82,35 @@ class TorchSpeechEncoder(nn.Module):
         return self.out(h)
 
 
+class StockSpeechEncoder(nn.Module):
+    """The same layer sizes in stock PyTorch modules (default init), ``nn.GRU`` for the GRU."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.frame_dense = nn.ModuleList(nn.Linear(d, hidden) for d in (in_dim, hidden, hidden))
+        self.frame_bn = nn.ModuleList(nn.BatchNorm1d(hidden) for _ in range(3))
+        self.gru = nn.GRU(hidden, hidden, batch_first=True)
+        self.head_bn = nn.BatchNorm1d(hidden)
+        self.out = nn.Linear(hidden, out_dim)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, t, _ = x.shape
+        for dense, bn in zip(self.frame_dense, self.frame_bn):
+            x = self.drop(torch.relu(bn(dense(x).flatten(0, 1)).view(b, t, -1)))
+        _, h = self.gru(x)
+        return self.out(self.drop(torch.relu(self.head_bn(h[-1]))))
+
+
+PEERS = {"stock_torch": StockSpeechEncoder, "keras_maths_torch": KerasMathsSpeechEncoder}
+
+
 def _tensor(a) -> torch.Tensor:
     return torch.from_numpy(np.array(a, dtype=np.float32))
 
 
 @torch.no_grad()
-def load_from_flax(torch_model: TorchSpeechEncoder, flax_variables) -> TorchSpeechEncoder:
+def load_from_flax(torch_model: KerasMathsSpeechEncoder, flax_variables) -> KerasMathsSpeechEncoder:
     """Copy a flax ``SpeechEncoder``'s params and batch stats into ``torch_model``; return it."""
     params, stats = flax_variables["params"], flax_variables["batch_stats"]
 

@@ -1,6 +1,7 @@
-"""Benchmarks run end to end (quick sizes) and report every figure; seeds shard over devices.
+"""Benchmarks run end to end (quick sizes) and report every figure; the PyTorch peers are the
+networks they claim to be; seeds shard over devices.
 
-Speed targets are measured by ``gesture-jax bench``, never asserted here.
+Speed targets are measured by ``python -m benchmarks``, never asserted here.
 """
 
 from __future__ import annotations
@@ -18,17 +19,20 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks import suite, training
+from gesture_jax import models, stages
+
 REPO = Path(__file__).resolve().parents[1]
+D, H, OUT, B = 5, 6, 3, 4
+X = (np.random.default_rng(0).normal(size=(B, training.WINDOW, D)) * 2.0 + 0.5).astype(np.float32)
 
 
 def test_quick_bench_reports_every_figure(tmp_path):
     pytest.importorskip("torch")
-    from gesture_jax import bench
-
     out = tmp_path / "bench.json"
-    result = bench.main(quick=True, out=str(out))
+    result = suite.main(quick=True, out=str(out))
     assert json.loads(out.read_text()) == json.loads(json.dumps(result, default=float))
-    positive = [k for k in bench.REQUIRED if k != "sharing_max_abs_diff"]
+    positive = [k for k in suite.REQUIRED if k != "sharing_max_abs_diff"]
     positive += [f"feature_speed_{kind}" for kind in ("mfcc", "pros", "spectro", "mfcc_pros")]
     positive += [
         "corpus_prepare_s",
@@ -37,6 +41,8 @@ def test_quick_bench_reports_every_figure(tmp_path):
         "seeds_sequential_samples_per_s",
         "flops_fraction_matmul_bound",
         "matmul_bound_step_s",
+        "stock_torch_train_samples_per_s_1thread",
+        "train_ratio_vs_best_stock_torch",
     ]
     for key in positive:
         value = result[key]
@@ -53,26 +59,22 @@ def test_quick_bench_reports_every_figure(tmp_path):
     m = result["machine"]
     for key in ("cpu", "cores", "memory_gb", "jax", "torch", "device", "backend", "load_avg_start"):
         assert m[key], key
-    assert set(result["targets_met"]) == set(bench.TARGETS)
+    assert set(result["targets_met"]) == set(suite.TARGETS)
 
 
 def test_listed_matmuls_are_the_counted_flops():
-    from gesture_jax import bench
-
     for b, h, d, o in ((2048, 256, 26, 325), (3, 5, 7, 2)):
         listed = sum(
-            count * 2 * m * k * n for _, count, (m, k, n), _ in bench.speech_matmuls(b, h, d, o)
+            count * 2 * m * k * n for _, count, (m, k, n), _ in training.speech_matmuls(b, h, d, o)
         )
-        assert listed == b * bench.speech_flops(h, d, o)[1]
+        assert listed == b * training.speech_flops(h, d, o)[1]
 
 
 def test_speech_flops_count_matches_xla_for_a_forward_pass():
     """The analytic FLOP count (flops_fraction's numerator) agrees with XLA's for the forward."""
-    from gesture_jax import bench, models
-
     h, d, out, b = 8, 5, 3, 4
     model = models.SpeechEncoder(out, hidden=h)
-    x = jnp.zeros((b, bench.WINDOW, d))
+    x = jnp.zeros((b, training.WINDOW, d))
     variables = model.init(jax.random.key(0), x, train=False)
     # the recurrence's matmuls sit in a scan body, counted once by XLA: add the other 60 steps
     compiled = jax.jit(lambda v, x: model.apply(v, x, train=False)).lower(variables, x).compile()
@@ -80,63 +82,104 @@ def test_speech_flops_count_matches_xla_for_a_forward_pass():
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     if not cost or "flops" not in cost:
         pytest.skip("no XLA cost analysis on this backend")
-    forward, train = bench.speech_flops(h, d, out)
-    matmul_xla = cost["flops"] + (bench.WINDOW - 1) * 2 * b * (h * 2 * h + h * h)
+    forward, train = training.speech_flops(h, d, out)
+    matmul_xla = cost["flops"] + (training.WINDOW - 1) * 2 * b * (h * 2 * h + h * h)
     assert train > 2.9 * forward
     # XLA also counts elementwise flops (BatchNorm, gates); matmuls dominate
     assert 0.9 * b * forward <= matmul_xla <= 1.6 * b * forward, (matmul_xla, b * forward)
 
 
-def test_unrolled_threefry_gives_the_same_bits():
-    """The CPU lowering swap (models.UNROLLED_THREEFRY) changes speed only, never random bits."""
-    import functools
+@pytest.fixture(scope="module")
+def flax_variables():
+    """A tiny SpeechEncoder with random BatchNorm affine parameters and running statistics."""
+    rng = np.random.default_rng(3)
+    variables = models.SpeechEncoder(OUT, hidden=H).init(jax.random.key(0), X, train=False)
+    random = lambda low, high: lambda a: rng.uniform(low, high, a.shape).astype(np.float32)
+    params = dict(variables["params"])
+    for name in variables["batch_stats"]:
+        params[name] = jax.tree_util.tree_map(random(0.5, 1.5), params[name])
+    stats = jax.tree_util.tree_map(random(0.5, 2.0), variables["batch_stats"])
+    return {"params": params, "batch_stats": stats}
 
-    from gesture_jax import models
 
-    if not models.UNROLLED_THREEFRY:
-        pytest.skip("this JAX keeps its own threefry lowering")
-    from jax._src.interpreters import mlir
+@pytest.mark.parametrize("gate", models.GATES)
+def test_keras_maths_peer_matches_flax(flax_variables, gate):
+    torch = pytest.importorskip("torch")
+    from benchmarks import torch_peers
 
-    try:
-        from jax._src.random import threefry2x32 as impl
-    except ImportError:
-        from jax._src import prng as impl
-
-    def draw():
-        key = jax.random.key(7)
-        bits = jax.jit(lambda k: jax.random.bits(k, (3, 61, 17)))(key)
-        mask = jax.jit(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), 0.9, (5, 61, 8)))(
-            key
-        )
-        return np.asarray(bits), np.asarray(mask)
-
-    fast = draw()
-    rolled = mlir.lower_fun(
-        functools.partial(impl._threefry2x32_lowering, use_rolled_loops=True), multiple_results=True
+    model = models.SpeechEncoder(OUT, hidden=H, gate=gate, dropout=0.0)
+    peer = torch_peers.load_from_flax(
+        torch_peers.KerasMathsSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate),
+        flax_variables,
     )
-    mlir.register_lowering(impl.threefry2x32_p, rolled, platform="cpu")
-    try:
-        slow = draw()
-    finally:
-        assert models._unrolled_threefry_on_cpu()
-    for a, b in zip(fast, slow):
-        np.testing.assert_array_equal(a, b)
+    with torch.no_grad():
+        peer.eval()
+        np.testing.assert_allclose(
+            peer(torch.from_numpy(X)).numpy(),
+            model.apply(flax_variables, X, train=False),
+            atol=1e-4,
+        )
+        peer.train()  # batch statistics over batch × time in both
+        want, _ = model.apply(flax_variables, X, train=True, mutable=["batch_stats"])
+        np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(), want, atol=1e-4)
+
+
+def test_keras_maths_peer_init_scheme():
+    torch = pytest.importorskip("torch")
+    from benchmarks import torch_peers
+
+    torch.manual_seed(0)
+    peer = torch_peers.KerasMathsSpeechEncoder(D, OUT, hidden=H)
+    u = peer.recurrent_kernel.detach().numpy()
+    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)
+    w = peer.gru_input.weight.detach().numpy()
+    assert np.abs(w).max() <= np.sqrt(6.0 / (H + 3 * H))
+    assert all(m.bias is None for m in peer.frame_dense)  # no bias before BatchNorm
+    assert float(peer.out.bias.detach().abs().max()) == 0.0
+
+
+@pytest.mark.parametrize("name", ["stock_torch", "keras_maths_torch"])
+def test_torch_peers_have_the_flax_matmul_shapes(flax_variables, name):
+    """Every peer multiplies by the same weight matrices as SpeechEncoder: the same FLOPs."""
+    pytest.importorskip("torch")
+    from benchmarks import torch_peers
+
+    peer = torch_peers.PEERS[name](D, OUT, hidden=H)
+    # as sorted dims: torch keeps (out, in), nn.GRU stacks its gates' blocks as (3·H, H)
+    matrices = lambda arrays: sorted(tuple(sorted(a.shape)) for a in arrays if a.ndim == 2)
+    assert matrices(peer.parameters()) == matrices(jax.tree_util.tree_leaves(flax_variables))
+
+
+def test_stock_peer_uses_torch_gru_and_trains():
+    """The stock network: nn.GRU's last state, (B, out) outputs, and Adam steps lower the loss."""
+    torch = pytest.importorskip("torch")
+    from benchmarks import torch_peers
+
+    size = dict(suite.QUICK, batch=16, steps=1, hidden=H, out_dim=OUT, feature_dim=D)
+    data = training.random_speech_data(16, 1, D, OUT)
+    trainer = training.TorchSpeechTrainer(size, data, "stock_torch")
+    assert isinstance(trainer.model.gru, torch.nn.GRU) and trainer.model.gru.batch_first
+    with torch.no_grad():
+        trainer.model.eval()
+        assert trainer.model(torch.from_numpy(X)).shape == (B, OUT)
+    trainer.model.train()
+    idx = torch.arange(16)
+    losses = [trainer.step(idx) for _ in range(30)]
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert set(torch_peers.PEERS) == {"stock_torch", "keras_maths_torch"}
 
 
 def test_seed_groups_give_the_same_training():
     """make_runner's seed strategies (all vmapped, one at a time, groups of 2) agree."""
-    from gesture_jax import bench, train
-
-    size = dict(bench.QUICK, batch=8, hidden=8, out_dim=4)
+    size = dict(suite.QUICK, batch=8, hidden=8, out_dim=4)
     n, seeds = 24, 3
-    keys = train.seed_keys(bench._speech_config(size, seeds))
-    data = bench._random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
-    stage = train.speech_stage(
-        bench._speech_config(size, seeds), size["out_dim"], n, 1, bench.WINDOW, True
-    )
+    config = training.speech_config(size, seeds)
+    keys = stages.seed_keys(config)
+    data = training.random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
+    stage = stages.speech_stage(config, size["out_dim"], n, 1, per_seed_targets=True)
     results = {}
     for group in ("all", 1, 2):
-        init, run = train.make_runner(stage, seed_group=group)
+        init, run = stages.make_runner(stage, seed_group=group)
         results[group] = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
     for group in (1, 2):
         for a, b in zip(
@@ -144,26 +187,27 @@ def test_seed_groups_give_the_same_training():
         ):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError):
-        train.make_runner(stage, seed_group=0)
+        stages.make_runner(stage, seed_group=0)
 
 
 _MULTI_DEVICE = textwrap.dedent("""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np
-    from gesture_jax import bench, sharding, train
+    from benchmarks import suite, training
+    from gesture_jax import sharding, stages, train
     assert len(jax.devices()) == 4, jax.devices()
-    size = dict(bench.QUICK, batch=8, hidden=8, out_dim=4)
+    size = dict(suite.QUICK, batch=8, hidden=8, out_dim=4)
     n = 24
     report = {}
     for seeds, group in ((4, "all"), (6, "auto")):
-        cfg = bench._speech_config(size, seeds)
-        keys = train.seed_keys(cfg)
-        data = bench._random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
-        stage = train.speech_stage(cfg, size["out_dim"], n, 1, bench.WINDOW, True)
-        init, run = train.make_runner(stage, seed_group=group)
+        cfg = training.speech_config(size, seeds)
+        keys = stages.seed_keys(cfg)
+        data = training.random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
+        stage = stages.speech_stage(cfg, size["out_dim"], n, 1, per_seed_targets=True)
+        init, run = stages.make_runner(stage, seed_group=group)
         one = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
         mesh = sharding.seed_mesh(seeds)
-        init_m, run_m = train.make_runner(stage, seed_group=group, mesh=mesh)
+        init_m, run_m = stages.make_runner(stage, seed_group=group, mesh=mesh)
         states, sharded_data = sharding.shard_seeds(init_m(keys, data), data, stage.data_axes, mesh)
         many = run_m(states, sharded_data, jnp.asarray(1, jnp.int32))
         many = run_m(many, sharded_data, jnp.asarray(1, jnp.int32))
@@ -174,20 +218,24 @@ _MULTI_DEVICE = textwrap.dedent("""
             d = np.abs(a - b)[np.isfinite(a)]
             diff = max(diff, float(d.max()) if d.size else 0.0)
         kernel = many.params["out"]["kernel"]
-        report[f"{seeds}-{group}"] = {"diff": diff, "same_nans": same_nans, "mesh": int(mesh.devices.size),
-                                      "devices": len(kernel.sharding.device_set),
-                                      "shard_rows": int(kernel.addressable_shards[0].data.shape[0])}
+        report[f"{seeds}-{group}"] = {
+            "diff": diff, "same_nans": same_nans, "mesh": int(mesh.devices.size),
+            "devices": len(kernel.sharding.device_set),
+            "shard_rows": int(kernel.addressable_shards[0].data.shape[0]),
+        }
     # seeds that do not split evenly (1; 5 on 4 devices): train_stage splits each batch instead
     for seeds in (1, 5):
-        cfg = bench._speech_config(size, seeds)
-        keys = train.seed_keys(cfg)
-        data = bench._random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
-        stage = train.speech_stage(cfg, size["out_dim"], n, 1, bench.WINDOW, True)
-        init, run = train.make_runner(stage)
+        cfg = training.speech_config(size, seeds)
+        keys = stages.seed_keys(cfg)
+        data = training.random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
+        stage = stages.speech_stage(cfg, size["out_dim"], n, 1, per_seed_targets=True)
+        init, run = stages.make_runner(stage)
         one = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
-        many = train.train_stage(stage, data, keys, checkpoint_every=1, stop_after_epochs=2, progress=False)
+        many = train.train_stage(
+            stage, data, keys, checkpoint_every=1, stop_after_epochs=2, progress=False
+        )
         mesh = sharding.batch_mesh(stage.batch_size)
-        init_b, run_b = train.make_runner(stage, batch_mesh=mesh)
+        init_b, run_b = stages.make_runner(stage, batch_mesh=mesh)
         states, placed = sharding.replicate((init_b(keys, data), data), mesh)
         hlo = run_b.lower(states, placed, jnp.asarray(1, jnp.int32)).compile().as_text()
         diff = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
@@ -214,7 +262,8 @@ def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results()
         cwd=REPO,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT ")][-1][7:])
+    lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    report = json.loads(lines[-1][len("RESULT ") :])
     assert report["4-all"]["mesh"] == 4 and report["4-all"]["devices"] == 4
     assert report["4-all"]["shard_rows"] == 1
     assert report["6-auto"]["mesh"] == 3 and report["6-auto"]["devices"] == 3

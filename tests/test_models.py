@@ -298,34 +298,37 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
     )
 
 
-@pytest.mark.parametrize("gate", models.GATES)
-def test_torch_peer_matches_flax(variables, gate):
-    torch = pytest.importorskip("torch")
-    from gesture_jax import torch_peer
+_DRAW = """
+import json, sys
+import jax
+import numpy as np
 
-    model = models.SpeechEncoder(OUT, hidden=H, gate=gate, dropout=0.0)
-    peer = torch_peer.load_from_flax(
-        torch_peer.TorchSpeechEncoder(D, OUT, hidden=H, dropout=0.0, gate=gate), variables
+def draw():
+    key = jax.random.key(7)
+    bits = jax.jit(lambda k: jax.random.bits(k, (3, 61, 17)))
+    mask = jax.jit(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), 0.9, (5, 61, 8)))
+    values = [np.asarray(bits(key)).tolist(), np.asarray(mask(key)).astype(int).tolist()]
+    return values, bits.lower(key).as_text()
+
+before, before_hlo = draw()  # JAX's own threefry lowering
+from gesture_jax import models
+after, after_hlo = draw()
+print(json.dumps({"swapped": models.UNROLLED_THREEFRY, "same": before == after,
+                  "lowering_changed": before_hlo != after_hlo}))
+"""
+
+
+def test_importing_models_changes_no_random_bits():
+    """The CPU threefry lowering models installs (UNROLLED_THREEFRY) changes speed, never bits."""
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [sys.executable, "-c", _DRAW], capture_output=True, text=True, timeout=300
     )
-    with torch.no_grad():
-        peer.eval()
-        np.testing.assert_allclose(
-            peer(torch.from_numpy(X)).numpy(), model.apply(variables, X, train=False), atol=1e-4
-        )
-        peer.train()  # batch statistics over batch × time in both
-        want, _ = model.apply(variables, X, train=True, mutable=["batch_stats"])
-        np.testing.assert_allclose(peer(torch.from_numpy(X)).numpy(), want, atol=1e-4)
-
-
-def test_torch_peer_init_scheme():
-    torch = pytest.importorskip("torch")
-    from gesture_jax import torch_peer
-
-    torch.manual_seed(0)
-    peer = torch_peer.TorchSpeechEncoder(D, OUT, hidden=H)
-    u = peer.recurrent_kernel.detach().numpy()
-    np.testing.assert_allclose(u @ u.T, np.eye(H), atol=1e-5)
-    w = peer.gru_input.weight.detach().numpy()
-    assert np.abs(w).max() <= np.sqrt(6.0 / (H + 3 * H))
-    assert all(m.bias is None for m in peer.frame_dense)  # no bias before BatchNorm
-    assert float(peer.out.bias.detach().abs().max()) == 0.0
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout.splitlines()[-1])
+    if not report["swapped"]:
+        pytest.skip("this JAX keeps its own threefry lowering")
+    assert report["lowering_changed"] and report["same"]
