@@ -90,12 +90,6 @@ def _cmd_demo(args) -> None:
     demo.run(args.workdir, utterances=args.utterances, seeds=args.seeds)
 
 
-def _cmd_bench(args) -> None:
-    from gesture_jax import bench
-
-    bench.main(quick=args.quick, out=args.out)
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="gesture-jax", description="Speech-driven 3D gesture generation.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -173,11 +167,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--utterances", type=int, default=None)
     p.add_argument("--seeds", type=int, default=None)
     p.set_defaults(func=_cmd_demo)
-
-    p = sub.add_parser("bench", help="performance benchmarks → JSON")
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--out", default=None)
-    p.set_defaults(func=_cmd_bench)
     return parser
 
 
