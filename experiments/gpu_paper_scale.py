@@ -12,7 +12,7 @@ development data), or with ``--synthetic`` a synthetic corpus of the same length
 prepared first (CPU minutes; its preparation time is reported too).
 
 It needs a GPU that JAX sees; without one it says so and exits 0 (the CPU numbers are in
-``gesture-jax bench``).
+``python -m benchmarks``).
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
         print(
             f"gpu_paper_scale: no GPU visible to JAX (backend: {jax.default_backend()}, devices: "
             f"{[str(d) for d in jax.devices()]}); run this on a GPU machine with a CUDA jaxlib. "
-            "CPU measurements: gesture-jax bench."
+            "CPU measurements: python -m benchmarks."
         )
         return 0
 
