@@ -89,6 +89,14 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
         "static_mean_pose": metrics.evaluate_static(gts, mean_pose),
         "ground_truth": metrics.evaluate_motion(gts, fps),
     }
+    static_ape = report["static_mean_pose"]["ape"]
+    if mean["ape"] > static_ape:
+        warnings.warn(
+            f"{work.root}: test APE {mean['ape']:.2f} cm is worse than the static mean pose's "
+            f"{static_ape:.2f} cm: too little training speech or too few optimiser steps for "
+            "this config (see experiments/FINDINGS.md, the learning curve)",
+            stacklevel=2,
+        )
     width = float(config.eval.histogram_width)
     groups = metrics.joint_groups(run.skeleton.joint_names)
     groups = {g: groups[g] for g in GROUPS}
@@ -227,14 +235,14 @@ def write_viewer(
     tracks = [
         viewer.Track(f"ground truth: {label}", truth, clip.parents, clip.fps, clip.joint_names)
     ]
-    runs = [(work.root, run)] + [(Path(w), load_trained(w)) for w in compare]
+    runs = [(workdir, run)] + [(w, load_trained(w)) for w in compare]
     for path, other in runs:
         if other is not run and label not in {p.label for p in _test_pairs(other.config)}:
             warnings.warn(f"{path}: {label} is not in this run's test split", stacklevel=2)
         skeleton = other.skeleton
         tracks.append(
             viewer.Track(
-                f"{other.config.model} ({other.config.data.features}, seed 0): {path.name}",
+                f"{other.config.model} ({other.config.data.features}, seed 0): {path}",
                 Generator(other)(signal, sr),
                 skeleton.parents,
                 float(audio.FPS),
