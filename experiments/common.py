@@ -224,7 +224,7 @@ class Run:
 
 
 def config_hash(config) -> str:
-    resolved = json.loads(config.to_json(sort_keys=True))
+    resolved = config_lib.comparable(json.loads(config.to_json(sort_keys=True)))
     return hashlib.sha1(json.dumps(resolved, sort_keys=True).encode()).hexdigest()[:8]
 
 
@@ -239,8 +239,15 @@ def run_name(config) -> str:
 class Experiment:
     """Configs, runs (train + evaluate, reused when finished) and outputs under one ``--out``."""
 
-    def __init__(self, tag: str, args: argparse.Namespace, overrides: dict[str, str]):
+    def __init__(
+        self,
+        tag: str,
+        args: argparse.Namespace,
+        overrides: dict[str, str],
+        variant: str | None = None,
+    ):
         self.tag = tag
+        self.variant = variant  # the base config variant of full mode (default: the feature kind)
         self.out = Path(args.out).absolute()
         self.quick = bool(args.quick)
         self.layout = args.layout
@@ -278,7 +285,7 @@ class Experiment:
     def config(self, model: str, features: str, code_size: int | None = None):
         """The resolved config of one run: base → data → seeds → --config overrides → this run's
         settings."""
-        config = config_lib.get_config(model, "smoke" if self.quick else features)
+        config = config_lib.get_config(model, "smoke" if self.quick else self.variant or features)
         config.data.root = str(self.data)
         config.data.layout = self.layout
         if self.seeds is not None:

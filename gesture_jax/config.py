@@ -29,10 +29,16 @@ FEATURE_KINDS = (
     "mfcc_spectro",
     "mfcc_spectro_pros",
 )
-VARIANTS = FEATURE_KINDS + ("iva19_code", "smoke")
+VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "smoke")
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
 BATCHINGS = ("windows", "runs")
+
+# paper_cpu's speech schedule: optimiser steps per run, batch size, and the epochs that give those
+# steps on 5 minutes of training speech (6,000 frames at 20 fps).
+PAPER_CPU_BATCH = 32
+PAPER_CPU_STEPS = 500
+PAPER_CPU_EPOCHS = round(PAPER_CPU_STEPS * PAPER_CPU_BATCH / 6000)
 # Fields added after work directories were first recorded, with the value a config recorded
 # without them means: such configs load with these values, and at these values the fields are
 # left out of comparisons and hashes (:func:`comparable`), so earlier work directories resume and
@@ -43,8 +49,9 @@ ADDED_FIELDS = {"speech.batching": "windows", "speech.run_length": 64}
 def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections.ConfigDict:
     """The paper's configuration for ``model`` ("proposed" or "baseline"), adjusted by ``variant``.
 
-    Variants: a feature kind (mfcc, pros, spectro, ...), ``iva19_code`` (the authors' code values)
-    or ``smoke`` (tiny sizes for tests and the CPU demo).
+    Variants: a feature kind (mfcc, pros, spectro, ...), ``iva19_code`` (the authors' code values),
+    ``paper_cpu`` (the paper's model and losses with a CPU-sized schedule) or ``smoke`` (tiny
+    sizes for tests and the CPU demo).
     """
     if model not in MODELS:
         raise ConfigError(None, f"unknown model {model!r} (valid: {', '.join(MODELS)})")
@@ -126,6 +133,16 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.dae.loss_units = "denormalized"  # code
         c.dae.weight_decay = 0.5  # code
         c.dae.learning_rate = 1e-4  # code
+    elif variant == "paper_cpu":
+        # The paper's architecture, losses, windows (61 frames), code size 325, hidden 256,
+        # dropout 0.1, DAE schedule (20 epochs, batch 128, noise 0.05·std) and the raw-cm baseline
+        # target; MFCC input. Only these differ from the paper, because one paper-size SpeechE
+        # run (≈ 12,000 steps at batch 2048) is GPU work and the CPU budget is 2 cores:
+        c.seeds = 3  # paper: 5 re-trainings
+        c.checkpoint_every = 1  # epochs are few and long: checkpoint (resume point) every epoch
+        c.speech.batch_size = PAPER_CPU_BATCH  # paper: 2048 (small batches: more steps per sample)
+        c.speech.epochs = PAPER_CPU_EPOCHS  # paper: 120; this is PAPER_CPU_STEPS steps on 5 min
+        # of speech (the learning curve rescales epochs so every corpus size gets that many steps)
     elif variant == "smoke":  # CPU-minutes sizes for tests and the demo (not the paper's)
         c.seeds = 3
         c.checkpoint_every = 5
