@@ -39,7 +39,7 @@ from common import pm  # noqa: E402
 from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax.fileio import write_json, write_text  # noqa: E402
 
-PARTS = ("curve", "real", "normalized", "steps", "iva19", "codes")
+PARTS = ("curve", "normalized", "steps", "real", "iva19", "codes")
 DIAGNOSIS_TRAIN_FRAMES = 6000  # frames of training speech the train-set diagnosis runs on
 SYNTH_UTTERANCES = 310  # ≈ 51 min of 6–14 s utterances: 45 min of nested training sets
 QUICK_SYNTH = dict(utterances=16, min_seconds=3.0, max_seconds=5.0)
@@ -105,15 +105,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--parts",
         default=",".join(PARTS),
-        help="what to run (default all); the order of priority: the two smallest sizes, real, "
-        "normalized, steps, the other sizes, iva19, codes",
+        help="what to run (default all); the order of priority: the smallest size, normalized, "
+        "steps, real, the second size, the other sizes, iva19, codes",
     )
     p.add_argument(
         "--diagnosis-seeds",
         type=int,
         default=1,
-        help="seeds of the single-factor runs (normalized, steps, iva19, codes); the curve and "
-        "the real recording use the config's",
+        help="seeds of the real recording's and the single-factor runs (normalized, steps, "
+        "iva19, codes); the curve uses the config's",
     )
     p.add_argument("--dev-files", type=int, default=8, help="dev files (same at every size)")
     p.add_argument("--test-files", type=int, default=24, help="test files (same at every size)")
@@ -524,18 +524,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         for model in ("proposed", "baseline")
     ]
     if "curve" in parts:
-        for m in sorted(sizes)[:2]:
+        for m in sorted(sizes)[:1]:
             pair(m)
-    if "real" in parts and args.real:
-        real = real_root(Path(args.real).absolute(), curve.out)
-        for model in ("proposed", "baseline"):
-            curve.run(
-                "real recording",
-                f"{model}, {Path(args.real).stem}",
-                model,
-                real,
-                real / "split.json",
-            )
     if "normalized" in parts:
         curve.run(
             "baseline target",
@@ -556,6 +546,20 @@ def main(argv: Sequence[str] | None = None) -> None:
                 steps=curve.steps * args.steps_factor,
                 extra=one,
             )
+    if "real" in parts and args.real:
+        real = real_root(Path(args.real).absolute(), curve.out)
+        for model in ("proposed", "baseline"):
+            curve.run(
+                "real recording",
+                f"{model}, {Path(args.real).stem}",
+                model,
+                real,
+                real / "split.json",
+                extra=one,
+            )
+    if "curve" in parts:
+        for m in sorted(sizes)[1:2]:
+            pair(m)
     if "curve" in parts:
         for m in sorted(sizes)[2:]:
             pair(m)
