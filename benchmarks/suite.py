@@ -12,6 +12,7 @@ from gesture_jax.fileio import write_json
 
 FULL = dict(
     batch=2048,
+    run_length=64,
     steps=2,
     hidden=256,
     out_dim=325,
@@ -34,6 +35,7 @@ FULL = dict(
 )
 QUICK = dict(
     batch=16,
+    run_length=8,
     steps=2,
     hidden=16,
     out_dim=12,
@@ -71,6 +73,9 @@ REQUIRED = (
     "keras_maths_torch_train_samples_per_s",
     "train_ratio_vs_stock_torch",
     "train_ratio_vs_keras_maths_torch",
+    "runs_train_samples_per_s",
+    "runs_speedup",
+    "train_ratio_runs_vs_stock_torch",
     "vmap_ratio",
     "vmap_peak_rss_gb",
     "inference_speed_x_realtime_mfcc",
@@ -81,6 +86,8 @@ REQUIRED = (
 )
 TARGETS = {
     "train_ratio_vs_stock_torch": (">=", 1.3),
+    "runs_speedup": (">=", 2.0),
+    "train_ratio_runs_vs_stock_torch": (">=", 2.0),
     "vmap_ratio": (">=", 1.0),
     "vmap_peak_rss_gb": ("<=", 8.0),
     "inference_speed_x_realtime_mfcc": (">=", 100.0),

@@ -3,10 +3,12 @@
 ``bench_train`` times samples/s of the paper-size SpeechE training epoch (shuffled batches of 2048
 windows of 61 × 26 MFCC frames, 325 outputs, hidden 256, BatchNorm, dropout, Adam, then one
 validation batch): gesture-jax's own stage (``stages.speech_stage`` + ``stages.make_runner``)
-against the same epoch in PyTorch for each network of :mod:`benchmarks.torch_peers`, all in one
-process, alternated, medians. Between the epochs it times a large float32 matmul, so the epoch's
-FLOP/s can be put over the machine's (``flops_fraction``); ``bench_matmul_bound`` times each matmul
-of the step alone at its shape and layout, the ceiling of that fraction on this machine.
+with i.i.d. windows and with runs batching (``speech.batching = "runs"``: runs of ``run_length``
+consecutive windows sharing their per-frame work), against the same epoch in PyTorch for each
+network of :mod:`benchmarks.torch_peers`, all in one process, alternated, medians. Between the
+epochs it times a large float32 matmul, so the epoch's FLOP/s can be put over the machine's
+(``flops_fraction``); ``bench_matmul_bound`` times each matmul of the step alone at its shape and
+layout, the ceiling of that fraction on this machine.
 """
 
 from __future__ import annotations
@@ -80,11 +82,14 @@ def speech_matmuls(
     ]
 
 
-def speech_config(size: dict, seeds: int = 1):
-    """The proposed MFCC config at a benchmark size (batch, hidden, code size) with ``seeds``."""
+def speech_config(size: dict, seeds: int = 1, batching: str = "windows"):
+    """The proposed MFCC config at a benchmark size (batch, hidden, code size, run length) with
+    ``seeds`` and ``batching``."""
     config = config_lib.get_config("proposed", "mfcc")
     config.seeds = seeds
     config.data.context = CONTEXT
+    config.speech.batching = batching
+    config.speech.run_length = size["run_length"]
     config.speech.batch_size = size["batch"]
     config.speech.hidden = size["hidden"]
     config.dae.code_size = size["out_dim"]
@@ -115,16 +120,25 @@ class JaxSpeechTrainer:
 
     _runners: dict = {}  # one compile per shape within a process
 
-    def __init__(self, size: dict, seeds: int = 1, seed_group="auto", keys=None, data=None):
+    def __init__(
+        self,
+        size: dict,
+        seeds: int = 1,
+        seed_group="auto",
+        keys=None,
+        data=None,
+        batching: str = "windows",
+    ):
         self.n = size["batch"] * size["steps"]
-        config = speech_config(size, seeds)
+        config = speech_config(size, seeds, batching)
+        config_lib.validate(config)
         self.data = (
             data
             if data is not None
             else random_speech_data(self.n, seeds, size["feature_dim"], size["out_dim"])
         )
         key = (self.n, size["batch"], size["hidden"], size["out_dim"], size["feature_dim"])
-        key += (seeds, seed_group)
+        key += (size["run_length"], seeds, seed_group, batching)
         if key not in self._runners:
             stage = stages.speech_stage(config, size["out_dim"], self.n, 1, per_seed_targets=True)
             self._runners[key] = stages.make_runner(stage, seed_group=seed_group)
@@ -204,17 +218,20 @@ def torch_peers(size: dict, data: dict) -> dict:
 
 
 def bench_train(size: dict) -> dict:
-    """gesture-jax vs the PyTorch peers' training epochs, alternated in this process; medians."""
+    """gesture-jax (windows, runs) vs the PyTorch peers' training epochs, alternated in this
+    process; medians."""
     jax_trainer = JaxSpeechTrainer(size)
+    runs_trainer = JaxSpeechTrainer(size, data=jax_trainer.data, batching="runs")
     peers = torch_peers(size, jax_trainer.data)
     if size["reps"] > 1:
         for peer in peers.values():
             peer.epoch()  # warm-up (allocator, thread pool); the quick run skips it
-    times = {"jax": [], **{name: [] for name in peers}}
+    times = {"jax": [], "runs": [], **{name: [] for name in peers}}
     peak, matmul = [], matmul_timer(size["matmul"])
     for _ in range(size["reps"]):
         times["jax"].append(jax_trainer.epoch())
         peak += [matmul() for _ in range(size["matmul_reps"])]  # the machine limit, side by side
+        times["runs"].append(runs_trainer.epoch())
         for name, peer in peers.items():
             times[name].append(peer.epoch())
     n = jax_trainer.n
@@ -234,11 +251,20 @@ def bench_train(size: dict) -> dict:
         "flops_fraction": epoch_flops / median(times["jax"]) / median(peak),
         "flops_fraction_matmul_bound": bound["matmul_bound_flop_per_s"] / median(peak),
         **bound,
+        "runs_train_samples_per_s": n / median(times["runs"]),
+        "runs_train_epoch_s": times["runs"],
+        "runs_train_compile_s": runs_trainer.compile_s,
+        "runs_speedup": median(times["jax"]) / median(times["runs"]),
+        "runs_length": size["run_length"],
+        "runs_per_batch": size["batch"] // size["run_length"],
     }
     for name in peers:
         out[f"{name}_train_samples_per_s"] = n / median(times[name])
         out[f"{name}_train_epoch_s"] = times[name]
         out[f"train_ratio_vs_{name}"] = jax_sps / out[f"{name}_train_samples_per_s"]
+        out[f"train_ratio_runs_vs_{name}"] = (
+            out["runs_train_samples_per_s"] / (out[f"{name}_train_samples_per_s"])
+        )
     if "stock_torch" in peers:
         # one OpenMP thread can beat two on a loaded machine (each parallel region waits for the
         # descheduled thread): the headline peer at its better thread setting too
