@@ -87,7 +87,13 @@ class Workdir:
         return False
 
     def save_config(self, config: ml_collections.ConfigDict) -> None:
-        """Record the resolved config (call :meth:`check_config` first: this overwrites)."""
+        """Record the resolved config, refused like :meth:`check_config` when it would replace a
+        different run's."""
+        if not self.check_config(config):
+            self.record_config(config)
+
+    def record_config(self, config: ml_collections.ConfigDict) -> None:
+        """Write ``config.json`` unchecked (for a caller that has just run :meth:`check_config`)."""
         write_json(self.config, json.loads(config.to_json(sort_keys=True)))
 
     def load_config(self) -> ml_collections.ConfigDict:
