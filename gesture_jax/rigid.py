@@ -1,0 +1,347 @@
+"""Rigid motion from global positions: joint rotations fitted by Levenberg–Marquardt in JAX.
+
+Generated positions do not keep the skeleton's bone lengths, so no BVH reproduces them.
+:func:`gesture_jax.kinematics.solve_rotations` places each bone's direction parent first: exact
+for rigid input, but a parent's compromise (one hand rotation for five fingers, a stretched upper
+arm) is passed down the chain. :func:`fit` starts from that solve and minimises, for all frames at
+once, the squared distance of every node (End Sites included) to its target under the skeleton's
+fixed bone lengths, plus a small temporal smoothness term on the joint rotations.
+
+Method. A frame's unknowns are the root translation and, per joint with three rotation channels,
+a rotation increment ω about the joint in the global frame, which moves every node ``n`` below
+joint ``a`` by ``ω × (p_n − p_a)``. The Gauss–Newton matrix ``JᵀJ`` of that parameterisation has
+closed-form 3 × 3 blocks built from the zeroth, first and second moments of the nodes of each
+joint's subtree, so it costs O(joints²) per frame rather than O(nodes · joints²) for a dense
+Jacobian; every frame's damped step is one Cholesky solve, batched over frames. The smoothness
+term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised with the
+neighbouring frames held at the current iterate (block Jacobi), which keeps the frames independent
+within an iteration. A step is kept per frame only if it lowers that frame's objective (the damping
+grows otherwise). Joints with one or two rotation channels keep the analytic solve's angles, and
+position channels below the root are held at the joint's OFFSET, so bone lengths never change.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gesture_jax import kinematics
+from gesture_jax.bvh import Clip
+
+ITERATIONS = 8  # Levenberg–Marquardt iterations
+SMOOTHNESS = 2.0  # λ, cm² per unit of squared Frobenius distance between neighbouring rotations
+_BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse compiled programs
+_FRAMES_PER_SOLVE = 128  # frames whose normal equations are formed and solved together
+_MU_MIN = 1e-2
+_MAX_TURN = 0.3
+
+
+class _Structure(NamedTuple):
+    """The static (hashable) part of a skeleton that the compiled programs depend on."""
+
+    parents: tuple[int, ...]
+    levels: tuple[tuple[int, ...], ...]  # node indices grouped by depth, root first
+    free: tuple[int, ...]  # nodes with three rotation channels: the fitted joints
+    root_axes: tuple[bool, bool, bool]  # which root position channels exist
+
+
+def _structure(skeleton: Clip) -> _Structure:
+    kinematics.positions(skeleton.with_values(skeleton.values[:0]))  # validates the node order
+    parents = tuple(int(p) for p in skeleton.parents)
+    depth = []
+    for p in parents:
+        depth.append(0 if p < 0 else depth[p] + 1)
+    levels = tuple(
+        tuple(i for i, d in enumerate(depth) if d == k) for k in range(max(depth, default=-1) + 1)
+    )
+    free = tuple(
+        i
+        for i, j in enumerate(skeleton.joints)
+        if sorted(c[0] for c in j.channels if c.endswith("rotation")) == ["X", "Y", "Z"]
+    )
+    root = skeleton.joints[0]
+    root_axes = tuple(f"{a}position" in root.channels for a in "XYZ")
+    return _Structure(parents, levels, free, root_axes)
+
+
+def _axis_matrix(axis: str, radians: jax.Array) -> jax.Array:
+    """Rotation matrices (..., 3, 3) about a coordinate axis, as ``kinematics.axis_rotations``."""
+    c, s = jnp.cos(radians), jnp.sin(radians)
+    o, z = jnp.ones_like(c), jnp.zeros_like(c)
+    rows = {
+        "X": ((o, z, z), (z, c, -s), (z, s, c)),
+        "Y": ((c, z, s), (z, o, z), (-s, z, c)),
+        "Z": ((c, -s, z), (s, c, z), (z, z, o)),
+    }[axis]
+    return jnp.stack([jnp.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _chain(
+    structure: _Structure, local: jax.Array, trans: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """Global positions (T, N, 3) and rotations (T, N, 3, 3) from local rotations and translations.
+
+    Positions are accumulated relative to the root and the root's translation is added last, so
+    float32 keeps its precision for skeletons far from the origin.
+    """
+    parents = np.asarray(structure.parents)
+    glob = jnp.zeros_like(local).at[:, 0].set(local[:, 0])
+    rel = jnp.zeros_like(trans)
+    for level in structure.levels[1:]:
+        idx = np.asarray(level)
+        par = parents[idx]
+        pg = glob[:, par]
+        glob = glob.at[:, idx].set(pg @ local[:, idx])
+        rel = rel.at[:, idx].set(rel[:, par] + jnp.einsum("tkij,tkj->tki", pg, trans[:, idx]))
+    return rel + trans[:, :1], glob
+
+
+def forward(skeleton: Clip, values: jax.Array) -> jax.Array:
+    """Global positions (T, N, 3) of every node for channel values (T, C): a differentiable JAX
+    forward kinematics with the conventions of :func:`gesture_jax.kinematics.positions`
+    (root position channels applied)."""
+    values = jnp.asarray(values)
+    n = len(skeleton.joints)
+    rot_col = np.zeros((n, 3), np.int64)  # value column of each joint's k-th rotation channel
+    rot_axis = np.zeros((n, 3, 3))  # its unit axis; zero where the joint has fewer channels
+    pos_col = np.full((n, 3), -1)  # value column replacing each OFFSET component, or -1
+    for j, joint in enumerate(skeleton.joints):
+        k = 0
+        for c, name in enumerate(joint.channels, start=int(skeleton.channel_starts[j])):
+            if name.endswith("rotation"):
+                rot_col[j, k], rot_axis[j, k, "XYZ".index(name[0])] = c, 1.0
+                k += 1
+            else:
+                pos_col[j, "XYZ".index(name[0])] = c
+    offsets = jnp.asarray(skeleton.offsets, values.dtype)
+    return _forward(_structure(skeleton), offsets, rot_col, rot_axis, pos_col, values)
+
+
+@functools.partial(jax.jit, static_argnames="structure")
+def _forward(structure, offsets, rot_col, rot_axis, pos_col, values):
+    angles = jnp.deg2rad(values[:, rot_col])  # (T, N, 3)
+    k = _skew(rot_axis.astype(values.dtype))  # (N, 3, 3, 3)
+    s, c = jnp.sin(angles)[..., None, None], jnp.cos(angles)[..., None, None]
+    axis_rot = jnp.eye(3, dtype=values.dtype) + s * k + (1.0 - c) * (k @ k)  # Rodrigues
+    local = axis_rot[:, :, 0] @ axis_rot[:, :, 1] @ axis_rot[:, :, 2]
+    trans = jnp.where(pos_col >= 0, values[:, jnp.maximum(pos_col, 0)], offsets)
+    return _chain(structure, local, trans)[0]
+
+
+def _exp(v: jax.Array) -> jax.Array:
+    """Rotation matrices exp([v]×) (..., 3, 3) of rotation vectors v (..., 3) (Rodrigues)."""
+    theta = jnp.linalg.norm(v, axis=-1)[..., None, None]
+    small = theta < 1e-4
+    safe = jnp.where(small, 1.0, theta)
+    a = jnp.where(small, 1.0 - theta**2 / 6.0, jnp.sin(safe) / safe)
+    b = jnp.where(small, 0.5 - theta**2 / 24.0, (1.0 - jnp.cos(safe)) / safe**2)
+    k = _skew(v)
+    return jnp.eye(3, dtype=v.dtype) + a * k + b * (k @ k)
+
+
+def _skew(v: jax.Array) -> jax.Array:
+    """Cross-product matrices [v]× (..., 3, 3)."""
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    zero = jnp.zeros_like(x)
+    return jnp.stack(
+        [
+            jnp.stack([zero, -z, y], -1),
+            jnp.stack([z, zero, -x], -1),
+            jnp.stack([-y, x, zero], -1),
+        ],
+        -2,
+    )
+
+
+def _vee_skew(m: jax.Array) -> jax.Array:
+    """The rotation vector part ``vee((M − Mᵀ) / 2)`` (..., 3) of matrices M (..., 3, 3)."""
+    return 0.5 * jnp.stack(
+        [m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]],
+        -1,
+    )
+
+
+def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Subtree membership (A, N) of the fitted joints, their (ancestor, descendant) pairs (K, 2)
+    (each joint with itself included) and where each (a, b) block of JᵀJ is found (A, A) in the
+    list [pair blocks, their transposes, zero]."""
+    n = len(structure.parents)
+    below = np.eye(n, dtype=bool)  # below[a, m]: m is a or a descendant of a
+    for m in range(n):
+        p = structure.parents[m]
+        while p >= 0:
+            below[p, m] = True
+            p = structure.parents[p]
+    free = np.asarray(structure.free)
+    sub = below[np.ix_(free, free)]
+    pairs = np.argwhere(sub)
+    where = np.full(sub.shape, 2 * len(pairs))
+    where[pairs[:, 1], pairs[:, 0]] = len(pairs) + np.arange(len(pairs))
+    where[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
+    return below[free].astype(np.float32), pairs, where
+
+
+def _normal_equations(tables, structure, pos, residual, smooth_h, smooth_g):
+    """Gauss–Newton system (P, P), (P,) of one frame without damping, P = 3 · fitted joints + 3.
+
+    With q_n = p_n − p_b for the nodes n below joint b, the block of b's ancestor (or b itself) a
+    is Σ_n ((q_n + α)·q_n) I − q_n (q_n + α)ᵀ, α = p_b − p_a: b's subtree moments Σ q_n and
+    Σ q_n q_nᵀ (taken about b, which keeps float32 accurate for small subtrees far from the root).
+    Unrelated joints move no node together (zero block); the translation blocks are the node
+    count and [Σ_{n below a} (p_n − p_a)]×.
+    """
+    member, pairs, where = tables
+    free = np.asarray(structure.free)
+    axes = jnp.asarray(structure.root_axes, pos.dtype)
+    pa = pos[free]
+    q = (pos[None, :, :] - pa[:, None, :]) * member[:, :, None]  # (A, N, 3), 0 outside subtrees
+    s1 = q.sum(1)
+    s2 = jnp.einsum("ani,anj->aij", q, q)
+    alpha = pa[pairs[:, 1]] - pa[pairs[:, 0]]
+    d1, d2 = s1[pairs[:, 1]], s2[pairs[:, 1]]
+    scal = jnp.trace(d2, axis1=-2, axis2=-1) + jnp.sum(d1 * alpha, -1)
+    k = scal[:, None, None] * jnp.eye(3, dtype=pos.dtype) - d2 - d1[:, :, None] * alpha[:, None, :]
+    blocks = jnp.concatenate([k, jnp.swapaxes(k, -1, -2), jnp.zeros_like(k[:1])])[where]
+    a = len(free)
+    h_rot = blocks.transpose(0, 2, 1, 3).reshape(3 * a, 3 * a) + jnp.diag(jnp.repeat(smooth_h, 3))
+    h_rt = (_skew(s1) * axes).reshape(3 * a, 3)
+    h_tt = jnp.diag(axes * pos.shape[0])
+    h = jnp.block([[h_rot, h_rt], [h_rt.T, h_tt]])
+    g_rot = jnp.cross(q, residual[None]).sum(1) + smooth_g
+    g = jnp.concatenate([g_rot.reshape(-1), axes * residual.sum(0)])
+    return h, g
+
+
+def _neighbours(local: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Each frame's previous and next local rotations (the frame itself at the ends)."""
+    return jnp.concatenate([local[:1], local[:-1]]), jnp.concatenate([local[1:], local[-1:]])
+
+
+@functools.partial(jax.jit, static_argnames=("structure", "iterations"))
+def _solve(structure, offsets, local, root, target, weights, lam, iterations):
+    """Levenberg–Marquardt from (local (T, N, 3, 3), root (T, 3)) towards target (T, N, 3).
+
+    ``weights`` (T, 2): whether the previous / next frame is a neighbour (0 at the clip's ends
+    and across its padding).
+    """
+    tables = _tables(structure)
+    free = np.asarray(structure.free)
+    axes = jnp.asarray(structure.root_axes, root.dtype)
+    n_par = 3 * len(free) + 3
+    count = weights.sum(1)
+
+    def objective(local, root, prev, nxt):
+        """Per-frame cost: squared node distances + λ Σ_neighbours ‖L − L_s‖² (neighbours fixed)."""
+        trans = jnp.broadcast_to(offsets, target.shape).at[:, 0].set(root)
+        pos, glob = _chain(structure, local, trans)
+        smooth = sum(
+            w[:, None] * jnp.sum((local[:, free] - s[:, free]) ** 2, axis=(-2, -1))
+            for s, w in ((prev, weights[:, 0]), (nxt, weights[:, 1]))
+        )
+        return pos, glob, jnp.sum((pos - target) ** 2, axis=(1, 2)) + (lam * smooth).sum(1)
+
+    def step(pos, glob, tgt, s_vee, n, mu):
+        # halved gradient and Hessian of λ Σ_s ‖L exp([v]×) − L_s‖² at v = 0, with ω = G v
+        sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
+        sm_h = 2.0 * lam * n
+        h, g = _normal_equations(tables, structure, pos, pos - tgt, sm_h, sm_g)
+        damped = h + (mu * jnp.diag(h) + 1e-3)[:, None] * jnp.eye(n_par, dtype=h.dtype)
+        return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
+
+    def body(_, state):
+        local, root, mu = state
+        prev, nxt = _neighbours(local)
+        pos, glob, cost = objective(local, root, prev, nxt)
+        lt = jnp.swapaxes(local[:, free], -1, -2)
+        s_vee = weights[:, 0, None, None] * _vee_skew(lt @ prev[:, free]) + weights[
+            :, 1, None, None
+        ] * _vee_skew(lt @ nxt[:, free])
+        delta = jax.lax.map(
+            lambda a: step(*a), (pos, glob, target, s_vee, count, mu), batch_size=_FRAMES_PER_SOLVE
+        )
+        omega = delta[:, :-3].reshape(-1, len(free), 3)
+        size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
+        omega = omega * jnp.minimum(1.0, _MAX_TURN / jnp.maximum(size, 1e-12))
+        v = jnp.einsum("taji,taj->tai", glob[:, free], omega)  # Gᵀω: the increment in local axes
+        cand_local = local.at[:, free].set(local[:, free] @ _exp(v))
+        cand_root = root + delta[:, -3:] * axes
+        _, _, cand_cost = objective(cand_local, cand_root, prev, nxt)
+        better = cand_cost < cost
+        return (
+            jnp.where(better[:, None, None, None], cand_local, local),
+            jnp.where(better[:, None], cand_root, root),
+            jnp.where(better, jnp.maximum(mu / 3.0, _MU_MIN), mu * 4.0),
+        )
+
+    mu = jnp.full(root.shape[:1], _MU_MIN, root.dtype)
+    local, root, _ = jax.lax.fori_loop(0, iterations, body, (local, root, mu))
+    return local, root
+
+
+def fit(
+    skeleton: Clip,
+    positions: np.ndarray,
+    frame_time: float | None = None,
+    *,
+    iterations: int = ITERATIONS,
+    smoothness: float = SMOOTHNESS,
+) -> Clip:
+    """A clip on ``skeleton`` whose forward kinematics is the rigid motion closest to
+    ``positions`` (T, N, 3): least squares over all nodes, initialised from
+    :func:`gesture_jax.kinematics.solve_rotations`, with temporal smoothness weight
+    ``smoothness`` (0 turns it off)."""
+    init = kinematics.solve_rotations(skeleton, positions, frame_time)
+    structure = _structure(skeleton)
+    t = init.num_frames
+    if t == 0 or not structure.free:
+        return init
+    p = np.asarray(positions, dtype=np.float64)
+    starts = skeleton.channel_starts
+    values = init.values.copy()
+    local = np.broadcast_to(np.eye(3), (t, len(skeleton.joints), 3, 3)).copy()
+    for j, joint in enumerate(skeleton.joints):
+        cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
+        axes = "".join(joint.channels[k][0] for k in cols)
+        local[:, j] = kinematics.euler_matrices(axes, values[:, starts[j] + np.array(cols, int)])
+        if j > 0:  # position channels below the root: held at the OFFSET (fixed bone lengths)
+            for k, c in enumerate(joint.channels):
+                if c.endswith("position"):
+                    values[:, starts[j] + k] = joint.offset["XYZ".index(c[0])]
+    root_joint = skeleton.joints[0]
+    root = np.broadcast_to(root_joint.offset, (t, 3)).copy()
+    for k, c in enumerate(root_joint.channels):
+        if c.endswith("position"):
+            root[:, "XYZ".index(c[0])] = values[:, k]
+    # centre on the first frame's root so float32 keeps sub-micrometre steps far from the origin
+    origin = root[0].copy()
+    padded = -(-t // _BUCKET) * _BUCKET
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
+    weights = np.zeros((padded, 2), np.float32)
+    weights[1:t, 0] = weights[: t - 1, 1] = 1.0
+    new_local, new_root = _solve(
+        structure,
+        jnp.asarray(skeleton.offsets, jnp.float32),
+        jnp.asarray(pad(local)),
+        jnp.asarray(pad(root - origin)),
+        jnp.asarray(pad(p - origin)),
+        jnp.asarray(weights),
+        jnp.full((len(structure.free),), smoothness, jnp.float32),
+        iterations=int(iterations),
+    )
+    new_local = np.asarray(new_local, np.float64)[:t]
+    new_root = np.asarray(new_root, np.float64)[:t] + origin
+    for k, c in enumerate(root_joint.channels):
+        if c.endswith("position"):
+            values[:, k] = new_root[:, "XYZ".index(c[0])]
+    for j in structure.free:
+        joint = skeleton.joints[j]
+        cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
+        axes = "".join(joint.channels[k][0] for k in cols)
+        values[:, starts[j] + np.array(cols)] = kinematics._matrices_to_channels(
+            new_local[:, j], axes
+        )
+    return init.with_values(values)

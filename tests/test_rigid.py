@@ -1,0 +1,151 @@
+"""Rigid fit: JAX forward kinematics against numpy's, fidelity to rigid and non-rigid positions."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gesture_jax import bvh, kinematics, rigid, synthetic
+from gesture_jax.bvh import Clip, Joint
+
+
+def _j(name, parent, offset, channels=(), end=False):
+    return Joint(name, parent, np.asarray(offset, dtype=np.float64), tuple(channels), end)
+
+
+def _mixed_skeleton() -> Clip:
+    """Every channel layout the fit must handle: root XYZ positions + XYZ rotations, ZXY and YZX
+    joints, a 6-channel joint below the root, a joint with one rotation channel, End Sites."""
+    rot = lambda axes: tuple(f"{a}rotation" for a in axes)
+    pos = ("Xposition", "Yposition", "Zposition")
+    joints = (
+        _j("root", -1, [0, 90, 0], pos + rot("XYZ")),
+        _j("spine", 0, [0, 12, 1], rot("ZXY")),
+        _j("neck", 1, [0, 20, 0], pos + rot("YZX")),
+        _j("head", 2, [0, 10, 2], rot("ZXY")),
+        _j("head_End", 3, [0, 12, 0], end=True),
+        _j("arm", 1, [15, 18, 0], rot("ZYX")),
+        _j("elbow", 5, [28, 0, 0], rot("Z")),
+        _j("hand", 6, [25, 0, 0], rot("XZY")),
+        _j("finger", 7, [8, 0, 2], rot("YXZ")),
+        _j("finger_End", 8, [4, 0, 0], end=True),
+        _j("thumb", 7, [3, -1, 4], rot("ZXY")),
+        _j("thumb_End", 10, [3, 0, 1], end=True),
+    )
+    return Clip(joints, 0.05, np.zeros((1, sum(len(j.channels) for j in joints))))
+
+
+def _random_motion(skeleton: Clip, frames: int, seed: int = 0) -> Clip:
+    """Smooth random rotations (±60°) and root motion; other position channels at their OFFSET."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, frames)[:, None]
+    values = np.zeros((frames, skeleton.num_channels))
+    for j, joint in enumerate(skeleton.joints):
+        for k, c in enumerate(joint.channels):
+            col = skeleton.channel_starts[j] + k
+            phase, amp = rng.uniform(0, 6.3), rng.uniform(10, 60)
+            if c.endswith("rotation"):
+                values[:, col] = amp * np.sin(2 * np.pi * t[:, 0] + phase)
+            else:
+                base = joint.offset["XYZ".index(c[0])]
+                values[:, col] = base + (3.0 * np.sin(3 * t[:, 0] + phase) if j == 0 else 0.0)
+    return skeleton.with_values(values)
+
+
+def _stretch(positions: np.ndarray, parents: np.ndarray, seed: int) -> np.ndarray:
+    """Positions whose bones are scaled by 0.85-1.15 (varying over time), plus 0.3 cm noise: what
+    a network's output looks like to a fixed skeleton."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(len(positions))[:, None]
+    scale = rng.uniform(0.85, 1.15, len(parents)) + 0.05 * np.sin(
+        0.2 * t + rng.uniform(0, 6, len(parents))
+    )
+    out = positions.copy()
+    for j in range(1, len(parents)):
+        bone = positions[:, j] - positions[:, parents[j]]
+        out[:, j] = out[:, parents[j]] + scale[:, j, None] * bone
+    return out + rng.normal(0.0, 0.3, out.shape)
+
+
+@pytest.fixture(scope="module")
+def utterance() -> Clip:
+    """Two seconds of the synthetic corpus's motion at 20 fps (64 nodes)."""
+    return synthetic.utterance(np.random.default_rng(4), 2.0, fps=20)[1]
+
+
+def test_forward_equals_numpy_forward_kinematics(utterance):
+    mixed = _random_motion(_mixed_skeleton(), 30)
+    for clip in (utterance, mixed):
+        jax_pos = np.asarray(rigid.forward(clip, jnp.asarray(clip.values, jnp.float32)))
+        assert np.abs(jax_pos - kinematics.positions(clip)).max() < 1e-4  # cm
+
+
+def test_forward_on_real_skeleton(real_data):
+    clip = bvh.read(real_data / "067_Speech_2_x_1_0.bvh")
+    clip = clip.with_values(clip.values[::40])
+    jax_pos = np.asarray(rigid.forward(clip, jnp.asarray(clip.values, jnp.float32)))
+    assert np.abs(jax_pos - kinematics.positions(clip)).max() < 1e-4
+
+
+def test_forward_gradient_matches_finite_differences():
+    clip = _random_motion(_mixed_skeleton(), 1)
+    x0 = clip.values[0]
+    direction = np.random.default_rng(1).normal(size=x0.shape)
+    loss = lambda x: jnp.sum(rigid.forward(clip, x[None]) ** 2)
+    grad = np.asarray(jax.grad(loss)(jnp.asarray(x0, jnp.float32)), np.float64)
+    fk = lambda x: np.sum(kinematics.positions(clip.with_values(x[None])) ** 2)
+    eps = 1e-4
+    numeric = (fk(x0 + eps * direction) - fk(x0 - eps * direction)) / (2 * eps)
+    assert grad @ direction == pytest.approx(numeric, rel=1e-3)
+
+
+def test_fit_keeps_rigid_positions(utterance):
+    """Positions a BVH can express come back (the smoothness term moves them by micrometres)."""
+    target = kinematics.positions(utterance)
+    clip = rigid.fit(utterance, target)
+    distance = np.linalg.norm(kinematics.positions(clip) - target, axis=-1)
+    assert distance.mean() < 0.01 and distance.max() < 0.1
+
+
+def test_fit_beats_analytic_solve_and_file_reproduces_it(utterance, tmp_path):
+    target = _stretch(kinematics.positions(utterance), utterance.parents, seed=2)
+    analytic = kinematics.positions(kinematics.solve_rotations(utterance, target))
+    clip = rigid.fit(utterance, target, 0.05)
+    fitted = kinematics.positions(clip)
+    error = lambda p: np.linalg.norm(p - target, axis=-1)
+    assert error(fitted).mean() * 1.3 < error(analytic).mean()
+    assert np.percentile(error(fitted), 95) < np.percentile(error(analytic), 95)
+    bvh.write(clip, tmp_path / "rigid.bvh")
+    from_file = kinematics.positions(bvh.read(tmp_path / "rigid.bvh"))
+    assert np.abs(from_file - fitted.astype(np.float32)).max() < 1e-3  # cm
+    assert clip.frame_time == 0.05 and clip.joints == utterance.joints
+
+
+def test_fit_holds_bone_lengths_and_partial_joints():
+    """Position channels below the root stay at the OFFSET, a one-channel joint keeps the analytic
+    angle, and every bone keeps its length."""
+    skeleton = _mixed_skeleton()
+    truth = _random_motion(skeleton, 20, seed=3)
+    target = _stretch(kinematics.positions(truth), skeleton.parents, seed=4)
+    clip = rigid.fit(skeleton, target)
+    analytic = kinematics.solve_rotations(skeleton, target)
+    start = skeleton.channel_starts
+    neck, elbow = skeleton.joint_index("neck"), skeleton.joint_index("elbow")
+    np.testing.assert_allclose(clip.values[:, start[neck] : start[neck] + 3], [[0, 20, 0]] * 20)
+    np.testing.assert_allclose(clip.values[:, start[elbow]], analytic.values[:, start[elbow]])
+    pos = kinematics.positions(clip)
+    lengths = np.linalg.norm(pos[:, 1:] - pos[:, skeleton.parents[1:]], axis=-1)
+    bones = np.linalg.norm(skeleton.offsets[1:], axis=-1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(bones, lengths.shape), atol=1e-9)
+    error = lambda p: np.linalg.norm(p - target, axis=-1).mean()
+    assert error(pos) < error(kinematics.positions(analytic))
+
+
+def test_smoothness_term_steadies_rotations(utterance):
+    target = _stretch(kinematics.positions(utterance), utterance.parents, seed=5)
+    roughness = lambda clip: np.abs(np.diff(clip.values[:, 3:], 2, axis=0)).mean()
+    smooth = rigid.fit(utterance, target)
+    free = rigid.fit(utterance, target, smoothness=0.0)
+    assert roughness(smooth) < roughness(free)
