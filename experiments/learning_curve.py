@@ -1,6 +1,6 @@
 """Proposed vs baseline at the paper's architecture (variant ``paper_cpu``, MFCC) against the
 amount of training speech, plus the runs that explain the ordering: more optimiser steps, other
-code sizes, the normalised baseline target, the authors' code values (``iva19_code``) and a real
+code sizes, the normalized baseline target, the authors' code values (``iva19_code``) and a real
 recording.
 
     python experiments/learning_curve.py --out runs/lc --real REAL.wav
@@ -71,6 +71,8 @@ CSV_COLUMNS = (
     "code_mse_train_mean",
     "code_mse_test_mean",
     "code_r2_test_mean",
+    "dev_loss_final_mean",
+    "dev_loss_static_mean",
     "workdir",
 )
 
@@ -192,7 +194,7 @@ def train_frames_estimate(root: Path, split_file: Path) -> int:
 
 
 def _predict(predictor, speech, silence, with_dae: bool) -> np.ndarray:
-    """(S, T, out) raw network outputs: SpeechE codes (``with_dae=False``) or normalised motion."""
+    """(S, T, out) raw network outputs: SpeechE codes (``with_dae=False``) or normalized motion."""
     import jax.numpy as jnp
 
     from gesture_jax import data as data_lib
@@ -289,6 +291,46 @@ def diagnose(work: Path) -> dict:
     return result
 
 
+def dev_reference(work: Path) -> dict:
+    """The speech stage's dev loss after every epoch beside the dev loss of always predicting the
+    mean training target, in the stage's own target space (DAE codes, normalized or raw cm)."""
+    from gesture_jax import data as data_lib
+    from gesture_jax import stages
+    from gesture_jax.run import load_trained
+    from gesture_jax.workdir import Workdir
+
+    cached = work / "eval" / "dev_reference.json"
+    if cached.is_file():
+        return json.loads(cached.read_text())
+    run = load_trained(work)
+    cfg = run.config
+    dataset = data_lib.load_dataset(cfg.data, Workdir(work).cache)
+    train, dev = dataset.splits["train"].motion, dataset.splits["dev"].motion
+    if cfg.model == "proposed":
+        variables = run.variables("dae", bool(cfg.speech.use_best_dae))
+        codes = lambda y: np.asarray(stages.dae_codes(cfg, variables, run.norm.normalize(y)))
+        t, d = codes(train), codes(dev)  # (S, N, code)
+        static = ((d - t.mean(axis=1, keepdims=True)) ** 2).mean(axis=(1, 2)).tolist()
+    else:
+        if cfg.speech.normalize_targets:
+            train, dev = run.norm.normalize(train), run.norm.normalize(dev)
+        static = [float(((dev - train.mean(axis=0)) ** 2).mean())] * int(cfg.seeds)
+    epochs, losses = [], []
+    for line in (work / "metrics.jsonl").read_text().splitlines():
+        entry = json.loads(line)
+        if entry["stage"] == "speech":
+            epochs.append(entry["epoch"])
+            losses.append(entry["dev_loss"])
+    result = {
+        "static_dev_loss": static,
+        "steps_per_epoch": len(train) // int(cfg.speech.batch_size),
+        "epochs": epochs,
+        "dev_loss": losses,
+    }
+    write_json(cached, result)
+    return result
+
+
 # ----------------------------------------------------------------------------- runs and tables
 
 
@@ -351,6 +393,7 @@ class Curve:
         exp = common.Experiment("curve", ns, overrides, variant=variant)
         r = exp.run(model, "mfcc", code_size)
         diag = diagnose(r.workdir)
+        ref = dev_reference(r.workdir)
         meta = json.loads((r.workdir / "dataset.json").read_text())
         cfg = json.loads((r.workdir / "config.json").read_text())
         n = meta["frames"]["train"]
@@ -376,6 +419,9 @@ class Curve:
             "code_mse_train_mean": mean_of("code_mse_train"),
             "code_mse_test_mean": mean_of("code_mse_test"),
             "code_r2_test_mean": mean_of("code_r2_test"),
+            "dev_loss_final_mean": float(np.mean(ref["dev_loss"][-1])),
+            "dev_loss_static_mean": float(np.mean(ref["static_dev_loss"])),
+            "dev_curve": ref,
             "workdir": str(r.workdir),
         }
         for k in ("ape", "jerk", "acceleration"):
@@ -423,6 +469,7 @@ def markdown(rows: list[dict], header: str) -> str:
         "DAE recon jerk",
         "code MSE train / test",
         "code R² test",
+        "dev loss / mean-target dev loss",
     ]
     parts = [header, ""]
     for group in dict.fromkeys(r["group"] for r in rows):
@@ -446,6 +493,7 @@ def markdown(rows: list[dict], header: str) -> str:
                 if r["code_mse_train_mean"] is None
                 else f"{r['code_mse_train_mean']:.4f} / {r['code_mse_test_mean']:.4f}",
                 _f(r["code_r2_test_mean"]),
+                f"{r['dev_loss_final_mean'] / r['dev_loss_static_mean']:.2f}",
             ]
             for r in rows
             if r["group"] == group
@@ -454,8 +502,11 @@ def markdown(rows: list[dict], header: str) -> str:
     parts += [
         "APE and jerk on the test files (cm, cm/frame³ at 20 fps, all 64 nodes). train APE: the "
         "same on the first ≤ 5 min of training files. DAE recon: MotionD(MotionE(x)) against the "
-        "test motion x. Code MSE: SpeechE's output against MotionE(x) (normalised units); R² = 1 − "
-        "MSE / variance of the codes over frames.",
+        "test motion x. Code MSE: SpeechE's output against MotionE(x) (normalized units); R² = 1 − "
+        "MSE / variance of the codes around each file's mean code. The last column: the speech "
+        "stage's final dev loss over that of always predicting the mean training target in its "
+        "own target space (codes, normalized or raw pos+vel; < 1: it has learned more than the "
+        "mean).",
         "",
     ]
     return "\n".join(parts)
@@ -463,7 +514,7 @@ def markdown(rows: list[dict], header: str) -> str:
 
 def plot(rows: list[dict], path: Path) -> None:
     plt = common.pyplot()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.8))
     curve = [r for r in rows if r["group"] == "learning curve"]
     for ax, key, ref, ref_label in (
         (axes[0], "ape", "static_ape", "static mean pose"),
@@ -500,6 +551,19 @@ def plot(rows: list[dict], path: Path) -> None:
         axes[2].plot(x, j, "s-", label="jerk (cm/frame³)")
         axes[2].set_xlabel("code size (smallest corpus)")
         axes[2].legend(fontsize=7)
+    for r in rows:
+        if r["group"] not in ("learning curve", "optimiser steps", "baseline target"):
+            continue
+        ref = r["dev_curve"]
+        steps = np.asarray(ref["epochs"]) * ref["steps_per_epoch"]
+        ratio = np.mean(ref["dev_loss"], axis=1) / np.mean(ref["static_dev_loss"])
+        style = "-" if r["model"] == "proposed" else "--"
+        axes[3].plot(steps, ratio, style, marker=".", label=r["row"])
+    axes[3].axhline(1.0, color="k", lw=0.8)
+    axes[3].set_yscale("log")
+    axes[3].set_xlabel("optimiser steps")
+    axes[3].set_ylabel("dev loss / mean-target dev loss")
+    axes[3].legend(fontsize=6)
     fig.tight_layout()
     common.save_figure(fig, path)
 
@@ -529,7 +593,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if "normalized" in parts:
         curve.run(
             "baseline target",
-            f"baseline, normalised target, {small:g} min",
+            f"baseline, normalized target, {small:g} min",
             "baseline",
             root,
             splits[small],
