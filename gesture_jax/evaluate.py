@@ -89,6 +89,14 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
         "static_mean_pose": metrics.evaluate_static(gts, mean_pose),
         "ground_truth": metrics.evaluate_motion(gts, fps),
     }
+    static_ape = report["static_mean_pose"]["ape"]
+    if mean["ape"] > static_ape:
+        warnings.warn(
+            f"{work.root}: test APE {mean['ape']:.2f} cm is worse than the static mean pose's "
+            f"{static_ape:.2f} cm: too little training speech or too few optimiser steps for "
+            "this config (see experiments/FINDINGS.md, the learning curve)",
+            stacklevel=2,
+        )
     width = float(config.eval.histogram_width)
     groups = metrics.joint_groups(run.skeleton.joint_names)
     groups = {g: groups[g] for g in GROUPS}

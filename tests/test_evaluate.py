@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
+import pytest
 
 from gesture_jax import data as data_lib
 from gesture_jax import evaluate, generate, motion
@@ -57,3 +59,15 @@ def test_metrics_json_schema_and_values(trained_proposed):
     table = (workdir / "eval" / "metrics.md").read_text()
     assert "static mean pose" in table and "ground truth" in table
     assert (workdir / "eval" / "histograms.png").stat().st_size > 1000
+
+
+def test_warns_when_worse_than_the_static_mean_pose(trained_proposed, monkeypatch):
+    workdir, _ = trained_proposed
+    static = {"ape": 0.0, "mae": 0.0}
+    monkeypatch.setattr(evaluate.metrics, "evaluate_static", lambda gts, pose: dict(static))
+    with pytest.warns(UserWarning, match="worse than the static mean pose.*learning curve"):
+        evaluate.evaluate(workdir, fgd=False, beats=False)
+    static["ape"] = 1e9
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        evaluate.evaluate(workdir, fgd=False, beats=False)
