@@ -63,7 +63,9 @@ def _check_order(clip: Clip) -> None:
             raise ValueError(f"joint {i} {joint.name!r}: parent {joint.parent} must come before it")
 
 
-def _forward_chunk(clip: Clip, values: np.ndarray, root_translation: bool) -> np.ndarray:
+def _forward_chunk(
+    clip: Clip, values: np.ndarray, root_translation: bool
+) -> tuple[np.ndarray, np.ndarray]:
     t = values.shape[0]
     starts = clip.channel_starts
     glob = np.empty((t, len(clip.joints), 3, 3))
@@ -81,14 +83,14 @@ def _forward_chunk(clip: Clip, values: np.ndarray, root_translation: bool) -> np
             pg = glob[:, joint.parent]
             pos[:, j] = pos[:, joint.parent] + np.einsum("tij,tj->ti", pg, trans)
             glob[:, j] = pg @ local
-    return pos
+    return pos, glob
 
 
 def positions(clip: Clip, root_translation: bool = True) -> np.ndarray:
     """Global positions (T, J, 3) float64 of every joint and End Site, in file order."""
     _check_order(clip)
     chunks = [
-        _forward_chunk(clip, clip.values[s : s + _CHUNK], root_translation)
+        _forward_chunk(clip, clip.values[s : s + _CHUNK], root_translation)[0]
         for s in range(0, clip.num_frames, _CHUNK)
     ]
     if not chunks:
@@ -96,7 +98,13 @@ def positions(clip: Clip, root_translation: bool = True) -> np.ndarray:
     return np.concatenate(chunks, axis=0)
 
 
-def _kabsch(rest: np.ndarray, target: np.ndarray) -> np.ndarray:
+def global_rotations(clip: Clip) -> np.ndarray:
+    """Global rotation matrices (T, J, 3, 3) of every joint and End Site, in file order."""
+    _check_order(clip)
+    return _forward_chunk(clip, clip.values, True)[1]
+
+
+def kabsch(rest: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Rotations G (T, 3, 3) minimising Σ_c |G·rest_c − target_c|² (rest (C,3), target (T,C,3))."""
     h = np.einsum("ci,tcj->tij", rest, target)
     u, _, vt = np.linalg.svd(h)
@@ -108,7 +116,7 @@ def _kabsch(rest: np.ndarray, target: np.ndarray) -> np.ndarray:
     return (v * fix[:, None, :]) @ np.swapaxes(u, -1, -2)
 
 
-def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Minimal rotations (T, 3, 3) turning direction a (T, 3) onto direction b (T, 3).
 
     Where b is degenerate (zero length) the rotation is the identity; where a and b are opposite
@@ -134,7 +142,7 @@ def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
+def matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
     """Euler angles (T, len(axes)) in degrees, intrinsic order ``axes``, continuous over time.
 
     Joints with fewer than three rotation channels keep the leading angles of the order completed
@@ -211,13 +219,13 @@ def solve_rotations(template: Clip, positions: np.ndarray, frame_time: float | N
             sv = np.linalg.svd(unit, compute_uv=False)
             target = p[:, kids] - pos[:, j][:, None, :]
             if len(kids) >= 2 and sv[1] > 0.05 * sv[0]:
-                target_glob = _kabsch(rest, target)
+                target_glob = kabsch(rest, target)
             else:
                 c = int(np.argmax(np.linalg.norm(rest, axis=-1)))
                 rest_dir = np.einsum("tij,j->ti", pg, rest[c])
-                target_glob = _swing(rest_dir, target[:, c]) @ pg
+                target_glob = swing(rest_dir, target[:, c]) @ pg
         local = np.swapaxes(pg, -1, -2) @ target_glob
-        angles = _matrices_to_channels(local, axes)
+        angles = matrices_to_channels(local, axes)
         values[:, starts[j] + np.array(rot_ch, dtype=np.int64)] = angles
         glob[:, j] = pg @ euler_matrices(axes, angles)
     return template.with_values(values, frame_time)

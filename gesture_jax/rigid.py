@@ -341,7 +341,7 @@ def fit(
         joint = skeleton.joints[j]
         cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
         axes = "".join(joint.channels[k][0] for k in cols)
-        values[:, starts[j] + np.array(cols)] = kinematics._matrices_to_channels(
+        values[:, starts[j] + np.array(cols)] = kinematics.matrices_to_channels(
             new_local[:, j], axes
         )
     return init.with_values(values)
