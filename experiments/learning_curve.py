@@ -13,9 +13,11 @@ smallest size again with more steps to show what that budget costs. Dev and test
 same at every size; the training sets are nested. Runs are resumable work directories (see
 ``common.Experiment``); tables are rewritten after every run, so partial results are on disk.
 
-Writes OUT/learning_curve.md, .csv and .png, and OUT/learning_curve_runs.json. Each proposed
-run's diagnosis (DAE reconstruction of test motion, SpeechE's code-prediction error on train and
-test, training-set APE) is cached in W/eval/diagnosis.json.
+Writes OUT/learning_curve.md, .csv and .png, OUT/learning_curve_headline.md (the curve and the
+real recording in one compact table) and OUT/learning_curve_runs.json. Per run, the diagnosis
+(training-set APE; for the proposed model the DAE's reconstruction of test motion and SpeechE's
+code-prediction error on train and test) is cached in W/eval/diagnosis.json, the dev loss per
+epoch beside the mean target's in W/eval/dev_reference.json.
 """
 
 from __future__ import annotations
@@ -434,6 +436,7 @@ class Curve:
     def write(self) -> None:
         common.write_csv(self.out / "learning_curve.csv", CSV_COLUMNS, self.rows)
         write_text(self.out / "learning_curve.md", markdown(self.rows, self.header()))
+        write_text(self.out / "learning_curve_headline.md", headline(self.rows))
         common.write_runs_index(self, "learning_curve", self.runs)
         plot(self.rows, self.out / "learning_curve.png")
 
@@ -510,6 +513,37 @@ def markdown(rows: list[dict], header: str) -> str:
         "",
     ]
     return "\n".join(parts)
+
+
+def headline(rows: list[dict]) -> str:
+    """The learning curve and the real recording as one compact table (for the README)."""
+    heads = [
+        "data",
+        "train min",
+        "steps",
+        "seeds",
+        "model",
+        "APE (cm)",
+        "jerk (cm/frame³)",
+        "static mean pose APE",
+        "ground-truth jerk",
+    ]
+    table = [
+        [
+            "synthetic" if r["group"] == "learning curve" else "real (ZEGGS)",
+            _f(r["train_minutes"], 1),
+            r["steps"],
+            r["seeds"],
+            r["model"],
+            pm(r["ape_mean"], r["ape_std"] if r["seeds"] > 1 else None),
+            pm(r["jerk_mean"], r["jerk_std"] if r["seeds"] > 1 else None),
+            _f(r["static_ape"]),
+            _f(r["ground_truth_jerk"]),
+        ]
+        for r in rows
+        if r["group"] in ("learning curve", "real recording")
+    ]
+    return common.markdown(heads, table) + "\n"
 
 
 def plot(rows: list[dict], path: Path) -> None:
