@@ -9,6 +9,11 @@ can decode to wrong numbers), and a read it abandons half-way prints tracebacks 
 threads later on. So every checkpoint also gets ``gesture_jax_files.json`` (size and SHA-256 of
 each of its files), checked *before* orbax reads anything, and a SHA-256 of its arrays in its orbax
 metadata, checked after; a checkpoint failing either counts as damaged.
+
+With several processes (:mod:`gesture_jax.distributed`) every process saves and restores
+together: orbax writes each process's shards of the global arrays once and process 0 the
+metadata; process 0 writes the manifest. A checkpoint is independent of how it was split: one
+saved by N processes restores in any number (the restore target's layout decides).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from gesture_jax import distributed
 from gesture_jax.errors import WorkdirError
 from gesture_jax.fileio import remove_stale_temporaries, write_json
 
@@ -76,9 +82,10 @@ def _check_files(step_dir: Path) -> None:
 
 
 def state_digest(state: Any) -> str:
-    """SHA-256 of every array of a pytree (tree structure, dtypes, shapes and bytes)."""
+    """SHA-256 of every array of a pytree (tree structure, dtypes, shapes and bytes); global
+    arrays of several processes are gathered whole first (so every process must call it)."""
     h = hashlib.sha256()
-    leaves, treedef = jax.tree_util.tree_flatten(state)
+    leaves, treedef = jax.tree_util.tree_flatten(distributed.gather(state))
     h.update(str(treedef).encode())
     for leaf in leaves:
         if jax.dtypes.issubdtype(getattr(leaf, "dtype", None), jax.dtypes.prng_key):
@@ -129,6 +136,17 @@ def _quiet_failed_reads() -> None:
     gc.collect()
 
 
+def _restore_target(like: Any) -> jax.ShapeDtypeStruct:
+    """The abstract restore target of one array: its shape, dtype and layout, the layout being
+    this process's first device where ``like`` has none (e.g. from ``jax.eval_shape``): without
+    one, orbax reuses the saved layout, which fails for a checkpoint saved on other devices."""
+    target = ocp.utils.to_shape_dtype_struct(like)
+    if getattr(target, "sharding", None) is None:
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.ShapeDtypeStruct(target.shape, target.dtype, sharding=device)
+    return target
+
+
 class StageCheckpoints:
     """Save/restore one training stage's stacked states, keeping the last few epochs."""
 
@@ -143,7 +161,8 @@ class StageCheckpoints:
             cleanup_tmp_directories=True,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options)
-        remove_stale_temporaries(self.directory)  # e.g. a manifest whose write was killed
+        if distributed.is_primary():
+            remove_stale_temporaries(self.directory)  # e.g. a manifest whose write was killed
 
     def steps(self) -> list[int]:
         """Epoch counts with a saved checkpoint, oldest first."""
@@ -164,8 +183,9 @@ class StageCheckpoints:
             custom_metadata={_DIGEST_KEY: state_digest(state)},
         )
         self._manager.wait_until_finished()
-        step_dir = self.directory / str(epoch)
-        write_json(step_dir / _MANIFEST, {"files": _file_manifest(step_dir)})
+        if distributed.is_primary():
+            step_dir = self.directory / str(epoch)
+            write_json(step_dir / _MANIFEST, {"files": _file_manifest(step_dir)})
 
     def _expected_digest(self, step: int) -> str | None:
         try:
@@ -183,7 +203,7 @@ class StageCheckpoints:
         model, e.g. by another config or gesture-jax version) this is a :class:`WorkdirError`:
         silently starting over would overwrite them.
         """
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like)
+        abstract = jax.tree_util.tree_map(_restore_target, like)
         steps, reasons = self.steps(), []
         for step in reversed(steps):
             if reasons:

@@ -16,6 +16,13 @@ Batch splitting (:func:`batch_mesh`, ``train.make_runner(stage, batch_mesh=...)`
 states and data and constrains each gathered batch to be split along its examples
 (:func:`batch_constraint`); XLA partitions the step and all-reduces BatchNorm statistics and
 gradients, so results equal one device's up to the order of float sums.
+
+Several processes (``jax.distributed``, see :mod:`gesture_jax.distributed`): ``jax.devices()``
+is then every process's devices, so the meshes are global; a mesh is only used if it has devices
+of every process. :func:`shard_seeds` and :func:`replicate` turn each process's host copy (the
+same value everywhere) into one global array, every process supplying only its own devices'
+slices (so a process reads only its own seeds' rows of per-seed data); already global arrays are
+re-laid out.
 """
 
 from __future__ import annotations
@@ -60,10 +67,8 @@ def shard_seeds(
     seeded = NamedSharding(mesh, PartitionSpec(SEED_AXIS))
     replicated = NamedSharding(mesh, PartitionSpec())
     axes = data_axes or {}
-    states = jax.device_put(states, seeded)
-    data = {
-        k: jax.device_put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()
-    }
+    states = _put(states, seeded)
+    data = {k: _put(v, seeded if axes.get(k) == 0 else replicated) for k, v in data.items()}
     return states, data
 
 
@@ -77,9 +82,13 @@ def batch_mesh(batch_size: int, devices: Sequence[jax.Device] | None = None) -> 
 
 
 def _dividing_mesh(n: int, axis: str, devices: Sequence[jax.Device] | None) -> Mesh | None:
-    """A 1-D mesh named ``axis`` over the largest number (> 1) of ``devices`` that divides ``n``."""
+    """A 1-D mesh named ``axis`` over the largest number (> 1) of ``devices`` that divides ``n``
+    (with several processes: the largest whose devices include some of every process)."""
     devices = list(jax.devices() if devices is None else devices)
     usable = [k for k in range(2, min(len(devices), n) + 1) if n % k == 0]
+    if jax.process_count() > 1:
+        every = set(range(jax.process_count()))
+        usable = [k for k in usable if {d.process_index for d in devices[:k]} == every]
     return Mesh(np.array(devices[: max(usable)]), (axis,)) if usable else None
 
 
@@ -93,4 +102,19 @@ def batch_constraint(mesh: Mesh | None):
 
 def replicate(tree: Any, mesh: Mesh) -> Any:
     """Every array of ``tree`` copied to all devices of ``mesh``."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+    return _put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def _put(tree: Any, sharding: NamedSharding) -> Any:
+    """``jax.device_put(tree, sharding)``; with several processes, each host-local array (the same
+    value on every process) becomes a global array built from this process's slices only."""
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def put(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:  # already global: re-lay out
+            return jax.device_put(x, sharding)
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree_util.tree_map(put, tree)

@@ -73,8 +73,8 @@ def train_stage(
                 f"{stage.batch_size} split evenly over the {jax.device_count()} devices of "
                 f"{jax.process_count()} processes",
             )
-        keys, data = place(keys, data)
-        states = place(init(keys, data), {})[0]
+        keys, data = place(keys, data)  # the keys' layout is the states': split or replicated
+        states = jax.jit(init, out_shardings=keys.sharding)(keys, data)
     else:
         states = init(keys, data)
     if checkpoints is not None and (restored := checkpoints.restore_latest(states)) is not None:
