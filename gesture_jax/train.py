@@ -196,13 +196,13 @@ def fit(
     primary = distributed.is_primary()  # the one process that writes (always, in one process)
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
-    work.check_config(config)  # refuse a different run's workdir before any work ...
+    recorded = work.check_config(config)  # refuse a different run's workdir before any work ...
     if primary:
         remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-writes
     distributed.barrier("gesture_jax.fit: workdir cleaned")  # before anyone writes the cache
     dataset = data_lib.load_dataset(config.data, work.cache)
-    if primary:
-        work.save_config(config)  # ... but record the config only once its data has loaded
+    if primary and not recorded:  # ... but record the config only once its data has loaded
+        work.record_config(config)
     train, dev = dataset.splits["train"], dataset.splits["dev"]
     if primary:
         _save_artifacts(work, config, dataset)
