@@ -108,9 +108,10 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     # Training batches: "windows" = i.i.d. 61-frame windows (paper); "runs" = batch_size /
     # run_length runs of run_length consecutive windows, per-frame layers once per distinct frame
     # (faster). Runs differ: windows of a run share dropout masks on shared frames and are
-    # correlated; BatchNorm statistics are over the distinct frames (not batch × 61); frames within
-    # run_length of a file end are drawn 0.5–1.5 × as often; same steps per epoch; dev loss on
-    # i.i.d. windows either way. README: "Overlapping-window batches".
+    # correlated; per-frame BatchNorm statistics are over the distinct frames (not batch × 61);
+    # frames within run_length of a file end are drawn 0.5–1.5 × as often (a file shorter than
+    # run_length: length / run_length); same steps and windows per epoch; dev loss on i.i.d.
+    # windows either way. README: "Overlapping-window batches" (speed, quality).
     c.speech.batching = "windows"
     c.speech.run_length = 64  # "runs": consecutive windows per run; must divide batch_size
 

@@ -149,7 +149,17 @@ def test_runs_stay_inside_their_files_and_reach_every_frame():
             )
         # no row outside the file's padded rows (its frames and its silence on both sides)
         assert rows[c].min() >= ws.starts[lo] and rows[c].max() <= ws.starts[hi] + width - 1
-    assert set(windows[window_mask].tolist()) == set(range(n))  # every frame is reachable
+    # every frame is reachable; with every frame a centre once (an epoch in expectation), a
+    # frame is in run_length windows, 0.5–1.5 × that near a file end, and a short file's in its
+    # length (the README's figures)
+    counts = np.bincount(windows[window_mask], minlength=n)
+    length = last - first + 1
+    long_file = length >= k
+    assert counts.min() > 0 and np.all(counts[~long_file] == length[~long_file])
+    assert 0.5 * k <= counts[long_file].min() and counts[long_file].max() <= 1.5 * k
+    frame = np.arange(n)
+    interior = (frame - first >= k) & (last - frame >= k)
+    assert interior.any() and np.all(counts[interior] == k)
 
 
 def test_runs_batch_is_runs_times_run_length(tiny_corpus):
