@@ -14,6 +14,7 @@ layout, the ceiling of that fraction on this machine.
 from __future__ import annotations
 
 import os
+import sys
 import time
 
 import jax
@@ -220,20 +221,27 @@ def torch_peers(size: dict, data: dict) -> dict:
 def bench_train(size: dict) -> dict:
     """gesture-jax (windows, runs) vs the PyTorch peers' training epochs, alternated in this
     process; medians."""
+    log = lambda msg: print(f"bench: train: {msg}", file=sys.stderr, flush=True)
     jax_trainer = JaxSpeechTrainer(size)
     runs_trainer = JaxSpeechTrainer(size, data=jax_trainer.data, batching="runs")
-    peers = torch_peers(size, jax_trainer.data)
+    log(f"compiled: windows {jax_trainer.compile_s:.1f} s, runs {runs_trainer.compile_s:.1f} s")
+    peers = {name: peer.epoch for name, peer in torch_peers(size, jax_trainer.data).items()}
+    if "stock_torch" in peers:
+        # one OpenMP thread can beat two on a loaded machine (each parallel region waits for the
+        # descheduled thread): the headline peer at one thread too
+        peers["stock_torch_1thread"] = one_thread(peers["stock_torch"])
     if size["reps"] > 1:
-        for peer in peers.values():
-            peer.epoch()  # warm-up (allocator, thread pool); the quick run skips it
-    times = {"jax": [], "runs": [], **{name: [] for name in peers}}
+        for name, epoch in peers.items():
+            log(f"{name} warm-up epoch {epoch():.1f} s")  # allocator, thread pool
+    epochs = {"jax": jax_trainer.epoch, "runs": runs_trainer.epoch, **peers}
+    times = {name: [] for name in epochs}
     peak, matmul = [], matmul_timer(size["matmul"])
-    for _ in range(size["reps"]):
-        times["jax"].append(jax_trainer.epoch())
-        peak += [matmul() for _ in range(size["matmul_reps"])]  # the machine limit, side by side
-        times["runs"].append(runs_trainer.epoch())
-        for name, peer in peers.items():
-            times[name].append(peer.epoch())
+    for rep in range(size["reps"]):
+        for name, epoch in epochs.items():
+            times[name].append(epoch())
+            if name == "jax":  # the machine limit, side by side
+                peak += [matmul() for _ in range(size["matmul_reps"])]
+        log(f"rep {rep + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in times.items()))
     n = jax_trainer.n
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
     epoch_flops = n * trn + val_windows(size["batch"]) * fwd
@@ -266,19 +274,27 @@ def bench_train(size: dict) -> dict:
             out["runs_train_samples_per_s"] / (out[f"{name}_train_samples_per_s"])
         )
     if "stock_torch" in peers:
-        # one OpenMP thread can beat two on a loaded machine (each parallel region waits for the
-        # descheduled thread): the headline peer at its better thread setting too
-        import torch
-
-        torch.set_num_threads(1)
-        one_thread = n / peers["stock_torch"].epoch()
-        torch.set_num_threads(os.cpu_count() or 1)
-        out["stock_torch_train_samples_per_s_1thread"] = one_thread
         out["torch_threads"] = os.cpu_count() or 1
-        out["train_ratio_vs_best_stock_torch"] = jax_sps / max(
-            out["stock_torch_train_samples_per_s"], one_thread
+        best = max(
+            out["stock_torch_train_samples_per_s"], out["stock_torch_1thread_train_samples_per_s"]
         )
+        out["train_ratio_vs_best_stock_torch"] = jax_sps / best
+        out["train_ratio_runs_vs_best_stock_torch"] = out["runs_train_samples_per_s"] / best
     return out
+
+
+def one_thread(epoch):
+    """``epoch`` run with PyTorch on one thread (then back to one per core)."""
+    import torch
+
+    def run() -> float:
+        torch.set_num_threads(1)
+        try:
+            return epoch()
+        finally:
+            torch.set_num_threads(os.cpu_count() or 1)
+
+    return run
 
 
 def matmul_timer(n: int):

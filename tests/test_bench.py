@@ -41,8 +41,9 @@ def test_quick_bench_reports_every_figure(tmp_path):
         "seeds_sequential_samples_per_s",
         "flops_fraction_matmul_bound",
         "matmul_bound_step_s",
-        "stock_torch_train_samples_per_s_1thread",
+        "stock_torch_1thread_train_samples_per_s",
         "train_ratio_vs_best_stock_torch",
+        "train_ratio_runs_vs_best_stock_torch",
     ]
     for key in positive:
         value = result[key]
