@@ -38,12 +38,19 @@ def _cmd_synth(args) -> None:
 
 def _cmd_train(args) -> None:
     config = config_lib.resolve(args.config, args.overrides)  # before the heavy imports
+    from gesture_jax import distributed
+
+    distributed.initialize(  # several processes: join them before any JAX computation
+        args.coordinator, args.num_processes, args.process_id, args.coordinator_timeout
+    )
     from gesture_jax import train
 
     train.fit(config, args.workdir)
-    print(
-        f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in {args.workdir}"
-    )
+    if distributed.is_primary():
+        print(
+            f"trained {config.model} ({config.data.features}, {config.seeds} seeds) in "
+            f"{args.workdir}"
+        )
 
 
 def _cmd_evaluate(args) -> None:
@@ -107,6 +114,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--config", required=True, help="FILE.py:variant, e.g. configs/proposed.py:mfcc")
     p.add_argument("--workdir", required=True)
+    p.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="several processes: process 0's address, with --num-processes and --process-id "
+        "(the same on every process but the id); without them a SLURM or Open MPI job of "
+        "several tasks is detected",
+    )
+    p.add_argument("--num-processes", type=int, metavar="N")
+    p.add_argument("--process-id", type=int, metavar="I", help="0..N-1; 0 writes the files")
+    p.add_argument(
+        "--coordinator-timeout",
+        type=int,
+        default=300,
+        metavar="S",
+        help="seconds to wait for every process to join (default 300)",
+    )
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a trained workdir on its test split")

@@ -373,7 +373,9 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
     compiled call: all vmapped together (None / "all"), or ``lax.map`` over groups of that many
     vmapped seeds (1: one seed at a time). Every choice computes the same per-seed maths.
     ``mesh`` (a 1-D ``jax.sharding.Mesh``, see :func:`gesture_jax.sharding.seed_mesh`) splits the
-    seed axis over its devices with ``shard_map``; each device runs its own seeds as above.
+    seed axis over its devices with ``shard_map``; each device runs its own seeds as one device
+    would run all of them (``lax.map`` over groups when the seed count exceeds the group, even for
+    one seed per device), so the split gives one device's results bit for bit.
     ``batch_mesh`` (see :func:`gesture_jax.sharding.batch_mesh`; for when the seeds do not split
     evenly, e.g. one seed) instead splits every training batch over its devices: states and data
     are replicated and XLA partitions each step, reducing BatchNorm statistics and gradients
@@ -390,7 +392,7 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
 
     def run_seeds(states, d, num_epochs):
         seeds = jax.tree_util.tree_leaves(states)[0].shape[0]
-        if group is None or group >= seeds:
+        if group is None or group >= seeds * (1 if mesh is None else mesh.devices.size):
             return vmapped(states, d, num_epochs)
         shared = {k: v for k, v in d.items() if k not in per_seed}
         xs = (states, {k: d[k] for k in per_seed})
