@@ -20,9 +20,9 @@ gradients, so results equal one device's up to the order of float sums.
 Several processes (``jax.distributed``, see :mod:`gesture_jax.distributed`): ``jax.devices()``
 is then every process's devices, so the meshes are global; a mesh is only used if it has devices
 of every process. :func:`shard_seeds` and :func:`replicate` turn each process's host copy (the
-same value everywhere) into one global array, every process supplying only its own devices'
-slices (so a process reads only its own seeds' rows of per-seed data); already global arrays are
-re-laid out.
+same value everywhere) into one global array, every process copying only its own devices' slices
+to them (of per-seed data: its own seeds' rows); already global arrays (e.g. DAE codes that each
+process computed for its own seeds) are re-laid out.
 """
 
 from __future__ import annotations
