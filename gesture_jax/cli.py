@@ -79,6 +79,10 @@ def _cmd_generate(args) -> None:
         smooth=args.smooth,
         video=not args.no_video,
         skeleton=args.skeleton,
+        name_map=args.name_map,
+        start_pose=args.start_pose,
+        end_pose=args.end_pose,
+        blend_frames=args.blend_frames,
     )
     for p in paths:
         print(f"wrote {p}")
@@ -152,7 +156,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=_cmd_evaluate)
 
-    p = sub.add_parser("generate", help="speech audio → gestures (PREFIX.npy, .bvh, .mp4)")
+    p = sub.add_parser(
+        "generate", help="speech audio → gestures (PREFIX.npy, .bvh, .mp4, .raw.npy)"
+    )
     p.add_argument("--workdir", required=True)
     p.add_argument("--audio", required=True)
     p.add_argument("--out", required=True, help="output prefix")
@@ -164,7 +170,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--skeleton",
         default=None,
-        help="reference BVH for the .bvh output; refused unless it matches the training skeleton",
+        help="retarget onto this BVH's skeleton (its hierarchy, names, offsets, channel order; "
+        "joints matched by name)",
+    )
+    p.add_argument(
+        "--name-map",
+        default=None,
+        help='JSON {"<--skeleton joint>": "<training joint>" or null} for names not matched',
+    )
+    for end in ("start", "end"):
+        p.add_argument(
+            f"--{end}-pose",
+            choices=("rest", "mean"),
+            default=None,
+            help=f"blend the {'first' if end == 'start' else 'last'} --blend-frames frames "
+            "from/into the rest pose or the training mean pose",
+        )
+    p.add_argument(
+        "--blend-frames", type=int, default=None, help="frames --start/--end-pose blend (10)"
     )
     p.set_defaults(func=_cmd_generate)
 

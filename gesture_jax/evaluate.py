@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gesture_jax import audio, bvh, kinematics, metrics, motion, viewer
+from gesture_jax import audio, bvh, kinematics, metrics, motion, rigid, viewer
 from gesture_jax import data as data_lib
 from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
@@ -52,9 +52,12 @@ def _test_pairs(config) -> list[data_lib.Pair]:
     return data_lib.split(pairs, config.data, config.data.root)["test"]
 
 
-def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> dict:
+def evaluate(
+    workdir: str | Path, *, fgd: bool = True, beats: bool = True, rigid_output: bool = True
+) -> dict:
     """Evaluate every seed of the run in ``workdir`` on its test split; returns (and writes) the
-    report."""
+    report. ``report["rigid"]`` (with ``rigid_output``) scores the rigid motion that ``generate``
+    writes as BVH, beside the raw network output the paper's metrics are defined on."""
     work = Workdir(workdir)
     run = load_trained(work.root)
     config = run.config
@@ -89,6 +92,8 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
         "static_mean_pose": metrics.evaluate_static(gts, mean_pose),
         "ground_truth": metrics.evaluate_motion(gts, fps),
     }
+    if rigid_output:
+        report["rigid"] = _rigid_report(run.skeleton, gts, preds, seeds, fps, list(test.names))
     static_ape = report["static_mean_pose"]["ape"]
     if mean["ape"] > static_ape:
         warnings.warn(
@@ -129,6 +134,27 @@ def evaluate(workdir: str | Path, *, fgd: bool = True, beats: bool = True) -> di
     write_text(work.eval / "metrics.md", markdown_table([report]) + "\n")
     plot_histograms(work.eval / "histograms.png", report)
     return report
+
+
+def _rigid_report(skeleton, gts, preds, seeds, fps, names) -> dict:
+    """The paper's metrics of the rigid fit (:func:`gesture_jax.rigid.fit`) of every seed's output
+    and the fit's distance (cm) from that output: what keeping bone lengths costs."""
+    fitted = [[kinematics.positions(rigid.fit(skeleton, p[s])) for p in preds] for s in seeds]
+    per_seed = [metrics.evaluate_files(gts, f, fps, names=names) for f in fitted]
+    mean, std = _mean_std(per_seed)
+    distance = np.concatenate(
+        [np.linalg.norm(f - p[s], axis=-1).ravel() for s in seeds for f, p in zip(fitted[s], preds)]
+    )
+    return {
+        "per_seed": per_seed,
+        "mean": mean,
+        "std": std,
+        "distance_to_raw": {
+            "mean": float(distance.mean()),
+            "p95": float(np.percentile(distance, 95)),
+            "max": float(distance.max()),
+        },
+    }
 
 
 def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
@@ -266,6 +292,13 @@ def markdown_table(reports: list[dict]) -> str:
         lines.append(
             f"| {r['model']} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |"
         )
+        if "rigid" in r:
+            cells = [f"{r['rigid']['mean'][k]:.2f} ± {r['rigid']['std'][k]:.2f}" for k in KEYS]
+            lines.append(
+                f"| {r['model']}, rigid (.bvh) | {r['features']} | {len(r['seeds'])} | "
+                + " | ".join(cells)
+                + " |"
+            )
     first = reports[0]
     s, g = first["static_mean_pose"], first["ground_truth"]
     lines.append(f"| static mean pose | – | – | {s['ape']:.2f} | {s['mae']:.2f} | 0 | 0 |")

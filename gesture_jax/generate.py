@@ -19,11 +19,12 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
-from gesture_jax import audio, bvh, kinematics, models, motion
+from gesture_jax import audio, bvh, kinematics, models, motion, poses, retarget, rigid
 from gesture_jax import data as data_lib
-from gesture_jax.errors import AudioError, BvhError, ConfigError
-from gesture_jax.fileio import atomic_path, write_npy
+from gesture_jax.errors import AudioError, ConfigError
+from gesture_jax.fileio import atomic_path, read_npy, write_npy
 from gesture_jax.run import TrainedRun, load_trained
+from gesture_jax.workdir import Workdir
 
 BUCKET = 256  # frames; sequence lengths are rounded up to a multiple of this before compiling
 SMOOTH_WINDOW, SMOOTH_ORDER = 9, 3  # Savitzky–Golay: 9 frames (0.45 s at 20 fps), cubic
@@ -163,16 +164,17 @@ def smooth_positions(
     return scipy.signal.savgol_filter(pos, w, min(int(order), w - 1), axis=0).astype(pos.dtype)
 
 
-def check_skeleton(run: TrainedRun, clip: bvh.Clip, name: str | os.PathLike | None = None) -> None:
-    """Refuse (``BvhError`` naming ``name``) a skeleton that differs from the run's training one.
+BLEND_FRAMES = 10  # frames (0.5 s at 20 fps) blended into --start-pose / --end-pose
 
-    Generated positions are only meaningful on the skeleton they were trained on (same nodes in the
-    same order, channels and offsets), so a reference BVH must match it.
-    """
-    diffs = run.skeleton.same_skeleton(clip)
-    if diffs:
-        shown = "; ".join(diffs[:3]) + (f"; and {len(diffs) - 3} more" if len(diffs) > 3 else "")
-        raise BvhError(name, f"skeleton differs from the training skeleton: {shown}")
+
+def _pose_values(
+    pose: str, workdir: str | Path, run: TrainedRun, out: bvh.Clip, retarget_onto
+) -> np.ndarray:
+    """Channel values (C,) on the output skeleton of the ``"rest"`` or ``"mean"`` pose."""
+    if pose == "rest":
+        return poses.rest_values(out)
+    mean = read_npy(Workdir(workdir).mean_pose)[None].astype(np.float64)
+    return retarget_onto(rigid.fit(run.skeleton, mean)).values[0]
 
 
 def generate_files(
@@ -184,27 +186,44 @@ def generate_files(
     smooth: bool = False,
     video: bool = True,
     skeleton: str | os.PathLike | None = None,
+    name_map: str | os.PathLike | None = None,
+    start_pose: str | None = None,
+    end_pose: str | None = None,
+    blend_frames: int | None = None,
 ) -> list[Path]:
-    """Speech file → ``PREFIX.npy``, ``PREFIX.bvh`` (and ``PREFIX.mp4``); returns the paths written.
+    """Speech file → ``PREFIX.npy``, ``PREFIX.bvh`` (, ``PREFIX.mp4``) and ``PREFIX.raw.npy``;
+    returns the paths written, in that order.
 
     One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
     predicted from a context padded with silence as in training); audio shorter than one frame is
     an ``AudioError``. Memory grows only linearly with the file (the network runs on chunks of
     windows).
 
-    - ``.npy``: float32 (T, J, 3) global positions in cm at 20 fps (optionally smoothed with
-      :func:`smooth_positions`).
-    - ``.bvh``: the training skeleton (``W/skeleton.bvh``, or ``skeleton``, a reference BVH that
-      must match it: :func:`check_skeleton`) at 20 fps with joint rotations solved by
-      :func:`gesture_jax.kinematics.solve_rotations`. Its forward kinematics reproduces the
-      ``.npy`` only as far as the generated bone lengths match the skeleton's (a BVH cannot
-      change them) and as far as one rotation per joint can match all of its children (a hand's
-      five finger bases). The root is placed exactly; below a single-child joint the error is at
-      most its parent's error plus its own bone-length mismatch, so errors do not pile up.
-    - ``.mp4``: stick figure with the speech as audio (:func:`gesture_jax.render.render_video`).
+    - ``.raw.npy``: the network's float32 (T, J, 3) global positions in cm at 20 fps (optionally
+      smoothed with :func:`smooth_positions`), on which the paper's metrics are defined. They do
+      not keep the skeleton's bone lengths, so no BVH can reproduce them.
+    - ``.bvh``: at 20 fps, the rigid motion closest to them on the training skeleton
+      (:func:`gesture_jax.rigid.fit`), or retargeted onto ``skeleton`` (any BVH: its hierarchy,
+      names, offsets and channel order; joints matched by name and the JSON ``name_map``, see
+      :mod:`gesture_jax.retarget`), optionally blended into the ``"rest"`` or ``"mean"`` (training
+      mean) pose over its first / last ``blend_frames`` frames (default ``BLEND_FRAMES``,
+      :func:`gesture_jax.poses.blend_ends`).
+    - ``.npy``: float32 (T, N, 3) positions of every node of the ``.bvh`` (its forward kinematics),
+      so the ``.npy``, ``.bvh`` and ``.mp4`` show the same motion.
+    - ``.mp4``: that motion as a stick figure with the speech as audio
+      (:func:`gesture_jax.render.render_video`).
 
-    All files are written under temporary names and renamed only after every one succeeded.
+    Flags and files are checked before anything runs; all files are written under temporary names
+    and renamed only after every one succeeded.
     """
+    for flag, pose in (("--start-pose", start_pose), ("--end-pose", end_pose)):
+        if pose is not None and pose not in poses.POSES:
+            raise ConfigError(flag, f"must be one of {', '.join(poses.POSES)}, got {pose!r}")
+    blend_frames = BLEND_FRAMES if blend_frames is None else blend_frames
+    if blend_frames < 1:
+        raise ConfigError("--blend-frames", f"must be at least 1, got {blend_frames}")
+    if name_map is not None and skeleton is None:
+        raise ConfigError("--name-map", "only applies with --skeleton (the skeleton it maps)")
     signal, sr = audio.read_audio(audio_path)
     frames = audio.n_frames(len(signal), sr)
     if frames == 0:
@@ -220,29 +239,42 @@ def generate_files(
             f"{seed_index} is out of range: the run in {workdir} has "
             f"{run.config.seeds} seeds (valid: 0 to {run.config.seeds - 1})",
         )
-    template = run.skeleton
+    out = run.skeleton
+    retarget_onto = lambda clip: clip
     if skeleton is not None:
-        template = bvh.read(skeleton)
-        check_skeleton(run, template, skeleton)
+        out = bvh.read(skeleton)
+        names = None if name_map is None else retarget.read_name_map(name_map)
+        retarget_onto = functools.partial(
+            retarget.retarget, target=out, name_map=names, target_path=skeleton, map_path=name_map
+        )
+        retarget_onto(run.skeleton)  # refuses a skeleton or name map it cannot use, now
+    ends = [
+        None if pose is None else _pose_values(pose, workdir, run, out, retarget_onto)
+        for pose in (start_pose, end_pose)
+    ]
     generator = Generator(run, seed_index)
-    positions = generator(signal, sr)
+    raw = generator(signal, sr)
     if smooth:
-        positions = smooth_positions(positions)
-    clip = kinematics.solve_rotations(template, positions, frame_time=1.0 / generator.fps)
+        raw = smooth_positions(raw)
+    clip = retarget_onto(rigid.fit(run.skeleton, raw, 1.0 / generator.fps))
+    if start_pose or end_pose:
+        clip = poses.blend_ends(clip, *ends, frames=blend_frames)
+    positions = kinematics.positions(clip).astype(np.float32)
     prefix = os.fspath(out_prefix)
-    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")] + (
-        [Path(prefix + ".mp4")] if video else []
-    )
+    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")]
+    paths += [Path(prefix + ".mp4")] if video else []
+    paths += [Path(prefix + ".raw.npy")]
     with contextlib.ExitStack() as stack:
         tmp = [stack.enter_context(atomic_path(p)) for p in paths]
-        write_npy(tmp[0], positions.astype(np.float32))
+        write_npy(tmp[0], positions)
         bvh.write(clip, tmp[1])
+        write_npy(tmp[-1], raw.astype(np.float32))
         if video:
             from gesture_jax import render
 
             render.render_video(
                 positions,
-                template.parents,
+                clip.parents,
                 generator.fps,
                 (signal, sr),
                 tmp[2],

@@ -143,17 +143,43 @@ def test_generate_with_odd_but_valid_audio(kind, frames, video, rel_trained, tmp
         else ""
     )
     assert (rc, err) == (0, warning)
-    names = ["g.npy", "g.bvh"] + (["g.mp4"] if video else [])
+    names = ["g.npy", "g.bvh"] + (["g.mp4"] if video else []) + ["g.raw.npy"]
     assert sorted(p.name for p in prefix.parent.iterdir()) == sorted(names)
     assert out.splitlines() == [f"wrote {prefix.parent / n}" for n in names]
     positions = np.load(prefix.with_suffix(".npy"), allow_pickle=False)
     assert positions.shape == (frames, len(run.skeleton.joints), 3)
 
 
-def test_generate_with_a_different_skeleton(rel_trained, rel_corpus, tmp_path, capfd):
+ALIEN_BVH = (
+    "HIERARCHY\nROOT Bone_001\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+    " End Site\n {\n  OFFSET 0 5 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.05\n0 0 0\n"
+)
+BAD_RETARGET = {  # --skeleton BVH text, --name-map text (or None), what the error line names
+    "nothing_mappable": (ALIEN_BVH, None, ("other.bvh", "no joint matches")),
+    "map_names_unknown_target_joint": (
+        None,
+        '{"LeftWing": "LeftHand"}',
+        ("map.json", "target skeleton does not have: LeftWing"),
+    ),
+    "map_names_unknown_source_joint": (
+        None,
+        '{"LeftHand": "LeftPaw"}',
+        ("map.json", "source skeleton does not have: LeftPaw"),
+    ),
+    "malformed_map": (None, '{"LeftHand": ', ("map.json", "not valid JSON")),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_RETARGET))
+def test_generate_with_a_bad_skeleton_or_name_map(case, rel_trained, rel_corpus, tmp_path, capfd):
     workdir, _ = rel_trained
+    text, name_map, fragments = BAD_RETARGET[case]
     reference = tmp_path / "other.bvh"
-    reference.write_text(renamed_skeleton((rel_corpus / "utt001.bvh").read_text()))
+    reference.write_text(text or (rel_corpus / "utt001.bvh").read_text())
+    extra = []
+    if name_map is not None:
+        (tmp_path / "map.json").write_text(name_map)
+        extra = ["--name-map", tmp_path / "map.json"]
     rc, _, err = run_cli(
         capfd,
         "generate",
@@ -165,10 +191,9 @@ def test_generate_with_a_different_skeleton(rel_trained, rel_corpus, tmp_path, c
         tmp_path / "out" / "g",
         "--skeleton",
         reference,
+        *extra,
     )
-    assert_error_line(
-        rc, err, f"error: {reference}: skeleton differs from the training skeleton", "'LeftPalm'"
-    )
+    assert_error_line(rc, err, *fragments)
     assert not (tmp_path / "out").exists()
 
 

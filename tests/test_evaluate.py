@@ -8,11 +8,11 @@ import warnings
 import numpy as np
 import pytest
 
+from gesture_jax import bvh, evaluate, generate, kinematics, motion, rigid
 from gesture_jax import data as data_lib
-from gesture_jax import evaluate, generate, motion
 
 
-def test_metrics_json_schema_and_values(trained_proposed):
+def test_metrics_json_schema_and_values(trained_proposed, tmp_path):
     workdir, run = trained_proposed
     report = evaluate.evaluate(workdir, beats=True)
     on_disk = json.loads((workdir / "eval" / "metrics.json").read_text())
@@ -37,13 +37,17 @@ def test_metrics_json_schema_and_values(trained_proposed):
     dataset = data_lib.load_dataset(run.config.data, None)
     test = dataset.splits["test"]
     predictor = generate.Predictor(run, [0])
-    apes, jerks = [], []
+    apes, jerks, rigid_apes = [], [], []
     for (speech, silence), sl in zip(test.file_features(), test.file_slices()):
         gt = motion.positions_from_features(test.motion[sl])
         pred = predictor.positions(speech, silence)[0]
         assert pred.shape == gt.shape
         apes.append(np.linalg.norm(pred - gt, axis=-1).mean())
         jerks.append(np.linalg.norm(np.diff(pred, n=3, axis=0), axis=-1).mean())
+        fitted = kinematics.positions(bvh.read(_written(rigid.fit(run.skeleton, pred), tmp_path)))
+        rigid_apes.append(np.linalg.norm(fitted - gt, axis=-1).mean())
+        # triangle inequality per frame and joint: rigidity changes the APE by at most its distance
+        assert abs(rigid_apes[-1] - apes[-1]) <= np.linalg.norm(fitted - pred, axis=-1).mean()
     np.testing.assert_allclose(on_disk["per_seed"][0]["ape"], np.mean(apes), rtol=1e-5)
     np.testing.assert_allclose(on_disk["per_seed"][0]["jerk"], np.mean(jerks), rtol=1e-5)
     per_seed_ape = [r["ape"] for r in on_disk["per_seed"]]
@@ -56,9 +60,20 @@ def test_metrics_json_schema_and_values(trained_proposed):
     assert 0 <= on_disk["hellinger"]["speed_all"]["mean"] <= 1
     assert on_disk["fgd"]["feature_space"]["mean"] >= 0
     assert 0 <= on_disk["beat_alignment"]["mean"] <= 1
+    rigid_report = on_disk["rigid"]  # the rigid (.bvh) output, scored from its written file
+    assert len(rigid_report["per_seed"]) == run.config.seeds
+    np.testing.assert_allclose(rigid_report["per_seed"][0]["ape"], np.mean(rigid_apes), rtol=1e-4)
+    assert rigid_report["distance_to_raw"]["mean"] > 0
     table = (workdir / "eval" / "metrics.md").read_text()
-    assert "static mean pose" in table and "ground truth" in table
+    assert "static mean pose" in table and "ground truth" in table and "rigid (.bvh)" in table
     assert (workdir / "eval" / "histograms.png").stat().st_size > 1000
+
+
+def _written(clip, folder):
+    """``clip`` written as a BVH file (as ``generate`` writes it) in ``folder``."""
+    path = folder / "rigid.bvh"
+    bvh.write(clip, path)
+    return path
 
 
 def test_warns_when_worse_than_the_static_mean_pose(trained_proposed, monkeypatch):
@@ -66,8 +81,8 @@ def test_warns_when_worse_than_the_static_mean_pose(trained_proposed, monkeypatc
     static = {"ape": 0.0, "mae": 0.0}
     monkeypatch.setattr(evaluate.metrics, "evaluate_static", lambda gts, pose: dict(static))
     with pytest.warns(UserWarning, match="worse than the static mean pose.*learning curve"):
-        evaluate.evaluate(workdir, fgd=False, beats=False)
+        evaluate.evaluate(workdir, fgd=False, beats=False, rigid_output=False)
     static["ape"] = 1e9
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        evaluate.evaluate(workdir, fgd=False, beats=False)
+        evaluate.evaluate(workdir, fgd=False, beats=False, rigid_output=False)

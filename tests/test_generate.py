@@ -47,7 +47,7 @@ def six_seconds(workdir, tmp_path_factory):
 def test_one_frame_per_complete_50ms(workdir, tmp_path, seconds, expected):
     wav = _wav(tmp_path / "in.wav", seconds)
     paths = generate.generate_files(workdir, wav, tmp_path / "out", video=False)
-    assert [p.name for p in paths] == ["out.npy", "out.bvh"]
+    assert [p.name for p in paths] == ["out.npy", "out.bvh", "out.raw.npy"]
     pos = np.load(paths[0], allow_pickle=False)
     assert pos.shape == (expected, 64, 3) and pos.dtype == np.float32
     assert np.isfinite(pos).all()
@@ -55,30 +55,22 @@ def test_one_frame_per_complete_50ms(workdir, tmp_path, seconds, expected):
     assert clip.num_frames == expected and clip.frame_time == pytest.approx(0.05)
 
 
-def test_bvh_reproduces_positions_up_to_bone_lengths(workdir, six_seconds):
+def test_bvh_is_the_rigid_motion_closest_to_the_network_output(workdir, six_seconds):
     _, raw, _ = six_seconds
-    pos = np.load(raw.with_suffix(".npy"))
+    pos, net = np.load(raw.with_suffix(".npy")), np.load(raw.with_suffix(".raw.npy"))
     clip = bvh.read(raw.with_suffix(".bvh"))
     skeleton = bvh.read(workdir / "skeleton.bvh")
-    assert clip.same_skeleton(skeleton) == []
-    err = np.linalg.norm(kinematics.positions(clip) - pos, axis=-1)  # (T, J)
-    parents = skeleton.parents
-    lengths = np.linalg.norm(skeleton.offsets, axis=-1)
-    mismatch = np.abs(np.linalg.norm(pos[:, 1:] - pos[:, parents[1:]], axis=-1) - lengths[1:])
-    # measured on smoke models: mean error 1.0-1.6x the mean bone-length mismatch, 3-5 cm, max 23 cm
-    assert err.mean() <= 2.5 * mismatch.mean() and err.mean() < 10.0
-    assert err.max() < 40.0
-    assert err[:, 0].max() < 1e-3  # the root is placed exactly
-    # errors do not pile up: below a single-child joint, at most parent error + own mismatch
-    kids = np.bincount(parents[1:], minlength=len(parents))
-    chain = np.array([j for j in range(1, len(parents)) if kids[parents[j]] == 1])
-    excess = err[:, chain] - err[:, parents[chain]] - mismatch[:, chain - 1]
-    assert len(chain) > 20 and excess.max() < 1e-3
+    assert clip.same_skeleton(skeleton) == [] and pos.shape == net.shape
+    assert np.abs(kinematics.positions(clip) - pos).max() < 1e-3  # cm: the file is the .npy
+    analytic = kinematics.positions(kinematics.solve_rotations(skeleton, net))
+    distance = lambda p: np.linalg.norm(p - net, axis=-1)
+    assert distance(pos).mean() * 1.2 < distance(analytic).mean()
+    assert np.percentile(distance(pos), 95) < np.percentile(distance(analytic), 95)
 
 
 def test_smoothing_reduces_jerk_and_keeps_the_motion(six_seconds):
     _, raw, smooth = six_seconds
-    a, b = np.load(raw.with_suffix(".npy")), np.load(smooth.with_suffix(".npy"))
+    a, b = np.load(raw.with_suffix(".raw.npy")), np.load(smooth.with_suffix(".raw.npy"))
     jerk = lambda p: np.linalg.norm(np.diff(p, n=3, axis=0), axis=-1).mean()
     assert jerk(b) < 0.5 * jerk(a)  # measured: 0.20x
     assert np.abs(a - b).mean() < 0.5 * np.abs(a - a.mean(axis=0)).mean()
@@ -164,27 +156,72 @@ def test_video_output(trained_proposed, tmp_path):
     paths = generate.generate_files(
         workdir, wav, tmp_path / "sub" / "out", seed_index=run.config.seeds - 1
     )
-    assert [p.name for p in paths] == ["out.npy", "out.bvh", "out.mp4"]
+    assert [p.name for p in paths] == ["out.npy", "out.bvh", "out.mp4", "out.raw.npy"]
     assert paths[2].stat().st_size > 1000 and _leftovers(tmp_path / "sub") == [
         "out.bvh",
         "out.mp4",
         "out.npy",
+        "out.raw.npy",
     ]
 
 
-def test_reference_skeleton_must_match(trained_proposed, tmp_path):
+def _other_rig(run) -> bvh.Clip:
+    """The training skeleton with engine-style names, a longer upper arm and one joint that the
+    training skeleton lacks (renamed beyond recognition)."""
+    rename = {"LeftArm": "upperarm_l", "RightForeArm": "lowerarm_r", "Spine1": "spine_01"}
+    joints = []
+    for j in run.skeleton.joints:
+        offset = j.offset * (1.3 if j.name == "LeftForeArm" else 1.0)
+        name = "Bone_007" if j.name == "Neck" else rename.get(j.name, j.name)
+        joints.append(type(j)(name, j.parent, offset, j.channels, j.is_end_site))
+    return bvh.Clip(tuple(joints), run.skeleton.frame_time, run.skeleton.values)
+
+
+def test_retargeting_and_still_ends(trained_proposed, tmp_path):
     workdir, run = trained_proposed
-    generate.check_skeleton(run, bvh.read(workdir / "skeleton.bvh"))
-    joints = list(run.skeleton.joints)
-    joints[5] = type(joints[5])(
-        joints[5].name, joints[5].parent, joints[5].offset * 1.5, joints[5].channels
-    )
     other = tmp_path / "other.bvh"
-    bvh.write(bvh.Clip(tuple(joints), run.skeleton.frame_time, run.skeleton.values), other)
-    with pytest.raises(BvhError, match="differs from the training skeleton") as err:
-        generate.check_skeleton(run, bvh.read(other), other)
-    assert str(other) in str(err.value) and joints[5].name in str(err.value)
+    bvh.write(_other_rig(run), other)
+    wav = _wav(tmp_path / "in.wav", 2.0)
+    paths = generate.generate_files(
+        workdir, wav, tmp_path / "out", skeleton=other, video=False, start_pose="rest"
+    )
+    clip, rig = bvh.read(paths[1]), bvh.read(other)
+    assert clip.same_skeleton(rig) == []
+    pos = np.load(paths[0])
+    assert np.abs(kinematics.positions(clip) - pos).max() < 1e-3
+    lengths = np.linalg.norm(pos[:, 1:] - pos[:, rig.parents[1:]], axis=-1)
+    np.testing.assert_allclose(lengths.std(axis=0), 0.0, atol=1e-3)  # rigid, with rig's bones
+    np.testing.assert_allclose(lengths[0], np.linalg.norm(rig.offsets[1:], axis=-1), atol=1e-3)
+    rest = kinematics.positions(rig.with_values(np.zeros_like(rig.values)))[0]
+    np.testing.assert_allclose(pos[0] - pos[0, 0], rest - rest[0], atol=1e-3)  # starts at rest
+    neck = rig.joint_index("Bone_007")
+    cols = rig.channel_starts[neck] + np.arange(3)
+    assert np.all(clip.values[:, cols] == 0.0)  # the unmatched joint is held at rest
+    assert _leftovers(tmp_path) == ["other.bvh", "out.bvh", "out.npy", "out.raw.npy"]
+    paths = generate.generate_files(workdir, wav, tmp_path / "mean", video=False, end_pose="mean")
+    pos, mean = np.load(paths[0]), np.load(workdir / "mean_pose.npy")
+    gap = np.linalg.norm(pos - mean, axis=-1).mean(axis=1)
+    assert gap[-1] < 3.0 and gap[-1] < 0.5 * gap[: -generate.BLEND_FRAMES].mean()  # cm
+
+
+def test_bad_skeletons_and_name_maps_write_nothing(workdir, tmp_path):
     wav = _wav(tmp_path / "in.wav", 0.5)
-    with pytest.raises(BvhError):
-        generate.generate_files(workdir, wav, tmp_path / "out", skeleton=other)
-    assert _leftovers(tmp_path) == ["other.bvh"]
+    alien = tmp_path / "alien.bvh"
+    alien.write_text(
+        "HIERARCHY\nROOT Bone_001\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+        " End Site\n {\n  OFFSET 0 5 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.05\n0 0 0\n"
+    )
+    with pytest.raises(BvhError, match="no joint matches") as err:
+        generate.generate_files(workdir, wav, tmp_path / "out", skeleton=alien)
+    assert err.value.path == str(alien)
+    name_map = tmp_path / "map.json"
+    name_map.write_text('{"Bone_001": "Tail"}')
+    with pytest.raises(ConfigError, match="source skeleton does not have: Tail") as err:
+        generate.generate_files(workdir, wav, tmp_path / "out", skeleton=alien, name_map=name_map)
+    assert err.value.path == str(name_map)
+    name_map.write_text('{"Bone_001": ')
+    with pytest.raises(ConfigError, match="not valid JSON"):
+        generate.generate_files(workdir, wav, tmp_path / "out", skeleton=alien, name_map=name_map)
+    with pytest.raises(ConfigError, match="--start-pose"):
+        generate.generate_files(workdir, wav, tmp_path / "out", start_pose="sitting")
+    assert _leftovers(tmp_path) == ["alien.bvh", "map.json"]

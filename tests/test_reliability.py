@@ -32,6 +32,7 @@ from gesture_jax import (
     bvh,
     fileio,
     generate,
+    kinematics,
     stages,
     train,
 )
@@ -371,7 +372,7 @@ def test_dataset_mixing_skeletons_is_refused(rel_corpus, tmp_path):
 
 
 @pytest.mark.parametrize("change", ["renamed_joint", "longer_bone"])
-def test_generation_refuses_a_different_skeleton(rel_trained, rel_corpus, tmp_path, change):
+def test_generation_retargets_onto_a_different_skeleton(rel_trained, rel_corpus, tmp_path, change):
     workdir, _ = rel_trained
     text = (rel_corpus / "utt001.bvh").read_text()
     if change == "renamed_joint":
@@ -382,27 +383,20 @@ def test_generation_refuses_a_different_skeleton(rel_trained, rel_corpus, tmp_pa
         text = text[: offsets[1]] + "OFFSET 0.000000 25.000000 0.000000" + text[line_end:]
     reference = tmp_path / "other_skeleton.bvh"
     reference.write_text(text)
-    with pytest.raises(BvhError) as err:
-        generate.generate_files(
-            workdir,
-            write_audio("clip_0_1s", tmp_path / "in"),
-            tmp_path / "out",
-            video=False,
-            skeleton=reference,
-        )
-    assert err.value.path == str(reference)
-    assert "skeleton differs from the training skeleton" in err.value.problem
-    assert ("'LeftPalm'" if change == "renamed_joint" else "offset") in err.value.problem
-    assert not list(tmp_path.glob("out*"))
-    # the training skeleton's own recordings (another frame rate, same skeleton) are accepted
     paths = generate.generate_files(
         workdir,
         write_audio("clip_0_1s", tmp_path / "in"),
-        tmp_path / "ok",
+        tmp_path / "out",
         video=False,
-        skeleton=rel_corpus / "utt001.bvh",
+        skeleton=reference,
     )
-    assert bvh.read(paths[1]).num_frames == 2
+    target = bvh.read(reference)
+    clip = bvh.read(paths[1])
+    assert clip.same_skeleton(target) == [] and clip.num_frames == 2
+    pos = kinematics.positions(clip)
+    lengths = np.linalg.norm(pos[:, 1:] - pos[:, target.parents[1:]], axis=-1)
+    bones = np.linalg.norm(target.offsets[1:], axis=-1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(bones, lengths.shape), atol=1e-4)
 
 
 # ----------------------------------------------------------------------------- datasets
@@ -837,7 +831,7 @@ def test_no_temporary_files_after_success(rel_trained, tmp_path):
     paths = generate.generate_files(
         workdir, write_audio("clip_0_1s", tmp_path / "in"), tmp_path / "out"
     )
-    assert [p.suffix for p in paths] == [".npy", ".bvh", ".mp4"] and all(
+    assert [p.name for p in paths] == ["out.npy", "out.bvh", "out.mp4", "out.raw.npy"] and all(
         p.stat().st_size > 0 for p in paths
     )
     assert temp_files(tmp_path) == []
