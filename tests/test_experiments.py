@@ -317,3 +317,18 @@ def test_table1_markdown_with_fgd_and_paper_reference(scripts):
     )
     assert "| Static mean pose | – | 9.00 | 4.00 | 0.00 | 0.00 | – |" in md
     assert "| Baseline (MFCC) | 8.07 ± 0.1 | 1.50 ± 0.03 | 2.62 ± 0.05 |" in md  # the paper's row
+
+
+def test_run_names_ignore_added_fields_at_their_old_values(scripts):
+    """A folder made before config.ADDED_FIELDS existed keeps its name; other values rename it."""
+    from gesture_jax import config as config_lib
+
+    common = scripts["common"]
+    config = config_lib.get_config("proposed", "smoke")
+    name = common.run_name(config)
+    older = config_lib.get_config("proposed", "smoke")
+    with older.speech.unlocked():
+        del older.speech["batching"], older.speech["run_length"]
+    assert common.run_name(older) == name
+    config.speech.batching = "runs"
+    assert common.run_name(config) != name
