@@ -1,4 +1,4 @@
-"""``python -m benchmarks [--quick] [--out FILE.json] [--only SECTION,...]``."""
+"""``python -m benchmarks``: flags → :func:`benchmarks.suite.main` (see ``--help``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,8 @@ def main() -> None:
         default=None,
         help=f"comma-separated sections (default all: {','.join(suite.SECTIONS)})",
     )
+    parser.add_argument("--steps", type=int, default=None, help="training batches per timed epoch")
+    parser.add_argument("--reps", type=int, default=None, help="timed training epochs per side")
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
@@ -27,7 +29,10 @@ def main() -> None:
     unknown = sorted(set(only or ()) - set(suite.SECTIONS))
     if unknown:
         parser.error(f"unknown sections {unknown}; valid: {', '.join(suite.SECTIONS)}")
-    suite.main(quick=args.quick, out=args.out, only=only)
+    overrides = {k: v for k, v in (("steps", args.steps), ("reps", args.reps)) if v is not None}
+    if any(v < 1 for v in overrides.values()):
+        parser.error("--steps and --reps must be at least 1")
+    suite.main(quick=args.quick, out=args.out, only=only, sizes=overrides)
 
 
 if __name__ == "__main__":

@@ -98,9 +98,12 @@ TARGETS = {
 }
 
 
-def run_all(quick: bool = False, only: list[str] | None = None, log=print) -> dict:
-    """The sections ``only`` (default: all); returns the JSON-ready dict (``targets_met``)."""
-    size = QUICK if quick else FULL
+def run_all(
+    quick: bool = False, only: list[str] | None = None, sizes: dict | None = None, log=print
+) -> dict:
+    """The sections ``only`` (default: all) at QUICK or FULL sizes updated with ``sizes``;
+    returns the JSON-ready dict (``targets_met``)."""
+    size = {**(QUICK if quick else FULL), **(sizes or {})}
     t_start = time.perf_counter()
     result = {"mode": "quick" if quick else "full", "machine": machine(), "sizes": size}
     for name in only or SECTIONS:
@@ -124,9 +127,15 @@ def run_all(quick: bool = False, only: list[str] | None = None, log=print) -> di
     return result
 
 
-def main(quick: bool = False, out: str | None = None, only: list[str] | None = None) -> dict:
+def main(
+    quick: bool = False,
+    out: str | None = None,
+    only: list[str] | None = None,
+    sizes: dict | None = None,
+) -> dict:
     """Run the benchmarks, print one JSON object on stdout and write it to ``out`` (atomically)."""
-    result = run_all(quick, only, log=lambda msg: print(msg, file=sys.stderr, flush=True))
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)
+    result = run_all(quick, only, sizes, log=log)
     text = json.dumps(result, indent=2, default=float)
     print(text, flush=True)
     if out:
