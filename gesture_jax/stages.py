@@ -237,9 +237,9 @@ def speech_stage(
     batch = min(c.batch_size, num_train)
     runs = c.batching == "runs"
     if runs:  # R runs of K windows; as many steps per epoch as i.i.d. windows of the same batch
-        k = c.run_length
-        runs_per_batch = max(1, batch // k)
-        steps = max(1, num_train // (runs_per_batch * k))
+        run_length = c.run_length
+        runs_per_batch = max(1, batch // run_length)
+        steps = max(1, num_train // (runs_per_batch * run_length))
 
     def loss_fn(params, batch_stats, windows, targets, key):
         out, updates = model.apply(
@@ -255,7 +255,7 @@ def speech_stage(
         out, updates = model.apply(
             {"params": params, "batch_stats": batch_stats},
             frames,
-            k,
+            run_length,
             train=True,
             frame_mask=frame_mask,
             window_mask=window_mask,
@@ -284,9 +284,15 @@ def speech_stage(
 
         def runs_step(carry, centres):
             params, batch_stats, opt_state, n = carry
-            k_drop = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
+            k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
             frames, windows, frame_mask, window_mask = data_lib.gather_runs(
-                d["padded"], d["starts"], d["file_first"], d["file_last"], centres, k, width
+                d["padded"],
+                d["starts"],
+                d["file_first"],
+                d["file_last"],
+                centres,
+                run_length,
+                width,
             )
             (loss, batch_stats), grads = jax.value_and_grad(runs_loss_fn, has_aux=True)(
                 params,
@@ -295,7 +301,7 @@ def speech_stage(
                 shard_batch(d["targets"][windows]),
                 frame_mask,
                 window_mask,
-                k_drop,
+                k,
             )
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
