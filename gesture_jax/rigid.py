@@ -15,9 +15,12 @@ joint's subtree, so it costs O(joints²) per frame rather than O(nodes · joints
 Jacobian; every frame's damped step is one Cholesky solve, batched over frames. The smoothness
 term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised with the
 neighbouring frames held at the current iterate (block Jacobi), which keeps the frames independent
-within an iteration. A step is kept per frame only if it lowers that frame's objective (the damping
-grows otherwise). Joints with one or two rotation channels keep the analytic solve's angles, and
-position channels below the root are held at the joint's OFFSET, so bone lengths never change.
+within an iteration. Each joint turns by at most ``_MAX_TURN`` per step (a trust region: short
+finger bones far from their targets ask for turns the linear model mispredicts), and a step is
+kept per frame only if it lowers that frame's objective (the damping grows otherwise). Joints
+with one or two rotation channels, and joints below which every node coincides with the joint,
+keep the analytic solve's angles; position channels below the root are held at the joint's
+OFFSET, so bone lengths never change.
 """
 
 from __future__ import annotations
@@ -32,12 +35,12 @@ import numpy as np
 from gesture_jax import kinematics
 from gesture_jax.bvh import Clip
 
-ITERATIONS = 8  # Levenberg–Marquardt iterations
+ITERATIONS = 6  # Levenberg–Marquardt iterations
 SMOOTHNESS = 2.0  # λ, cm² per unit of squared Frobenius distance between neighbouring rotations
 _BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse compiled programs
-_FRAMES_PER_SOLVE = 128  # frames whose normal equations are formed and solved together
-_MU_MIN = 1e-2
-_MAX_TURN = 0.3
+_FRAMES_PER_SOLVE = 8  # frames whose normal equations are formed and solved together
+_MU_MIN = 1e-2  # smallest damping (relative to JᵀJ's diagonal)
+_MAX_TURN = 0.3  # radians: the most one joint turns in one step
 
 
 class _Structure(NamedTuple):
@@ -58,10 +61,18 @@ def _structure(skeleton: Clip) -> _Structure:
     levels = tuple(
         tuple(i for i, d in enumerate(depth) if d == k) for k in range(max(depth, default=-1) + 1)
     )
+    rest = np.zeros((len(parents), 3))
+    moves = np.zeros(len(parents), dtype=bool)  # a node below it lies away from the joint
+    for i, p in enumerate(parents):
+        rest[i] = skeleton.offsets[i] + (rest[p] if p >= 0 else 0.0)
+        while p >= 0:
+            moves[p] |= np.linalg.norm(rest[i] - rest[p]) > 1e-6
+            p = parents[p]
     free = tuple(
         i
         for i, j in enumerate(skeleton.joints)
         if sorted(c[0] for c in j.channels if c.endswith("rotation")) == ["X", "Y", "Z"]
+        and moves[i]
     )
     root = skeleton.joints[0]
     root_axes = tuple(f"{a}position" in root.channels for a in "XYZ")
@@ -166,9 +177,9 @@ def _vee_skew(m: jax.Array) -> jax.Array:
 
 
 def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Subtree membership (A, N) of the fitted joints, their (ancestor, descendant) pairs (K, 2)
-    (each joint with itself included) and where each (a, b) block of JᵀJ is found (A, A) in the
-    list [pair blocks, their transposes, zero]."""
+    """Subtree membership (A, N) of the fitted joints; ``below[a, b]`` (A, A): joint b is a or
+    lies below it; and the (3A, 3A) mask of the blocks strictly below the diagonal blocks'
+    ancestor side, which mirrors the upper triangle of JᵀJ into the lower."""
     n = len(structure.parents)
     below = np.eye(n, dtype=bool)  # below[a, m]: m is a or a descendant of a
     for m in range(n):
@@ -178,11 +189,8 @@ def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             p = structure.parents[p]
     free = np.asarray(structure.free)
     sub = below[np.ix_(free, free)]
-    pairs = np.argwhere(sub)
-    where = np.full(sub.shape, 2 * len(pairs))
-    where[pairs[:, 1], pairs[:, 0]] = len(pairs) + np.arange(len(pairs))
-    where[pairs[:, 0], pairs[:, 1]] = np.arange(len(pairs))
-    return below[free].astype(np.float32), pairs, where
+    strict = np.kron(sub & ~np.eye(len(free), dtype=bool), np.ones((3, 3)))
+    return below[free].astype(np.float32), sub.astype(np.float32), strict.astype(np.float32)
 
 
 def _normal_equations(tables, structure, pos, residual, smooth_h, smooth_g):
@@ -190,30 +198,39 @@ def _normal_equations(tables, structure, pos, residual, smooth_h, smooth_g):
 
     With q_n = p_n − p_b for the nodes n below joint b, the block of b's ancestor (or b itself) a
     is Σ_n ((q_n + α)·q_n) I − q_n (q_n + α)ᵀ, α = p_b − p_a: b's subtree moments Σ q_n and
-    Σ q_n q_nᵀ (taken about b, which keeps float32 accurate for small subtrees far from the root).
+    Σ q_n q_nᵀ, from the nodes' moments by one product with the membership matrix (positions
+    centred on the root keep float32's cancellation error at ~1e-4 of a finger's block).
     Unrelated joints move no node together (zero block); the translation blocks are the node
-    count and [Σ_{n below a} (p_n − p_a)]×.
+    count and [Σ_{n below a} (p_n − p_a)]×. Every block is computed in place in the (3A, 3A)
+    layout by broadcasting, without gathers.
     """
-    member, pairs, where = tables
+    member, below, strict = tables
     free = np.asarray(structure.free)
-    axes = jnp.asarray(structure.root_axes, pos.dtype)
-    pa = pos[free]
-    q = (pos[None, :, :] - pa[:, None, :]) * member[:, :, None]  # (A, N, 3), 0 outside subtrees
-    s1 = q.sum(1)
-    s2 = jnp.einsum("ani,anj->aij", q, q)
-    alpha = pa[pairs[:, 1]] - pa[pairs[:, 0]]
-    d1, d2 = s1[pairs[:, 1]], s2[pairs[:, 1]]
-    scal = jnp.trace(d2, axis1=-2, axis2=-1) + jnp.sum(d1 * alpha, -1)
-    k = scal[:, None, None] * jnp.eye(3, dtype=pos.dtype) - d2 - d1[:, :, None] * alpha[:, None, :]
-    blocks = jnp.concatenate([k, jnp.swapaxes(k, -1, -2), jnp.zeros_like(k[:1])])[where]
     a = len(free)
-    h_rot = blocks.transpose(0, 2, 1, 3).reshape(3 * a, 3 * a) + jnp.diag(jnp.repeat(smooth_h, 3))
+    axes = jnp.asarray(structure.root_axes, pos.dtype)
+    pos = pos - pos[0]
+    pa = pos[free]
+    s0 = jnp.asarray(member.sum(1), pos.dtype)
+    m1 = member @ pos
+    m2 = (member @ (pos[:, :, None] * pos[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
+    s1 = m1 - s0[:, None] * pa  # Σ_{n below b} (p_n − p_b)
+    outer = lambda x, y: x[:, :, None] * y[:, None, :]
+    s2 = m2 - outer(pa, m1) - outer(m1, pa) + s0[:, None, None] * outer(pa, pa)
+    alpha = pa[None, :, :] - pa[:, None, :]  # (a, b, 3): p_b − p_a
+    scal = jnp.trace(s2, axis1=1, axis2=2)[None, :] + jnp.einsum("bi,abi->ab", s1, alpha)
+    scal = scal + jnp.diag(smooth_h)
+    eye = jnp.eye(3, dtype=pos.dtype)
+    upper = (  # (a, i, b, j)
+        scal[:, None, :, None] * eye[None, :, None, :]
+        - jnp.transpose(s2, (1, 0, 2))[None]
+        - s1.T[None, :, :, None] * alpha[:, None, :, :]
+    ) * below[:, None, :, None]
+    upper = upper.reshape(3 * a, 3 * a)
+    h_rot = upper + (upper * strict).T
     h_rt = (_skew(s1) * axes).reshape(3 * a, 3)
-    h_tt = jnp.diag(axes * pos.shape[0])
-    h = jnp.block([[h_rot, h_rt], [h_rt.T, h_tt]])
-    g_rot = jnp.cross(q, residual[None]).sum(1) + smooth_g
-    g = jnp.concatenate([g_rot.reshape(-1), axes * residual.sum(0)])
-    return h, g
+    h = jnp.block([[h_rot, h_rt], [h_rt.T, jnp.diag(axes * pos.shape[0])]])
+    g_rot = member @ jnp.cross(pos, residual) - jnp.cross(pa, member @ residual) + smooth_g
+    return h, jnp.concatenate([g_rot.reshape(-1), axes * residual.sum(0)])
 
 
 def _neighbours(local: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -231,7 +248,6 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
     tables = _tables(structure)
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, root.dtype)
-    n_par = 3 * len(free) + 3
     count = weights.sum(1)
 
     def objective(local, root, prev, nxt):
@@ -249,7 +265,7 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
         sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
         sm_h = 2.0 * lam * n
         h, g = _normal_equations(tables, structure, pos, pos - tgt, sm_h, sm_g)
-        damped = h + (mu * jnp.diag(h) + 1e-3)[:, None] * jnp.eye(n_par, dtype=h.dtype)
+        damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
         return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
 
     def body(_, state):
