@@ -669,7 +669,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             root,
             splits[small],
             variant="iva19_code",
-            extra=one,
+            # the authors' frame deletion converts only 24 / 100 fps sources (the corpus has 60)
+            extra={"data.resample": "uniform", **one},
         )
     if "codes" in parts:
         for code in common.int_list(args.codes, "--codes"):
