@@ -35,8 +35,10 @@ METRICS = ("ape", "jerk")
 
 
 def speed(size: dict, reps: int) -> dict:
-    """Samples/s of the speech stage's epochs with both batchings and of stock PyTorch's (the
-    ``[bench]`` extra; left out without it), alternated in this process; medians of ``reps``."""
+    """Samples/s of the speech stage's epochs (``size["steps"]`` batches and one validation batch)
+    with both batchings and of stock PyTorch's (the ``[bench]`` extra; left out without it),
+    alternated in this process, medians of ``reps``; and the median of each rep's ratio (its
+    epochs ran back to back, under about the same load of the shared machine)."""
     trainers = {b: JaxSpeechTrainer(size, batching=b) for b in config_lib.BATCHINGS}
     try:
         trainers["stock_torch"] = TorchSpeechTrainer(size, trainers["windows"].data, "stock_torch")
@@ -47,15 +49,18 @@ def speed(size: dict, reps: int) -> dict:
         for name, trainer in trainers.items():
             times[name].append(trainer.epoch())
     sps = {name: trainers["windows"].n / statistics.median(t) for name, t in times.items()}
+    paired = lambda a, b: statistics.median(x / y for x, y in zip(times[b], times[a]))
     out = {
         "size": {**size, "runs_per_batch": size["batch"] // size["run_length"]},
         "epoch_s": times,
         "compile_s": {b: trainers[b].compile_s for b in config_lib.BATCHINGS},
         "samples_per_s": sps,
         "runs_speedup": sps["runs"] / sps["windows"],
+        "runs_speedup_paired": paired("runs", "windows"),
     }
     if "stock_torch" in sps:
         out["runs_vs_stock_torch"] = sps["runs"] / sps["stock_torch"]
+        out["runs_vs_stock_torch_paired"] = paired("runs", "stock_torch")
         out["windows_vs_stock_torch"] = sps["windows"] / sps["stock_torch"]
     return out
 
@@ -128,8 +133,8 @@ def main(argv=None) -> dict:
         help="work directories of the quality runs (reused when finished)",
     )
     parser.add_argument("--quick", action="store_true", help="CI-sized run of the same code")
-    parser.add_argument("--steps", type=int, default=3, help="batches per timed epoch")
-    parser.add_argument("--reps", type=int, default=3, help="timed epochs per batching")
+    parser.add_argument("--steps", type=int, default=2, help="batches per timed epoch")
+    parser.add_argument("--reps", type=int, default=4, help="timed epochs per batching")
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--quality-run-lengths", type=int, nargs="+", default=[16, 4])
     parser.add_argument(
@@ -137,7 +142,8 @@ def main(argv=None) -> dict:
     )
     args = parser.parse_args(argv)
     out = Path(args.out).absolute()
-    # a section that is skipped keeps its figures from an earlier run into the same --out
+    # into an existing --out: a skipped section keeps its figures, speed measurements accumulate
+    # (the shared machine's load moves them; each records its own)
     result = json.loads(out.read_text()) if out.is_file() else {}
     result["machine"] = {
         "cpus": os.cpu_count(),
@@ -155,9 +161,13 @@ def main(argv=None) -> dict:
     for name, section in sections.items():
         if name != args.skip:
             load, t0 = _load_avg(), time.perf_counter()
-            result[name] = section()
-            result[name]["load_avg_start_end"] = [load, _load_avg()]  # the machine is shared
-            result[name]["wall_s"] = time.perf_counter() - t0
+            figures = section()
+            figures["load_avg_start_end"] = [load, _load_avg()]
+            figures["wall_s"] = time.perf_counter() - t0
+            if name == "speed":
+                result["speed"] = result.get("speed", []) + [figures]
+            else:
+                result[name] = figures
     write_json(out, result)
     print(json.dumps(result, indent=1))
     return result
