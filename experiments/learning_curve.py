@@ -572,7 +572,7 @@ def plot(rows: list[dict], path: Path) -> None:
         ax.set_ylabel(common.METRIC_LABELS[key])
         ax.legend(fontsize=7)
     codes = sorted(
-        (r["code_size"], r["ape_mean"], r["ape_std"], r["jerk_mean"])
+        (r["code_size"], r["ape_seed0"], 0.0, r["jerk_seed0"])
         for r in rows
         if r["group"] in ("code size", "learning curve")
         and r["model"] == "proposed"
@@ -583,7 +583,7 @@ def plot(rows: list[dict], path: Path) -> None:
         x, y, e, j = map(np.asarray, zip(*codes, strict=True))
         axes[2].errorbar(x, y, yerr=e, marker="o", capsize=3, label="APE (cm)")
         axes[2].plot(x, j, "s-", label="jerk (cm/frame³)")
-        axes[2].set_xlabel("code size (smallest corpus)")
+        axes[2].set_xlabel("code size (smallest corpus, seed 0)")
         axes[2].legend(fontsize=7)
     for r in rows:
         if r["group"] not in ("learning curve", "optimiser steps", "baseline target"):
