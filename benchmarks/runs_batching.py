@@ -26,7 +26,7 @@ import jax
 
 from benchmarks.training import JaxSpeechTrainer, TorchSpeechTrainer
 from gesture_jax import config as config_lib
-from gesture_jax import evaluate, synthetic, train
+from gesture_jax import demo, evaluate, synthetic, train
 from gesture_jax.fileio import write_json
 
 PAPER = dict(batch=2048, run_length=64, hidden=256, feature_dim=26, out_dim=325)
@@ -82,14 +82,7 @@ def quality(out: Path, seeds: int, run_lengths: list[int], quick: bool) -> dict:
     of each of ``run_lengths``; work directories under ``out`` (finished ones are reused)."""
     corpus, utterances = out / "corpus", 12 if quick else 30
     if not (corpus / "split.json").is_file():
-        synthetic.write_corpus(
-            corpus,
-            utterances=utterances,
-            seed=0,
-            min_seconds=3.0,
-            max_seconds=5.0,
-            test_fraction=0.2,
-        )
+        synthetic.write_corpus(corpus, utterances=utterances, **demo.DEMO_CORPUS)
     report = {}
     for model in config_lib.MODELS:
         config = config_lib.get_config(model, "smoke")

@@ -17,6 +17,7 @@ from gesture_jax.fileio import write_text
 
 DEMO_UTTERANCES = 30
 DEMO_SEEDS = 3
+DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
 def demo_config(model: str, corpus: Path, seeds: int):
@@ -37,14 +38,7 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     started = time.time()
     if not (corpus / "split.json").is_file():
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
-        synthetic.write_corpus(
-            corpus,
-            utterances=utterances,
-            seed=0,
-            min_seconds=3.0,
-            max_seconds=5.0,
-            test_fraction=0.2,
-        )
+        synthetic.write_corpus(corpus, utterances=utterances, **DEMO_CORPUS)
     reports = []
     for model in ("proposed", "baseline"):
         work = root / model

@@ -187,21 +187,12 @@ class KerasGRU(nn.Module):
         Equal to ``recur`` on the gathered (B, window, 3H) windows, but each step gathers its
         (B, H) rows from the small per-frame arrays itself, so the windows are never copied out.
         """
-        dtype = self.dtype or frame_proj.dtype
-        u = self.recurrent_kernel.astype(dtype)
-        parts = _gate_parts(frame_proj.astype(dtype))
-        gate = self.gate
-
-        def step(carry, t):
-            u_zr, u_h, h = carry
-            rows = starts + t
-            return (u_zr, u_h, _gru_step(u_zr, u_h, h, tuple(p[rows] for p in parts), gate)), None
-
-        h0 = jnp.zeros(starts.shape + (self.features,), dtype)
-        (_, _, h_last), _ = jax.lax.scan(
-            step, (*_kernel_blocks(u), h0), jnp.arange(window, dtype=starts.dtype)
+        return self._recur_reading(
+            frame_proj,
+            starts.shape,
+            lambda parts, t: tuple(p[starts + t] for p in parts),
+            jnp.arange(window, dtype=starts.dtype),
         )
-        return h_last
 
     def recur_runs(self, frame_proj: Array, run_length: int, window: int) -> Array:
         """The recurrence over runs of consecutive windows: (L, R, 3H) time-major projected
@@ -211,6 +202,18 @@ class KerasGRU(nn.Module):
         Step t reads the contiguous slice ``frame_proj[t : t + run_length]``, so no window is
         copied out and the backward pass adds each step's gradient into that slice.
         """
+        return self._recur_reading(
+            frame_proj,
+            (run_length,) + frame_proj.shape[1:-1],
+            lambda parts, t: tuple(
+                jax.lax.dynamic_slice_in_dim(p, t, run_length, axis=0) for p in parts
+            ),
+            jnp.arange(window),
+        )
+
+    def _recur_reading(self, frame_proj: Array, batch_shape, read, steps: Array) -> Array:
+        """The recurrence from zero states of ``batch_shape``: step t's gate inputs are
+        ``read(parts, t)``, ``parts`` the z / r / h̃ blocks of ``frame_proj``; → the last states."""
         dtype = self.dtype or frame_proj.dtype
         u = self.recurrent_kernel.astype(dtype)
         parts = _gate_parts(frame_proj.astype(dtype))
@@ -218,11 +221,10 @@ class KerasGRU(nn.Module):
 
         def step(carry, t):
             u_zr, u_h, h = carry
-            x = tuple(jax.lax.dynamic_slice_in_dim(p, t, run_length, axis=0) for p in parts)
-            return (u_zr, u_h, _gru_step(u_zr, u_h, h, x, gate)), None
+            return (u_zr, u_h, _gru_step(u_zr, u_h, h, read(parts, t), gate)), None
 
-        h0 = jnp.zeros((run_length,) + frame_proj.shape[1:-1] + (self.features,), dtype)
-        (_, _, h_last), _ = jax.lax.scan(step, (*_kernel_blocks(u), h0), jnp.arange(window))
+        h0 = jnp.zeros(tuple(batch_shape) + (self.features,), dtype)
+        (_, _, h_last), _ = jax.lax.scan(step, (*_kernel_blocks(u), h0), steps)
         return h_last
 
     def __call__(self, x: Array) -> Array:
