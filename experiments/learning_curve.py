@@ -195,28 +195,6 @@ def train_frames_estimate(root: Path, split_file: Path) -> int:
 # ----------------------------------------------------------------------------- diagnosis
 
 
-def _predict(predictor, speech, silence, with_dae: bool) -> np.ndarray:
-    """(S, T, out) raw network outputs: SpeechE codes (``with_dae=False``) or normalized motion."""
-    import jax.numpy as jnp
-
-    from gesture_jax import data as data_lib
-    from gesture_jax import generate
-
-    n = len(speech)
-    bucket = -(-n // generate.BUCKET) * generate.BUCKET
-    padded = data_lib.pad_sequence(speech, silence, predictor.context, tail=bucket - n)
-    out = generate._predict_padded(
-        predictor.speech,
-        predictor.dae if with_dae else None,
-        predictor.speech_vars,
-        predictor.dae_vars,
-        jnp.asarray(padded),
-        data_lib.window_width(predictor.context),
-        min(predictor.batch_size, bucket),
-    )
-    return np.asarray(out)[:, :n]
-
-
 def diagnose(work: Path) -> dict:
     """Training-set APE of every seed; for the proposed model also the DAE's reconstruction of
     test motion (APE, jerk) and SpeechE's code-prediction error on train and test."""
@@ -276,7 +254,7 @@ def diagnose(work: Path) -> dict:
         for ((sp, si), sl), _ in zip(files, gts, strict=True):
             x = run.norm.normalize(ws.motion[sl]).astype(np.float32)
             target = np.asarray(encode(dae_vars, x))  # (S, T, code)
-            guess = _predict(predictor, sp, si, with_dae=False)
+            guess = predictor.network_outputs(sp, si, decode=False)
             sse = sse + ((guess - target) ** 2).sum(axis=(1, 2))
             sst = sst + ((target - target.mean(axis=1, keepdims=True)) ** 2).sum(axis=(1, 2))
             count += target.shape[1] * target.shape[2]

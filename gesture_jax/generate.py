@@ -85,21 +85,29 @@ class Predictor:
     def num_seeds(self) -> int:
         return int(jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0])
 
-    def motion_features(self, speech: np.ndarray, silence: np.ndarray) -> np.ndarray:
-        """(T, D) speech features → (S, T, J*6) de-normalized pos+vel, one frame per input frame."""
+    def network_outputs(
+        self, speech: np.ndarray, silence: np.ndarray, decode: bool = True
+    ) -> np.ndarray:
+        """(T, D) speech features → (S, T, out) network outputs, one frame per input frame:
+        normalized pos+vel (the proposed model's MotionD output, or the baseline's), or with
+        ``decode=False`` SpeechE's codes (the proposed model)."""
         n = len(speech)
         bucket = -(-n // BUCKET) * BUCKET
         padded = data_lib.pad_sequence(speech, silence, self.context, tail=bucket - n)
         out = _predict_padded(
             self.speech,
-            self.dae,
+            self.dae if decode else None,
             self.speech_vars,
             self.dae_vars,
             jnp.asarray(padded),
             data_lib.window_width(self.context),
             min(self.batch_size, bucket),
         )
-        out = np.asarray(out)[:, :n]
+        return np.asarray(out)[:, :n]
+
+    def motion_features(self, speech: np.ndarray, silence: np.ndarray) -> np.ndarray:
+        """(T, D) speech features → (S, T, J*6) de-normalized pos+vel, one frame per input frame."""
+        out = self.network_outputs(speech, silence)
         if self.run.norm is not None:
             out = self.run.norm.denormalize(out)
         return out.astype(np.float32)
