@@ -111,8 +111,8 @@ def random_speech_data(n: int, seeds: int, feature_dim: int, out_dim: int, seed:
     return stages.speech_data(train_set, targets)
 
 
-def val_windows(batch: int) -> int:
-    """Windows in the speech stage's one validation batch (one dev window, padded to a batch)."""
+def dev_windows(batch: int) -> int:
+    """Windows in the speech stage's one dev batch (one dev window, padded to a batch)."""
     return min(batch, 1024)
 
 
@@ -183,7 +183,7 @@ class TorchSpeechTrainer:
         self.starts = torch.from_numpy(np.array(data["starts"])).long()
         self.targets = torch.from_numpy(np.array(data["targets"][0]))
         self.offsets = torch.arange(WINDOW)
-        self.val = torch.zeros(val_windows(self.batch), dtype=torch.long)
+        self.dev = torch.zeros(dev_windows(self.batch), dtype=torch.long)
 
     def step(self, idx) -> float:
         """One optimiser step on the windows ``idx``; returns the loss."""
@@ -205,7 +205,7 @@ class TorchSpeechTrainer:
             self.step(perm[s * self.batch : (s + 1) * self.batch])
         self.model.eval()
         with torch.no_grad():
-            self.model(self.padded[self.starts[self.val][:, None] + self.offsets])
+            self.model(self.padded[self.starts[self.dev][:, None] + self.offsets])
         return time.perf_counter() - t0
 
 
@@ -244,7 +244,7 @@ def bench_train(size: dict) -> dict:
         log(f"rep {rep + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in times.items()))
     n = jax_trainer.n
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
-    epoch_flops = n * trn + val_windows(size["batch"]) * fwd
+    epoch_flops = n * trn + dev_windows(size["batch"]) * fwd
     jax_sps = n / median(times["jax"])
     bound = bench_matmul_bound(size)
     out = {

@@ -305,6 +305,7 @@ class Experiment:
         name = run_name(config)
         work = self.out / name
         metrics_file = work / "eval" / "metrics.json"
+        run_code_size = config.dae.code_size if model == "proposed" else None
         if metrics_file.is_file() and not self.reevaluate:
             try:
                 report = json.loads(metrics_file.read_text())
@@ -317,15 +318,7 @@ class Experiment:
             )
             if needed <= set(report):
                 log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
-                return Run(
-                    name,
-                    work,
-                    model,
-                    features,
-                    config.dae.code_size if model == "proposed" else None,
-                    report,
-                    True,
-                )
+                return Run(name, work, model, features, run_code_size, report, True)
         started = time.time()
         log(self.tag, f"{name}: training {model} ({features}, {config.seeds} seeds) in {work}")
         train.fit(config, work, progress=self.progress)
@@ -336,15 +329,7 @@ class Experiment:
             f"{name}: done in {time.time() - started:.0f} s "
             f"(APE {report['mean']['ape']:.2f} ± {report['std']['ape']:.2f})",
         )
-        return Run(
-            name,
-            work,
-            model,
-            features,
-            config.dae.code_size if model == "proposed" else None,
-            report,
-            False,
-        )
+        return Run(name, work, model, features, run_code_size, report, False)
 
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
