@@ -9,6 +9,7 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -144,22 +145,24 @@ def machine() -> dict:
     }
 
 
+def _worker_command(spec: dict) -> tuple[list[str], dict]:
+    """The command line and environment of a ``python -m benchmarks --worker`` process."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(REPO) + (
+        os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
+    )
+    return [sys.executable, "-m", "benchmarks", "--worker", json.dumps(spec)], env
+
+
 class Worker:
     """A benchmark configuration in a fresh Python process (``python -m benchmarks --worker``);
     ``result()`` waits for its JSON. Peak-memory figures need a process of their own."""
 
     def __init__(self, spec: dict, timeout: float = 3600):
-        env = dict(os.environ)
-        env["PYTHONPATH"] = str(REPO) + (
-            os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else ""
-        )
+        command, env = _worker_command(spec)
         self.spec, self.timeout = spec, timeout
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "benchmarks", "--worker", json.dumps(spec)],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            env=env,
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
         )
 
     def result(self) -> dict:
@@ -178,3 +181,67 @@ class Worker:
 
 
 RESULT_PREFIX = "BENCH_RESULT "
+
+
+class Session:
+    """A benchmark side in a worker process that stays up between requests: ``ask(command)``
+    sends one line and returns the worker's JSON answer (the worker runs :func:`serve`);
+    ``ready`` is its first answer, sent once it is set up.
+
+    Sides compared this way never share a heap: in one process, whichever framework runs right
+    after the other pays for the pages the other freed (README, Performance).
+    """
+
+    def __init__(self, spec: dict):
+        command, env = _worker_command(spec)
+        self.spec = spec
+        self._stderr = tempfile.TemporaryFile(mode="w+")  # a pipe nobody reads could fill up
+        self.proc = subprocess.Popen(
+            command,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._stderr,
+            text=True,
+            env=env,
+        )
+        self.ready = self._answer()
+
+    def _answer(self) -> dict:
+        for line in self.proc.stdout:
+            if line.startswith(RESULT_PREFIX):
+                return json.loads(line[len(RESULT_PREFIX) :])
+        code = self.proc.wait()
+        self._stderr.seek(0)
+        raise RuntimeError(
+            f"benchmark session {self.spec.get('kind')} {self.spec.get('side', '')} ended "
+            f"(exit {code}):\n{self._stderr.read()[-3000:]}"
+        )
+
+    def ask(self, command: str) -> dict:
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+        return self._answer()
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._stderr.close()
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def serve(handlers: dict, ready: dict) -> None:
+    """The worker half of :class:`Session`: send ``ready``, then answer each command line read
+    from stdin with ``handlers[command]()`` until stdin closes."""
+    print(RESULT_PREFIX + json.dumps(ready, default=float), flush=True)
+    for line in sys.stdin:
+        print(RESULT_PREFIX + json.dumps(handlers[line.strip()](), default=float), flush=True)

@@ -5,8 +5,8 @@ size, and the test quality of both models over seeds.
 
 Speed: the speech stage's epochs at paper size (batch 2048 = 32 runs × 64 windows, 61 × 26 MFCC →
 325, hidden 256, BN, dropout, Adam) on random features with both batchings, and the same epoch in
-stock PyTorch (``torch.nn.GRU``, :mod:`benchmarks.torch_peers`), alternated in one process,
-medians. Quality: ``train.fit`` + ``evaluate.evaluate`` of the proposed model
+stock PyTorch (``torch.nn.GRU``, :mod:`benchmarks.torch_peers`), each in a process of its own,
+alternated, medians. Quality: ``train.fit`` + ``evaluate.evaluate`` of the proposed model
 and the baseline (``smoke`` config, batch 128) with i.i.d. windows and with runs of each
 ``--quality-run-lengths`` on one synthetic corpus; a difference of the means is "within the seed
 spread" when it is at most the larger of the two seed stds.
@@ -24,7 +24,8 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.training import JaxSpeechTrainer, TorchSpeechTrainer
+from benchmarks.common import load_avg
+from benchmarks.training import alternate, torch_peer_names
 from gesture_jax import config as config_lib
 from gesture_jax import demo, evaluate, synthetic, train
 from gesture_jax.fileio import write_json
@@ -37,23 +38,19 @@ METRICS = ("ape", "jerk")
 def speed(size: dict, reps: int) -> dict:
     """Samples/s of the speech stage's epochs (``size["steps"]`` batches and one validation batch)
     with both batchings and of stock PyTorch's (the ``[bench]`` extra; left out without it),
-    alternated in this process, medians of ``reps``; and the median of each rep's ratio (its
-    epochs ran back to back, under about the same load of the shared machine)."""
-    trainers = {b: JaxSpeechTrainer(size, batching=b) for b in config_lib.BATCHINGS}
-    try:
-        trainers["stock_torch"] = TorchSpeechTrainer(size, trainers["windows"].data, "stock_torch")
-    except ImportError:
-        pass
-    times = {name: [] for name in trainers}
-    for _ in range(reps):
-        for name, trainer in trainers.items():
-            times[name].append(trainer.epoch())
-    sps = {name: trainers["windows"].n / statistics.median(t) for name, t in times.items()}
+    each in a process of its own, alternated, medians of ``reps``; and the median of each rep's
+    ratio (its epochs ran back to back, under about the same load of the shared machine)."""
+    sides = {b: b for b in config_lib.BATCHINGS}
+    if "stock_torch" in torch_peer_names():
+        sides["stock_torch"] = "stock_torch"
+    times, ready = alternate(size, sides, reps)
+    n = size["batch"] * size["steps"]
+    sps = {name: n / statistics.median(t) for name, t in times.items()}
     paired = lambda a, b: statistics.median(x / y for x, y in zip(times[b], times[a]))
     out = {
         "size": {**size, "runs_per_batch": size["batch"] // size["run_length"]},
         "epoch_s": times,
-        "compile_s": {b: trainers[b].compile_s for b in config_lib.BATCHINGS},
+        "compile_s": {b: ready[b]["compile_s"] for b in config_lib.BATCHINGS},
         "samples_per_s": sps,
         "runs_speedup": sps["runs"] / sps["windows"],
         "runs_speedup_paired": paired("runs", "windows"),
@@ -113,8 +110,17 @@ def quality(out: Path, seeds: int, run_lengths: list[int], quick: bool) -> dict:
     }
 
 
-def _load_avg() -> list[float]:
-    return [round(x, 2) for x in os.getloadavg()]
+def bench_quality(size: dict) -> dict:
+    """:func:`quality` at the benchmark run's sizes, in a temporary directory (the suite's
+    "batching" section)."""
+    with tempfile.TemporaryDirectory(prefix="gesture-jax-batching-") as work:
+        report = quality(
+            Path(work),
+            size["quality_seeds"],
+            list(size["quality_run_lengths"]),
+            size["quality_quick"],
+        )
+    return {"batching_quality": report}
 
 
 def main(argv=None) -> dict:
@@ -153,9 +159,9 @@ def main(argv=None) -> dict:
     }
     for name, section in sections.items():
         if name != args.skip:
-            load, t0 = _load_avg(), time.perf_counter()
+            load, t0 = load_avg(), time.perf_counter()
             figures = section()
-            figures["load_avg_start_end"] = [load, _load_avg()]
+            figures["load_avg_start_end"] = [load, load_avg()]
             figures["wall_s"] = time.perf_counter() - t0
             if name == "speed":
                 result["speed"] = result.get("speed", []) + [figures]

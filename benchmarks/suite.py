@@ -6,7 +6,7 @@ import json
 import sys
 import time
 
-from benchmarks import features, inference, seeds, training
+from benchmarks import features, inference, runs_batching, seeds, training
 from benchmarks.common import RESULT_PREFIX, load_avg, machine
 from gesture_jax.fileio import write_json
 
@@ -32,6 +32,9 @@ FULL = dict(
     inference_reps=3,
     code_size=325,
     stream_chunks_ms=(10, 100, 500),
+    quality_seeds=3,
+    quality_run_lengths=(16, 4),
+    quality_quick=False,
 )
 QUICK = dict(
     batch=16,
@@ -55,10 +58,14 @@ QUICK = dict(
     inference_reps=1,
     code_size=8,
     stream_chunks_ms=(100,),
+    quality_seeds=2,
+    quality_run_lengths=(4,),
+    quality_quick=True,
 )
 
 SECTIONS = {
     "train": training.bench_train,
+    "batching": runs_batching.bench_quality,
     "seeds": seeds.bench_seeds,
     "inference": inference.bench_inference,
     "sharing": inference.bench_sharing,
@@ -146,5 +153,9 @@ def main(
 def worker_main(spec_json: str) -> None:
     """One worker process's configuration (see :class:`benchmarks.common.Worker`)."""
     spec = json.loads(spec_json)
-    fn = {"seeds": seeds.seed_worker, "corpus": features.corpus_worker}[spec["kind"]]
+    fn = {
+        "seeds": seeds.seed_worker,
+        "corpus": features.corpus_worker,
+        "epochs": training.epoch_worker,
+    }[spec["kind"]]
     print(RESULT_PREFIX + json.dumps(fn(spec), default=float), flush=True)

@@ -5,14 +5,15 @@ windows of 61 × 26 MFCC frames, 325 outputs, hidden 256, BatchNorm, dropout, Ad
 validation batch): gesture-jax's own stage (``stages.speech_stage`` + ``stages.make_runner``)
 with i.i.d. windows and with runs batching (``speech.batching = "runs"``: runs of ``run_length``
 consecutive windows sharing their per-frame work), against the same epoch in PyTorch for each
-network of :mod:`benchmarks.torch_peers`, all in one process, alternated, medians. Between the
-epochs it times a large float32 matmul, so the epoch's FLOP/s can be put over the machine's
-(``flops_fraction``); ``bench_matmul_bound`` times each matmul of the step alone at its shape and
-layout, the ceiling of that fraction on this machine.
+network of :mod:`benchmarks.torch_peers`, each side in a worker process of its own, one at a
+time, alternated, medians. Between the epochs it times a large float32 matmul, so the epoch's
+FLOP/s can be put over the machine's (``flops_fraction``); ``bench_matmul_bound`` times each
+matmul of the step alone at its shape and layout, the ceiling of that fraction on this machine.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.common import median, seconds
+from benchmarks.common import Session, median, seconds, serve
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax import stages
@@ -209,40 +210,83 @@ class TorchSpeechTrainer:
         return time.perf_counter() - t0
 
 
-def torch_peers(size: dict, data: dict) -> dict:
-    """A trainer per PyTorch peer network, or none without PyTorch (the [bench] extra)."""
+def torch_peer_names() -> list[str]:
+    """The PyTorch peer networks, or none without PyTorch (the [bench] extra)."""
     try:
         from benchmarks import torch_peers as peers
     except ImportError:
-        return {}
-    return {name: TorchSpeechTrainer(size, data, name) for name in peers.PEERS}
+        return []
+    return list(peers.PEERS)
+
+
+def epoch_worker(spec: dict) -> dict:
+    """One side of the training comparison, served to a :class:`benchmarks.common.Session`:
+    ``spec["side"]`` is a batching (gesture-jax) or a PyTorch peer, with ``_1thread`` for
+    PyTorch on one thread; each "epoch" request answers the epoch's seconds."""
+    size, side = spec["size"], spec["side"]
+    data = random_speech_data(
+        size["batch"] * size["steps"], 1, size["feature_dim"], size["out_dim"]
+    )
+    if side in config_lib.BATCHINGS:
+        trainer = JaxSpeechTrainer(size, data=data, batching=side)
+        ready = {"compile_s": trainer.compile_s}
+    else:
+        trainer = TorchSpeechTrainer(size, data, side.removesuffix("_1thread"))
+        if side.endswith("_1thread"):
+            trainer.torch.set_num_threads(1)
+        ready = {"threads": trainer.torch.get_num_threads()}
+    serve({"epoch": lambda: {"s": trainer.epoch()}}, ready)
+    return {}
+
+
+def alternate(size: dict, sides: dict, reps: int, between=None, log=None):
+    """Epochs of every side (name → side of :func:`epoch_worker`), each in a worker process of
+    its own, one at a time, alternated for ``reps`` rounds; ``between(name)`` runs in this
+    process after each timed epoch. Returns (name → epoch seconds, name → the side's ready
+    answer).
+
+    In each round a side runs two epochs back to back and only the second is timed: the first
+    after a switch pays for the memory the other side's process just used (README,
+    Performance), which a training run, one epoch after another, does not.
+    """
+    with contextlib.ExitStack() as stack:
+        sessions = {}
+        for name, side in sides.items():  # one at a time: set-up and compilation alone too
+            spec = {"kind": "epochs", "size": size, "side": side}
+            sessions[name] = stack.enter_context(Session(spec))
+        times = {name: [] for name in sides}
+        switch = {name: [] for name in sides}
+        for rep in range(reps):
+            for name, session in sessions.items():
+                switch[name].append(session.ask("epoch")["s"])
+                times[name].append(session.ask("epoch")["s"])
+                if between:
+                    between(name)
+            if log:
+                pairs = (f"{k} {switch[k][-1]:.1f} / {times[k][-1]:.1f} s" for k in sides)
+                log(f"rep {rep + 1} (after the switch / timed): " + ", ".join(pairs))
+        ready = {name: {**s.ready, "after_switch_s": switch[name]} for name, s in sessions.items()}
+        return times, ready
 
 
 def bench_train(size: dict) -> dict:
-    """gesture-jax (windows, runs) vs the PyTorch peers' training epochs, alternated in this
-    process; medians."""
+    """gesture-jax (windows, runs) vs the PyTorch peers' training epochs, each in a process of
+    its own, alternated; medians."""
     log = lambda msg: print(f"bench: train: {msg}", file=sys.stderr, flush=True)
-    jax_trainer = JaxSpeechTrainer(size)
-    runs_trainer = JaxSpeechTrainer(size, data=jax_trainer.data, batching="runs")
-    log(f"compiled: windows {jax_trainer.compile_s:.1f} s, runs {runs_trainer.compile_s:.1f} s")
-    peers = {name: peer.epoch for name, peer in torch_peers(size, jax_trainer.data).items()}
+    peers = torch_peer_names()
     if "stock_torch" in peers:
         # one OpenMP thread can beat two on a loaded machine (each parallel region waits for the
         # descheduled thread): the headline peer at one thread too
-        peers["stock_torch_1thread"] = one_thread(peers["stock_torch"])
-    if size["reps"] > 1:
-        for name, epoch in peers.items():
-            log(f"{name} warm-up epoch {epoch():.1f} s")  # allocator, thread pool
-    epochs = {"jax": jax_trainer.epoch, "runs": runs_trainer.epoch, **peers}
-    times = {name: [] for name in epochs}
+        peers.append("stock_torch_1thread")
+    sides = {"jax": "windows", "runs": "runs", **{name: name for name in peers}}
     peak, matmul = [], matmul_timer(size["matmul"])
-    for rep in range(size["reps"]):
-        for name, epoch in epochs.items():
-            times[name].append(epoch())
-            if name == "jax":  # the machine limit, side by side
-                peak += [matmul() for _ in range(size["matmul_reps"])]
-        log(f"rep {rep + 1}: " + ", ".join(f"{k} {v[-1]:.1f} s" for k, v in times.items()))
-    n = jax_trainer.n
+
+    def machine_limit(name):  # the machine's matmul FLOP/s, side by side with the epochs
+        if name == "jax":
+            peak.extend(matmul() for _ in range(size["matmul_reps"]))
+
+    times, ready = alternate(size, sides, size["reps"], machine_limit, log)
+    n = size["batch"] * size["steps"]
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
     epoch_flops = n * trn + dev_windows(size["batch"]) * fwd
     jax_sps = n / median(times["jax"])
@@ -250,7 +294,7 @@ def bench_train(size: dict) -> dict:
     out = {
         "train_samples_per_s": jax_sps,
         "train_epoch_s": times["jax"],
-        "train_compile_s": jax_trainer.compile_s,
+        "train_compile_s": ready["jax"]["compile_s"],
         "train_flop_per_s": epoch_flops / median(times["jax"]),
         "train_flops_per_sample": trn,
         "matmul_peak_flop_per_s": median(peak),
@@ -261,10 +305,13 @@ def bench_train(size: dict) -> dict:
         **bound,
         "runs_train_samples_per_s": n / median(times["runs"]),
         "runs_train_epoch_s": times["runs"],
-        "runs_train_compile_s": runs_trainer.compile_s,
+        "runs_train_compile_s": ready["runs"]["compile_s"],
         "runs_speedup": median(times["jax"]) / median(times["runs"]),
         "runs_length": size["run_length"],
         "runs_per_batch": size["batch"] // size["run_length"],
+        "train_sides": "each in a process of its own, one at a time, alternated; in each round "
+        "a side's second of two back-to-back epochs is timed",
+        "train_epoch_after_switch_s": {name: ready[name]["after_switch_s"] for name in sides},
     }
     for name in peers:
         out[f"{name}_train_samples_per_s"] = n / median(times[name])
@@ -274,27 +321,13 @@ def bench_train(size: dict) -> dict:
             out["runs_train_samples_per_s"] / (out[f"{name}_train_samples_per_s"])
         )
     if "stock_torch" in peers:
-        out["torch_threads"] = os.cpu_count() or 1
+        out["torch_threads"] = ready["stock_torch"]["threads"]
         best = max(
             out["stock_torch_train_samples_per_s"], out["stock_torch_1thread_train_samples_per_s"]
         )
         out["train_ratio_vs_best_stock_torch"] = jax_sps / best
         out["train_ratio_runs_vs_best_stock_torch"] = out["runs_train_samples_per_s"] / best
     return out
-
-
-def one_thread(epoch):
-    """``epoch`` run with PyTorch on one thread (then back to one per core)."""
-    import torch
-
-    def run() -> float:
-        torch.set_num_threads(1)
-        try:
-            return epoch()
-        finally:
-            torch.set_num_threads(os.cpu_count() or 1)
-
-    return run
 
 
 def matmul_timer(n: int):

@@ -57,10 +57,29 @@ def test_quick_bench_reports_every_figure(tmp_path):
     assert result["streaming"]["pros_100ms"]["pushes"] == math.ceil(
         result["streaming_audio_s"] / 0.1
     )
+    quality = result["batching_quality"]
+    assert quality["seeds"] == suite.QUICK["quality_seeds"]
+    for model in ("proposed", "baseline"):
+        windows, runs = (quality["models"][model][k] for k in ("windows", "runs_k4"))
+        for metric in ("ape", "jerk"):
+            assert len(runs["per_seed"][metric]) == quality["seeds"]
+            assert math.isfinite(windows["mean"][metric]) and windows["mean"][metric] > 0
+            diff = runs["mean"][metric] - windows["mean"][metric]
+            assert runs["runs_minus_windows"][metric] == pytest.approx(diff)
+            spread = max(runs["std"][metric], windows["std"][metric])
+            assert runs["within_seed_spread"][metric] == (abs(diff) <= spread)
     m = result["machine"]
     for key in ("cpu", "cores", "memory_gb", "jax", "torch", "device", "backend", "load_avg_start"):
         assert m[key], key
     assert set(result["targets_met"]) == set(suite.TARGETS)
+
+
+def test_a_failing_session_side_names_itself():
+    """A worker that cannot set up its side ends with an error naming the side, not a hang."""
+    from benchmarks.common import Session
+
+    with pytest.raises(RuntimeError, match="epochs no_such_side ended"):
+        Session({"kind": "epochs", "size": dict(suite.QUICK), "side": "no_such_side"})
 
 
 def test_listed_matmuls_are_the_counted_flops():
