@@ -184,6 +184,20 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     return p
 
 
+def add_comparison_flags(
+    p: argparse.ArgumentParser, features: list[str], features_help: str, baseline_part: str
+) -> None:
+    """``--features`` (default ``features``) and ``--no-baseline`` (leaves out the baseline's
+    ``baseline_part``: its row, its line), the flags of every paper-comparison script."""
+    p.add_argument("--features", type=feature_list, default=features, help=features_help)
+    p.add_argument(
+        "--no-baseline",
+        dest="baseline",
+        action="store_false",
+        help=f"leave out the baseline {baseline_part}",
+    )
+
+
 def parse_args(
     parser: argparse.ArgumentParser, argv: Sequence[str] | None
 ) -> tuple[argparse.Namespace, dict]:
@@ -361,6 +375,11 @@ def markdown(headers: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
     lines = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def metric_columns(*metrics: str) -> tuple[str, ...]:
+    """CSV columns ``<metric>_mean, <metric>_std`` for each metric, in order."""
+    return tuple(f"{m}_{stat}" for m in metrics for stat in ("mean", "std"))
 
 
 def write_csv(path: Path, headers: Sequence[str], rows: Iterable[dict]) -> None:

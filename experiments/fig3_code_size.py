@@ -34,14 +34,7 @@ CSV_COLUMNS = (
     "features",
     "code_size",
     "seeds",
-    "ape_mean",
-    "ape_std",
-    "mae_mean",
-    "mae_std",
-    "acceleration_mean",
-    "acceleration_std",
-    "jerk_mean",
-    "jerk_std",
+    *common.metric_columns("ape", "mae", "acceleration", "jerk"),
     "workdir",
 )
 
@@ -55,14 +48,8 @@ def build_parser():
         help=f"comma-separated code sizes (default {','.join(map(str, FULL_SIZES))}; "
         f"with --quick {','.join(map(str, QUICK_SIZES))})",
     )
-    p.add_argument(
-        "--features",
-        type=common.feature_list,
-        default=["mfcc"],
-        help="the speech-feature kind of every run (default mfcc, as the paper)",
-    )
-    p.add_argument(
-        "--no-baseline", dest="baseline", action="store_false", help="skip the baseline line"
+    common.add_comparison_flags(
+        p, ["mfcc"], "the speech-feature kind of every run (default mfcc, as the paper)", "line"
     )
     return p
 

@@ -59,17 +59,14 @@ CSV_COLUMNS = (
 
 def build_parser():
     p = common.build_parser(__doc__.split("\n\n")[0])
-    p.add_argument(
-        "--features",
-        type=common.feature_list,
-        default=list(config_lib.FEATURE_KINDS),
-        help="comma-separated feature kinds of the proposed model (default: all seven)",
+    common.add_comparison_flags(
+        p,
+        list(config_lib.FEATURE_KINDS),
+        "comma-separated feature kinds of the proposed model (default: all seven)",
+        "histograms",
     )
     p.add_argument(
         "--quantity", choices=QUANTITIES, default="speed", help="what the figure histograms"
-    )
-    p.add_argument(
-        "--no-baseline", dest="baseline", action="store_false", help="leave the baseline out"
     )
     return p
 

@@ -28,30 +28,18 @@ CSV_COLUMNS = (
     "model",
     "features",
     "seeds",
-    "ape_mean",
-    "ape_std",
-    "mae_mean",
-    "mae_std",
-    "acceleration_mean",
-    "acceleration_std",
-    "jerk_mean",
-    "jerk_std",
-    "fgd_mean",
-    "fgd_std",
+    *common.metric_columns("ape", "mae", "acceleration", "jerk", "fgd"),
     "workdir",
 )
 
 
 def build_parser():
     p = common.build_parser(__doc__.split("\n\n")[0])
-    p.add_argument(
-        "--features",
-        type=common.feature_list,
-        default=list(config_lib.FEATURE_KINDS),
-        help="comma-separated feature kinds of the proposed model (default: all seven)",
-    )
-    p.add_argument(
-        "--no-baseline", dest="baseline", action="store_false", help="skip the baseline row"
+    common.add_comparison_flags(
+        p,
+        list(config_lib.FEATURE_KINDS),
+        "comma-separated feature kinds of the proposed model (default: all seven)",
+        "row",
     )
     return p
 

@@ -63,7 +63,9 @@ def _cmd_evaluate(args) -> None:
             args.workdir, test_file=args.view or None, compare=args.compare
         )
         print(f"wrote {page}")
-    report = evaluate.evaluate(args.workdir)
+    report = evaluate.evaluate(
+        args.workdir, fgd=args.fgd, beats=args.beats, rigid_output=args.rigid
+    )
     print(evaluate.markdown_table([report]))
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
 
@@ -153,6 +155,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="WORKDIR",
         help="another trained run to show on the --view page (repeatable), e.g. the baseline",
+    )
+    p.add_argument(
+        "--no-fgd",
+        dest="fgd",
+        action="store_false",
+        help="skip FGD (it trains a feature extractor, eval.fgd_steps steps)",
+    )
+    p.add_argument(
+        "--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric"
+    )
+    p.add_argument(
+        "--no-rigid",
+        dest="rigid",
+        action="store_false",
+        help="skip scoring the rigid (.bvh) motion, which fits bone rotations to every output",
     )
     p.set_defaults(func=_cmd_evaluate)
 

@@ -470,6 +470,20 @@ def test_subprocess_train_with_a_non_numeric_bvh_value(rel_corpus, tmp_path):
     assert_no_run_files(tmp_path / "W")
 
 
+def test_evaluate_can_skip_the_slow_metrics(rel_trained, tmp_path, capfd):
+    """--no-fgd --no-beats --no-rigid leave those parts out of metrics.json; the rest is there."""
+    workdir = tmp_path / "run"
+    shutil.copytree(rel_trained[0], workdir)
+    rc, out, err = run_cli(
+        capfd, "evaluate", "--workdir", workdir, "--no-fgd", "--no-beats", "--no-rigid"
+    )
+    assert rc == 0, err
+    report = json.loads((workdir / "eval" / "metrics.json").read_text())
+    assert not {"fgd", "beat_alignment", "rigid"} & set(report)
+    assert len(report["per_seed"]) == len(report["seeds"]) and report["mean"]["ape"] > 0
+    assert "| proposed |" in out and "rigid" not in out
+
+
 def test_subprocess_evaluate_without_a_trained_run(tmp_path):
     rc, out, err = run_subprocess("evaluate", "--workdir", tmp_path)
     assert_error_line(rc, err, f"error: {tmp_path}: has no trained run")
