@@ -188,8 +188,8 @@ class Session:
     sends one line and returns the worker's JSON answer (the worker runs :func:`serve`);
     ``ready`` is its first answer, sent once it is set up.
 
-    Sides compared this way never share a heap: in one process, whichever framework runs right
-    after the other pays for the pages the other freed (README, Performance).
+    Sides compared this way keep their own thread pools and allocators and never interleave
+    their allocations, and a side that fails ends with its own message.
     """
 
     def __init__(self, spec: dict):

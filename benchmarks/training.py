@@ -245,9 +245,9 @@ def alternate(size: dict, sides: dict, reps: int, between=None, log=None):
     process after each timed epoch. Returns (name → epoch seconds, name → the side's ready
     answer).
 
-    In each round a side runs two epochs back to back and only the second is timed: the first
-    after a switch pays for the memory the other side's process just used (README,
-    Performance), which a training run, one epoch after another, does not.
+    In each round a side runs two epochs back to back and only the second is timed, as in a
+    training run, one epoch after another: the first epoch after a switch between sides can be
+    slower (README, Performance).
     """
     with contextlib.ExitStack() as stack:
         sessions = {}
