@@ -43,7 +43,7 @@ def speed(size: dict, reps: int) -> dict:
     sides = {b: b for b in config_lib.BATCHINGS}
     if "stock_torch" in torch_peer_names():
         sides["stock_torch"] = "stock_torch"
-    times, ready = alternate(size, sides, reps)
+    times, _, ready = alternate(size, sides, reps)
     n = size["batch"] * size["steps"]
     sps = {name: n / statistics.median(t) for name, t in times.items()}
     paired = lambda a, b: statistics.median(x / y for x, y in zip(times[b], times[a]))

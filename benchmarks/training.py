@@ -242,8 +242,8 @@ def epoch_worker(spec: dict) -> dict:
 def alternate(size: dict, sides: dict, reps: int, between=None, log=None):
     """Epochs of every side (name → side of :func:`epoch_worker`), each in a worker process of
     its own, one at a time, alternated for ``reps`` rounds; ``between(name)`` runs in this
-    process after each timed epoch. Returns (name → epoch seconds, name → the side's ready
-    answer).
+    process after each timed epoch. Returns name → timed epoch seconds, name → the untimed
+    epochs' seconds, and name → the side's ready answer.
 
     In each round a side runs two epochs back to back and only the second is timed, as in a
     training run, one epoch after another: the first epoch after a switch between sides can be
@@ -265,8 +265,7 @@ def alternate(size: dict, sides: dict, reps: int, between=None, log=None):
             if log:
                 pairs = (f"{k} {switch[k][-1]:.1f} / {times[k][-1]:.1f} s" for k in sides)
                 log(f"rep {rep + 1} (after the switch / timed): " + ", ".join(pairs))
-        ready = {name: {**s.ready, "after_switch_s": switch[name]} for name, s in sessions.items()}
-        return times, ready
+        return times, switch, {name: session.ready for name, session in sessions.items()}
 
 
 def bench_train(size: dict) -> dict:
@@ -285,7 +284,7 @@ def bench_train(size: dict) -> dict:
         if name == "jax":
             peak.extend(matmul() for _ in range(size["matmul_reps"]))
 
-    times, ready = alternate(size, sides, size["reps"], machine_limit, log)
+    times, after_switch, ready = alternate(size, sides, size["reps"], machine_limit, log)
     n = size["batch"] * size["steps"]
     fwd, trn = speech_flops(size["hidden"], size["feature_dim"], size["out_dim"])
     epoch_flops = n * trn + dev_windows(size["batch"]) * fwd
@@ -311,7 +310,7 @@ def bench_train(size: dict) -> dict:
         "runs_per_batch": size["batch"] // size["run_length"],
         "train_sides": "each in a process of its own, one at a time, alternated; in each round "
         "a side's second of two back-to-back epochs is timed",
-        "train_epoch_after_switch_s": {name: ready[name]["after_switch_s"] for name in sides},
+        "train_epoch_after_switch_s": after_switch,
     }
     for name in peers:
         out[f"{name}_train_samples_per_s"] = n / median(times[name])

@@ -302,7 +302,9 @@ def test_evaluate_page_warns_when_a_compared_run_did_not_hold_the_file_out(
 
 def test_evaluate_cli_view_flags(rel_trained, rel_baseline, tmp_path, capfd, monkeypatch):
     workdir, _ = rel_trained
-    monkeypatch.setattr(evaluate, "evaluate", lambda w: pytest.fail("evaluated after an error"))
+    monkeypatch.setattr(
+        evaluate, "evaluate", lambda *a, **k: pytest.fail("evaluated after an error")
+    )
     rc, _, err = run_cli(capfd, "evaluate", "--workdir", workdir, "--view", "nope")
     assert rc == 2 and re.fullmatch(r"error: nope: is not a test file of .*\n", err), err
     rc, _, err = run_cli(capfd, "evaluate", "--workdir", workdir, "--compare", rel_baseline)
