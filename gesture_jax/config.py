@@ -43,7 +43,7 @@ PAPER_CPU_EPOCHS = round(PAPER_CPU_STEPS * PAPER_CPU_BATCH / 6000)
 # without them means: such configs load with these values, and at these values the fields are
 # left out of comparisons and hashes (:func:`comparable`), so earlier work directories resume and
 # experiment folders keep their names.
-ADDED_FIELDS = {"speech.batching": "windows", "speech.run_length": 64}
+ADDED_FIELDS = {"speech.batching": "windows", "speech.run_length": 64, "speech.patience": 0}
 
 
 def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections.ConfigDict:
@@ -99,7 +99,11 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.speech.hidden = 256  # paper: FC and GRU width 256
     c.speech.dropout = 0.1  # paper
     c.speech.gate = "sigmoid"  # Keras 2.3 GRU recurrent activation (2.2: "hard_sigmoid")
-    c.speech.epochs = 120  # paper
+    c.speech.epochs = 120  # paper; with a patience, the cap
+    # Early stopping: end the stage once no seed's dev loss has improved for this many epochs
+    # (checked after every chunk of checkpoint_every epochs; best-by-dev parameters are kept
+    # either way). 0 = off: always speech.epochs epochs (the paper).
+    c.speech.patience = 0
     c.speech.batch_size = 2048  # paper
     c.speech.learning_rate = 1e-3  # paper
     c.speech.adam_eps = 1e-7  # Keras Adam epsilon
@@ -407,6 +411,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
         f"must be one of {', '.join(BATCHINGS)}",
     )
     need(config.speech.run_length >= 1, "speech.run_length", "must be at least 1")
+    need(config.speech.patience >= 0, "speech.patience", "must be non-negative (0 = off)")
     if config.speech.batching == "runs":
         batch, k = config.speech.batch_size, config.speech.run_length
         need(k <= batch, "speech.run_length", f"must be at most speech.batch_size ({batch})")

@@ -69,7 +69,9 @@ def load_trained(workdir: str | Path) -> TrainedRun:
         init, _ = stages.make_runner(stage)
         like = jax.eval_shape(init, keys, like_data)
         restored = StageCheckpoints(work.checkpoints(name)).restore_latest(like)
-        if restored is None or restored[0] < stage.epochs:
+        if restored is None or (
+            stages.stop_reason(stage, restored[1].epoch, restored[1].best_epoch) is None
+        ):
             raise WorkdirError(
                 work.root, f"has no finished {name} stage; run gesture-jax train to finish it"
             )

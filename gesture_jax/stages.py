@@ -74,6 +74,20 @@ class Stage:
     epoch: Callable[[StageState, dict, Callable[[jax.Array], jax.Array]], StageState]
     data_axes: dict
     batch_size: int
+    patience: int = 0  # stop once no seed's dev loss improved for this many epochs (0: never)
+
+
+def stop_reason(stage: Stage, epoch, best_epoch) -> str | None:
+    """Why ``stage`` is finished, from its stacked seeds' ``epoch`` and ``best_epoch`` (host
+    arrays): "epochs" when it has run ``stage.epochs`` epochs (with a patience: the cap),
+    "patience" when every seed's best dev loss is ``stage.patience`` or more epochs old, None
+    while it goes on. The one test of a finished stage, for the trainer and for loading a run."""
+    epoch, best_epoch = np.asarray(epoch), np.asarray(best_epoch)
+    if int(epoch[0]) >= stage.epochs:
+        return "epochs"
+    if stage.patience > 0 and bool(np.all(epoch - best_epoch >= stage.patience)):
+        return "patience"
+    return None
 
 
 def seed_keys(config: ml_collections.ConfigDict, indices: list[int] | None = None) -> jax.Array:
@@ -344,6 +358,7 @@ def speech_stage(
             "dev_targets": target_axis,
         },
         batch_size=runs_per_batch if runs else batch,
+        patience=c.patience,
     )
 
 

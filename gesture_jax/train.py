@@ -9,6 +9,7 @@ the loss log and checks the losses are finite, so an interrupted run resumes bit
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -41,14 +42,17 @@ def train_stage(
     keys: jax.Array,
     checkpoint_every: int,
     checkpoints: StageCheckpoints | None = None,
-    on_chunk: Callable[[StageState], None] | None = None,
+    on_chunk: Callable[[StageState, int, float], None] | None = None,
     stop_after_epochs: int | None = None,
     progress: bool = True,
 ) -> StageState:
     """Train all seeds of ``stage`` (resuming from ``checkpoints``), a chunk of epochs per call.
 
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
-    checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption).
+    checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption). A stage with
+    a patience stops after the chunk at which :func:`gesture_jax.stages.stop_reason` says so (and
+    a resumed one that had stopped trains no further). ``on_chunk(states, first, seconds)`` runs
+    after each chunk: the states, the epoch count before the chunk, the chunk's wall time.
 
     With several processes (see :mod:`gesture_jax.distributed`) every process calls this with the
     same arguments; the returned states are global arrays over the processes' devices, and
@@ -81,7 +85,9 @@ def train_stage(
         states = restored[1]
     if not several:
         states, data = place(states, data)
-    done = int(np.asarray(distributed.gather(states.epoch))[0])
+    epoch, best_epoch = distributed.gather((states.epoch, states.best_epoch))
+    done = int(np.asarray(epoch)[0])
+    stopped = stages.stop_reason(stage, epoch, best_epoch)
     goal = stage.epochs if stop_after_epochs is None else min(stage.epochs, stop_after_epochs)
     bar = tqdm(
         total=stage.epochs,
@@ -91,8 +97,9 @@ def train_stage(
         disable=not progress or None,
         leave=False,
     )
-    while done < goal:
+    while done < goal and stopped is None:
         n = min(checkpoint_every, goal - done)
+        started = time.monotonic()
         states = run(states, data, jnp.asarray(n, jnp.int32))
         seen = distributed.gather(states)  # ``states`` itself in one process
         _check_finite(stage.name, seen, done, done + n, checkpoints)
@@ -100,7 +107,8 @@ def train_stage(
         if checkpoints is not None:
             checkpoints.save(done, states)
         if on_chunk is not None:
-            on_chunk(seen)
+            on_chunk(seen, done - n, time.monotonic() - started)
+        stopped = stages.stop_reason(stage, seen.epoch, seen.best_epoch)
         losses = np.asarray(seen.train_loss)[:, done - 1]
         bar.update(n)
         bar.set_postfix(loss=f"{np.mean(losses):.4g}")
@@ -145,6 +153,39 @@ def _write_log(work: Workdir, states: dict[str, StageState], plot: bool) -> None
     write_text(work.metrics_log, "\n".join(lines) + ("\n" if lines else ""))
     if plot:
         plot_losses(work.loss_plot, states)
+
+
+def _record_chunk(work: Workdir, stage: Stage, s: StageState, first: int, seconds: float) -> None:
+    """Update the stage's entry of ``W/training.json`` after a chunk of epochs ``first + 1 ..``.
+
+    Per seed: optimiser steps, the best dev loss and its epoch; for the stage: epochs done, the
+    cap (``stage.epochs``), the patience, why it stopped (``stages.stop_reason``; ``cap_hit``:
+    the cap ended a run with a patience) and the wall time per epoch (a chunk's time split evenly
+    over its epochs, compilation included), kept across resumptions: epochs of a chunk that was
+    interrupted are timed again when re-run, and epochs trained before this record existed are
+    ``null`` and left out of ``wall_s``.
+    """
+    try:
+        record = json.loads(work.training.read_text()) if work.training.is_file() else {}
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        record = {}
+    done = int(np.asarray(s.epoch)[0])
+    walls = list(record.get(stage.name, {}).get("epoch_wall_s", []))[:first]
+    walls += [None] * (first - len(walls)) + [seconds / (done - first)] * (done - first)
+    stopped = stages.stop_reason(stage, s.epoch, s.best_epoch)
+    record[stage.name] = {
+        "epochs": done,
+        "epoch_cap": stage.epochs,
+        "patience": stage.patience,
+        "stopped": stopped,
+        "cap_hit": stopped == "epochs" and stage.patience > 0,
+        "steps": np.asarray(s.step).tolist(),
+        "best_epoch": np.asarray(s.best_epoch).tolist(),
+        "best_dev": np.asarray(s.best_dev).tolist(),
+        "wall_s": float(sum(w for w in walls if w is not None)),
+        "epoch_wall_s": walls,
+    }
+    write_json(work.training, record)
 
 
 def plot_losses(path: Path, states: dict[str, StageState]) -> None:
@@ -213,19 +254,19 @@ def fit(
     def run(stage: Stage, data: dict) -> StageState:
         """Train one stage in ``work``; the loss plot is drawn when its last epoch is done."""
         name = stage.name
+
+        def on_chunk(s: StageState, first: int, seconds: float) -> None:
+            finished = stages.stop_reason(stage, s.epoch, s.best_epoch) is not None
+            _write_log(work, {**states, name: s}, plot=finished)
+            _record_chunk(work, stage, s, first, seconds)
+
         trained = train_stage(
             stage,
             data,
             keys,
             config.checkpoint_every,
             StageCheckpoints(work.checkpoints(name)),
-            on_chunk=(
-                lambda s: _write_log(
-                    work, {**states, name: s}, plot=int(np.asarray(s.epoch)[0]) >= stage.epochs
-                )
-            )
-            if primary
-            else None,
+            on_chunk=on_chunk if primary else None,
             stop_after_epochs=stop_after_epochs.get(name),
             progress=progress and primary,
         )

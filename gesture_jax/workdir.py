@@ -8,6 +8,7 @@ W/skeleton.bvh         the training skeleton (one frame) for BVH export
 W/mean_pose.npy        static mean pose of the training split, (J, 3)
 W/checkpoints/<stage>/ orbax checkpoints of stacked per-seed states (dae, speech)
 W/metrics.jsonl        one JSON line per stage and epoch with per-seed losses
+W/training.json        per stage: epochs and steps done, best epochs, why it stopped, wall time
 W/loss.png             loss curves
 W/eval/                metrics.json, metrics.md, histograms
 ```
@@ -37,6 +38,7 @@ class Workdir:
     skeleton = property(lambda self: self.root / "skeleton.bvh")
     mean_pose = property(lambda self: self.root / "mean_pose.npy")
     metrics_log = property(lambda self: self.root / "metrics.jsonl")
+    training = property(lambda self: self.root / "training.json")
     loss_plot = property(lambda self: self.root / "loss.png")
     cache = property(lambda self: self.root / "cache")
     eval = property(lambda self: self.root / "eval")

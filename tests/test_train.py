@@ -3,12 +3,17 @@ resume."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 from conftest import smoke_config
 
+from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax import generate, metrics, motion, stages, train
 from gesture_jax import run as run_lib
@@ -140,3 +145,82 @@ def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path):
     other = smoke_config(tiny_corpus, seeds=2, **{"dae.epochs": 1, "speech.epochs": 1})
     with pytest.raises(WorkdirError, match="different config"):
         train.fit(other, tmp_path, progress=False)
+
+
+def test_stop_reason_needs_every_seed_patience_epochs_past_its_best():
+    stage = stages.Stage("speech", 10, None, None, {}, 1, patience=3)
+    assert stages.stop_reason(stage, np.array([6, 6]), np.array([3, 4])) is None  # seed 1: 2
+    assert stages.stop_reason(stage, np.array([7, 7]), np.array([3, 4])) == "patience"
+    assert stages.stop_reason(stage, np.array([10, 10]), np.array([9, 10])) == "epochs"
+    off = dataclasses.replace(stage, patience=0)
+    assert stages.stop_reason(off, np.array([9, 9]), np.array([1, 1])) is None
+
+
+def _patience_config(tiny_corpus, patience, cap):
+    return smoke_config(
+        tiny_corpus,
+        "baseline",
+        seeds=2,
+        checkpoint_every=1,
+        **{
+            "speech.epochs": cap,
+            "speech.hidden": 16,
+            "speech.patience": patience,
+            "speech.learning_rate": 1e-2,  # over-fits the tiny corpus within a few epochs
+        },
+    )
+
+
+def test_patience_stops_resumes_identically_and_zero_trains_to_the_cap(
+    tiny_corpus, tmp_path, no_loss_plots
+):
+    config = _patience_config(tiny_corpus, patience=3, cap=40)
+    full = train.fit(config, tmp_path / "full", progress=False)
+    s = full.states["speech"]
+    done, best = int(np.asarray(s.epoch)[0]), np.asarray(s.best_epoch)
+    # stopped at the first epoch at which every seed's best dev loss was 3 epochs old
+    assert done < 40 and np.all(done - best >= 3) and not np.all(done - 1 - best >= 3)
+    dev = np.asarray(s.dev_loss)
+    np.testing.assert_array_equal(best, np.argmin(dev[:, :done], axis=1) + 1)
+    assert np.all(np.isnan(dev[:, done:]))  # nothing trained after the stop
+    record = json.loads((tmp_path / "full" / "training.json").read_text())["speech"]
+    assert record["stopped"] == "patience" and not record["cap_hit"]
+    assert record["epochs"] == done and record["best_epoch"] == best.tolist()
+    assert record["steps"] == np.asarray(s.step).tolist() and record["steps"][0] > done
+    assert len(record["epoch_wall_s"]) == done and min(record["epoch_wall_s"]) > 0
+    assert record["wall_s"] == pytest.approx(sum(record["epoch_wall_s"]))
+    # a stopped run restarted trains no further, and loads as finished
+    again = train.fit(config, tmp_path / "full", progress=False)
+    assert int(np.asarray(again.states["speech"].epoch)[0]) == done
+    assert (
+        int(np.asarray(run_lib.load_trained(tmp_path / "full").states["speech"].epoch)[0]) == done
+    )
+
+    # interrupted two epochs before the stop, then restarted: the same states bit for bit
+    train.fit(config, tmp_path / "resumed", progress=False, stop_after_epochs={"speech": done - 2})
+    resumed = train.fit(config, tmp_path / "resumed", progress=False)
+    for a, b in zip(
+        jax.tree_util.tree_leaves(full.states["speech"]),
+        jax.tree_util.tree_leaves(resumed.states["speech"]),
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    record = json.loads((tmp_path / "resumed" / "training.json").read_text())["speech"]
+    assert record["epochs"] == done and len(record["epoch_wall_s"]) == done
+
+    # patience 0 (the default): the same epochs, then on to the cap
+    off = train.fit(_patience_config(tiny_corpus, 0, done + 2), tmp_path / "off", progress=False)
+    o = off.states["speech"]
+    assert int(np.asarray(o.epoch)[0]) == done + 2
+    np.testing.assert_array_equal(np.asarray(o.dev_loss)[:, :done], dev[:, :done])
+    record = json.loads((tmp_path / "off" / "training.json").read_text())["speech"]
+    assert record["stopped"] == "epochs" and not record["cap_hit"]
+
+
+def test_patience_zero_leaves_recorded_configs_and_hashes_unchanged(tiny_corpus):
+    config = _patience_config(tiny_corpus, patience=0, cap=5)
+    resolved = json.loads(config.to_json(sort_keys=True))
+    before = json.loads(json.dumps(resolved))
+    del before["speech"]["patience"]  # a config recorded before the field existed
+    assert config_lib.comparable(resolved) == config_lib.comparable(before)
+    loaded = config_lib.with_added_fields(ml_collections.ConfigDict(before))
+    assert loaded.speech.patience == 0
