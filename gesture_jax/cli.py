@@ -64,9 +64,15 @@ def _cmd_evaluate(args) -> None:
         )
         print(f"wrote {page}")
     report = evaluate.evaluate(
-        args.workdir, fgd=args.fgd, beats=args.beats, rigid_output=args.rigid
+        args.workdir,
+        fgd=args.fgd,
+        beats=args.beats,
+        rigid_output=args.rigid,
+        follows=args.follows,
     )
     print(evaluate.markdown_table([report]))
+    if "follows_speech" in report:
+        print("\n" + evaluate.follows_table([report]))
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
 
 
@@ -170,6 +176,12 @@ def build_parser() -> argparse.ArgumentParser:
         dest="rigid",
         action="store_false",
         help="skip scoring the rigid (.bvh) motion, which fits bone rotations to every output",
+    )
+    p.add_argument(
+        "--no-follows",
+        dest="follows",
+        action="store_false",
+        help="skip the follows-the-speech report (own vs another test file's speech)",
     )
     p.set_defaults(func=_cmd_evaluate)
 

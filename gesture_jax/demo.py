@@ -50,7 +50,7 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     prefix = root / "gestures" / test_name
     print(f"[demo] generating gestures for held-out {test_name}.wav", flush=True)
     outputs = generate.generate_files(root / "proposed", corpus / f"{test_name}.wav", prefix)
-    table = evaluate.markdown_table(reports)
+    table = evaluate.markdown_table(reports) + "\n\n" + evaluate.follows_table(reports)
     write_text(root / "results.md", table + "\n")
     print("\n" + table + "\n")
     print(f"[demo] finished in {time.time() - started:.0f} s")

@@ -1,7 +1,9 @@
 """``gesture-jax evaluate``: run the test split through every seed and report the paper's metrics.
 
 Writes ``W/eval/metrics.json`` (mean ± std over seeds, per seed, the static mean pose, ground
-truth, histograms, Hellinger distances, FGD, beat alignment), ``W/eval/metrics.md`` and the
+truth, histograms, Hellinger distances, FGD, beat alignment, and the "follows the speech" report:
+every test file on its own speech and on another test file's, beside the static pose, the
+loudness envelope and, on the synthetic corpus, the plan oracle), ``W/eval/metrics.md`` and the
 speed / acceleration histogram plots of the paper's Fig. 4 (``W/eval/histograms.png``).
 :func:`write_viewer` writes a browser page of one test file: its ground truth and the output of
 this run and of others beside it, with the speech.
@@ -17,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gesture_jax import audio, bvh, kinematics, metrics, motion, rigid, viewer
+from gesture_jax import audio, bvh, kinematics, metrics, motion, rigid, synthetic, viewer
 from gesture_jax import data as data_lib
 from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
@@ -28,6 +30,14 @@ from gesture_jax.workdir import Workdir
 
 KEYS = ("ape", "mae", "acceleration", "jerk")
 GROUPS = ("all", "hands", "shoulders")
+FOLLOW_LABELS = {
+    "ape": "APE (cm)",
+    "r2_upper_body": "R² upper body",
+    "corr_slow": "hands r < 0.7 Hz (amp.)",
+    "corr_beat": "hands r 1–4 Hz (amp.)",
+    "hand_speed_corr": "hand-speed r",
+    "beat_alignment": "beat align.",
+}
 
 
 def _mean_std(rows: list[dict[str, float]]) -> tuple[dict, dict]:
@@ -53,11 +63,17 @@ def _test_pairs(config) -> list[data_lib.Pair]:
 
 
 def evaluate(
-    workdir: str | Path, *, fgd: bool = True, beats: bool = True, rigid_output: bool = True
+    workdir: str | Path,
+    *,
+    fgd: bool = True,
+    beats: bool = True,
+    rigid_output: bool = True,
+    follows: bool = True,
 ) -> dict:
     """Evaluate every seed of the run in ``workdir`` on its test split; returns (and writes) the
     report. ``report["rigid"]`` (with ``rigid_output``) scores the rigid motion that ``generate``
-    writes as BVH, beside the raw network output the paper's metrics are defined on."""
+    writes as BVH, beside the raw network output the paper's metrics are defined on;
+    ``report["follows_speech"]`` (with ``follows``) is :func:`follows_speech_report`."""
     work = Workdir(workdir)
     run = load_trained(work.root)
     config = run.config
@@ -103,8 +119,8 @@ def evaluate(
             stacklevel=2,
         )
     width = float(config.eval.histogram_width)
-    groups = metrics.joint_groups(run.skeleton.joint_names)
-    groups = {g: groups[g] for g in GROUPS}
+    all_groups = metrics.joint_groups(run.skeleton.joint_names)
+    groups = {g: all_groups[g] for g in GROUPS}
     hist = {"edges_cm_per_frame": metrics.histogram_edges(width).tolist()}
     hellinger = {}
     for kind in ("speed", "acceleration"):
@@ -127,11 +143,28 @@ def evaluate(
     report["hellinger"] = hellinger
     if fgd:
         report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
+    signals = _test_audio(config, test) if beats or follows else None
     if beats:
-        report["beat_alignment"] = _beat_report(config, test, gts, preds, seeds, fps, groups)
+        report["beat_alignment"] = _beat_report(signals, gts, preds, seeds, fps, groups)
+    if follows and len(gts) >= 2:
+        oracles = _oracles(config, test, [len(g) for g in gts])
+        report["follows_speech"] = follows_speech_report(
+            lambda speech, i: predictor.positions(speech, test.file_features()[i][1]),
+            [f for f, _ in test.file_features()],
+            gts,
+            preds,
+            signals,
+            mean_pose,
+            all_groups,
+            fps,
+            oracles,
+        )
     work.eval.mkdir(parents=True, exist_ok=True)
     write_json(work.eval / "metrics.json", report)
-    write_text(work.eval / "metrics.md", markdown_table([report]) + "\n")
+    tables = [markdown_table([report])]
+    if "follows_speech" in report:
+        tables.append(follows_table([report]))
+    write_text(work.eval / "metrics.md", "\n\n".join(tables) + "\n")
     plot_histograms(work.eval / "histograms.png", report)
     return report
 
@@ -191,16 +224,109 @@ def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
     }
 
 
-def _beat_report(config, test, gts, preds, seeds, fps, groups) -> dict:
-    """BEAT-convention beat alignment of generated and ground-truth motion with the test audio."""
+def _test_audio(config, test) -> list[tuple[np.ndarray, int]]:
+    """(mono signal, sample rate) of every test file, cut to its segment where it has one."""
     pairs = {p.label: p for p in _test_pairs(config)}
-    onsets = []
+    out = []
     for name in test.names:
         signal, sr = audio.read_audio(pairs[name].audio)
         if pairs[name].segment is not None:
             start, end = pairs[name].segment
             signal = signal[int(round(start * sr)) : int(round(end * sr))]
-        onsets.append(metrics.audio_beats(signal, sr, preset="beat"))
+        out.append((signal, sr))
+    return out
+
+
+def _oracles(config, test, lengths: list[int]) -> list[np.ndarray] | None:
+    """(T, J, 3) plan-oracle positions of every test file (``synthetic.oracle_path``), processed
+    like the ground truth; None unless every test file has one (a synthetic corpus)."""
+    pairs = {p.label: p for p in _test_pairs(config)}
+    paths = [synthetic.oracle_path(pairs[name].motion) for name in test.names]
+    if not all(p.is_file() for p in paths) or any(pairs[n].segment for n in test.names):
+        return None
+    out = []
+    for path, n in zip(paths, lengths):
+        feats = motion.clip_features(
+            bvh.read(path),
+            fps=float(audio.FPS),
+            root_translation=bool(config.data.root_translation),
+            method=config.data.resample,
+        )
+        out.append(motion.positions_from_features(feats)[:n])
+    return out
+
+
+def _seed_rows(rows: list[dict[str, float]]) -> dict:
+    mean, std = _mean_std(rows)
+    return {"per_seed": rows, "mean": mean, "std": std}
+
+
+def follows_speech_report(
+    predict,
+    speech: Sequence[np.ndarray],
+    gts: Sequence[np.ndarray],
+    preds: Sequence[np.ndarray],
+    signals: Sequence[tuple[np.ndarray, int]],
+    mean_pose: np.ndarray,
+    groups: dict[str, np.ndarray],
+    fps: float,
+    oracles: Sequence[np.ndarray] | None = None,
+) -> dict:
+    """Does the model follow the speech? :func:`metrics.speech_following` of every seed on each
+    test file's own speech (``preds``, (S, T, J, 3) per file) and on another test file's
+    (``metrics.derangement``; its features tiled or cut to the file's length and run through
+    ``predict(features, file_index)`` → (S, T, J, 3)), mean ± std over seeds.
+
+    Reference rows, each on own and swapped speech: the static mean pose (ignores speech: both
+    the same), the loudness envelope (RMS per frame; its correlation with the true hand speed,
+    the only measure it has) and, when ``oracles`` are given, the plan oracle (the swapped row:
+    the other file's oracle, tiled or cut).
+    """
+    n = len(gts)
+    order = metrics.derangement(n)
+    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals]
+    score = lambda pos_list: metrics.speech_following(gts, pos_list, fps, groups, onsets)
+    swapped_preds = [
+        predict(metrics.fit_length(speech[j], len(gts[i])), i) for i, j in enumerate(order)
+    ]
+    seeds = range(preds[0].shape[0])
+    static = [np.broadcast_to(mean_pose, g.shape) for g in gts]
+    hands = groups["hands"]
+    true_speed = [metrics.joint_speed_series(g, fps, hands) for g in gts]
+    loudness = [
+        metrics.loudness_envelope(sig, sr, len(g), fps) for (sig, sr), g in zip(signals, gts)
+    ]
+    speed_corr = lambda envelopes: float(
+        np.mean([metrics.pearson(e, v) for e, v in zip(envelopes, true_speed)])
+    )
+    report = {
+        "swapped_with": order.tolist(),
+        "bands_hz": {k: list(v) for k, v in metrics.SPEECH_BANDS.items()},
+        "own": _seed_rows([score([p[s] for p in preds]) for s in seeds]),
+        "swapped": _seed_rows([score([p[s] for p in swapped_preds]) for s in seeds]),
+        "static_mean_pose": {"own": score(static), "swapped": score(static)},
+        "loudness": {
+            "own": {"hand_speed_corr": speed_corr(loudness)},
+            "swapped": {
+                "hand_speed_corr": speed_corr(
+                    [metrics.fit_length(loudness[j], len(gts[i])) for i, j in enumerate(order)]
+                )
+            },
+        },
+    }
+    if oracles is not None:
+        report["plan_oracle"] = {
+            "own": score(oracles),
+            "swapped": score(
+                [metrics.fit_length(oracles[j], len(gts[i])) for i, j in enumerate(order)]
+            ),
+        }
+    return report
+
+
+def _beat_report(signals, gts, preds, seeds, fps, groups) -> dict:
+    """BEAT-convention beat alignment of generated and ground-truth motion with the test audio."""
+    onsets = [metrics.audio_beats(signal, sr, preset="beat") for signal, sr in signals]
     mean_speed = metrics.mean_joint_speed(gts, fps)
     score = lambda pos_list: float(
         np.mean(
@@ -303,6 +429,48 @@ def markdown_table(reports: list[dict]) -> str:
     s, g = first["static_mean_pose"], first["ground_truth"]
     lines.append(f"| static mean pose | – | – | {s['ape']:.2f} | {s['mae']:.2f} | 0 | 0 |")
     lines.append(f"| ground truth | – | – | 0 | 0 | {g['acceleration']:.2f} | {g['jerk']:.2f} |")
+    return "\n".join(lines)
+
+
+def _follow_cells(row: dict, spread: dict | None = None) -> list[str]:
+    """Table cells of one follows-the-speech row (± seed std where ``spread`` is given; the
+    band amplitude ratio beside each band correlation; – where the row lacks a measure)."""
+    cells = []
+    for key in FOLLOW_LABELS:
+        if key not in row:
+            cells.append("–")
+            continue
+        text = f"{row[key]:.2f}" + (f" ± {spread[key]:.2f}" if spread else "")
+        band = key.removeprefix("corr_")
+        if band != key:
+            text += f" ({row[f'amplitude_{band}']:.2f}×)"
+        cells.append(text)
+    return cells
+
+
+def follows_table(reports: list[dict]) -> str:
+    """The follows-the-speech table: each report on its own and on another file's speech, then
+    the reference rows (static mean pose, loudness envelope, plan oracle) of the first report."""
+    head = "| model | speech | " + " | ".join(FOLLOW_LABELS.values()) + " |"
+    lines = [head, "|---|---|" + "---|" * len(FOLLOW_LABELS)]
+    for r in reports:
+        f = r["follows_speech"]
+        for which in ("own", "swapped"):
+            cells = _follow_cells(f[which]["mean"], f[which]["std"])
+            lines.append(
+                f"| {r['model']} ({len(r['seeds'])} seeds) | {which} | " + " | ".join(cells) + " |"
+            )
+    first = reports[0]["follows_speech"]
+    for key, label in (
+        ("static_mean_pose", "static mean pose"),
+        ("loudness", "loudness envelope"),
+        ("plan_oracle", "plan oracle"),
+    ):
+        for which in ("own", "swapped"):
+            if key in first:
+                lines.append(
+                    f"| {label} | {which} | " + " | ".join(_follow_cells(first[key][which])) + " |"
+                )
     return "\n".join(lines)
 
 

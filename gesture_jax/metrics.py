@@ -2,17 +2,21 @@
 
 The authors' IVA'19 figures (APE, MAE, acceleration, jerk, speed histograms) use per-frame units;
 GENEA's later scripts scale by the frame rate. Both are offered, with the units named in ``UNITS``.
-Beat alignment follows the two community conventions (AIST++ and BEAT/EMAGE).
+Beat alignment follows the two community conventions (AIST++ and BEAT/EMAGE). The "follows the
+speech" measures (:func:`speech_following`) look at the part of the signal that carries the
+gesture — hand motion per frequency band, hand speed over time — where APE is dominated by slow
+posture; ``evaluate`` runs them on each file's own speech and on another file's (the control).
 FGD lives in ``gesture_jax.fgd``.
 """
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from scipy.signal import argrelextrema
+from scipy.signal import argrelextrema, butter, sosfiltfilt
 
 from gesture_jax.errors import DatasetError
 
@@ -161,6 +165,11 @@ def hellinger(p, q) -> float:
 DEFAULT_JOINT_PATTERNS: dict[str, tuple[str, ...]] = {
     "hands": (r"^(Left|Right)Hand$", r"(?i)(hand|wrist)$"),
     "shoulders": (r"^(Left|Right)Shoulder$", r"(?i)(shoulder|clavicle|collar)$"),
+    "upper_body": (
+        r"^(Spine\d*|Neck|Head|(Left|Right)(Shoulder|Arm|ForeArm|Hand))$",
+        r"(?i)^(spine\w*|chest|neck|head|(l|r|left|right)[_.\- ]?(shoulder|clavicle|collar"
+        r"|upperarm|arm|forearm|lowerarm|elbow|hand|wrist))$",
+    ),
     "arms": (
         r"^(Left|Right)(Shoulder|Arm|ForeArm|Hand)$",
         r"(?i)^(l|r|left|right)[_.\- ]?(shoulder|clavicle|collar|upperarm|arm|forearm|lowerarm"
@@ -172,11 +181,13 @@ DEFAULT_JOINT_PATTERNS: dict[str, tuple[str, ...]] = {
 def joint_groups(
     joint_names: Sequence[str], patterns: Mapping[str, str | Sequence[str]] | None = None
 ) -> dict[str, np.ndarray]:
-    """Joint indices by group name for any skeleton: "all", "hands", "shoulders", "arms".
+    """Joint indices by group name for any skeleton: "all", "hands", "shoulders", "upper_body",
+    "arms".
 
     A group is defined by regexes (``re.search``) tried in order, the first one matching any name
     winning: "hands" are LeftHand/RightHand, else names ending in hand/wrist; "arms" are the
-    shoulder, arm, forearm and hand joints of both sides (no fingers, no End Sites). ``patterns``
+    shoulder, arm, forearm and hand joints of both sides (no fingers, no End Sites);
+    "upper_body" is the arms with the spine, neck and head. ``patterns``
     overrides or adds groups (a regex or a sequence of fallbacks). A group that matches nothing
     is an empty array.
     """
@@ -481,3 +492,150 @@ def audio_beats(signal, sr: float, preset: str = "beat") -> np.ndarray:
         units="time",
     )
     return np.asarray(beats, dtype=np.float64)
+
+
+# Following the speech. Frequency bands (Hz) of joint motion: "slow" is posture and the arm lift
+# per phrase (most of the variance), "beat" the strokes on stressed syllables (3-6 per second).
+SPEECH_BANDS: dict[str, tuple[float | None, float | None]] = {
+    "slow": (None, 0.7),
+    "beat": (1.0, 4.0),
+}
+FOLLOW_KEYS = (
+    "ape",
+    "r2_upper_body",
+    "corr_slow",
+    "amplitude_slow",
+    "corr_beat",
+    "amplitude_beat",
+    "hand_speed_corr",
+    "beat_alignment",
+)
+
+
+def derangement(n: int) -> np.ndarray:
+    """The fixed derangement of ``n`` files used for the swapped-speech control: file i gets file
+    (i + 1) mod n's speech, never its own."""
+    if n < 2:
+        raise DatasetError(None, f"the swapped-speech control needs at least 2 files, got {n}")
+    return (np.arange(n) + 1) % n
+
+
+def fit_length(rows, length: int) -> np.ndarray:
+    """``rows`` (T, ...) tiled or cut along axis 0 to exactly ``length`` rows."""
+    rows = np.asarray(rows)
+    if not len(rows):
+        raise ValueError("cannot tile an empty sequence")
+    reps = -(-length // len(rows))
+    return np.concatenate([rows] * reps, axis=0)[:length]
+
+
+def band_filter(x, fps: float, band: tuple[float | None, float | None], order: int = 2):
+    """Zero-phase Butterworth filter of ``x`` (T, ...) along time, its mean removed first: a
+    low-pass for ``(None, high)``, a band-pass for ``(low, high)`` (Hz)."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x - x.mean(axis=0)
+    low, high = band
+    if low is None:
+        sos = butter(order, high, btype="lowpass", fs=fps, output="sos")
+    elif high is None:
+        sos = butter(order, low, btype="highpass", fs=fps, output="sos")
+    else:
+        sos = butter(order, [low, high], btype="bandpass", fs=fps, output="sos")
+    padlen = min(3 * (2 * len(sos) + 1), len(x) - 1)
+    return sosfiltfilt(sos, x, axis=0, padlen=max(padlen, 0))
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """Σab / √(Σa² Σb²), 0 when either is all zero (a constant output has no correlation)."""
+    den = math.sqrt(float(np.sum(a * a)) * float(np.sum(b * b)))
+    return float(np.sum(a * b)) / den if den > 0 else 0.0
+
+
+def pearson(a, b) -> float:
+    """Pearson correlation of two series; 0 when either is constant."""
+    a = np.asarray(a, dtype=np.float64).ravel()
+    b = np.asarray(b, dtype=np.float64).ravel()
+    return _cosine(a - a.mean(), b - b.mean())
+
+
+def band_correlation(gt, pred, fps: float, band, mask=None) -> tuple[float, float]:
+    """(correlation, amplitude ratio) of predicted with true positions of the joints in ``mask``
+    within a frequency ``band``: both band-filtered, the correlation pooled over the joints'
+    coordinates, the ratio the predicted band RMS over the true one (0 for a silent truth)."""
+    gt, pred = align(gt, pred)
+    joints = _joint_index(mask, gt.shape[1])
+    g = band_filter(gt[:, joints], fps, band)
+    p = band_filter(pred[:, joints], fps, band)
+    truth_rms = math.sqrt(float(np.mean(g * g)))
+    ratio = math.sqrt(float(np.mean(p * p))) / truth_rms if truth_rms > 0 else 0.0
+    if ratio < 1e-9:  # a still output (its rounding residue has no direction)
+        return 0.0, ratio
+    return _cosine(g, p), ratio
+
+
+def within_file_r2(gt, pred, mask=None) -> float:
+    """R² of the motion within the file: both sequences minus their own mean pose over the file,
+    1 − Σ‖g − p‖² / Σ‖g‖² over the joints in ``mask``. How much of the file's movement (not its
+    average posture) is explained; any constant output scores 0."""
+    gt, pred = align(gt, pred)
+    joints = _joint_index(mask, gt.shape[1])
+    g, p = gt[:, joints], pred[:, joints]
+    g, p = g - g.mean(axis=0), p - p.mean(axis=0)
+    total = float(np.sum(g**2))
+    return 1.0 - float(np.sum((g - p) ** 2)) / total if total > 0 else 0.0
+
+
+def joint_speed_series(pos, fps: float, mask=None) -> np.ndarray:
+    """(T,) mean speed (cm/s, central differences) of the joints in ``mask`` at each frame."""
+    pos = _positions(pos)
+    return _joint_speed(pos, fps)[:, _joint_index(mask, pos.shape[1])].mean(axis=1)
+
+
+def loudness_envelope(signal, sr: float, frames: int, fps: float = 20.0) -> np.ndarray:
+    """(frames,) RMS of the mono ``signal`` in consecutive 1/fps windows (zero past its end): the
+    parameter-free reference for how hand speed follows speech."""
+    y = np.asarray(signal, dtype=np.float64).reshape(-1)
+    hop = sr / fps
+    out = np.zeros(frames)
+    for t in range(frames):
+        seg = y[int(round(t * hop)) : int(round((t + 1) * hop))]
+        out[t] = math.sqrt(float(np.mean(seg * seg))) if len(seg) else 0.0
+    return out
+
+
+def speech_following(
+    gt_list: Sequence[np.ndarray],
+    pred_list: Sequence[np.ndarray],
+    fps: float,
+    groups: Mapping[str, np.ndarray],
+    onsets: Sequence[np.ndarray] | None = None,
+) -> dict[str, float]:
+    """The follows-the-speech measures of predictions against ground truth, files weighted
+    equally (each pair cut to its shorter length): APE; within-file R² of the upper body;
+    correlation and amplitude ratio of the hands' positions per :data:`SPEECH_BANDS` band;
+    correlation of predicted with true hand speed; and, with the files' audio ``onsets``
+    (seconds), the AIST++-convention beat alignment of the upper body's motion beats with them,
+    nothing trimmed (short files). ``groups`` needs "hands" and "upper_body"
+    (:func:`joint_groups`).
+    """
+    _labels(len(gt_list), None)
+    if len(gt_list) != len(pred_list):
+        raise DatasetError(
+            None, f"{len(gt_list)} ground-truth files but {len(pred_list)} predictions"
+        )
+    hands, upper = groups["hands"], groups["upper_body"]
+    rows = []
+    for i, (gt, pred) in enumerate(zip(gt_list, pred_list)):
+        gt, pred = align(gt, pred)
+        row = {"ape": ape(gt, pred), "r2_upper_body": within_file_r2(gt, pred, upper)}
+        for band, limits in SPEECH_BANDS.items():
+            row[f"corr_{band}"], row[f"amplitude_{band}"] = band_correlation(
+                gt, pred, fps, limits, hands
+            )
+        row["hand_speed_corr"] = pearson(
+            joint_speed_series(pred, fps, hands), joint_speed_series(gt, fps, hands)
+        )
+        if onsets is not None:
+            row["beat_alignment"] = beat_alignment(pred, onsets[i], fps, preset="aist", mask=upper)
+        rows.append(row)
+    return _mean_of(rows)

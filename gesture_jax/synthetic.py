@@ -49,6 +49,7 @@ checks it; README, "The synthetic corpus", has the measured correlations).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
@@ -65,6 +66,7 @@ HIP_HEIGHT = 95.0  # cm above the ground: the root OFFSET and (about) its Yposit
 ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
 JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
 MIN_SECONDS = 2.0  # shortest utterance: leading pause + one 1 s phrase + trailing pause
+ORACLE_DIR = "oracle"  # corpus subfolder of the plan oracles (utterance_with_oracle)
 
 # Finger segments (x along the left hand; mirrored for the right), the last one is the End Site.
 _FINGERS = (
@@ -296,9 +298,20 @@ def _bumps(t: np.ndarray, centres: np.ndarray, heights: np.ndarray, width: float
 
 
 def _motion(
-    rng: np.random.Generator, plan: _Plan, joints: tuple[bvh.Joint, ...], frames: int, fps: float
+    rng: np.random.Generator,
+    plan: _Plan,
+    joints: tuple[bvh.Joint, ...],
+    frames: int,
+    fps: float,
+    audible_only: bool = False,
 ) -> np.ndarray:
-    """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls."""
+    """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls.
+
+    ``audible_only`` (the plan oracle) makes the same draws but leaves out the parts that the
+    speech does not determine: gesticulation paths, idle sway of spine and arms, head and root
+    drift, and the small noise on every joint.
+    """
+    unheard = 0.0 if audible_only else 1.0
     t = np.arange(frames) / fps
     columns = {}
     for joint in joints:
@@ -334,11 +347,11 @@ def _motion(
     )  # loudness, led like the lift
     idle = 1.0 - 0.7 * lift
 
-    values += 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
+    values += unheard * 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
     for side, m in _SIDES:
         w = weight[side] * amp
-        gest = 0.4 * _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
-        sway = _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
+        gest = unheard * 0.4 * _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
+        sway = unheard * _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
         rest_down = rng.uniform(73.0, 77.0)
         add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-1.0, 1.0) + 4.0 * w * lift))
         add(
@@ -389,13 +402,13 @@ def _motion(
                     "Zrotation",
                     -m * curl * (0.5 if finger == "Thumb" else 1.0),
                 )
-    spine = _sines(rng, t, 3, 0.08, 0.3)
+    spine = unheard * _sines(rng, t, 3, 0.08, 0.3)
     twist = 1.0 if dominant == "Right" else -1.0
     for name, share in (("Spine", 0.4), ("Spine1", 0.3), ("Spine2", 0.3)):
         add(name, "Zrotation", share * 3.0 * spine[:, 0] * idle)
         add(name, "Yrotation", share * (3.0 * spine[:, 1] * idle - 6.0 * twist * amp * lift))
         add(name, "Xrotation", share * (2.0 * spine[:, 2] + 4.0 * amp * lift))
-    head = _sines(rng, t, 3, 0.1, 0.5)
+    head = unheard * _sines(rng, t, 3, 0.1, 0.5)
     add("Neck", "Xrotation", rng.uniform(-3.0, 3.0) + 0.3 * rng.uniform(4.0, 8.0) * amp * nods)
     add(
         "Head",
@@ -408,7 +421,7 @@ def _motion(
         for name in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
             for channel in JOINT_CHANNELS:
                 values[:, columns[name, channel]] *= 0.3
-    root = _sines(rng, t, 6, 0.05, 0.25)
+    root = unheard * _sines(rng, t, 6, 0.05, 0.25)
     values[:, 0:6] = root * np.array([0.4, 0.2, 0.4, 0.2, 0.2, 0.3])  # sway, feet (nearly) planted
     values[:, 1] += HIP_HEIGHT
     return values
@@ -423,6 +436,18 @@ def utterance(
     samples, so both last the same time to within half a sample (exactly, when ``duration_s`` is a
     multiple of ``1 / gcd(sr, fps)``, as in ``write_corpus``).
     """
+    audio, clip, _ = utterance_with_oracle(rng, duration_s, sr, fps)
+    return audio, clip
+
+
+def utterance_with_oracle(
+    rng: np.random.Generator, duration_s: float, sr: int = 16000, fps: float = 24
+) -> tuple[np.ndarray, bvh.Clip, bvh.Clip]:
+    """:func:`utterance` and its **plan oracle**: the same utterance's motion from the same plan
+    and draws with only the part its speech determines (``_motion(audible_only=True)``: arm lift
+    per phrase, beat strokes and wrist flicks on syllables, nods on accents, with the utterance's
+    style constants — amplitude, handedness, rest offsets, lead — kept), the ceiling that a model
+    of the speech can reach."""
     if not duration_s >= MIN_SECONDS:
         raise ConfigError("duration_s", f"must be at least {MIN_SECONDS} s, got {duration_s}")
     if not (sr >= 8000 and fps > 0):
@@ -432,9 +457,23 @@ def utterance(
     plan = _plan(rng, frames / fps)
     audio = _audio(rng, plan, samples, sr)
     joints = _joints()
-    return audio, bvh.Clip(
-        joints=joints, frame_time=1.0 / fps, values=_motion(rng, plan, joints, frames, fps)
+    twin = copy.deepcopy(rng)  # the oracle makes the very same draws
+    clip, oracle = (
+        bvh.Clip(
+            joints=joints,
+            frame_time=1.0 / fps,
+            values=_motion(generator, plan, joints, frames, fps, audible_only=audible_only),
+        )
+        for generator, audible_only in ((rng, False), (twin, True))
     )
+    return audio, clip, oracle
+
+
+def oracle_path(motion_path: str | os.PathLike) -> Path:
+    """Where ``write_corpus`` puts the plan oracle of the utterance whose BVH is ``motion_path``
+    (a subfolder, so dataset discovery never sees it)."""
+    motion_path = Path(motion_path)
+    return motion_path.parent / ORACLE_DIR / motion_path.name
 
 
 def write_corpus(
@@ -447,7 +486,8 @@ def write_corpus(
     dev_fraction: float = 0.1,
     test_fraction: float = 0.1,
 ) -> Path:
-    """Write ``uttNNN.wav`` + ``uttNNN.bvh`` pairs and ``split.json`` into ``out_dir``; return it.
+    """Write ``uttNNN.wav`` + ``uttNNN.bvh`` pairs and ``split.json`` into ``out_dir``, and each
+    utterance's plan oracle as ``oracle/uttNNN.bvh`` (:func:`oracle_path`); return ``out_dir``.
 
     Even-numbered utterances are 24 fps, odd ones 60 fps. Utterance ``i`` depends only on
     ``(seed, i)``, so a corpus is byte-identical for a seed and its first N pairs do not depend on
@@ -490,9 +530,10 @@ def write_corpus(
         fps = 24 if i % 2 == 0 else 60
         step = math.gcd(int(sr), fps)  # durations on a 1/step grid are whole samples and frames
         duration = round(rng.uniform(min_seconds, max_seconds) * step) / step
-        audio, clip = utterance(rng, duration, sr=sr, fps=fps)
+        audio, clip, oracle = utterance_with_oracle(rng, duration, sr=sr, fps=fps)
         with fileio.atomic_path(out / f"{name}.wav") as tmp:
             soundfile.write(tmp, audio, sr, subtype="PCM_16", format="WAV")
         bvh.write(clip, out / f"{name}.bvh")  # atomic
+        bvh.write(oracle, oracle_path(out / f"{name}.bvh"))
     fileio.write_json(out / "split.json", split)
     return out

@@ -471,15 +471,23 @@ def test_subprocess_train_with_a_non_numeric_bvh_value(rel_corpus, tmp_path):
 
 
 def test_evaluate_can_skip_the_slow_metrics(rel_trained, tmp_path, capfd):
-    """--no-fgd --no-beats --no-rigid leave those parts out of metrics.json; the rest is there."""
+    """--no-fgd --no-beats --no-rigid --no-follows leave those parts out of metrics.json; the rest
+    is there."""
     workdir = tmp_path / "run"
     shutil.copytree(rel_trained[0], workdir)
     rc, out, err = run_cli(
-        capfd, "evaluate", "--workdir", workdir, "--no-fgd", "--no-beats", "--no-rigid"
+        capfd,
+        "evaluate",
+        "--workdir",
+        workdir,
+        "--no-fgd",
+        "--no-beats",
+        "--no-rigid",
+        "--no-follows",
     )
     assert rc == 0, err
     report = json.loads((workdir / "eval" / "metrics.json").read_text())
-    assert not {"fgd", "beat_alignment", "rigid"} & set(report)
+    assert not {"fgd", "beat_alignment", "rigid", "follows_speech"} & set(report)
     assert len(report["per_seed"]) == len(report["seeds"]) and report["mean"]["ape"] > 0
     assert "| proposed |" in out and "rigid" not in out
 

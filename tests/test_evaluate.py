@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from gesture_jax import bvh, evaluate, generate, kinematics, motion, rigid
+from gesture_jax import bvh, evaluate, generate, kinematics, metrics, motion, rigid
 from gesture_jax import data as data_lib
 
 
@@ -86,3 +86,65 @@ def test_warns_when_worse_than_the_static_mean_pose(trained_proposed, monkeypatc
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         evaluate.evaluate(workdir, fgd=False, beats=False, rigid_output=False)
+
+
+def test_follows_speech_report_own_swapped_and_references(trained_proposed):
+    workdir, run = trained_proposed
+    report = evaluate.evaluate(workdir, fgd=False, rigid_output=False)
+    follows = json.loads((workdir / "eval" / "metrics.json").read_text())["follows_speech"]
+    assert follows == json.loads(json.dumps(report["follows_speech"]))
+    n = len(report["test_files"])
+    order = follows["swapped_with"]
+    assert sorted(order) == list(range(n)) and all(j != i for i, j in enumerate(order))
+    for which in ("own", "swapped"):
+        assert len(follows[which]["per_seed"]) == run.config.seeds
+        assert set(follows[which]["mean"]) == set(metrics.FOLLOW_KEYS)
+    # own speech: the same APE as the paper's table
+    assert follows["own"]["mean"]["ape"] == pytest.approx(report["mean"]["ape"], rel=1e-9)
+    # the swapped row, recomputed: file i is driven by file order[i]'s features, tiled or cut
+    dataset = data_lib.load_dataset(run.config.data, None)
+    test = dataset.splits["test"]
+    feats = test.file_features()
+    gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
+    predictor = generate.Predictor(run, [0])
+    swapped = [
+        predictor.positions(metrics.fit_length(feats[j][0], len(gts[i])), feats[i][1])[0]
+        for i, j in enumerate(order)
+    ]
+    apes = [np.linalg.norm(p - g, axis=-1).mean() for p, g in zip(swapped, gts)]
+    assert follows["swapped"]["per_seed"][0]["ape"] == pytest.approx(np.mean(apes), rel=1e-5)
+    # a speech-ignoring reference scores the same on both; the oracle (synthetic) beats the model
+    assert follows["static_mean_pose"]["own"] == follows["static_mean_pose"]["swapped"]
+    oracle, model = follows["plan_oracle"]["own"], follows["own"]["mean"]
+    assert oracle["ape"] < model["ape"]
+    for key in ("r2_upper_body", "corr_slow", "corr_beat", "hand_speed_corr", "beat_alignment"):
+        assert oracle[key] > model[key], key
+        assert oracle[key] > follows["static_mean_pose"]["own"][key], key
+    assert (
+        follows["plan_oracle"]["own"]["corr_beat"] > follows["plan_oracle"]["swapped"]["corr_beat"]
+    )
+    assert -1 <= follows["loudness"]["own"]["hand_speed_corr"] <= 1
+    table = (workdir / "eval" / "metrics.md").read_text()
+    assert "plan oracle" in table and "loudness envelope" in table and "| swapped |" in table
+
+
+def test_a_model_that_ignores_speech_scores_the_same_on_swapped_speech():
+    rng = np.random.default_rng(0)
+    lengths = [60, 75, 90]
+    gts = [rng.normal(size=(n, 4, 3)).cumsum(axis=0) for n in lengths]
+    speech = [rng.normal(size=(n, 5)) for n in lengths]
+    poses = rng.normal(size=(len(lengths), 4, 3))
+    # one constant pose per file, whatever speech it is given (two "seeds")
+    predict = lambda features, i: np.broadcast_to(poses[i], (2, len(features), 4, 3))
+    own = [predict(s, i) for i, s in enumerate(speech)]
+    signals = [(rng.normal(size=n * 800), 16000) for n in lengths]
+    groups = {"all": np.arange(4), "hands": np.array([2, 3]), "upper_body": np.arange(4)}
+    report = evaluate.follows_speech_report(
+        predict, speech, gts, own, signals, poses.mean(axis=0), groups, 20.0
+    )
+    assert report["own"] == report["swapped"]
+    assert (
+        report["own"]["mean"]["corr_beat"] == 0.0
+        and report["own"]["mean"]["hand_speed_corr"] == 0.0
+    )
+    assert "plan_oracle" not in report  # no oracles given

@@ -269,3 +269,88 @@ def test_audio_beats_find_clicks():
     train = np.arange(0.25, 4.0, 0.5)  # 120 BPM click train at 22.05 kHz
     beats = metrics.audio_beats(_clicks(train, 22050, 4.0), 22050, preset="aist")
     assert len(beats) >= 4 and _near(beats, train, 0.05).all()
+
+
+# ----------------------------------------------------------------------------- following the speech
+
+
+def test_derangement_never_gives_a_file_its_own_speech():
+    for n in (2, 3, 7):
+        order = metrics.derangement(n)
+        assert sorted(order) == list(range(n)) and not np.any(order == np.arange(n))
+    with pytest.raises(DatasetError):
+        metrics.derangement(1)
+
+
+def test_fit_length_tiles_or_cuts():
+    rows = np.arange(5)[:, None] * np.ones((1, 2))
+    np.testing.assert_array_equal(metrics.fit_length(rows, 3), rows[:3])
+    np.testing.assert_array_equal(metrics.fit_length(rows, 12)[:, 0], [0, 1, 2, 3, 4] * 2 + [0, 1])
+
+
+def test_band_filter_separates_slow_posture_from_beats():
+    fps, t = 20.0, np.arange(400) / 20.0
+    slow, beat = np.sin(2 * np.pi * 0.3 * t), np.sin(2 * np.pi * 2.5 * t)
+    x = (5.0 + slow + beat)[:, None]
+    inner = slice(60, 340)  # away from the filter's edges
+    low = metrics.band_filter(x, fps, metrics.SPEECH_BANDS["slow"])[inner, 0]
+    band = metrics.band_filter(x, fps, metrics.SPEECH_BANDS["beat"])[inner, 0]
+    assert (
+        np.corrcoef(low, slow[inner])[0, 1] > 0.99 and np.corrcoef(band, beat[inner])[0, 1] > 0.99
+    )
+    assert np.std(band) == pytest.approx(np.std(beat[inner]), rel=0.1)
+
+
+def _hand_motion(frames=200, seed=0):
+    """(T, 2, 3) two 'hands': slow drift plus 2 Hz strokes."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(frames) / 20.0
+    slow = np.sin(2 * np.pi * 0.2 * t + rng.uniform(0, 6, (2, 3))[..., None]).transpose(2, 0, 1)
+    beats = np.sin(2 * np.pi * 2.0 * t + rng.uniform(0, 6, (2, 3))[..., None]).transpose(2, 0, 1)
+    return 10.0 * slow + 2.0 * beats, beats
+
+
+def test_band_correlation_and_amplitude_against_independent_cases():
+    gt, beats = _hand_motion()
+    corr, amp = metrics.band_correlation(gt, gt, 20.0, (1.0, 4.0))
+    assert corr == pytest.approx(1.0) and amp == pytest.approx(1.0)
+    # the slow part right, the beats half as large and in antiphase
+    pred = gt - 3.0 * beats
+    corr, amp = metrics.band_correlation(gt, pred, 20.0, (1.0, 4.0))
+    assert corr == pytest.approx(-1.0, abs=0.005) and amp == pytest.approx(0.5, rel=0.02)
+    corr, _ = metrics.band_correlation(gt, pred, 20.0, (None, 0.7))
+    assert corr > 0.99
+    still = np.broadcast_to(gt.mean(axis=0), gt.shape)
+    corr, amp = metrics.band_correlation(gt, still, 20.0, (1.0, 4.0))
+    assert corr == 0.0 and amp < 1e-9
+
+
+def test_within_file_r2_ignores_the_mean_pose_and_scores_constants_zero():
+    gt, _ = _hand_motion()
+    assert metrics.within_file_r2(gt, gt + 7.0) == pytest.approx(1.0)  # an offset is not motion
+    assert metrics.within_file_r2(gt, np.zeros_like(gt)) == pytest.approx(0.0)
+    half = gt.mean(axis=0) + 0.5 * (gt - gt.mean(axis=0))
+    assert metrics.within_file_r2(gt, half) == pytest.approx(0.75)  # 1 - 0.5²
+
+
+def test_loudness_envelope_is_the_rms_of_each_frame():
+    sr = 16000
+    signal = np.concatenate([np.zeros(800), 0.5 * np.ones(800), np.sin(np.arange(1600))])
+    env = metrics.loudness_envelope(signal, sr, 5)
+    expected = [0.0, 0.5, np.sqrt(np.mean(np.sin(np.arange(800)) ** 2))]
+    np.testing.assert_allclose(env[:3], expected, rtol=1e-9)
+    assert env[4] == 0.0  # past the signal's end
+
+
+def test_speech_following_of_the_truth_and_of_a_still_pose():
+    groups = {"hands": np.array([0, 1]), "upper_body": np.array([0, 1])}
+    gts = [_hand_motion(seed=s)[0] for s in range(3)]
+    perfect = metrics.speech_following(gts, gts, 20.0, groups)
+    for key in ("r2_upper_body", "corr_slow", "corr_beat", "amplitude_beat", "hand_speed_corr"):
+        assert perfect[key] == pytest.approx(1.0), key
+    assert perfect["ape"] == 0.0
+    still = [np.broadcast_to(g.mean(axis=0), g.shape) for g in gts]
+    zero = metrics.speech_following(gts, still, 20.0, groups)
+    for key in ("r2_upper_body", "corr_slow", "corr_beat", "hand_speed_corr"):
+        assert zero[key] == pytest.approx(0.0, abs=1e-12), key
+    assert zero["ape"] > 0

@@ -140,9 +140,10 @@ def test_corpus_is_deterministic(corpus, tmp_path):
     first = synthetic.write_corpus(tmp_path / "a", **kwargs)
     again = synthetic.write_corpus(tmp_path / "b", **kwargs)
     other = synthetic.write_corpus(tmp_path / "c", **dict(kwargs, seed=1))
-    files = sorted(p.name for p in first.iterdir())
-    assert files == sorted(p.name for p in again.iterdir())
-    assert len(files) == 7 and not any(name.startswith(".") for name in files)  # no temporaries
+    files = sorted(str(p.relative_to(first)) for p in first.rglob("*") if p.is_file())
+    assert files == sorted(str(p.relative_to(again)) for p in again.rglob("*") if p.is_file())
+    assert len(files) == 10 and not any(name.startswith(".") for name in files)  # no temporaries
+    assert sum(name.startswith("oracle/") for name in files) == 3
     for name in files:
         assert (first / name).read_bytes() == (again / name).read_bytes(), name
     for name in _names(3):  # the first pairs do not depend on how many are written
@@ -227,3 +228,33 @@ def test_write_corpus_rejects_bad_arguments_without_writing(tmp_path):
     assert not (tmp_path / "out").exists()
     with pytest.raises(ConfigError):
         synthetic.utterance(np.random.default_rng(0), 1.5)
+
+
+def test_plan_oracle_is_the_audible_part_of_the_same_draws():
+    rng = lambda: np.random.default_rng(7)
+    audio, clip = synthetic.utterance(rng(), 6.0)
+    audio2, clip2, oracle = synthetic.utterance_with_oracle(rng(), 6.0)
+    np.testing.assert_array_equal(audio, audio2)  # the oracle changes nothing of the utterance
+    np.testing.assert_array_equal(clip.values, clip2.values)
+    assert oracle.joint_names == clip.joint_names and oracle.values.shape == clip.values.shape
+    legs = [clip.joint_index(n) for n in ("LeftLeg", "RightFoot")]
+    oracle_pos, pos = kinematics.positions(oracle), kinematics.positions(clip)
+    # the noise and the root drift are gone: legs (driven by nothing audible) are still
+    assert np.ptp(oracle_pos[:, legs], axis=0).max() < 1e-9 < np.ptp(pos[:, legs], axis=0).min()
+    # the gesture (arm lift, beats) is kept: the hands move, close to the full motion
+    hands = [clip.joint_index(n) for n in ("LeftHand", "RightHand")]
+    assert np.ptp(oracle_pos[:, hands], axis=0).max() > 10.0
+    speed = lambda p: np.linalg.norm(np.diff(p[:, hands], axis=0), axis=-1).sum(axis=1)
+    assert np.corrcoef(speed(oracle_pos), speed(pos))[0, 1] > 0.6
+
+
+def test_corpus_writes_each_oracle_beside_its_pair(corpus):
+    for i, name in enumerate(_names(CORPUS["utterances"])):
+        path = synthetic.oracle_path(corpus / f"{name}.bvh")
+        assert path == corpus / "oracle" / f"{name}.bvh"
+        oracle, clip = bvh.read(path), bvh.read(corpus / f"{name}.bvh")
+        assert oracle.num_frames == clip.num_frames and oracle.fps == clip.fps
+        rng = np.random.default_rng(np.random.SeedSequence(CORPUS["seed"], spawn_key=(0, i)))
+        rng.uniform(CORPUS["min_seconds"], CORPUS["max_seconds"])  # write_corpus's duration draw
+        expected = synthetic.utterance_with_oracle(rng, clip.num_frames / clip.fps, fps=clip.fps)[2]
+        np.testing.assert_allclose(oracle.values, expected.values, atol=1e-4)  # BVH text precision
