@@ -100,8 +100,6 @@ def machine() -> dict:
     import flax
     import jaxlib
 
-    from gesture_jax import models
-
     cpu = platform.processor() or "unknown"
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -140,7 +138,6 @@ def machine() -> dict:
         "device_kind": jax.devices()[0].device_kind,
         "device_count": jax.device_count(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "unrolled_threefry": bool(models.UNROLLED_THREEFRY),
         "load_avg_start": load_avg(),
     }
 

@@ -36,19 +36,27 @@ def parse_coordinator(address: str) -> tuple[str, int]:
     return host, int(port)
 
 
-_DETECTED = ("slurm", "ompi")  # JAX's names of the batch environments detected here
+# The batch environments joined without flags: JAX's name for each (its
+# ``cluster_detection_method``), the variables whose presence JAX's own detection checks, and the
+# one holding the process count (as SLURM and Open MPI document them).
+_CLUSTERS = (
+    (
+        "slurm",
+        ("SLURM_JOB_ID", "SLURM_STEP_NODELIST", "SLURM_NTASKS", "SLURM_PROCID", "SLURM_LOCALID"),
+        "SLURM_NTASKS",
+    ),
+    ("ompi", ("OMPI_MCA_orte_hnp_uri",), "OMPI_COMM_WORLD_SIZE"),
+)
 
 
-def detected_cluster() -> tuple[str, int] | None:
-    """``(name, process count)`` of the SLURM or Open MPI job this process runs in, as
-    ``jax.distributed.initialize()`` would detect it with no arguments, or None outside one."""
-    try:
-        from jax._src import clusters  # JAX's own detection; not a public module
-    except ImportError:
-        return None
-    for env in clusters.ClusterEnv._cluster_types:
-        if env.name in _DETECTED and env.is_env_present():
-            return env.name, int(env.get_process_count())
+def detected_cluster(environ: dict | None = None) -> tuple[str, int] | None:
+    """``(name, process count)`` of the SLURM or Open MPI job this process runs in (from
+    ``environ``, default ``os.environ``), as ``jax.distributed.initialize()`` detects it, or None
+    outside one. Read here, not by JAX, so a one-process run probes nothing."""
+    environ = os.environ if environ is None else environ
+    for name, present, count in _CLUSTERS:
+        if all(var in environ for var in present) and environ.get(count, "").isdigit():
+            return name, int(environ[count])
     return None
 
 
@@ -93,7 +101,8 @@ def initialize(
         cluster = detected_cluster()
         if cluster is None or cluster[1] < 2:
             return 1
-        where, kwargs = f"{cluster[0]} ({cluster[1]} processes)", {}
+        where = f"{cluster[0]} ({cluster[1]} processes)"
+        kwargs = dict(cluster_detection_method=cluster[0])
         num_processes = cluster[1]
     if timeout_s < 1:
         raise UsageError("--coordinator-timeout", f"must be at least 1 second, got {timeout_s}")

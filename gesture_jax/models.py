@@ -28,42 +28,6 @@ Dtype = Any
 GATES = ("sigmoid", "hard_sigmoid")
 DAE_INITS = ("glorot", "iva19_code")
 
-
-def _unrolled_threefry_on_cpu() -> bool:
-    """Lower JAX's threefry hash unrolled on CPU too (as on GPU/TPU): the same bits, faster.
-
-    JAX emits a rolled ``fori_loop`` over the 5 × 4 rounds on CPU to save compile time; XLA then
-    runs each of the 5 iterations as a separate pass over the full counter arrays, which makes
-    dropout on (B, 61, 256) activations memory-bound (README, Performance). Unrolled, the hash is
-    one fused elementwise kernel. Returns
-    whether the lowering was installed (False on a JAX without these internals, which then
-    keeps its own lowering: same bits, slower).
-    """
-    try:
-        from jax._src.interpreters import mlir
-        from jax._src.random import threefry2x32 as impl
-    except ImportError:
-        try:
-            from jax._src import prng as impl
-            from jax._src.interpreters import mlir
-        except ImportError:
-            return False
-    lowering = getattr(impl, "_threefry2x32_lowering", None)
-    primitive = getattr(impl, "threefry2x32_p", None)
-    if lowering is None or primitive is None:
-        return False
-    try:
-        rule = mlir.lower_fun(
-            functools.partial(lowering, use_rolled_loops=False), multiple_results=True
-        )
-        mlir.register_lowering(primitive, rule, platform="cpu", inline=False)
-    except (TypeError, ValueError):
-        return False
-    return True
-
-
-UNROLLED_THREEFRY = _unrolled_threefry_on_cpu()
-
 glorot_uniform = nn.initializers.glorot_uniform()
 zeros = nn.initializers.zeros
 

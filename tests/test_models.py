@@ -296,39 +296,3 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
         ),
         atol=1e-6,
     )
-
-
-_DRAW = """
-import json, sys
-import jax
-import numpy as np
-
-def draw():
-    key = jax.random.key(7)
-    bits = jax.jit(lambda k: jax.random.bits(k, (3, 61, 17)))
-    mask = jax.jit(lambda k: jax.random.bernoulli(jax.random.fold_in(k, 3), 0.9, (5, 61, 8)))
-    values = [np.asarray(bits(key)).tolist(), np.asarray(mask(key)).astype(int).tolist()]
-    return values, bits.lower(key).as_text()
-
-before, before_hlo = draw()  # JAX's own threefry lowering
-from gesture_jax import models
-after, after_hlo = draw()
-print(json.dumps({"swapped": models.UNROLLED_THREEFRY, "same": before == after,
-                  "lowering_changed": before_hlo != after_hlo}))
-"""
-
-
-def test_importing_models_changes_no_random_bits():
-    """The CPU threefry lowering models installs (UNROLLED_THREEFRY) changes speed, never bits."""
-    import json
-    import subprocess
-    import sys
-
-    proc = subprocess.run(
-        [sys.executable, "-c", _DRAW], capture_output=True, text=True, timeout=300
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads(proc.stdout.splitlines()[-1])
-    if not report["swapped"]:
-        pytest.skip("this JAX keeps its own threefry lowering")
-    assert report["lowering_changed"] and report["same"]
