@@ -17,7 +17,7 @@ Each stage's data is one dict, built by :func:`dae_data` / :func:`speech_data` (
 ``*_like`` shape-only twins, for restoring checkpoints).
 
 Randomness: seed k's key is ``fold_in(PRNGKey(config.seed), k)``; each stage folds in its own id;
-shuffles fold in the epoch, dropout/noise keys fold in the global step.
+shuffles fold in the epoch, dropout/noise keys fold in the global step (:func:`step_key`).
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import numpy as np
 import optax
 
 from gesture_jax import data as data_lib
-from gesture_jax import models, motion, sharding
+from gesture_jax import models, motion, sharding, threefry
 
 STAGE_IDS = {"dae": 1, "speech": 2}
 
@@ -95,6 +95,12 @@ def seed_keys(config: ml_collections.ConfigDict, indices: list[int] | None = Non
     indices = list(range(config.seeds)) if indices is None else list(indices)
     base = jax.random.PRNGKey(config.seed)
     return jnp.stack([jax.random.fold_in(base, k) for k in indices])
+
+
+def step_key(key: jax.Array, step: jax.Array) -> jax.Array:
+    """The noise/dropout key of optimiser step ``step`` from a seed's stage ``key``: a typed key
+    of :data:`gesture_jax.threefry.IMPL` (threefry's bits, its hash fused on CPU)."""
+    return threefry.fast(jax.random.fold_in(jax.random.fold_in(key, 1), step))
 
 
 def adam(learning_rate: float, eps: float) -> optax.GradientTransformation:
@@ -196,7 +202,7 @@ def dae_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -
     def epoch(state, d, shard_batch):
         def step(carry, idx):
             params, opt_state, n = carry
-            k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
+            k = step_key(state.key, n)
             loss, grads = jax.value_and_grad(loss_fn)(
                 params, shard_batch(d["train"][idx]), d["noise_std"], d["scale"], k
             )
@@ -288,7 +294,7 @@ def speech_stage(
     def epoch(state, d, shard_batch):
         def step(carry, idx):
             params, batch_stats, opt_state, n = carry
-            k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
+            k = step_key(state.key, n)
             windows = shard_batch(data_lib.gather_windows(d["padded"], d["starts"][idx], width))
             (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
                 params, batch_stats, windows, shard_batch(d["targets"][idx]), k
@@ -298,7 +304,7 @@ def speech_stage(
 
         def runs_step(carry, centres):
             params, batch_stats, opt_state, n = carry
-            k = jax.random.fold_in(jax.random.fold_in(state.key, 1), n)
+            k = step_key(state.key, n)
             frames, windows, frame_mask, window_mask = data_lib.gather_runs(
                 d["padded"],
                 d["starts"],
