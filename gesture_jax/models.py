@@ -202,12 +202,22 @@ class SpeechEncoder(nn.Module):
     3 × [per-frame Dense(hidden) → BatchNorm → ReLU → Dropout] → GRU(hidden), last state →
     BatchNorm → ReLU → Dropout → Dense(out_dim). Dropout draws from the "dropout" rng collection;
     BatchNorm statistics live in "batch_stats".
+
+    Two options beyond the paper (both off by default): ``input_norm`` standardises each input
+    feature with BatchNorm statistics (no scale or shift: raw MFCCs differ in scale by orders of
+    magnitude), and ``centre_taps`` = k feeds the head, beside the GRU's last state, the per-frame
+    GRU input projections of the window's centre frame (index ``centre``) and the k − 1 frames
+    after it, so the timing of a syllable at the current frame reaches the output directly
+    instead of through the rest of the recurrence.
     """
 
     out_dim: int
     hidden: int = 256
     dropout: float = 0.1
     gate: str = "sigmoid"
+    input_norm: bool = False
+    centre_taps: int = 0
+    centre: int = 0
     dtype: Dtype | None = None
     param_dtype: Dtype = jnp.float32
 
@@ -229,6 +239,15 @@ class SpeechEncoder(nn.Module):
 
         # No bias before BatchNorm (Keras has one): BN cancels it, so its gradient is zero up to
         # rounding and Adam would turn that rounding noise into ±learning-rate steps.
+        if self.input_norm:
+            self.input_bn = nn.BatchNorm(
+                momentum=0.99,
+                epsilon=1e-3,
+                use_scale=False,
+                use_bias=False,
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+            )
         self.frame_dense = [dense(self.hidden, use_bias=False) for _ in range(3)]
         self.frame_bn = [batch_norm() for _ in range(3)]
         self.gru = KerasGRU(self.hidden, self.gate, dtype=self.dtype, param_dtype=self.param_dtype)
@@ -252,12 +271,20 @@ class SpeechEncoder(nn.Module):
     ) -> Array:
         """Per-frame stack and GRU input projection: (…, D) → (…, 3H); training BatchNorm
         statistics over the frames where ``mask`` (broadcastable to x; None: all)."""
+        if self.input_norm:
+            x = self.input_bn(x, use_running_average=not train, mask=mask)
         for dense, bn in zip(self.frame_dense, self.frame_bn):
             x = bn(dense(x), use_running_average=not train, mask=mask)
             x = self._dropout(nn.relu(x), train, time_major)
         return self.gru.project(x)
 
-    def _head(self, h: Array, train: bool, mask: Array | None = None) -> Array:
+    def _head(
+        self, h: Array, train: bool, mask: Array | None = None, taps: Array | None = None
+    ) -> Array:
+        """Output head on the GRU's last states (…, H), with the centre taps (…, k, 3H) when
+        ``centre_taps`` > 0."""
+        if self.centre_taps:
+            h = jnp.concatenate([h, taps.reshape(taps.shape[:-2] + (-1,))], axis=-1)
         h = self.head_bn(h, use_running_average=not train, mask=mask)
         h = self.drop(nn.relu(h), deterministic=not train)
         return self.out(h)
@@ -271,12 +298,25 @@ class SpeechEncoder(nn.Module):
     ) -> Array:
         """GRU recurrence and output head on projected windows: (B, 61, 3H) → (B, out_dim)
         (``time_major``: (61, B, 3H))."""
-        return self._head(self.gru.recur(proj_windows, time_major=time_major), train)
+        taps = None
+        if self.centre_taps:
+            taps = jax.lax.slice_in_dim(
+                proj_windows,
+                self.centre,
+                self.centre + self.centre_taps,
+                axis=0 if time_major else -2,
+            )
+            taps = jnp.moveaxis(taps, 0, -2) if time_major else taps
+        return self._head(self.gru.recur(proj_windows, time_major=time_major), train, taps=taps)
 
     def from_frame_projections(self, frame_proj: Array, starts: Array, window: int) -> Array:
         """Inference outputs of the windows ``frame_proj[s : s + window]``, s in ``starts``:
         (T, 3H) frame projections, (B,) starts → (B, out_dim) (see ``KerasGRU.recur_windows``)."""
-        return self._head(self.gru.recur_windows(frame_proj, starts, window), train=False)
+        taps = None
+        if self.centre_taps:
+            taps = frame_proj[starts[:, None] + self.centre + jnp.arange(self.centre_taps)]
+        h = self.gru.recur_windows(frame_proj, starts, window)
+        return self._head(h, train=False, taps=taps)
 
     def runs(
         self,
@@ -299,7 +339,17 @@ class SpeechEncoder(nn.Module):
         time_major_mask = lambda m: None if m is None else jnp.swapaxes(m, 0, 1)[..., None]
         proj = self._project(jnp.swapaxes(frames, 0, 1), train, mask=time_major_mask(frame_mask))
         h = self.gru.recur_runs(proj, run_length, frames.shape[1] - run_length + 1)
-        return jnp.swapaxes(self._head(h, train, mask=time_major_mask(window_mask)), 0, 1)
+        taps = None
+        if self.centre_taps:  # window j's centre frame is j + centre: (run_length, R, k, 3H)
+            taps = jnp.stack(
+                [
+                    proj[self.centre + k : self.centre + k + run_length]
+                    for k in range(self.centre_taps)
+                ],
+                axis=-2,
+            )
+        out = self._head(h, train, mask=time_major_mask(window_mask), taps=taps)
+        return jnp.swapaxes(out, 0, 1)
 
     def __call__(self, x: Array, train: bool) -> Array:
         """Context windows (B, 61, D) → outputs (B, out_dim).
@@ -439,4 +489,7 @@ def speech_model(config, out_dim: int) -> SpeechEncoder:
         hidden=config.speech.hidden,
         dropout=config.speech.dropout,
         gate=config.speech.gate,
+        input_norm=bool(config.speech.get("input_norm", False)),
+        centre_taps=int(config.speech.get("centre_taps", 0)),
+        centre=int(config.data.context),
     )

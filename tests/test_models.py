@@ -296,3 +296,29 @@ def test_vmapped_seeds_are_independent_and_match_per_seed_apply(seeds):
         ),
         atol=1e-6,
     )
+
+
+def test_centre_taps_and_input_norm_agree_across_every_path():
+    """Windows, per-frame sharing (generate, streaming) and runs batching give the same outputs
+    with the head reading the centre frames; the taps are those frames' projections."""
+    window, centre, taps = 11, 5, 3
+    model = models.SpeechEncoder(
+        OUT, hidden=H, dropout=0.0, input_norm=True, centre_taps=taps, centre=centre
+    )
+    rng = np.random.default_rng(5)
+    padded = (rng.normal(size=(20 + window - 1, D)) * [1, 10, 100, 0.1, 1] + 3).astype(np.float32)
+    windows = np.stack([padded[i : i + window] for i in range(20)])
+    fresh = model.init(jax.random.key(1), windows, train=False)
+    assert fresh["batch_stats"]["input_bn"]["mean"].shape == (D,)
+    assert "input_bn" not in fresh["params"]  # no scale or shift
+    head_in = fresh["params"]["head_bn"]["scale"].shape[0]
+    assert head_in == H + taps * 3 * H
+    stats = jax.tree_util.tree_map(
+        lambda a: jnp.asarray(rng.uniform(0.5, 1.5, a.shape), jnp.float32), fresh["batch_stats"]
+    )
+    variables = {"params": fresh["params"], "batch_stats": stats}
+    naive = model.apply(variables, windows, train=False)
+    shared = models.encode_sequence(model, variables, padded, window=window)
+    np.testing.assert_allclose(shared, naive, atol=1e-5)
+    runs = model.apply(variables, padded[None], 20, train=False, method="runs")[0]
+    np.testing.assert_allclose(runs, naive, atol=1e-5)
