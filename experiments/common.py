@@ -2,20 +2,23 @@
 ``fig4_histograms``, ``seed_variance``).
 
 * one command-line shape for all four scripts (:func:`parse_args`): ``--data DIR --out OUT
-  [--layout L] [--seeds N] [--quick] [--config.a.b=value ...]``;
-* corpus selection: ``--data`` if given, else (``--quick`` only) a small synthetic corpus written
-  once into ``OUT/corpus``;
-* :class:`Experiment`: builds each run's config (paper config, or the ``smoke`` config in quick
-  mode; then the data, the seed count, the user's ``--config`` overrides, and finally the
-  experiment's own settings such as the feature kind or the code size), trains it with
-  :func:`gesture_jax.train.fit` and evaluates it with :func:`gesture_jax.evaluate.evaluate`;
+  [--results DIR] [--layout L] [--seeds N] [--quick | --setting converged_cpu]
+  [--config.a.b=value ...]``;
+* corpus selection: ``--data`` if given, else (``--quick`` or ``--setting converged_cpu``) a
+  synthetic corpus written once into ``OUT/corpus`` (small, or ``config.CONVERGED_CPU_CORPUS``);
+* :class:`Experiment`: builds each run's config (paper config, the ``smoke`` config in quick
+  mode or the ``converged_cpu`` config; then the data, the seed count, the user's ``--config``
+  overrides, and finally the experiment's own settings such as the feature kind or the code
+  size), trains it with :func:`gesture_jax.train.fit` and evaluates it with
+  :func:`gesture_jax.evaluate.evaluate`;
 * every run lives in ``OUT/<name>/``, a normal gesture-jax work directory. ``<name>`` is
   ``{model}-{features}[-d{code}]-{hash}``, the hash being of the whole resolved config, so the same
   (model, kind, overrides) always maps to the same folder whichever script asks for it: the four
   scripts share runs when pointed at the same ``--out``, a rerun reuses finished runs (their
   ``eval/metrics.json``) and resumes unfinished ones from their last checkpoint, and a changed
   override gets a fresh folder instead of clashing with the old one;
-* tables (markdown + csv) and figures written atomically through :mod:`gesture_jax.fileio`.
+* tables (markdown + csv) and figures written atomically through :mod:`gesture_jax.fileio`, into
+  ``--results`` (default ``OUT``).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ FEATURE_LABELS = {
     "mfcc_spectro_pros": "MFCC + Spectr. + Pros.",
 }
 
+SETTINGS = ("paper", "converged_cpu")
 # Quick mode: the synthetic corpus written into OUT/corpus when --data is not given.
 QUICK_UTTERANCES = 24
 QUICK_CORPUS = dict(seed=0, min_seconds=6.0, max_seconds=10.0, dev_fraction=0.1, test_fraction=0.2)
@@ -148,6 +152,20 @@ def build_parser(description: str) -> argparse.ArgumentParser:
     p.add_argument(
         "--out", required=True, help="output folder: tables, figures and one work directory per run"
     )
+    p.add_argument(
+        "--results",
+        default=None,
+        help="folder for the tables and figures instead of OUT (e.g. a committed one, with the "
+        "work directories left in a git-ignored OUT)",
+    )
+    p.add_argument(
+        "--setting",
+        choices=SETTINGS,
+        default="paper",
+        help="paper: the paper's configs (GPU work); converged_cpu: the paper's architecture "
+        "trained until the dev loss stops improving (gesture_jax.config), on its synthetic "
+        "corpus without --data",
+    )
     p.add_argument("--layout", default="generic", choices=config_lib.LAYOUTS, help="dataset layout")
     p.add_argument(
         "--seeds",
@@ -208,6 +226,8 @@ def parse_args(
         raise ConfigError("--seeds", "must be at least 1")
     if args.utterances < 3:
         raise ConfigError("--utterances", "must be at least 3 (train, dev and test)")
+    if args.quick and args.setting != "paper":
+        raise ConfigError("--setting", "--quick is its own setting (the smoke config)")
     return args, overrides
 
 
@@ -236,6 +256,43 @@ class Run:
     report: dict
     reused: bool
 
+    @property
+    def training(self) -> dict:
+        """The run's ``W/training.json`` (per stage: epochs, steps, best epochs, why it stopped,
+        wall time); {} for a run trained before it was recorded."""
+        path = self.workdir / "training.json"
+        try:
+            return json.loads(path.read_text()) if path.is_file() else {}
+        except ValueError:
+            return {}
+
+
+TRAINING_COLUMNS = (
+    "speech_epochs",
+    "speech_steps",
+    "best_epochs",
+    "stopped",
+    "speech_wall_s",
+    "dae_wall_s",
+)
+
+
+def training_columns(run: Run) -> dict:
+    """:data:`TRAINING_COLUMNS` of a run from its ``W/training.json`` (the speech stage's epochs
+    and steps per seed, each seed's best-dev epoch joined by ``;``, why it stopped, wall times);
+    empty for a run trained before that record existed."""
+    speech, dae = run.training.get("speech"), run.training.get("dae")
+    if speech is None:
+        return {}
+    return {
+        "speech_epochs": speech["epochs"],
+        "speech_steps": speech["steps"][0],
+        "best_epochs": ";".join(str(e) for e in speech["best_epoch"]),
+        "stopped": "cap" if speech["cap_hit"] else speech["stopped"],
+        "speech_wall_s": round(speech["wall_s"]),
+        "dae_wall_s": round(dae["wall_s"]) if dae else None,
+    }
+
 
 def config_hash(config) -> str:
     resolved = config_lib.comparable(json.loads(config.to_json(sort_keys=True)))
@@ -261,8 +318,11 @@ class Experiment:
         variant: str | None = None,
     ):
         self.tag = tag
-        self.variant = variant  # the base config variant of full mode (default: the feature kind)
+        self.setting = args.setting
+        # the base config variant of full mode (default: the feature kind)
+        self.variant = variant or (None if self.setting == "paper" else self.setting)
         self.out = Path(args.out).absolute()
+        self.results = Path(args.results).absolute() if args.results else self.out
         self.quick = bool(args.quick)
         self.layout = args.layout
         self.seeds = args.seeds
@@ -272,6 +332,7 @@ class Experiment:
         self.reevaluate = bool(args.reevaluate)
         self.progress = bool(args.progress)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.results.mkdir(parents=True, exist_ok=True)
         self.data = self._dataset(args)
         # Check the overrides once, up front (unknown keys / bad types are one-line errors).
         self.config("proposed", "mfcc")
@@ -283,7 +344,7 @@ class Experiment:
             if not root.is_dir():
                 raise ConfigError("--data", f"{root} is not a folder")
             return root
-        if not self.quick:
+        if not self.quick and self.setting != "converged_cpu":
             raise ConfigError(
                 "--data",
                 "full mode needs a dataset folder (or use --quick for the synthetic corpus)",
@@ -292,8 +353,13 @@ class Experiment:
         if not (corpus / "split.json").is_file():
             from gesture_jax import synthetic
 
-            log(self.tag, f"synthesising {args.utterances} utterances into {corpus}")
-            synthetic.write_corpus(corpus, utterances=args.utterances, **QUICK_CORPUS)
+            kw = (
+                dict(utterances=args.utterances, **QUICK_CORPUS)
+                if self.quick
+                else config_lib.CONVERGED_CPU_CORPUS
+            )
+            log(self.tag, f"synthesising {kw['utterances']} utterances into {corpus}")
+            synthetic.write_corpus(corpus, **kw)
         return corpus
 
     def config(self, model: str, features: str, code_size: int | None = None):
@@ -348,7 +414,15 @@ class Experiment:
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
         c = self.config("proposed", "mfcc")
-        mode = "quick (smoke config)" if self.quick else "full (paper config)"
+        mode = (
+            "quick (smoke config)"
+            if self.quick
+            else "full (paper config)"
+            if self.setting == "paper"
+            else f"{self.setting} (gesture_jax.config: the paper's architecture, speech stage "
+            f"until {c.speech.patience} epochs without a better dev loss, at most "
+            f"{c.speech.epochs}; batch {c.speech.batch_size}, {c.speech.batching} batching)"
+        )
         extra = " ".join(f"--config.{k}={v}" for k, v in self.overrides.items())
         return (
             f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
@@ -411,7 +485,7 @@ def pyplot():
 def write_runs_index(exp: Experiment, name: str, runs: Sequence[Run]) -> None:
     """``OUT/<name>_runs.json``: which work directory produced which row."""
     write_json(
-        exp.out / f"{name}_runs.json",
+        exp.results / f"{name}_runs.json",
         [
             {
                 "name": r.name,

@@ -188,13 +188,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     table = rows(sweep, baseline)
     motion_dim = _motion_dim(sweep[0].workdir)
     text = markdown(table, exp.header(), motion_dim)
-    write_text(exp.out / "fig3.md", text)
-    common.write_csv(exp.out / "fig3.csv", CSV_COLUMNS, table)
-    plot(exp.out / "fig3.png", table)
+    write_text(exp.results / "fig3.md", text)
+    common.write_csv(exp.results / "fig3.csv", CSV_COLUMNS, table)
+    plot(exp.results / "fig3.png", table)
     common.write_runs_index(exp, "fig3", sweep + ([baseline] if baseline else []))
     print(text)
     for name in ("fig3.md", "fig3.csv", "fig3.png"):
-        print(f"wrote {exp.out / name}")
+        print(f"wrote {exp.results / name}")
     return table
 
 

@@ -199,13 +199,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     fps = float(audio.FPS)
     table = hellinger_rows(runs)
     text = markdown(runs, table, exp.header())
-    write_text(exp.out / "fig4.md", text)
-    common.write_csv(exp.out / "fig4.csv", CSV_COLUMNS, table)
-    plot(exp.out / "fig4.png", runs, args.quantity, fps)
+    write_text(exp.results / "fig4.md", text)
+    common.write_csv(exp.results / "fig4.csv", CSV_COLUMNS, table)
+    plot(exp.results / "fig4.png", runs, args.quantity, fps)
     common.write_runs_index(exp, "fig4", runs)
     print(text)
     for name in ("fig4.md", "fig4.csv", "fig4.png"):
-        print(f"wrote {exp.out / name}")
+        print(f"wrote {exp.results / name}")
     return table
 
 

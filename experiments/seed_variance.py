@@ -202,13 +202,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
     columns, rows = per_seed_table(run, losses)
     stats = spread(columns, rows)
     text = markdown(run, columns, rows, stats, exp.header())
-    write_text(exp.out / "seed_variance.md", text)
-    common.write_csv(exp.out / "seed_variance.csv", columns, rows + stats)
-    plot(exp.out / "seed_variance.png", run, losses, rows)
+    write_text(exp.results / "seed_variance.md", text)
+    common.write_csv(exp.results / "seed_variance.csv", columns, rows + stats)
+    plot(exp.results / "seed_variance.png", run, losses, rows)
     common.write_runs_index(exp, "seed_variance", [run])
     print(text)
     for name in ("seed_variance.md", "seed_variance.csv", "seed_variance.png"):
-        print(f"wrote {exp.out / name}")
+        print(f"wrote {exp.results / name}")
     return {"columns": columns, "rows": rows, "spread": stats}
 
 

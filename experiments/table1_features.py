@@ -29,6 +29,7 @@ CSV_COLUMNS = (
     "features",
     "seeds",
     *common.metric_columns("ape", "mae", "acceleration", "jerk", "fgd"),
+    *common.TRAINING_COLUMNS,
     "workdir",
 )
 
@@ -61,6 +62,7 @@ def rows(runs: list[common.Run]) -> list[dict]:
             "seeds": len(rep["seeds"]),
             "workdir": str(r.workdir),
             "key": "baseline" if r.model == "baseline" else r.features,
+            **common.training_columns(r),
         }
         for k in METRICS:
             row[f"{k}_mean"], row[f"{k}_std"] = rep["mean"][k], rep["std"][k]
@@ -108,6 +110,12 @@ def markdown(table: list[dict], header: str) -> str:
         "jerk (cm/frame³)",
     ]
     heads += ["FGD"] if has_fgd else []
+    has_training = any(r.get("speech_epochs") is not None for r in table)
+    heads += (
+        ["speech epochs (best per seed)", "steps", "stopped", "wall (speech + DAE)"]
+        if has_training
+        else []
+    )
     body = []
     for r in table:
         cells = [r["row"], r.get("seeds") or "–"] + [
@@ -115,6 +123,8 @@ def markdown(table: list[dict], header: str) -> str:
         ]
         if has_fgd:
             cells.append(pm(r.get("fgd_mean"), r.get("fgd_std")))
+        if has_training:
+            cells += _training_cells(r)
         body.append(cells)
     ours = common.markdown(heads, body)
     paper_rows = []
@@ -164,6 +174,19 @@ def markdown(table: list[dict], header: str) -> str:
     )
 
 
+def _training_cells(r: dict) -> list[str]:
+    """A run's speech epochs (best-dev epoch per seed), steps, why it stopped and wall time."""
+    if r.get("speech_epochs") is None:
+        return ["–"] * 4
+    wall = r["speech_wall_s"] + (r.get("dae_wall_s") or 0)
+    return [
+        f"{r['speech_epochs']} ({r['best_epochs'].replace(';', ', ')})",
+        str(r["speech_steps"]),
+        str(r["stopped"]),
+        f"{wall / 3600:.2f} h",
+    ]
+
+
 def plot(path: Path, table: list[dict]) -> None:
     plt = common.pyplot()
     models = [r for r in table if r["model"] in ("proposed", "baseline")]
@@ -198,18 +221,20 @@ def plot(path: Path, table: list[dict]) -> None:
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     args, overrides = common.parse_args(build_parser(), argv)
     exp = common.Experiment("table1", args, overrides)
-    runs = [exp.run("proposed", kind) for kind in args.features]
-    if args.baseline:
-        runs.append(exp.run("baseline", "mfcc"))
-    table = rows(runs)
-    text = markdown(table, exp.header())
-    write_text(exp.out / "table1.md", text)
-    common.write_csv(exp.out / "table1.csv", CSV_COLUMNS, table)
-    plot(exp.out / "table1.png", table)
-    common.write_runs_index(exp, "table1", runs)
+    plan = [("proposed", kind) for kind in args.features]
+    plan += [("baseline", "mfcc")] if args.baseline else []
+    runs = []
+    for model, kind in plan:  # the tables are rewritten after every run: partial results on disk
+        runs.append(exp.run(model, kind))
+        table = rows(runs)
+        text = markdown(table, exp.header())
+        write_text(exp.results / "table1.md", text)
+        common.write_csv(exp.results / "table1.csv", CSV_COLUMNS, table)
+        plot(exp.results / "table1.png", table)
+        common.write_runs_index(exp, "table1", runs)
     print(text)
     for name in ("table1.md", "table1.csv", "table1.png"):
-        print(f"wrote {exp.out / name}")
+        print(f"wrote {exp.results / name}")
     return table
 
 

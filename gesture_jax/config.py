@@ -29,7 +29,7 @@ FEATURE_KINDS = (
     "mfcc_spectro",
     "mfcc_spectro_pros",
 )
-VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "smoke")
+VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "converged_cpu", "smoke")
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
 BATCHINGS = ("windows", "runs")
@@ -39,6 +39,23 @@ BATCHINGS = ("windows", "runs")
 PAPER_CPU_BATCH = 32
 PAPER_CPU_STEPS = 500
 PAPER_CPU_EPOCHS = round(PAPER_CPU_STEPS * PAPER_CPU_BATCH / 6000)
+# converged_cpu's speech schedule, measured (experiments/results/converged_cpu/batch_timing.md: the
+# baseline's speech stage, 1 seed, 30 training files, load average 6–8 on the 2 cores): i.i.d.
+# windows at batch 32 run 3.8 optimiser steps/s, every other candidate ≤ 1.6 (windows 128 / 512 /
+# 2048: 1.1 / 0.3 / 0.04; runs batching, R = 32 runs, from batch 128: 1.6) at 0.8 × the best
+# windows/s, and after 3 epochs its dev loss is 47 cm² against ≥ 1,300 for every larger batch: the
+# raw-cm target needs steps, so batch 32 (paper_cpu's) with windows (runs batching needs
+# R = 32 runs per batch for its quality, README "Overlapping-window batches", so it cannot go
+# below batch 128). Patience 5 epochs = 2,850 steps on the 15.2 min of training speech, 5.7 ×
+# paper_cpu's whole budget without a better dev loss for any seed; the cap, 100 epochs = 57,000
+# steps, is 4.75 × the paper's ≈ 12,000. The corpus: 136 synthetic utterances of 6–14 s,
+# 70 / 10 / 20 % (95 / 14 / 27 files: 15.2 / 2.7 / 4.4 min), written into OUT/corpus by
+# experiments/table1_features.py --setting converged_cpu.
+CONVERGED_CPU_BATCH = 32
+CONVERGED_CPU_BATCHING = "windows"
+CONVERGED_CPU_PATIENCE = 5
+CONVERGED_CPU_EPOCH_CAP = 100
+CONVERGED_CPU_CORPUS = dict(utterances=136, seed=0, dev_fraction=0.1, test_fraction=0.2)
 # Fields added after work directories were first recorded, with the value a config recorded
 # without them means: such configs load with these values, and at these values the fields are
 # left out of comparisons and hashes (:func:`comparable`), so earlier work directories resume and
@@ -148,6 +165,19 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.speech.batch_size = PAPER_CPU_BATCH  # paper: 2048 (small batches: more steps per sample)
         c.speech.epochs = PAPER_CPU_EPOCHS  # paper: 120; this is PAPER_CPU_STEPS steps on 5 min
         # of speech (the learning curve rescales epochs so every corpus size gets that many steps)
+    elif variant == "converged_cpu":
+        # paper_cpu's architecture, losses, 61-frame MFCC windows, code 325, width 256, dropout
+        # 0.1, DAE schedule and raw-cm baseline target, with the speech stage trained until its
+        # dev loss stops improving instead of for a fixed budget. What differs from the paper:
+        c.seeds = 3  # paper: 5 re-trainings (CPU time: 3 seeds run one after another)
+        c.checkpoint_every = 1  # long epochs: a resume point, and the early-stopping check, each
+        c.speech.batch_size = CONVERGED_CPU_BATCH  # paper: 2048 (8 steps per epoch on 15 min);
+        # measured, with the batching, the patience and the cap: see CONVERGED_CPU_BATCH
+        c.speech.batching = CONVERGED_CPU_BATCHING  # the paper's i.i.d. windows
+        c.speech.epochs = CONVERGED_CPU_EPOCH_CAP  # paper: 120 fixed; here only the cap
+        c.speech.patience = CONVERGED_CPU_PATIENCE  # paper: none (best-by-dev after 120 epochs)
+        # The data: CONVERGED_CPU_CORPUS, 15.2 min of synthetic training speech (paper: 2.9 h of
+        # Takeuchi recordings) — CPU time, not memory, is what keeps it at the 15 min
     elif variant == "smoke":  # CPU-minutes sizes for tests and the demo (not the paper's)
         c.seeds = 3
         c.checkpoint_every = 5

@@ -30,3 +30,23 @@ def test_paper_cpu_epochs_give_the_stated_steps_on_five_minutes():
     per_epoch = 6000 // cpu.speech.batch_size
     # the nearest whole number of epochs: within half an epoch's steps of the stated steps
     assert abs(cpu.speech.epochs * per_epoch - config_lib.PAPER_CPU_STEPS) <= per_epoch / 2
+
+
+@pytest.mark.parametrize("model", config_lib.MODELS)
+def test_converged_cpu_keeps_the_papers_architecture_and_stops_on_patience(model):
+    conv = config_lib.get_config(model, "converged_cpu")
+    paper = config_lib.get_config(model, "mfcc")
+    config_lib.validate(conv)
+    assert 2 * conv.data.context + 1 == 61 and conv.data.features == "mfcc"
+    assert conv.dae.code_size == 325 and conv.speech.hidden == 256 and conv.speech.dropout == 0.1
+    assert conv.speech.normalize_targets is False and conv.seeds == 3
+    assert conv.speech.patience > 0 and conv.speech.epochs > conv.speech.patience
+    assert conv.checkpoint_every == 1  # the stopping check runs after every epoch
+    changed = {
+        f"{group}.{key}"
+        for group in ("data", "dae", "speech", "eval")
+        for key in paper[group]
+        if conv[group][key] != paper[group][key]
+    }
+    schedule = {"speech.epochs", "speech.batch_size", "speech.patience"}
+    assert changed - {"speech.batching", "speech.run_length"} == schedule

@@ -261,6 +261,44 @@ def test_run_names_are_stable_and_config_specific(tmp_path, tiny_corpus, scripts
     assert common.run_name(a.config("baseline", "mfcc")).startswith("baseline-mfcc-")
 
 
+def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
+    tmp_path, tiny_corpus, scripts
+):
+    """``--setting converged_cpu`` at 2 epochs: the cap ends both runs; the table reports it."""
+    out, results = tmp_path / "runs", tmp_path / "results"
+    scripts["table1_features"].main(
+        [
+            "--setting=converged_cpu",
+            "--data",
+            str(tiny_corpus),
+            "--out",
+            str(out),
+            "--results",
+            str(results),
+            "--features",
+            "mfcc",
+            "--no-progress",
+            "--no-beats",
+            "--config.seeds=1",
+            "--config.dae.epochs=1",
+            "--config.speech.epochs=2",
+        ]
+    )
+    assert not list(results.glob("*/checkpoints")) and len(list(out.glob("*/checkpoints"))) == 2
+    assert "converged_cpu" in (results / "table1.md").read_text()
+    _, rows = _read_csv(results / "table1.csv")
+    trained = [r for r in rows if r["model"] in ("proposed", "baseline")]
+    assert [r["model"] for r in trained] == ["proposed", "baseline"]
+    for r in trained:
+        config = json.loads((Path(r["workdir"]) / "config.json").read_text())
+        assert config["speech"]["hidden"] == 256 and config["speech"]["patience"] > 0
+        frames = json.loads((Path(r["workdir"]) / "dataset.json").read_text())["frames"]["train"]
+        per_epoch = frames // min(config["speech"]["batch_size"], frames)
+        assert r["speech_epochs"] == "2" and r["stopped"] == "cap"
+        assert int(r["speech_steps"]) == 2 * per_epoch and r["best_epochs"] in ("1", "2")
+        assert float(r["speech_wall_s"]) >= 0
+
+
 def test_quick_without_data_synthesises_a_corpus(tmp_path, scripts):
     common = scripts["common"]
     args, overrides = common.parse_args(
