@@ -60,7 +60,12 @@ CONVERGED_CPU_CORPUS = dict(utterances=136, seed=0, dev_fraction=0.1, test_fract
 # without them means: such configs load with these values, and at these values the fields are
 # left out of comparisons and hashes (:func:`comparable`), so earlier work directories resume and
 # experiment folders keep their names.
-ADDED_FIELDS = {"speech.batching": "windows", "speech.run_length": 64, "speech.patience": 0}
+ADDED_FIELDS = {
+    "speech.batching": "windows",
+    "speech.run_length": 64,
+    "speech.patience": 0,
+    "data.future_context": -1,
+}
 
 
 def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections.ConfigDict:
@@ -93,6 +98,8 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.data.faithful_mfcc = True  # reproduce the authors' python_speech_features quirks
     c.data.augment_noise = False  # code: train audio duplicated with white noise (vol 0.01)
     c.data.context = 30  # paper: 30 past + current + 30 future frames = 61
+    # future frames per window (latency: future_context / 20 s); -1 = data.context (the paper)
+    c.data.future_context = -1
     # (the frame rate is not a field: features and motion are always at audio.FPS = 20, the paper's)
     c.data.resample = "uniform"  # motion → 20 fps: uniform interpolation, or "delete" (code)
     c.data.root_translation = False  # code: root translation ignored (root fixed at its offset)
@@ -401,6 +408,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
         config.data.resample in ("uniform", "delete"), "data.resample", "must be uniform or delete"
     )
     need(config.data.context >= 0, "data.context", "must be non-negative")
+    need(
+        config.data.future_context >= -1,
+        "data.future_context",
+        "must be non-negative, or -1 (as many as data.context)",
+    )
     need(config.data.workers >= 0, "data.workers", "must be non-negative")
     need(
         0 <= config.data.dev_fraction < 1

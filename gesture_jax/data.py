@@ -359,8 +359,9 @@ def extract_all(
 class WindowedSet:
     """Recordings of one split, ready for windowed training and per-file evaluation.
 
-    ``padded`` holds every file's features with ``context`` silence frames on both sides,
-    concatenated; the window of motion frame i is ``padded[starts[i] : starts[i] + 2*context + 1]``.
+    ``padded`` holds every file's features with ``context`` silence frames before and ``future``
+    after, concatenated; the window of motion frame i is
+    ``padded[starts[i] : starts[i] + context + 1 + future]``.
     """
 
     names: tuple[str, ...]
@@ -369,6 +370,11 @@ class WindowedSet:
     motion: np.ndarray  # (N, J*6) float32, interleaved [x, y, z, vx, vy, vz] per joint
     lengths: np.ndarray  # (F,) frames per file
     context: int
+    future: int | None = None  # future frames per window; None: ``context`` (symmetric)
+
+    @property
+    def future_frames(self) -> int:
+        return self.context if self.future is None else self.future
 
     @property
     def num_frames(self) -> int:
@@ -376,7 +382,7 @@ class WindowedSet:
 
     @property
     def width(self) -> int:
-        return window_width(self.context)
+        return window_width(self.context, self.future)
 
     def file_slices(self) -> list[slice]:
         """Row ranges of each file in ``motion`` / ``starts``."""
@@ -396,20 +402,22 @@ class WindowedSet:
             n = int(n)
             first = offset + self.context
             out.append((self.padded[first : first + n], self.padded[offset]))
-            offset += n + 2 * self.context
+            offset += n + self.context + self.future_frames
         return out
 
 
 def build_windowed_set(
-    names: list[str], items: list[dict[str, np.ndarray]], context: int
+    names: list[str], items: list[dict[str, np.ndarray]], context: int, future: int | None = None
 ) -> WindowedSet:
-    """Pad each file with its silence vector, concatenate, and record one window start per frame."""
+    """Pad each file with its silence vector, concatenate, and record one window start per frame
+    (``context`` past and ``future`` future frames per window; ``future=None``: ``context``)."""
     padded_parts, starts, offset = [], [], 0
+    after = context if future is None else future
     for item in items:
         speech = item["speech"]
-        padded_parts.append(pad_sequence(speech, item["silence"], context))
+        padded_parts.append(pad_sequence(speech, item["silence"], context, future=future))
         starts.append(offset + np.arange(len(speech), dtype=np.int64))
-        offset += len(speech) + 2 * context
+        offset += len(speech) + context + after
     dim = items[0]["speech"].shape[1]
     motion_dim = items[0]["motion"].shape[1]
     return WindowedSet(
@@ -421,12 +429,21 @@ def build_windowed_set(
         else np.zeros((0, motion_dim), np.float32),
         lengths=np.array([len(i["speech"]) for i in items], dtype=np.int64),
         context=context,
+        future=future,
     )
 
 
-def window_width(context: int) -> int:
-    """Frames in one context window: ``context`` past + the current frame + ``context`` future."""
-    return 2 * context + 1
+def future_frames(data_config) -> int:
+    """Future frames per window of a data config: ``data.future_context``, or ``data.context``
+    where that is −1 (the paper's symmetric window, and every run recorded before the field)."""
+    future = int(data_config.get("future_context", -1))
+    return int(data_config.context) if future < 0 else future
+
+
+def window_width(context: int, future: int | None = None) -> int:
+    """Frames in one context window: ``context`` past + the current frame + ``future`` future
+    frames (``None``: ``context``, the paper's 30 + 1 + 30)."""
+    return context + 1 + (context if future is None else future)
 
 
 def pad_rows(rows: np.ndarray, fill: np.ndarray, before: int, after: int) -> np.ndarray:
@@ -441,11 +458,17 @@ def pad_rows(rows: np.ndarray, fill: np.ndarray, before: int, after: int) -> np.
 
 
 def pad_sequence(
-    speech: np.ndarray, silence: np.ndarray, context: int, tail: int = 0
+    speech: np.ndarray,
+    silence: np.ndarray,
+    context: int,
+    tail: int = 0,
+    future: int | None = None,
 ) -> np.ndarray:
-    """One file's features padded with ``context`` silence frames before and ``context + tail``
-    after (``tail`` extra frames round a sequence up to a fixed compiled length)."""
-    return pad_rows(np.asarray(speech, np.float32), silence, context, context + tail)
+    """One file's features padded with ``context`` silence frames before and ``future + tail``
+    after (``future=None``: ``context``; ``tail`` extra frames round a sequence up to a fixed
+    compiled length)."""
+    after = context if future is None else future
+    return pad_rows(np.asarray(speech, np.float32), silence, context, after + tail)
 
 
 def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Array:
@@ -523,7 +546,9 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
         ]
         for (pair, _), item in zip(jobs, items):
             _check_skeleton(skeleton, pair, item, parts["train"][0].motion)
-        sets[name] = build_windowed_set(names, items, data_config.context)
+        sets[name] = build_windowed_set(
+            names, items, data_config.context, future_frames(data_config)
+        )
     train = sets["train"]
     return Dataset(
         splits=sets,

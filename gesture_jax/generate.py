@@ -78,7 +78,8 @@ class Predictor:
             if proposed
             else jnp.zeros((jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0],))
         )
-        self.context = int(run.config.data.context)
+        self.context = int(run.config.data.context)  # past frames per window
+        self.future = data_lib.future_frames(run.config.data)  # future frames per window
         self.batch_size = batch_size
 
     @property
@@ -93,14 +94,16 @@ class Predictor:
         ``decode=False`` SpeechE's codes (the proposed model)."""
         n = len(speech)
         bucket = -(-n // BUCKET) * BUCKET
-        padded = data_lib.pad_sequence(speech, silence, self.context, tail=bucket - n)
+        padded = data_lib.pad_sequence(
+            speech, silence, self.context, tail=bucket - n, future=self.future
+        )
         out = _predict_padded(
             self.speech,
             self.dae if decode else None,
             self.speech_vars,
             self.dae_vars,
             jnp.asarray(padded),
-            data_lib.window_width(self.context),
+            data_lib.window_width(self.context, self.future),
             min(self.batch_size, bucket),
         )
         return np.asarray(out)[:, :n]

@@ -26,6 +26,7 @@ OFFSET, so bone lengths never change.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -315,6 +316,24 @@ def fit(
     t = init.num_frames
     if t == 0 or not structure.free:
         return init
+    values, _ = _refine(skeleton, structure, init, positions, None, iterations, smoothness, _BUCKET)
+    return init.with_values(values)
+
+
+def _refine(
+    skeleton: Clip,
+    structure: _Structure,
+    init: Clip,
+    positions: np.ndarray,
+    origin: np.ndarray | None,
+    iterations: int,
+    smoothness: float,
+    bucket: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Channel values (T, C) of the Levenberg–Marquardt fit of consecutive frames from the
+    analytic solve ``init``, the first and last frame taken as the clip's ends; and the origin
+    used (the first frame's root unless given: a stream keeps its first frame's)."""
+    t = init.num_frames
     p = np.asarray(positions, dtype=np.float64)
     starts = skeleton.channel_starts
     values = init.values.copy()
@@ -333,8 +352,8 @@ def fit(
         if c.endswith("position"):
             root[:, "XYZ".index(c[0])] = values[:, k]
     # centre on the first frame's root so float32 keeps sub-micrometre steps far from the origin
-    origin = root[0].copy()
-    padded = -(-t // _BUCKET) * _BUCKET
+    origin = root[0].copy() if origin is None else origin
+    padded = -(-t // bucket) * bucket
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
     weights = np.zeros((padded, 2), np.float32)
     weights[1:t, 0] = weights[: t - 1, 1] = 1.0
@@ -360,4 +379,105 @@ def fit(
         values[:, starts[j] + np.array(cols)] = kinematics.matrices_to_channels(
             new_local[:, j], axes
         )
-    return init.with_values(values)
+    return values, origin
+
+
+STREAM_BUCKET = 16  # frames: a stream's window lengths are padded to a multiple of this
+
+
+class StreamingFit:
+    """:func:`fit` of a growing clip: ``push(positions)`` → channel values of the frames now final.
+
+    Each iteration of the solve couples a frame only to its two neighbours (their current
+    iterate), so after ``iterations`` iterations frame t depends on the positions of frames
+    t − iterations … t + iterations alone: frame t is final once frame t + iterations exists,
+    and solving a window that starts ``iterations`` frames before the first frame still to give
+    reproduces the whole-clip fit there. Concatenated ``push`` and ``flush`` outputs equal
+    ``onto(fit(skeleton, positions)).values`` for the whole clip (float32 rounding of the
+    differently padded solves aside). ``onto`` maps a fitted clip onto the output skeleton
+    (:func:`gesture_jax.retarget.retarget` bound to a target, or nothing); Euler angles are made
+    continuous with the frames already given, as the whole-clip ``np.unwrap`` does.
+
+    A solve costs about the same for any window up to ``STREAM_BUCKET`` frames, so ``group``
+    holds final frames back until that many are ready (fewer solves, up to ``group − 1`` frames
+    more latency).
+    """
+
+    def __init__(
+        self,
+        skeleton: Clip,
+        onto: Callable[[Clip], Clip] | None = None,
+        *,
+        iterations: int = ITERATIONS,
+        smoothness: float = SMOOTHNESS,
+        group: int = 1,
+    ):
+        self.group = int(group)
+        self.skeleton, self.onto = skeleton, onto or (lambda clip: clip)
+        self.structure = _structure(skeleton)
+        self.iterations, self.smoothness = int(iterations), float(smoothness)
+        out = self.onto(skeleton.with_values(np.zeros((1, skeleton.num_channels))))
+        self.output_skeleton = out.with_values(out.values[:0])
+        self._rotation = np.array(
+            [c.endswith("rotation") for j in out.joints for c in j.channels], dtype=bool
+        )
+        self.reset()
+
+    @property
+    def lookahead(self) -> int:
+        """Frames after a frame that must exist before it is final."""
+        return self.iterations if self.structure.free else 0
+
+    def reset(self) -> None:
+        """Start a new clip."""
+        self._positions = np.zeros((0, len(self.skeleton.joints), 3))
+        self._base = 0  # clip frame index of self._positions[0]
+        self._origin = None
+        self._last = None  # the last values row given (continuity of the Euler angles)
+        self.num_frames = 0  # frames given so far
+
+    def _emit(self, until: int) -> np.ndarray:
+        if until <= self.num_frames:
+            return np.zeros((0, self.output_skeleton.num_channels))
+        start = max(0, self.num_frames - self.lookahead)
+        window = self._positions[start - self._base :]
+        init = kinematics.solve_rotations(self.skeleton, window)
+        values = init.values
+        if self.structure.free:
+            values, self._origin = _refine(
+                self.skeleton,
+                self.structure,
+                init,
+                window,
+                self._origin,
+                self.iterations,
+                self.smoothness,
+                STREAM_BUCKET,
+            )
+        keep = slice(self.num_frames - start, until - start)
+        values = self.onto(init.with_values(values[keep])).values
+        if self._last is not None:
+            rot = self._rotation
+            values[:, rot] = np.unwrap(
+                np.concatenate([self._last[None, rot], values[:, rot]]), period=360.0, axis=0
+            )[1:]
+        self._last = values[-1].copy()
+        self.num_frames = until
+        drop = max(0, until - self.lookahead) - self._base
+        self._positions, self._base = self._positions[drop:], self._base + drop
+        return values
+
+    def push(self, positions: np.ndarray) -> np.ndarray:
+        """Append (k, N, 3) positions → (m, C) channel values of the frames now final."""
+        positions = np.asarray(positions, dtype=np.float64)
+        self._positions = np.concatenate([self._positions, positions])
+        total = self._base + len(self._positions)
+        if total - self.lookahead - self.num_frames < self.group:
+            return np.zeros((0, self.output_skeleton.num_channels))
+        return self._emit(total - self.lookahead)
+
+    def flush(self) -> np.ndarray:
+        """The clip ends here: the remaining frames' values; then reset."""
+        out = self._emit(self._base + len(self._positions))
+        self.reset()
+        return out

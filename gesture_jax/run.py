@@ -13,6 +13,7 @@ import jax
 import ml_collections
 
 from gesture_jax import bvh, motion, stages
+from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.errors import WorkdirError
 from gesture_jax.workdir import Workdir
@@ -55,7 +56,12 @@ def load_trained(workdir: str | Path) -> TrainedRun:
         "speech": (
             stages.speech_stage(config, out_dim, 1, 1, proposed),
             stages.speech_data_like(
-                config.data.context, feature_dim, out_dim, len(keys) if proposed else None
+                config.data.context,
+                feature_dim,
+                out_dim,
+                len(keys) if proposed else None,
+                data_lib.future_frames(config.data),
+                len(keys) if stages.decodes_outputs(config) else None,
             ),
         )
     }

@@ -251,7 +251,7 @@ def speech_stage(
     (:func:`gesture_jax.data.gather_runs`, ``SpeechEncoder.runs``) instead of i.i.d. windows;
     the dev loss is over i.i.d. windows either way."""
     c = config.speech
-    width = data_lib.window_width(config.data.context)
+    width = data_lib.window_width(config.data.context, data_lib.future_frames(config.data))
     model = models.speech_model(config, out_dim)
     tx = adam(c.learning_rate, c.adam_eps)
     batch = min(c.batch_size, num_train)
@@ -517,15 +517,20 @@ def speech_data(
 
 
 def speech_data_like(
-    context: int, feature_dim: int, out_dim: int, seeds: int | None = None
+    context: int,
+    feature_dim: int,
+    out_dim: int,
+    seeds: int | None = None,
+    future: int | None = None,
 ) -> dict:
-    """A speech data dict of the right structure (one window); per-seed targets if ``seeds``."""
+    """A speech data dict of the right structure (one window of ``context`` past and ``future``
+    future frames); per-seed targets if ``seeds``."""
     item = {
         "speech": np.zeros((1, feature_dim), np.float32),
         "silence": np.zeros((feature_dim,), np.float32),
         "motion": np.zeros((1, 1), np.float32),
     }
-    split = data_lib.build_windowed_set(["shape"], [item], context)
+    split = data_lib.build_windowed_set(["shape"], [item], context, future)
     shape = (1, out_dim) if seeds is None else (seeds, 1, out_dim)
     targets = np.zeros(shape, np.float32)
     return speech_data(split, targets, split, targets)

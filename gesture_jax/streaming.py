@@ -21,8 +21,9 @@ margin, and only frames whose span lies inside the buffer are kept.
 
 The network side reuses per-frame sharing: each new feature frame goes through the per-frame
 layers (``SpeechEncoder.frame_projections``) once; only the GRU recurrence and the heads run per
-window. A pose frame is final once its ``context`` future feature frames exist, so the output
-lags the input by context / 20 s (1.5 s with the paper's 30 frames) plus the features' own
+window. A pose frame is final once its ``future`` feature frames exist (``data.future_context``,
+by default ``data.context``), so the output lags the input by future / 20 s (1.5 s with the
+paper's 30 frames) plus the features' own
 look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at 16 kHz, ``prosody_margin_s`` for
 prosody (``latency_s``).
 """
@@ -257,8 +258,8 @@ class StreamingGenerator:
         first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
         self.generator = gen
         self.features = IncrementalFeatures(gen.kind, sr, gen.faithful_mfcc, prosody_margin_s)
-        self.context = pred.context
-        self.window = data_lib.window_width(self.context)
+        self.context, self.future = pred.context, pred.future  # past / future frames per window
+        self.window = data_lib.window_width(self.context, self.future)
         self._speech, self._dae, self._norm = pred.speech, pred.dae, gen.run.norm
         self._speech_vars = first(pred.speech_vars)
         self._dae_vars = first(pred.dae_vars) if pred.dae is not None else None
@@ -272,7 +273,7 @@ class StreamingGenerator:
         """Start a new utterance (the per-push log is kept)."""
         self.features.reset()
         # projections of the padded sequence from padded frame num_frames on (padded frame p is
-        # feature frame p − context; window t covers padded frames t … t + 2 context)
+        # feature frame p − context; window t covers padded frames t … t + context + future)
         self._proj = data_lib.pad_rows(
             self._silence_proj[:0], self._silence_proj[0], self.context, 0
         )
@@ -283,7 +284,7 @@ class StreamingGenerator:
         """Seconds from the end of a 50 ms block's audio until its pose frame is returned (worst
         case,
         compute time excluded)."""
-        return self.context / FPS + self.features.lookahead_s
+        return self.future / FPS + self.features.lookahead_s
 
     def _projections(self, frames: np.ndarray) -> np.ndarray:
         """(N, D) feature frames → (N, 3H) projections, in batches of at most MAX_BATCH frames."""
@@ -346,7 +347,7 @@ class StreamingGenerator:
         start = time.perf_counter()
         size = int(np.asarray(chunk).size)
         self._append(self.features.push(chunk))
-        out = self._poses(max(self.num_frames, self.features.num_frames - self.context))
+        out = self._poses(max(self.num_frames, self.features.num_frames - self.future))
         self.push_log.append((size, len(out), time.perf_counter() - start))
         return out
 
@@ -355,7 +356,7 @@ class StreamingGenerator:
         reset."""
         self._append(self.features.flush())
         total = self.num_frames + len(self._proj) - self.context  # feature frames of the utterance
-        self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.context)
+        self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.future)
         out = self._poses(total)
         self.reset()
         return out

@@ -149,3 +149,26 @@ def test_smoothness_term_steadies_rotations(utterance):
     smooth = rigid.fit(utterance, target)
     free = rigid.fit(utterance, target, smoothness=0.0)
     assert roughness(smooth) < roughness(free)
+
+
+@pytest.mark.parametrize("chunk, group", [(1, 1), (3, 4), (10, 1), (500, 1)])
+def test_streaming_fit_equals_the_whole_clip_fit(chunk, group):
+    """Pushed in any chunks, the windowed solves give the whole-clip fit: frame t depends only on
+    frames t ± ITERATIONS. Solves padded to other lengths round differently in float32: measured
+    up to 0.005° (bit-equal when STREAM_BUCKET is set to fit's 256)."""
+    skeleton = _mixed_skeleton()
+    motion = _random_motion(skeleton, 57, seed=4)
+    target = _stretch(kinematics.positions(motion), skeleton.parents, seed=5)
+    expected = rigid.fit(skeleton, target).values
+    stream = rigid.StreamingFit(skeleton, group=group)
+    parts = [stream.push(target[a : a + chunk]) for a in range(0, len(target), chunk)]
+    given = sum(len(p) for p in parts)
+    assert given <= len(target) - stream.lookahead
+    parts.append(stream.flush())
+    got = np.concatenate(parts)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=0.02)
+    fk = kinematics.positions(skeleton.with_values(got))
+    np.testing.assert_allclose(fk, kinematics.positions(skeleton.with_values(expected)), atol=1e-3)
+    if chunk == 1:  # a frame comes out as soon as ITERATIONS frames after it are in
+        assert given == len(target) - stream.lookahead
+    assert stream.num_frames == 0  # flush started a new clip
