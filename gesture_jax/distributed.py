@@ -17,15 +17,19 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
+import secrets
 import sys
 import threading
+import time
+from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from gesture_jax.errors import UsageError
+from gesture_jax.errors import UsageError, WorkdirError
+from gesture_jax.fileio import write_text
 
 
 def parse_coordinator(address: str) -> tuple[str, int]:
@@ -188,3 +192,40 @@ def agree(text: str) -> bool:
     digest = np.frombuffer(hashlib.sha256(text.encode()).digest(), np.uint8)
     gathered = multihost_utils.process_allgather(digest)
     return bool((gathered == gathered[0]).all())
+
+
+SHARED_PROBE_S = 10.0  # how long a process looks for process 0's probe file (NFS may lag)
+
+
+def check_shared(directory: Path) -> None:
+    """A :class:`WorkdirError` naming ``directory`` on every process unless every process sees
+    the same directory in it: process 0 writes a file with a fresh random name and content
+    there, each process looks for it (for up to :data:`SHARED_PROBE_S` seconds), then they
+    compare (nothing in one process). Otherwise orbax would wait 600 s for files that never
+    appear at the first checkpoint."""
+    if jax.process_count() == 1:
+        return
+    from jax.experimental import multihost_utils
+
+    nonce = np.frombuffer(secrets.token_bytes(16), np.uint8)
+    nonce = bytes(np.asarray(multihost_utils.broadcast_one_to_all(nonce))).hex()
+    probe = directory / f".gesture_jax_shared_{nonce}"
+    if is_primary():
+        write_text(probe, nonce)
+    barrier("gesture_jax.check_shared: probe written")
+    deadline = time.monotonic() + SHARED_PROBE_S
+    while not (seen := probe.is_file() and probe.read_text() == nonce):
+        if time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    seen_by = np.asarray(multihost_utils.process_allgather(np.array([seen]))).ravel()
+    if is_primary():
+        probe.unlink(missing_ok=True)
+    if not seen_by.all():
+        blind = ", ".join(str(i) for i in np.flatnonzero(~seen_by))
+        raise WorkdirError(
+            directory,
+            f"this work directory is not shared by the {jax.process_count()} processes of the "
+            f"run (process {blind} does not see the file process 0 wrote in its own): give "
+            "every process the same directory, on a file system they share",
+        )

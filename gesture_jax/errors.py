@@ -43,3 +43,12 @@ class UsageError(GestureError):
 
 class TrainingDivergedError(GestureError):
     """A non-finite loss during training (names the stage, epoch and seed)."""
+
+
+class Preempted(Exception):
+    """Not a mistake: training stopped on SIGTERM after saving a checkpoint; ``str(err)`` is
+    ``"<checkpoint folder>: <what was saved>"``. The CLI prints it as one line and exits 143."""
+
+    def __init__(self, path: str | os.PathLike, problem: str):
+        self.path, self.problem = os.fspath(path), problem
+        super().__init__(f"{self.path}: {problem}")

@@ -19,11 +19,11 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, distributed, motion, sharding, stages
+from gesture_jax import audio, bvh, distributed, motion, preemption, sharding, stages
 from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
-from gesture_jax.errors import ConfigError, TrainingDivergedError
+from gesture_jax.errors import ConfigError, Preempted, TrainingDivergedError
 from gesture_jax.fileio import (
     atomic_path,
     remove_stale_temporaries,
@@ -45,14 +45,20 @@ def train_stage(
     on_chunk: Callable[[StageState, int, float], None] | None = None,
     stop_after_epochs: int | None = None,
     progress: bool = True,
+    preempted: preemption.Watch | None = None,
 ) -> StageState:
-    """Train all seeds of ``stage`` (resuming from ``checkpoints``), a chunk of epochs per call.
+    """Train all seeds of ``stage`` (resuming from ``checkpoints``), one call per epoch, a
+    checkpoint (and ``on_chunk``) after each chunk of ``checkpoint_every`` epochs.
 
     Raises :class:`TrainingDivergedError` on a non-finite loss (all seeds stop; the last good
     checkpoint is kept). ``stop_after_epochs`` ends early (used to test resumption). A stage with
     a patience stops after the chunk at which :func:`gesture_jax.stages.stop_reason` says so (and
     a resumed one that had stopped trains no further). ``on_chunk(states, first, seconds)`` runs
     after each chunk: the states, the epoch count before the chunk, the chunk's wall time.
+
+    ``preempted`` is asked after every epoch; when it says so the chunk ends there, is saved like
+    any other, and :class:`Preempted` is raised (the next run goes on from it, bitwise; the chunk
+    after it ends on the usual multiple of ``checkpoint_every``).
 
     With several processes (see :mod:`gesture_jax.distributed`) every process calls this with the
     same arguments; the returned states are global arrays over the processes' devices, and
@@ -97,22 +103,32 @@ def train_stage(
         disable=not progress or None,
         leave=False,
     )
-    while done < goal and stopped is None:
-        n = min(checkpoint_every, goal - done)
-        started = time.monotonic()
-        states = run(states, data, jnp.asarray(n, jnp.int32))
+    one, stop = jnp.asarray(1, jnp.int32), False
+    while done < goal and stopped is None and not stop:
+        first, started = done, time.monotonic()
+        while done < min(goal, first - first % checkpoint_every + checkpoint_every) and not stop:
+            states = jax.block_until_ready(run(states, data, one))  # compiled once for any count
+            done += 1
+            stop = preempted is not None and preempted.reached()
+        n = done - first
         seen = distributed.gather(states)  # ``states`` itself in one process
-        _check_finite(stage.name, seen, done, done + n, checkpoints)
-        done += n
+        _check_finite(stage.name, seen, first, done, checkpoints)
         if checkpoints is not None:
             checkpoints.save(done, states)
         if on_chunk is not None:
-            on_chunk(seen, done - n, time.monotonic() - started)
+            on_chunk(seen, first, time.monotonic() - started)
         stopped = stages.stop_reason(stage, seen.epoch, seen.best_epoch)
         losses = np.asarray(seen.train_loss)[:, done - 1]
         bar.update(n)
         bar.set_postfix(loss=f"{np.mean(losses):.4g}")
     bar.close()
+    if stop:
+        where = checkpoints.directory if checkpoints is not None else f"stage {stage.name}"
+        raise Preempted(
+            where,
+            f"stopped by SIGTERM after epoch {done} of {stage.epochs} of stage {stage.name}, "
+            "checkpoint saved; rerun the same command to resume",
+        )
     return states
 
 
@@ -227,8 +243,17 @@ def fit(
     process with the same config and a work directory they share): each process loads the
     dataset (features through the shared cache) and computes the DAE codes of the seeds on its
     own devices only; process 0 alone writes the run's files (orbax writes each process's
-    shards of a checkpoint); every process returns the same run, its states as NumPy arrays.
+    shards of a checkpoint); every process returns the same run, its states as NumPy arrays. A
+    work directory the processes do not share is refused at the start (on every process).
+
+    On SIGTERM (every process, with several) the epoch in progress ends, a checkpoint is saved
+    and :class:`Preempted` is raised (see :mod:`gesture_jax.preemption`).
     """
+    with preemption.Watch() as preempted:
+        return _fit(config, workdir, progress, stop_after_epochs, preempted)
+
+
+def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
     validate(config)
     if not distributed.agree(config.to_json(sort_keys=True)):
         raise ConfigError(
@@ -237,6 +262,7 @@ def fit(
     primary = distributed.is_primary()  # the one process that writes (always, in one process)
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
+    distributed.check_shared(work.root)
     recorded = work.check_config(config)  # refuse a different run's workdir before any work ...
     if primary:
         remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-writes
@@ -269,6 +295,7 @@ def fit(
             on_chunk=on_chunk if primary else None,
             stop_after_epochs=stop_after_epochs.get(name),
             progress=progress and primary,
+            preempted=preempted,
         )
         states[name] = distributed.gather(trained)  # ``trained`` itself in one process
         return trained
