@@ -4,6 +4,7 @@ jerk (the authors' per-frame units), plus FGD when computed.
 
     python experiments/table1_features.py --quick --out runs/table1            # CPU, minutes
     python experiments/table1_features.py --data DATA --layout takeuchi --out runs/table1  # paper
+    bash experiments/converged_cpu.sh  # the converged_cpu setting's comparison and Table 1
 
 Writes OUT/table1.md (with the paper's numbers for comparison), OUT/table1.csv, OUT/table1.png
 (APE and jerk with error bars) and OUT/table1_runs.json; one work directory per run under OUT.
@@ -221,13 +222,16 @@ def plot(path: Path, table: list[dict]) -> None:
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     args, overrides = common.parse_args(build_parser(), argv)
     exp = common.Experiment("table1", args, overrides)
+    command = "python experiments/table1_features.py " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
     plan = [("proposed", kind) for kind in args.features]
     plan += [("baseline", "mfcc")] if args.baseline else []
     runs = []
     for model, kind in plan:  # the tables are rewritten after every run: partial results on disk
         runs.append(exp.run(model, kind))
         table = rows(runs)
-        text = markdown(table, exp.header())
+        text = markdown(table, f"`{command}`\n\n{exp.header()}")
         write_text(exp.results / "table1.md", text)
         common.write_csv(exp.results / "table1.csv", CSV_COLUMNS, table)
         plot(exp.results / "table1.png", table)

@@ -285,7 +285,9 @@ def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
         ]
     )
     assert not list(results.glob("*/checkpoints")) and len(list(out.glob("*/checkpoints"))) == 2
-    assert "converged_cpu" in (results / "table1.md").read_text()
+    md = (results / "table1.md").read_text()
+    assert "python experiments/table1_features.py --setting=converged_cpu --data" in md
+    assert "converged_cpu (gesture_jax.config" in md
     _, rows = _read_csv(results / "table1.csv")
     trained = [r for r in rows if r["model"] in ("proposed", "baseline")]
     assert [r["model"] for r in trained] == ["proposed", "baseline"]
