@@ -29,7 +29,7 @@ FEATURE_KINDS = (
     "mfcc_spectro",
     "mfcc_spectro_pros",
 )
-VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "converged_cpu", "smoke")
+VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "converged_cpu", "smoke", "follow")
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
 BATCHINGS = ("windows", "runs")
@@ -64,6 +64,9 @@ ADDED_FIELDS = {
     "speech.batching": "windows",
     "speech.run_length": 64,
     "speech.patience": 0,
+    "speech.input_norm": False,
+    "speech.centre_taps": 0,
+    "speech.loss_space": "code",
     "data.future_context": -1,
 }
 
@@ -132,6 +135,9 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.speech.learning_rate = 1e-3  # paper
     c.speech.adam_eps = 1e-7  # Keras Adam epsilon
     c.speech.use_best_dae = True  # encode targets with the best-validation DAE parameters
+    c.speech.input_norm = False  # standardise input features (BatchNorm statistics); paper: no
+    c.speech.centre_taps = 0  # head also reads the centre frame + k-1 next projections; paper: 0
+    c.speech.loss_space = "code"  # proposed: loss on the DAE codes (paper) or "motion" (decoded)
     c.speech.normalize_targets = False  # baseline: regress normalized pos+vel (paper/code: raw cm)
     # Training batches: "windows" = i.i.d. 61-frame windows (paper); "runs" = batch_size /
     # run_length runs of run_length consecutive windows, per-frame layers once per distinct frame
@@ -185,7 +191,10 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         c.speech.patience = CONVERGED_CPU_PATIENCE  # paper: none (best-by-dev after 120 epochs)
         # The data: CONVERGED_CPU_CORPUS, 15.2 min of synthetic training speech (paper: 2.9 h of
         # Takeuchi recordings) — CPU time, not memory, is what keeps it at the 15 min
-    elif variant == "smoke":  # CPU-minutes sizes for tests and the demo (not the paper's)
+    elif variant in (
+        "smoke",
+        "follow",
+    ):  # CPU-minutes sizes for tests and the demo (not the paper's)
         c.seeds = 3
         c.checkpoint_every = 5
         c.data.context = 15  # 31-frame windows: the synthetic motion leads speech by < 0.5 s
@@ -199,6 +208,12 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             True  # raw-cm regression needs the paper's 120 epochs to converge
         )
         c.eval.fgd_steps = 200
+        if variant == "follow":  # the demo's model: smoke sizes changed to follow the speech
+            # (README, "Following the speech": the diagnosis and each change's effect)
+            c.data.context = 5  # 11-frame windows: the GRU's last state 5 frames past the centre
+            c.speech.centre_taps = 4  # the head reads the centre frame and the 3 after directly
+            c.speech.epochs = 60  # 2,400 steps on the demo corpus (smoke: 360 on 30 files)
+            c.speech.loss_space = "motion"  # proposed: SpeechE trained through frozen MotionD
     return c
 
 
@@ -453,6 +468,17 @@ def validate(config: ml_collections.ConfigDict) -> None:
         f"must be one of {', '.join(BATCHINGS)}",
     )
     need(config.speech.run_length >= 1, "speech.run_length", "must be at least 1")
+    need(
+        config.speech.loss_space in ("code", "motion"),
+        "speech.loss_space",
+        "must be code or motion",
+    )
+    future = config.data.context if config.data.future_context < 0 else config.data.future_context
+    need(
+        0 <= config.speech.centre_taps <= future + 1,
+        "speech.centre_taps",
+        f"must be between 0 and the window's future frames + 1 ({future + 1})",
+    )
     need(config.speech.patience >= 0, "speech.patience", "must be non-negative (0 = off)")
     if config.speech.batching == "runs":
         batch, k = config.speech.batch_size, config.speech.run_length

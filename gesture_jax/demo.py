@@ -2,7 +2,9 @@
 
 synthesise a corpus → train the proposed model and the baseline (several seeds each, vmapped) →
 evaluate both on the held-out split → generate BVH + MP4 for one held-out utterance → print the
-results table and the paths. Sized to finish in minutes on two CPU cores (the ``smoke`` config).
+results tables (the paper's metrics; follows the speech) and the paths. Sized to finish in minutes
+on two CPU cores: the ``follow`` config, smoke-sized networks changed so that they follow the
+speech (README, "Following the speech").
 """
 
 from __future__ import annotations
@@ -15,14 +17,14 @@ from gesture_jax import config as config_lib
 from gesture_jax import evaluate, generate, synthetic, train
 from gesture_jax.fileio import write_text
 
-DEMO_UTTERANCES = 30
+DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (30 gave 1.6, too few for beats)
 DEMO_SEEDS = 3
 DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
 def demo_config(model: str, corpus: Path, seeds: int):
-    """The smoke config of ``model`` on the demo corpus."""
-    config = config_lib.get_config(model, "smoke")
+    """The ``follow`` config of ``model`` on the demo corpus."""
+    config = config_lib.get_config(model, "follow")
     config.data.root = str(corpus)
     config.seeds = seeds
     return config

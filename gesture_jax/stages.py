@@ -247,12 +247,27 @@ def speech_stage(
     ``padded``/``starts``/``targets``/``file_first``/``file_last`` for train and
     ``dev_padded``/``dev_starts``/``dev_targets``; targets are per seed (DAE codes) or shared.
 
+    With ``config.speech.loss_space = "motion"`` (the proposed model; :func:`decodes_outputs`)
+    the data also holds each seed's frozen DAE parameters (``decoder``) and the targets are the
+    normalized motion: SpeechE's codes are decoded by MotionD before the loss, so SpeechE is
+    trained on the motion itself (the paper: on the codes).
+
     ``config.speech.batching = "runs"`` trains on runs of ``run_length`` consecutive windows
     (:func:`gesture_jax.data.gather_runs`, ``SpeechEncoder.runs``) instead of i.i.d. windows;
     the dev loss is over i.i.d. windows either way."""
     c = config.speech
     width = data_lib.window_width(config.data.context, data_lib.future_frames(config.data))
     model = models.speech_model(config, out_dim)
+    dae = models.dae_model(config) if decodes_outputs(config) else None
+
+    def readout(out, decoder):
+        """The network's outputs in the space of the targets."""
+        if dae is None:
+            return out
+        return dae.apply(
+            {"params": decoder}, out, train=False, method=models.MotionAutoencoder.decode
+        )
+
     tx = adam(c.learning_rate, c.adam_eps)
     batch = min(c.batch_size, num_train)
     runs = c.batching == "runs"
@@ -261,7 +276,7 @@ def speech_stage(
         runs_per_batch = max(1, batch // run_length)
         steps = max(1, num_train // (runs_per_batch * run_length))
 
-    def loss_fn(params, batch_stats, windows, targets, key):
+    def loss_fn(params, batch_stats, windows, targets, decoder, key):
         out, updates = model.apply(
             {"params": params, "batch_stats": batch_stats},
             windows,
@@ -269,9 +284,9 @@ def speech_stage(
             rngs={"dropout": key},
             mutable=["batch_stats"],
         )
-        return jnp.mean(jnp.square(out - targets)), updates["batch_stats"]
+        return jnp.mean(jnp.square(readout(out, decoder) - targets)), updates["batch_stats"]
 
-    def runs_loss_fn(params, batch_stats, frames, targets, frame_mask, window_mask, key):
+    def runs_loss_fn(params, batch_stats, frames, targets, frame_mask, window_mask, decoder, key):
         out, updates = model.apply(
             {"params": params, "batch_stats": batch_stats},
             frames,
@@ -283,7 +298,8 @@ def speech_stage(
             mutable=["batch_stats"],
             method="runs",
         )
-        err = jnp.mean(jnp.square(out - targets), axis=-1)  # (R, K); unreal windows masked out
+        err = jnp.mean(jnp.square(readout(out, decoder) - targets), axis=-1)  # (R, K); unreal
+        # windows masked out
         return jnp.sum(window_mask * err) / jnp.sum(window_mask), updates["batch_stats"]
 
     def init(key, d):
@@ -297,7 +313,7 @@ def speech_stage(
             k = step_key(state.key, n)
             windows = shard_batch(data_lib.gather_windows(d["padded"], d["starts"][idx], width))
             (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
-                params, batch_stats, windows, shard_batch(d["targets"][idx]), k
+                params, batch_stats, windows, shard_batch(d["targets"][idx]), d.get("decoder"), k
             )
             updates, opt_state = tx.update(grads, opt_state, params)
             return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
@@ -321,6 +337,7 @@ def speech_stage(
                 shard_batch(d["targets"][windows]),
                 frame_mask,
                 window_mask,
+                d.get("decoder"),
                 k,
             )
             updates, opt_state = tx.update(grads, opt_state, params)
@@ -341,7 +358,7 @@ def speech_stage(
             windows = data_lib.gather_windows(
                 d[prefix + "padded"], d[prefix + "starts"][idx], width
             )
-            out = model.apply(variables, windows, train=False)
+            out = readout(model.apply(variables, windows, train=False), d.get("decoder"))
             return jnp.sum(m * jnp.mean(jnp.square(out - d[prefix + "targets"][idx]), axis=-1))
 
         dev_loss = batched_mean(dev_sum, d[prefix + "starts"].shape[0], min(batch, 1024))
@@ -362,6 +379,7 @@ def speech_stage(
             "dev_padded": None,
             "dev_starts": None,
             "dev_targets": target_axis,
+            **({"decoder": 0} if dae is not None else {}),
         },
         batch_size=runs_per_batch if runs else batch,
         patience=c.patience,
@@ -486,17 +504,25 @@ def dae_data_like(motion_dim: int) -> dict:
     return {"train": zeros, "dev": zeros, "noise_std": ones * 0, "scale": ones}
 
 
+def decodes_outputs(config) -> bool:
+    """Whether the speech stage decodes SpeechE's codes with the frozen MotionD before its loss
+    (``speech.loss_space = "motion"``, the proposed model only)."""
+    return config.model == "proposed" and config.speech.get("loss_space", "code") == "motion"
+
+
 def speech_data(
     train: data_lib.WindowedSet,
     targets: jax.Array,
     dev: data_lib.WindowedSet | None = None,
     dev_targets: jax.Array | None = None,
+    decoder=None,
 ) -> dict:
     """Arrays the speech stage consumes: padded features, window starts and targets per split,
     and each training frame's file bounds (``WindowedSet.file_bounds``, for runs batching).
 
     Targets are (N, out) shared or (S, N, out) per seed (DAE codes). Without a dev split the
     first training window stands in (the stage then reports the training loss as dev loss).
+    ``decoder``: each seed's DAE parameters (stacked), for a stage that decodes its outputs.
     """
     if dev is None:
         dev, dev_targets = train, targets[..., :1, :]
@@ -513,6 +539,7 @@ def speech_data(
         "dev_padded": jnp.asarray(dev.padded),
         "dev_starts": jnp.asarray(dev_starts),
         "dev_targets": jnp.asarray(dev_targets),
+        **({"decoder": decoder} if decoder is not None else {}),
     }
 
 
@@ -522,9 +549,11 @@ def speech_data_like(
     out_dim: int,
     seeds: int | None = None,
     future: int | None = None,
+    decoder_seeds: int | None = None,
 ) -> dict:
     """A speech data dict of the right structure (one window of ``context`` past and ``future``
-    future frames); per-seed targets if ``seeds``."""
+    future frames); per-seed targets if ``seeds``; with ``decoder_seeds`` a stand-in per-seed
+    ``decoder`` entry (for a stage that decodes its outputs; its init never reads it)."""
     item = {
         "speech": np.zeros((1, feature_dim), np.float32),
         "silence": np.zeros((feature_dim,), np.float32),
@@ -533,7 +562,8 @@ def speech_data_like(
     split = data_lib.build_windowed_set(["shape"], [item], context, future)
     shape = (1, out_dim) if seeds is None else (seeds, 1, out_dim)
     targets = np.zeros(shape, np.float32)
-    return speech_data(split, targets, split, targets)
+    decoder = None if decoder_seeds is None else np.zeros((decoder_seeds,), np.float32)
+    return speech_data(split, targets, split, targets, decoder)
 
 
 def dae_codes(config, dae_variables: dict, motion_norm: np.ndarray) -> jax.Array:

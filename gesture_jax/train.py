@@ -315,9 +315,14 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
             )
         # several processes: ``dae`` is split over them, so each computes its own seeds' codes
         dae_vars = {"params": dae.best_params if config.speech.use_best_dae else dae.params}
-        targets = stages.dae_codes(config, dae_vars, train_norm)
-        dev_targets = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
-        out_dim, per_seed = config.dae.code_size, True
+        out_dim = config.dae.code_size
+        if stages.decodes_outputs(config):  # SpeechE trained through the frozen MotionD
+            targets, dev_targets, per_seed = train_norm, dev_norm, False
+            decoder = dae_vars["params"]
+        else:
+            targets = stages.dae_codes(config, dae_vars, train_norm)
+            dev_targets = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
+            per_seed, decoder = True, None
     else:
         if config.speech.normalize_targets:
             norm = motion.NormStats.fit(train.motion)
@@ -328,11 +333,11 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
         )
         targets = scale(train.motion)
         dev_targets = scale(dev.motion) if dev is not None else None
-        out_dim, per_seed = dataset.motion_dim, False
+        out_dim, per_seed, decoder = dataset.motion_dim, False, None
     stage = stages.speech_stage(
         config, out_dim, train.num_frames, 0 if dev is None else dev.num_frames, per_seed
     )
-    run(stage, stages.speech_data(train, targets, dev, dev_targets))
+    run(stage, stages.speech_data(train, targets, dev, dev_targets, decoder))
     return TrainedRun(
         config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
     )

@@ -50,3 +50,23 @@ def test_converged_cpu_keeps_the_papers_architecture_and_stops_on_patience(model
     }
     schedule = {"speech.epochs", "speech.batch_size", "speech.patience"}
     assert changed - {"speech.batching", "speech.run_length"} == schedule
+
+
+@pytest.mark.parametrize("model", config_lib.MODELS)
+def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
+    flat = lambda c: {
+        f"{g}.{k}" if isinstance(group, dict) else g: v
+        for g, group in c.to_dict().items()
+        for k, v in (group.items() if isinstance(group, dict) else [(None, group)])
+    }
+    smoke, follow = (flat(config_lib.get_config(model, v)) for v in ("smoke", "follow"))
+    changed = {k: follow[k] for k in follow if follow[k] != smoke[k]}
+    assert changed == {
+        "data.context": 5,
+        "speech.centre_taps": 4,
+        "speech.epochs": 60,
+        "speech.loss_space": "motion",
+    }
+    for variant in config_lib.FEATURE_KINDS + ("iva19_code", "paper_cpu", "smoke"):
+        speech = config_lib.get_config(model, variant).speech  # the paper's variants as they were
+        assert (speech.centre_taps, speech.loss_space, speech.input_norm) == (0, "code", False)

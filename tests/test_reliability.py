@@ -533,6 +533,8 @@ def test_config_overrides_unknown_key_and_wrong_type(key, value, where, what):
         ("speech.batch_size", "0", "must be at least 1"),
         ("data.features", "mfccc", "must be one of mfcc, pros"),
         ("data.context", "-1", "must be non-negative"),
+        ("speech.loss_space", "codes", "must be code or motion"),
+        ("speech.centre_taps", "17", r"must be between 0 and the window's future frames \+ 1"),
     ],
 )
 def test_impossible_config_values_are_refused(key, value, what):

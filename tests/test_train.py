@@ -224,3 +224,39 @@ def test_patience_zero_leaves_recorded_configs_and_hashes_unchanged(tiny_corpus)
     assert config_lib.comparable(resolved) == config_lib.comparable(before)
     loaded = config_lib.with_added_fields(ml_collections.ConfigDict(before))
     assert loaded.speech.patience == 0
+
+
+def test_motion_space_loss_trains_speech_through_the_frozen_decoder(tiny_corpus, tmp_path):
+    """speech.loss_space = "motion": the speech stage's dev loss is the MSE of MotionD(SpeechE(x))
+    against the normalized motion (recomputed here), the DAE is left as it was, and the run
+    restores and generates like any other."""
+    from conftest import tiny_config
+
+    from gesture_jax import models
+
+    config = tiny_config(tiny_corpus, **{"speech.loss_space": "motion", "seeds": 2})
+    run = train.fit(config, tmp_path, progress=False)
+    restored = run_lib.load_trained(tmp_path)
+    dataset = data_lib.load_dataset(config.data, None)
+    dev = dataset.splits["dev"]
+    width = data_lib.window_width(config.data.context, data_lib.future_frames(config.data))
+    windows = data_lib.gather_windows(jnp.asarray(dev.padded), jnp.asarray(dev.starts), width)
+    targets = restored.norm.normalize(dev.motion)
+    speech = models.speech_model(config, config.dae.code_size)
+    dae = models.dae_model(config)
+    final = np.asarray(run.states["speech"].dev_loss)[:, -1]
+    for s in range(2):
+        pick = lambda tree, s=s: jax.tree_util.tree_map(lambda a: a[s], tree)
+        codes = speech.apply(
+            pick(restored.variables("speech", use_best=False)), windows, train=False
+        )
+        decoded = dae.apply(
+            pick(restored.variables("dae", use_best=True)),
+            codes,
+            train=False,
+            method=models.MotionAutoencoder.decode,
+        )
+        mse = float(np.mean(np.square(np.asarray(decoded) - targets)))
+        np.testing.assert_allclose(final[s], mse, rtol=2e-4)
+    pos = generate.Predictor(restored).positions(*dev.file_features()[0])
+    assert pos.shape[0] == 2 and np.isfinite(pos).all()
