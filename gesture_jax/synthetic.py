@@ -36,6 +36,11 @@ separated by 0.3-1.0 s pauses (only a faint noise floor). Peak-normalized to 0.5
   lead time, and an *arousal* level that both enlarges pitch accents / speeds up syllables and
   enlarges gestures.
 
+*Plan oracle* (``utterance_with_oracle``, written as ``oracle/uttNNN.bvh``): the same motion with
+only the part the speech determines (lift, beats, flicks, nods and the utterance's style
+constants; no gesticulation paths, idle sway, drift or noise), the ceiling row of the
+follows-the-speech report in ``gesture-jax evaluate``.
+
 Why it is learnable (but not trivial)
 -------------------------------------
 Everything that moves the arms and head is audible: phrase onsets and offsets are loudness
