@@ -42,14 +42,14 @@ PAPER_CPU_EPOCHS = round(PAPER_CPU_STEPS * PAPER_CPU_BATCH / 6000)
 # converged_cpu's speech schedule, measured (experiments/results/converged_cpu/batch_timing.md: the
 # baseline's speech stage, 1 seed, 30 training files, load average 6–8 on the 2 cores): i.i.d.
 # windows at batch 32 run 3.8 optimiser steps/s, every other candidate ≤ 1.6 (windows 128 / 512 /
-# 2048: 1.1 / 0.3 / 0.04; runs batching, R = 32 runs, from batch 128: 1.6) at 0.8 × the best
-# windows/s, and after 3 epochs its dev loss is 47 cm² against ≥ 1,300 for every larger batch: the
-# raw-cm target needs steps, so batch 32 (paper_cpu's) with windows (runs batching needs
-# R = 32 runs per batch for its quality, README "Overlapping-window batches", so it cannot go
-# below batch 128). Patience 5 epochs = 2,850 steps on the 15.2 min of training speech, 5.7 ×
-# paper_cpu's whole budget without a better dev loss for any seed; the cap, 100 epochs = 57,000
-# steps, is 4.75 × the paper's ≈ 12,000. The corpus: 136 synthetic utterances of 6–14 s,
-# 70 / 10 / 20 % (95 / 14 / 27 files: 15.2 / 2.7 / 4.4 min), written into OUT/corpus by
+# 2048: 1.1 / 0.3 / 0.04; runs batching, R = 32 runs, from batch 128: 1.6) at 123 windows/s (i.i.d.
+# windows' best: 151 at batch 512; runs: 210–388), and after 3 epochs its dev loss is 47 cm² against
+# ≥ 1,300 for every larger batch: the raw-cm target needs steps, so batch 32 (paper_cpu's) with
+# windows (runs batching needs R = 32 runs per batch for its quality, README "Overlapping-window
+# batches", so it cannot go below batch 128). Patience 5 epochs = 2,850 steps on the 15.2 min of
+# training speech, 5.7 × paper_cpu's whole budget without a better dev loss for any seed; the cap,
+# 100 epochs = 57,000 steps, is 4.75 × the paper's ≈ 12,000. The corpus: 136 synthetic utterances of
+# 6–14 s, 70 / 10 / 20 % (95 / 14 / 27 files: 15.2 / 2.7 / 4.4 min), written into OUT/corpus by
 # experiments/table1_features.py --setting converged_cpu.
 CONVERGED_CPU_BATCH = 32
 CONVERGED_CPU_BATCHING = "windows"
