@@ -103,6 +103,66 @@ def _cmd_view(args) -> None:
     print(f"wrote {out}")
 
 
+def _cmd_serve(args) -> None:
+    from gesture_jax import serve
+
+    serve.check_host(args.host, args.token_file)  # before the slow loading of the run
+    token = None if args.token_file is None else serve.read_token(args.token_file)
+    target = names = None
+    if args.skeleton is not None:
+        from gesture_jax import bvh, retarget
+
+        target = bvh.read(args.skeleton)
+        names = None if args.name_map is None else retarget.read_name_map(args.name_map)
+    elif args.name_map is not None:
+        raise UsageError("--name-map", "only applies with --skeleton (the skeleton it maps)")
+    server = serve.GestureServer(
+        args.workdir,
+        seed_index=args.seed_index,
+        target=target,
+        name_map=names,
+        token=token,
+        limits=serve.Limits(max_connections=args.max_connections),
+    )
+    server.warmup()
+    serve.serve_until_interrupted(server, args.host, args.port)
+
+
+def _cmd_client(args) -> None:
+    import asyncio
+
+    import numpy as np
+
+    from gesture_jax import audio, client, serve
+
+    signal, sr = audio.read_audio(args.audio)
+    token = None if args.token_file is None else serve.read_token(args.token_file)
+    outputs = ("positions", "bvh") if args.bvh else ("positions",)
+    try:
+        received = asyncio.run(
+            client.stream(
+                args.url,
+                signal,
+                sr,
+                outputs=outputs,
+                skeleton=args.skeleton,
+                chunk_s=args.chunk_ms / 1000,
+                realtime=args.realtime,
+                token=token,
+            )
+        )
+    except (OSError, client.ServerRefused) as exc:
+        raise UsageError(args.url, str(exc)) from None
+    for p in client.write_outputs(received, args.out):
+        print(f"wrote {p}")
+    for kind, lat in received.latency_s.items():
+        ms = 1000 * lat
+        print(
+            f"{kind}: {len(lat)} frames, latency after the completing chunk "
+            f"p50 {np.median(ms):.1f} ms, p99 {np.percentile(ms, 99):.1f} ms"
+        )
+
+
 def _cmd_demo(args) -> None:
     from gesture_jax import demo
 
@@ -236,6 +296,44 @@ def build_parser() -> argparse.ArgumentParser:
         "beside each .npy)",
     )
     p.set_defaults(func=_cmd_view)
+
+    p = sub.add_parser(
+        "serve",
+        help="real-time gestures over WebSocket (audio chunks in, pose frames out) and a live "
+        "page at http://HOST:PORT/",
+    )
+    p.add_argument("--workdir", required=True)
+    p.add_argument(
+        "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine)"
+    )
+    p.add_argument("--port", type=int, default=8765)
+    p.add_argument(
+        "--token-file",
+        default=None,
+        help="file holding a shared secret every client must present; required for a host "
+        "other than loopback",
+    )
+    p.add_argument("--seed-index", type=int, default=0)
+    p.add_argument("--skeleton", default=None, help="retarget the BVH output onto this BVH")
+    p.add_argument("--name-map", default=None, help="JSON name map for --skeleton")
+    p.add_argument("--max-connections", type=int, default=32)
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("client", help="stream a speech file to gesture-jax serve; write the frames")
+    p.add_argument("--url", default="ws://127.0.0.1:8765")
+    p.add_argument("--audio", required=True)
+    p.add_argument("--out", required=True, help="output prefix: PREFIX.raw.npy (.bvh, .npy)")
+    p.add_argument("--bvh", action="store_true", help="also ask for BVH channel values")
+    p.add_argument(
+        "--skeleton",
+        choices=("training", "target"),
+        default="training",
+        help="BVH output on the run's skeleton or the server's --skeleton",
+    )
+    p.add_argument("--realtime", action="store_true", help="send at the speech's own pace")
+    p.add_argument("--chunk-ms", type=float, default=100.0, help="audio per message (100 ms)")
+    p.add_argument("--token-file", default=None)
+    p.set_defaults(func=_cmd_client)
 
     p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")
     p.add_argument("--workdir", default="demo_run")

@@ -1,0 +1,345 @@
+"""``gesture-jax serve``: streamed output equals offline generation; faults and security.
+
+One server (in a thread with its own event loop) serves the tiny trained run; clients run in the
+test's own loop. Each fault gets its close code and one log line while a well-behaved client,
+connected at the same time, still gets output equal to offline generation.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import socket
+import threading
+
+import numpy as np
+import pytest
+import soundfile
+from websockets.asyncio.client import connect
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+
+from gesture_jax import bvh, cli, client, generate, kinematics, rigid, serve, synthetic
+
+SR = 16000
+TOKEN = "s3cret-token-0123456789"
+# Measured: streamed positions differ from offline ones by float32 rounding (max 1.5e-5 cm);
+# the rigid fit turns that into at most 0.04° of channel value and 3e-3 cm of FK position.
+POS_ATOL, DEG_ATOL, FK_ATOL = 1e-4, 0.1, 0.01
+
+
+@pytest.fixture(scope="module")
+def speech() -> np.ndarray:
+    signal, _ = synthetic.utterance(np.random.default_rng(7), 4.0, sr=SR)
+    return signal.astype(np.float32)
+
+
+@contextlib.contextmanager
+def running(server: serve.GestureServer):
+    """``server`` listening on a free loopback port in a thread; yields its ws:// URL."""
+    started, holder = threading.Event(), {}
+
+    def main():
+        loop = asyncio.new_event_loop()
+        holder["loop"] = loop
+
+        async def go():
+            holder["ws"] = await server.serve("127.0.0.1", 0)
+            started.set()
+            await holder["ws"].wait_closed()
+
+        loop.run_until_complete(go())
+        loop.close()
+
+    thread = threading.Thread(target=main, daemon=True)
+    thread.start()
+    assert started.wait(120)
+    try:
+        yield f"ws://127.0.0.1:{server.port}"
+    finally:
+        holder["loop"].call_soon_threadsafe(holder["ws"].close)
+        thread.join(30)
+
+
+@pytest.fixture(scope="module")
+def server(trained_proposed):
+    s = serve.GestureServer(
+        trained_proposed[0],
+        limits=serve.Limits(max_connections=4, max_message_bytes=1 << 16, max_pending=128),
+    )
+    s.warmup()
+    return s
+
+
+@pytest.fixture(scope="module")
+def url(server):
+    with running(server) as u:
+        yield u
+
+
+@pytest.fixture(scope="module")
+def offline(trained_proposed, speech):
+    run = trained_proposed[1]
+    raw = generate.Generator(run, 0)(speech, SR)
+    return raw, rigid.fit(run.skeleton, raw, 0.05)
+
+
+def assert_equal_offline(received: client.Received, offline) -> None:
+    raw, clip = offline
+    np.testing.assert_allclose(received.positions, raw, rtol=0, atol=POS_ATOL)
+    if received.values is not None:
+        assert received.values.shape == clip.values.shape
+        np.testing.assert_allclose(received.values, clip.values, rtol=0, atol=DEG_ATOL)
+        fk = kinematics.positions(clip.with_values(received.values.astype(np.float64)))
+        np.testing.assert_allclose(fk, kinematics.positions(clip), rtol=0, atol=FK_ATOL)
+
+
+def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed):
+    got = asyncio.run(client.stream(url, speech, SR, outputs=("positions", "bvh"), chunk_s=0.137))
+    assert_equal_offline(got, offline)
+    ready = got.ready
+    assert ready["fps"] == 20 and ready["outputs"] == ["positions", "bvh"]
+    assert ready["bvh"]["names"] == trained_proposed[1].skeleton.joint_names
+    assert got.end == {"type": "end", "utterance": 0, "frames": len(offline[0])}
+    stream_latency = ready["latency_s"]["positions"]
+    assert stream_latency == pytest.approx(15 / 20 + 0.01)
+    assert ready["latency_s"]["bvh"] > stream_latency
+
+
+def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path):
+    wav = tmp_path / "speech.wav"
+    soundfile.write(wav, speech, SR, subtype="PCM_16")
+    expected = generate.generate_files(trained_proposed[0], wav, tmp_path / "offline", video=False)
+    rc = cli.main(["client", "--url", url, "--audio", str(wav), "--out", str(tmp_path / "live")])
+    assert rc == 0
+    rc = cli.main(
+        ["client", "--url", url, "--audio", str(wav), "--bvh", "--out", str(tmp_path / "live")]
+    )
+    assert rc == 0
+    by_suffix = {p.name.split(".", 1)[1]: p for p in expected}
+    live = lambda suffix: tmp_path / f"live.{suffix}"
+    np.testing.assert_allclose(
+        np.load(live("raw.npy")), np.load(by_suffix["raw.npy"]), rtol=0, atol=POS_ATOL
+    )
+    a, b = bvh.read(live("bvh")), bvh.read(by_suffix["bvh"])
+    assert a.joint_names == b.joint_names and a.frame_time == pytest.approx(b.frame_time)
+    np.testing.assert_allclose(a.values, b.values, rtol=0, atol=DEG_ATOL)
+    np.testing.assert_allclose(np.load(live("npy")), np.load(by_suffix["npy"]), atol=FK_ATOL)
+
+
+def test_two_utterances_on_one_connection(url, speech, trained_proposed):
+    gen = generate.Generator(trained_proposed[1], 0)
+    first, second = speech[: 2 * SR], speech[2 * SR :]
+
+    async def go():
+        async with connect(url) as ws:
+            await ws.send(json.dumps({"type": "hello", "sample_rate": SR, "format": "float32"}))
+            ready = json.loads(await ws.recv())
+            out = []
+            for part in (first, second):
+                for a in range(0, len(part), 3000):
+                    await ws.send(part[a : a + 3000].tobytes())
+                await ws.send(json.dumps({"type": "end"}))
+                frames = []
+                while isinstance(m := await ws.recv(), bytes):
+                    kind, utt, index, _ = serve.HEADER.unpack_from(m)
+                    assert (kind, utt, index) == (1, len(out), len(frames))
+                    frames.append(np.frombuffer(m, "<f4", offset=serve.HEADER.size))
+                assert json.loads(m)["utterance"] == len(out)
+                out.append(np.stack(frames).reshape(len(frames), -1, 3))
+            return ready, out
+
+    ready, (a, b) = asyncio.run(go())
+    assert ready["format"] == "float32"
+    np.testing.assert_allclose(a, gen(first, SR), atol=POS_ATOL)
+    np.testing.assert_allclose(b, gen(second, SR), atol=POS_ATOL)
+
+
+async def _close_of(ws) -> tuple[int, str]:
+    """Read until the server closes (at most a minute); its close code and reason."""
+
+    async def drain():
+        with contextlib.suppress(ConnectionClosed):
+            while True:
+                await ws.recv()
+
+    await asyncio.wait_for(drain(), 60)
+    return ws.close_code, ws.close_reason
+
+
+async def _fault(url, *messages, **connect_args) -> tuple[int, str]:
+    async with connect(url, **connect_args) as ws:
+        for m in messages:
+            await ws.send(m)
+        return await _close_of(ws)
+
+
+HELLO = json.dumps({"type": "hello", "sample_rate": SR, "format": "float32"})
+
+
+async def _slow_reader(url, server) -> tuple[int, str]:
+    """A client that reads nothing (a tiny receive buffer) while sending audio as fast as it can,
+    until the server has given up on it; then its close code as it reads what was buffered
+    (1006 rather than 1008 where the server's close frame could not be written in time)."""
+    sock = socket.socket()
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    sock.connect(("127.0.0.1", int(url.rsplit(":", 1)[1])))
+    others = set(server.active)
+    async with connect(url, sock=sock, max_queue=1) as ws:
+        await ws.send(HELLO)
+        for _ in range(200):  # this connection's id on the server, once its handler runs
+            if mine := set(server.active) - others:
+                break
+            await asyncio.sleep(0.05)
+        assert len(mine) == 1
+        noise = np.random.default_rng(0).uniform(-0.3, 0.3, 8000).astype(np.float32)
+        with contextlib.suppress(ConnectionClosed):
+            for _ in range(200):  # 100 s of audio: 2000 frames, far more than the buffers hold
+                await ws.send(noise.tobytes())
+        for _ in range(1200):  # until the server has dropped the connection (at most a minute)
+            if not mine & set(server.active):
+                break
+            await asyncio.sleep(0.05)
+        return await _close_of(ws)
+
+
+async def _disconnect_mid_utterance(url, server, speech) -> int:
+    ws = await connect(url)
+    await ws.send(HELLO)
+    await ws.recv()
+    await ws.send(speech[:SR].tobytes())
+    ws.transport.abort()  # gone without a close frame, mid-utterance
+    for _ in range(200):
+        if len(server.active) <= 1:  # only the well-behaved client is left
+            break
+        await asyncio.sleep(0.05)
+    return len(server.active)
+
+
+async def _too_many(url, server) -> tuple[tuple[int, str], int]:
+    """Fill the server up, then one more: its close, and how many were held open."""
+    holders = []
+    while len(server.active) < server.limits.max_connections:
+        holders.append(await connect(url))
+        await asyncio.sleep(0.05)
+    try:
+        return await _fault(url), len(holders)
+    finally:
+        for h in holders:
+            await h.close()
+
+
+def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline, caplog):
+    caplog.set_level(logging.INFO, logger="gesture_jax.serve")
+
+    async def go():
+        good = asyncio.create_task(
+            client.stream(url, speech, SR, outputs=("positions", "bvh"), realtime=True)
+        )
+        await asyncio.sleep(0.3)
+        too_many, held = await _too_many(url, server)  # while the good client is connected
+        left = await _disconnect_mid_utterance(url, server, speech)
+        codes = {
+            "binary first": await _fault(url, b"\x00\x01"),
+            "malformed hello": await _fault(url, "{not json"),
+            "unsupported rate": await _fault(url, json.dumps({"type": "hello", "sample_rate": 7})),
+            "huge rate": await _fault(url, json.dumps({"type": "hello", "sample_rate": 10**9})),
+            "unsupported format": await _fault(
+                url, json.dumps({"type": "hello", "sample_rate": SR, "format": "mulaw"})
+            ),
+            "malformed later": await _fault(url, HELLO, "[1, 2"),
+            "oversize": await _fault(url, HELLO, bytes(1 << 17)),
+            "odd bytes": await _fault(url, HELLO, b"\x00" * 6),
+            "clipping": await _fault(url, HELLO, np.full(160, 2.0, np.float32).tobytes()),
+            "slow reader": await _slow_reader(url, server),
+            "too many": too_many,
+        }
+        return codes, held, left, await good
+
+    codes, held, left, good = asyncio.run(go())
+    assert {k: c for k, (c, _) in codes.items()} == {
+        "binary first": 1008,
+        "malformed hello": 1007,
+        "unsupported rate": 1003,
+        "unsupported format": 1003,
+        "huge rate": 1003,
+        "malformed later": 1007,
+        "oversize": 1009,
+        "odd bytes": 1007,
+        "clipping": 1007,
+        "slow reader": codes["slow reader"][0],
+        "too many": 1013,
+    }
+    assert codes["slow reader"][0] in (1006, 1008) and "try again" in codes["too many"][1]
+    assert left == 1  # the aborted connection's session is gone
+    assert_equal_offline(good, offline)  # the well-behaved client, connected all along
+    lines = [r.getMessage() for r in caplog.records if r.name == "gesture_jax.serve"]
+    closed = [m for m in lines if " closed: " in m]
+    # one line per connection: the faults, the holders, the aborted one and the good client
+    assert len(closed) == len(codes) + held + 2
+    for code in (1003, 1007, 1008, 1009, 1013, 1006):
+        assert any(f" closed: {code} " in m for m in closed), code
+    # the server gave up on the slow reader: its queue stayed bounded
+    assert sum(" closed: 1008 slow reader: 128 frame messages unread" in m for m in closed) == 1
+    assert server.active == {}
+
+
+def test_security(trained_proposed, tmp_path, capsys, caplog, speech):
+    assert cli.main(["serve", "--workdir", str(tmp_path), "--host", "0.0.0.0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --host: 0.0.0.0 is reachable")
+    token_file = tmp_path / "token"
+    token_file.write_text(TOKEN + "\n")
+    assert serve.read_token(token_file) == TOKEN
+    server = serve.GestureServer(trained_proposed[0], token=TOKEN)
+    caplog.set_level(logging.INFO, logger="gesture_jax.serve")
+
+    async def go(url):
+        port = int(url.rsplit(":", 1)[1])
+        refused = {}
+        for name, args in {
+            "no token": {},
+            "wrong token": {"additional_headers": {"Authorization": "Bearer nope"}},
+            "cross-site page": {
+                "additional_headers": {"Authorization": f"Bearer {TOKEN}"},
+                "origin": "http://evil.example",
+            },
+        }.items():
+            with pytest.raises(InvalidStatus) as exc:
+                await connect(url, **args)
+            refused[name] = exc.value.response.status_code
+        sock = socket.create_connection(("127.0.0.1", port))  # DNS rebinding: a foreign Host
+        with pytest.raises(InvalidStatus) as exc:
+            await connect(f"ws://rebound.example:{port}/?token={TOKEN}", sock=sock)
+        refused["foreign host"] = exc.value.response.status_code
+        assert server.active == {}  # refused in the handshake: no session, no audio read
+        same_site = f"http://127.0.0.1:{port}"
+        async with connect(f"{url}/?token={TOKEN}", origin=same_site) as ws:  # the live page
+            await ws.send(HELLO)
+            assert json.loads(await ws.recv())["type"] == "ready"
+        got = await client.stream(url, speech[:SR], SR, token=TOKEN)
+        return refused, got
+
+    with running(server) as url:
+        assert server.host == "127.0.0.1"
+        refused, got = asyncio.run(go(url))
+    assert refused == {
+        "no token": 401,
+        "wrong token": 401,
+        "cross-site page": 403,
+        "foreign host": 403,
+    }
+    assert len(got.positions) == 20
+    assert not [
+        r for r in caplog.records if " closed: " in r.getMessage() and "1000" not in r.getMessage()
+    ]
+
+
+def test_default_bind_is_loopback():
+    args = cli.build_parser().parse_args(["serve", "--workdir", "W"])
+    assert args.host == "127.0.0.1" and serve.is_loopback(args.host)
+    assert not serve.is_loopback("0.0.0.0") and serve.is_loopback("::1")
+    serve.check_host("localhost", None)
+    with pytest.raises(serve.ConfigError, match="--token-file"):
+        serve.check_host("192.168.1.5", None)
