@@ -20,7 +20,7 @@ import soundfile
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from gesture_jax import bvh, cli, client, generate, kinematics, rigid, serve, synthetic
+from gesture_jax import bvh, cli, client, generate, kinematics, retarget, rigid, serve, synthetic
 
 SR = 16000
 TOKEN = "s3cret-token-0123456789"
@@ -343,3 +343,22 @@ def test_default_bind_is_loopback():
     serve.check_host("localhost", None)
     with pytest.raises(serve.ConfigError, match="--token-file"):
         serve.check_host("192.168.1.5", None)
+
+
+def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
+    """``--skeleton``: the BVH output on another skeleton, as ``generate --skeleton`` writes it;
+    ``bvh_group`` 1 gives each BVH frame as soon as the fit's own look-ahead allows."""
+    workdir, run = trained_proposed
+    target = bvh.read(workdir / "skeleton.bvh")
+    expected = retarget.retarget(offline[1], target)
+    with running(serve.GestureServer(workdir, target=target)) as url:
+        got = asyncio.run(
+            client.stream(
+                url, speech, SR, outputs=("bvh",), skeleton="target", bvh_group=1, chunk_s=0.2
+            )
+        )
+        with pytest.raises(client.ServerRefused, match="1003 bvh_group"):
+            asyncio.run(client.stream(url, speech[:SR], SR, outputs=("bvh",), bvh_group=50))
+    assert got.positions is None and got.ready["bvh"]["names"] == target.joint_names
+    assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
+    np.testing.assert_allclose(got.values, expected.values, rtol=0, atol=DEG_ATOL)
