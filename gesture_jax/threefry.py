@@ -14,6 +14,7 @@ Its bits are those of ``jax.random`` with JAX's default threefry under
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 from jax import lax, random
 from jax import numpy as jnp
@@ -27,7 +28,7 @@ def _rotl(x, d: int):
     return lax.shift_left(x, np.uint32(d)) | lax.shift_right_logical(x, np.uint32(32 - d))
 
 
-def hash2x32(k1, k2, x1, x2):
+def _hash2x32(k1, k2, x1, x2):
     """The Threefry-2x32 hash (20 rounds) of the counter pairs ``(x1, x2)`` under the key
     ``(k1, k2)`` (uint32; broadcast together); returns the two uint32 output words."""
     ks = (k1, k2, k1 ^ k2 ^ _PARITY)
@@ -39,6 +40,12 @@ def hash2x32(k1, k2, x1, x2):
         x1 = x1 + ks[(i + 1) % 3]
         x2 = x2 + ks[(i + 2) % 3] + np.uint32(i + 1)
     return x1, x2
+
+
+# one function of its own, called (not inlined) where keys draw bits, as the lowering earlier
+# versions re-registered was; in two (noisy) batch-1024 SpeechE gradient timings it was 15-25 %
+# faster than the inlined hash, and its gradients are bitwise those of that lowering
+hash2x32 = jax.jit(_hash2x32)
 
 
 def _counters(shape: tuple[int, ...]):
