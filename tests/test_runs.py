@@ -78,7 +78,9 @@ def test_masked_short_run_equals_a_run_of_its_real_length(net):
     g_masked, (out_masked, stats_masked) = grad(variables["params"], frames, k, masks)
     np.testing.assert_allclose(out_masked, out_short, atol=1e-5)
     assert _tree_max_diff(stats_masked, stats_short) <= 1e-5
-    assert _tree_max_diff(g_masked, g_short) <= 1e-5
+    # float32 sums over differently padded arrays: equal to rounding, relative to the gradient
+    scale = max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_short))
+    assert _tree_max_diff(g_masked, g_short) <= 1e-5 * max(1.0, scale)
 
 
 def _stage(tiny_corpus, **overrides):
