@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +37,7 @@ ROWS = (
     ("smoke (before)", "smoke", BEFORE_UTTERANCES, {}),
     ("+ 11-frame window (context 5)", "smoke", BEFORE_UTTERANCES, {"data.context": "5"}),
     ("+ centre taps 4", "smoke", BEFORE_UTTERANCES, {"speech.centre_taps": "4"}),
-    ("+ 60 epochs", "smoke", BEFORE_UTTERANCES, {"speech.epochs": "60"}),
+    ("+ 80 epochs", "smoke", BEFORE_UTTERANCES, {"speech.epochs": "80"}),
     ("+ larger corpus (100 files)", "smoke", demo.DEMO_UTTERANCES, {}),
     ("+ motion-space loss", "smoke", BEFORE_UTTERANCES, {"speech.loss_space": "motion"}),
     ("follow − motion-space loss", "follow", demo.DEMO_UTTERANCES, {"speech.loss_space": "code"}),
@@ -105,9 +104,8 @@ def run_row(out: Path, index: int, row, model: str, seeds: int) -> dict:
     config.seeds = seeds
     config_lib.apply_overrides(config, overrides)
     work = out / f"row{index}-{model}"
-    started = time.time()
     train.fit(config, work, progress=False)
-    wall = time.time() - started
+    stages = json.loads((work / "training.json").read_text())  # kept across resumptions
     report = evaluate.evaluate(work, fgd=False, beats=False, rigid_output=False)
     follows = report["follows_speech"]
     return {
@@ -117,7 +115,7 @@ def run_row(out: Path, index: int, row, model: str, seeds: int) -> dict:
         "utterances": utterances,
         "overrides": overrides,
         "seeds": seeds,
-        "train_wall_s": wall,
+        "train_wall_s": sum(stage["wall_s"] for stage in stages.values()),
         "own": follows["own"],
         "swapped": follows["swapped"],
         "plan_oracle": follows.get("plan_oracle"),

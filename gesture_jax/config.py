@@ -212,7 +212,8 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             # (README, "Following the speech": the diagnosis and each change's effect)
             c.data.context = 5  # 11-frame windows: the GRU's last state 5 frames past the centre
             c.speech.centre_taps = 4  # the head reads the centre frame and the 3 after directly
-            c.speech.epochs = 60  # 2,400 steps on the demo corpus (smoke: 360 on 30 files)
+            c.speech.epochs = 80  # 3,200 steps on the demo corpus (smoke: 360 on 30 files);
+            # at 60 the dev loss was still falling for every seed (best epochs 48-60)
             c.speech.loss_space = "motion"  # proposed: SpeechE trained through frozen MotionD
     return c
 

@@ -47,7 +47,9 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
         print(f"[demo] training {model} ({seeds} seeds in one compiled call)", flush=True)
         train.fit(demo_config(model, corpus, seeds), work)
         print(f"[demo] evaluating {model}", flush=True)
-        reports.append(evaluate.evaluate(work))
+        # the rigid (.bvh) scoring fits every seed's output for every test file (≈ 70 s per model
+        # here); `gesture-jax evaluate --workdir W` adds it
+        reports.append(evaluate.evaluate(work, rigid_output=False))
     test_name = json.loads((corpus / "split.json").read_text())["test"][0]
     prefix = root / "gestures" / test_name
     print(f"[demo] generating gestures for held-out {test_name}.wav", flush=True)

@@ -64,7 +64,7 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
     assert changed == {
         "data.context": 5,
         "speech.centre_taps": 4,
-        "speech.epochs": 60,
+        "speech.epochs": 80,
         "speech.loss_space": "motion",
     }
     for variant in config_lib.FEATURE_KINDS + ("iva19_code", "paper_cpu", "smoke"):

@@ -148,3 +148,21 @@ def test_a_model_that_ignores_speech_scores_the_same_on_swapped_speech():
         and report["own"]["mean"]["hand_speed_corr"] == 0.0
     )
     assert "plan_oracle" not in report  # no oracles given
+
+
+def test_the_follow_variant_follows_the_speech(tiny_corpus, tmp_path):
+    """The demo's ``follow`` baseline (one seed, the 30-file test corpus) moves its hands with
+    its own speech, not with another file's: the beat band and the hand speed both correlate
+    with the truth clearly better on the file's own speech."""
+    from gesture_jax import config as config_lib
+    from gesture_jax import train
+
+    config = config_lib.get_config("baseline", "follow")
+    config.data.root, config.seeds = str(tiny_corpus), 1
+    train.fit(config, tmp_path, progress=False)
+    report = evaluate.evaluate(tmp_path, fgd=False, beats=False, rigid_output=False)
+    own, swapped = (report["follows_speech"][k]["mean"] for k in ("own", "swapped"))
+    # measured: beat band 0.22 vs -0.03, hand speed 0.33 vs 0.07
+    assert own["ape"] < report["static_mean_pose"]["ape"]
+    assert own["corr_beat"] > swapped["corr_beat"] + 0.1
+    assert own["hand_speed_corr"] > swapped["hand_speed_corr"] + 0.1
