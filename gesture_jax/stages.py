@@ -567,9 +567,14 @@ def speech_data_like(
 
 
 def dae_codes(config, dae_variables: dict, motion_norm: np.ndarray) -> jax.Array:
-    """(S, N, code) DAE codes of normalized motion for every seed's own DAE."""
+    """(S, N, code) DAE codes of normalized motion for every seed's own DAE.
+
+    One seed after another (``lax.map``), so a seed's codes are the same program's output
+    whatever the seed count: a process holding one seed of a several-process run computes the
+    codes that a single process holding all seeds does, bit for bit (a ``vmap`` batches the
+    matmul and rounds differently with the count)."""
     model = models.dae_model(config)
     encode = lambda v: model.apply(
         v, jnp.asarray(motion_norm), train=False, method=models.MotionAutoencoder.encode
     )
-    return jax.jit(jax.vmap(encode))(dae_variables)
+    return jax.jit(lambda variables: jax.lax.map(encode, variables))(dae_variables)
