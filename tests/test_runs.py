@@ -218,7 +218,8 @@ def test_configs_recorded_before_runs_batching_still_match(tmp_path):
     config = config_lib.get_config("proposed", "smoke")
     old = json.loads(config.to_json(sort_keys=True))
     for key in config_lib.ADDED_FIELDS:
-        del old["speech"][key.split(".")[1]]
+        group, leaf = key.split(".")
+        del old[group][leaf]
     work = Workdir(tmp_path)
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert work.check_config(config) is True
