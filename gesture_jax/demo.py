@@ -10,7 +10,9 @@ speech (README, "Following the speech").
 from __future__ import annotations
 
 import json
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from gesture_jax import config as config_lib
@@ -19,6 +21,7 @@ from gesture_jax.fileio import write_text
 
 DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (30 gave 1.6, too few for beats)
 DEMO_SEEDS = 3
+MODELS = ("proposed", "baseline")
 DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
@@ -28,6 +31,15 @@ def demo_config(model: str, corpus: Path, seeds: int):
     config.data.root = str(corpus)
     config.seeds = seeds
     return config
+
+
+def train_and_evaluate(model: str, corpus: Path, seeds: int, work: Path) -> dict:
+    """Train ``model``'s demo config in ``work`` (resuming) and evaluate it; returns the report.
+
+    The rigid (.bvh) scoring is left out: it fits every seed's output for every test file
+    (≈ 70 s per model on the demo); ``gesture-jax evaluate --workdir W`` adds it."""
+    train.fit(demo_config(model, corpus, seeds), work, progress=False)
+    return evaluate.evaluate(work, rigid_output=False)
 
 
 def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = None) -> dict:
@@ -41,15 +53,15 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     if not (corpus / "split.json").is_file():
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
         synthetic.write_corpus(corpus, utterances=utterances, **DEMO_CORPUS)
-    reports = []
-    for model in ("proposed", "baseline"):
-        work = root / model
-        print(f"[demo] training {model} ({seeds} seeds in one compiled call)", flush=True)
-        train.fit(demo_config(model, corpus, seeds), work)
-        print(f"[demo] evaluating {model}", flush=True)
-        # the rigid (.bvh) scoring fits every seed's output for every test file (≈ 70 s per model
-        # here); `gesture-jax evaluate --workdir W` adds it
-        reports.append(evaluate.evaluate(work, rigid_output=False))
+    print(
+        f"[demo] training and evaluating {' and '.join(MODELS)} ({seeds} seeds each, one "
+        "compiled call per stage) in a worker process each",
+        flush=True,
+    )
+    # two processes: a training step of these small networks keeps about one core busy
+    with ProcessPoolExecutor(len(MODELS), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(train_and_evaluate, m, corpus, seeds, root / m) for m in MODELS]
+        reports = [f.result() for f in futures]
     test_name = json.loads((corpus / "split.json").read_text())["test"][0]
     prefix = root / "gestures" / test_name
     print(f"[demo] generating gestures for held-out {test_name}.wav", flush=True)
@@ -60,7 +72,7 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     print(f"[demo] finished in {time.time() - started:.0f} s")
     for path in [
         root / "results.md",
-        *(root / m / "eval" / "metrics.json" for m in ("proposed", "baseline")),
+        *(root / m / "eval" / "metrics.json" for m in MODELS),
         *outputs,
     ]:
         print(f"  {path}")

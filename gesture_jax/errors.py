@@ -16,6 +16,10 @@ class GestureError(Exception):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):
+        """Pickle by (path, problem), so the error crosses a process pool unchanged."""
+        return type(self), (self.path, self.problem)
+
 
 class AudioError(GestureError):
     """Unreadable, empty, non-finite or too-short audio."""
@@ -52,3 +56,6 @@ class Preempted(Exception):
     def __init__(self, path: str | os.PathLike, problem: str):
         self.path, self.problem = os.fspath(path), problem
         super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.problem)

@@ -985,3 +985,15 @@ def test_no_pickle_anywhere_in_the_package():
         if re.search(r"\bnp\.load\(", line) and "allow_pickle=False" not in line
     ]
     assert loads == []  # every np.load says allow_pickle=False explicitly
+
+
+def test_errors_cross_a_process_boundary_unchanged():
+    """The demo trains in worker processes: a user's error there reaches the CLI as itself."""
+    import pickle
+
+    from gesture_jax import errors
+
+    for error in (DatasetError("a/b.wav", "has no motion file"), errors.Preempted("W/c", "saved")):
+        again = pickle.loads(pickle.dumps(error))
+        assert type(again) is type(error) and str(again) == str(error)
+        assert (again.path, again.problem) == (error.path, error.problem)
