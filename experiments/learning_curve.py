@@ -323,6 +323,7 @@ class Curve:
         self.variant = None if self.quick else "paper_cpu"
         self.out = Path(args.out).absolute()
         self.out.mkdir(parents=True, exist_ok=True)
+        self.results = self.out  # the tables go beside the runs (common.write_runs_index)
         base = config_lib.get_config("baseline", "smoke" if self.quick else "paper_cpu")
         config_lib.apply_overrides(base, overrides)
         self.batch = int(base.speech.batch_size)
