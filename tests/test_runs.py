@@ -109,11 +109,14 @@ def test_one_window_runs_train_like_iid_windows(tiny_corpus):
     windows, runs = results
     np.testing.assert_allclose(runs.train_loss, windows.train_loss, rtol=1e-5)
     np.testing.assert_allclose(runs.dev_loss, windows.dev_loss, rtol=1e-5)
-    assert _tree_max_diff(runs.params, windows.params) <= 1e-5
+    # two differently batched programs round differently; Adam turns that into up to ~1e-4 after
+    # two epochs (7.7e-5 measured with jax 0.10.2 on the 2-core machine; a logic error in the
+    # runs path moves parameters by whole learning-rate steps, 1e-3)
+    assert _tree_max_diff(runs.params, windows.params) <= 3e-4
     for a, b in zip(
         jax.tree_util.tree_leaves(runs.batch_stats), jax.tree_util.tree_leaves(windows.batch_stats)
     ):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
 
 
 def test_runs_stay_inside_their_files_and_reach_every_frame():
