@@ -86,9 +86,8 @@ def evaluate(
         run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames)
     )
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
-    preds = [
-        predictor.positions(speech, silence) for speech, silence in test.file_features()
-    ]  # (S, T, J, 3)
+    features = test.file_features()
+    preds = [predictor.positions(speech, silence) for speech, silence in features]  # (S, T, J, 3)
     seeds = list(range(predictor.num_seeds))
     per_seed = [
         metrics.evaluate_files(gts, [p[s] for p in preds], fps, names=list(test.names))
@@ -144,16 +143,18 @@ def evaluate(
     if fgd:
         report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
     signals = _test_audio(config, test) if beats or follows else None
+    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals or ()]
     if beats:
-        report["beat_alignment"] = _beat_report(signals, gts, preds, seeds, fps, groups)
+        report["beat_alignment"] = _beat_report(onsets, gts, preds, seeds, fps, groups)
     if follows and len(gts) >= 2:
         oracles = _oracles(config, test, [len(g) for g in gts])
         report["follows_speech"] = follows_speech_report(
-            lambda speech, i: predictor.positions(speech, test.file_features()[i][1]),
-            [f for f, _ in test.file_features()],
+            lambda speech, i: predictor.positions(speech, features[i][1]),
+            [speech for speech, _ in features],
             gts,
             preds,
             signals,
+            onsets,
             mean_pose,
             all_groups,
             fps,
@@ -267,6 +268,7 @@ def follows_speech_report(
     gts: Sequence[np.ndarray],
     preds: Sequence[np.ndarray],
     signals: Sequence[tuple[np.ndarray, int]],
+    onsets: Sequence[np.ndarray],
     mean_pose: np.ndarray,
     groups: dict[str, np.ndarray],
     fps: float,
@@ -275,7 +277,8 @@ def follows_speech_report(
     """Does the model follow the speech? :func:`metrics.speech_following` of every seed on each
     test file's own speech (``preds``, (S, T, J, 3) per file) and on another test file's
     (``metrics.derangement``; its features tiled or cut to the file's length and run through
-    ``predict(features, file_index)`` → (S, T, J, 3)), mean ± std over seeds.
+    ``predict(features, file_index)`` → (S, T, J, 3)), mean ± std over seeds; ``signals`` are
+    the files' (audio, rate), ``onsets`` their audio onsets in seconds (beat alignment).
 
     Reference rows, each on own and swapped speech: the static mean pose (ignores speech: both
     the same), the loudness envelope (RMS per frame; its correlation with the true hand speed,
@@ -284,7 +287,6 @@ def follows_speech_report(
     """
     n = len(gts)
     order = metrics.derangement(n)
-    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals]
     score = lambda pos_list: metrics.speech_following(gts, pos_list, fps, groups, onsets)
     swapped_preds = [
         predict(metrics.fit_length(speech[j], len(gts[i])), i) for i, j in enumerate(order)
@@ -324,9 +326,9 @@ def follows_speech_report(
     return report
 
 
-def _beat_report(signals, gts, preds, seeds, fps, groups) -> dict:
-    """BEAT-convention beat alignment of generated and ground-truth motion with the test audio."""
-    onsets = [metrics.audio_beats(signal, sr, preset="beat") for signal, sr in signals]
+def _beat_report(onsets, gts, preds, seeds, fps, groups) -> dict:
+    """BEAT-convention beat alignment of generated and ground-truth motion with the test audio's
+    ``onsets`` (seconds)."""
     mean_speed = metrics.mean_joint_speed(gts, fps)
     score = lambda pos_list: float(
         np.mean(

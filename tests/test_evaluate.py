@@ -140,7 +140,15 @@ def test_a_model_that_ignores_speech_scores_the_same_on_swapped_speech():
     signals = [(rng.normal(size=n * 800), 16000) for n in lengths]
     groups = {"all": np.arange(4), "hands": np.array([2, 3]), "upper_body": np.arange(4)}
     report = evaluate.follows_speech_report(
-        predict, speech, gts, own, signals, poses.mean(axis=0), groups, 20.0
+        predict,
+        speech,
+        gts,
+        own,
+        signals,
+        [metrics.audio_beats(sig, sr) for sig, sr in signals],
+        poses.mean(axis=0),
+        groups,
+        20.0,
     )
     assert report["own"] == report["swapped"]
     assert (
