@@ -194,6 +194,12 @@ def build_parser(description: str) -> argparse.ArgumentParser:
         "--no-beats", dest="beats", action="store_false", help="skip the beat-alignment metric"
     )
     p.add_argument(
+        "--no-rigid",
+        dest="rigid",
+        action="store_false",
+        help="skip scoring the rigid (.bvh) motion (it fits bone rotations to every output)",
+    )
+    p.add_argument(
         "--reevaluate",
         action="store_true",
         help="re-run evaluation of finished runs (training is still reused)",
@@ -329,6 +335,7 @@ class Experiment:
         self.overrides = dict(overrides)
         self.fgd = bool(args.fgd)
         self.beats = bool(args.beats)
+        self.rigid = bool(args.rigid)
         self.reevaluate = bool(args.reevaluate)
         self.progress = bool(args.progress)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -395,6 +402,7 @@ class Experiment:
                 set(REPORT_KEYS)
                 | ({"fgd"} if self.fgd else set())
                 | ({"beat_alignment"} if self.beats else set())
+                | ({"rigid"} if self.rigid else set())
             )
             if needed <= set(report):
                 log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
@@ -403,7 +411,7 @@ class Experiment:
         log(self.tag, f"{name}: training {model} ({features}, {config.seeds} seeds) in {work}")
         train.fit(config, work, progress=self.progress)
         log(self.tag, f"{name}: evaluating")
-        report = evaluate.evaluate(work, fgd=self.fgd, beats=self.beats)
+        report = evaluate.evaluate(work, fgd=self.fgd, beats=self.beats, rigid_output=self.rigid)
         log(
             self.tag,
             f"{name}: done in {time.time() - started:.0f} s "

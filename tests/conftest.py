@@ -1,4 +1,8 @@
-"""Shared fixtures: the real recorded samples beside the project (skipped when absent)."""
+"""Shared fixtures: the real recorded samples beside the project (skipped when absent).
+
+README's test command runs the tests in one pytest-xdist worker per core (``-n auto --dist
+loadgroup``); the tests that start several training processes (``xdist_group("processes")``) run
+one at a time in one worker, so their time bounds meet at most one other test's load."""
 
 from __future__ import annotations
 

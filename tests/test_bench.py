@@ -243,8 +243,9 @@ _MULTI_DEVICE = textwrap.dedent("""
             "devices": len(kernel.sharding.device_set),
             "shard_rows": int(kernel.addressable_shards[0].data.shape[0]),
         }
-    # seeds that do not split evenly (1; 5 on 4 devices): train_stage splits each batch instead
-    for seeds in (1, 5):
+    # seeds that do not split evenly (5 on 4 devices; 1 takes the same branch): train_stage
+    # splits each batch instead
+    for seeds in (5,):
         cfg = training.speech_config(size, seeds)
         keys = stages.seed_keys(cfg)
         data = training.random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
@@ -288,9 +289,8 @@ def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results()
     assert report["4-all"]["shard_rows"] == 1
     assert report["6-auto"]["mesh"] == 3 and report["6-auto"]["devices"] == 3
     assert report["6-auto"]["shard_rows"] == 2
-    for seeds in (1, 5):  # the batch of 8 split over the 4 devices, statistics reduced across them
-        r = report[f"batch-{seeds}"]
-        assert r["mesh"] == 4 and r["all_reduce"] and not r["seed_mesh"], r
+    r = report["batch-5"]  # the batch of 8 split over the 4 devices, statistics reduced across them
+    assert r["mesh"] == 4 and r["all_reduce"] and not r["seed_mesh"], r
     for name, r in report.items():
         assert r["diff"] <= 1e-5 and r["same_nans"], (name, r)
 

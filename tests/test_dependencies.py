@@ -149,6 +149,7 @@ def _slurm_job_id_with_free_port() -> int:
     pytest.skip("no free port in 61440..65535")
 
 
+@pytest.mark.xdist_group("processes")  # conftest: one multi-process test at a time
 def test_two_processes_of_a_slurm_step_join_through_jax_detection():
     """Two processes with a SLURM step's variables (on localhost) join one run with no flags."""
     job = str(_slurm_job_id_with_free_port())

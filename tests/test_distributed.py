@@ -29,6 +29,7 @@ from gesture_jax import checkpoint, cli, run, train
 
 pytestmark = [
     pytest.mark.usefixtures("no_loss_plots"),
+    pytest.mark.xdist_group("processes"),  # conftest: one multi-process test at a time
     pytest.mark.skipif(
         not hasattr(jax.config, "jax_cpu_collectives_implementation"),
         reason="this jax has no gloo CPU collectives (jax_cpu_collectives_implementation)",

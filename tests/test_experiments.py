@@ -19,6 +19,7 @@ TINY = [
     "--quick",
     "--no-progress",
     "--no-beats",
+    "--no-rigid",
     "--config.seeds=2",
     "--config.dae.epochs=2",
     "--config.speech.epochs=2",
@@ -106,7 +107,8 @@ def test_table1_outputs(table1_out):
     for r in rows[:3]:
         assert float(r["ape_mean"]) > 0 and float(r["jerk_mean"]) > 0 and float(r["ape_std"]) >= 0
         assert int(r["seeds"]) == 2
-        assert Path(r["workdir"], "eval", "metrics.json").is_file()
+        report = json.loads(Path(r["workdir"], "eval", "metrics.json").read_text())
+        assert "rigid" not in report and "follows_speech" in report  # --no-rigid
     assert float(rows[3]["ape_mean"]) > 0 and float(rows[3]["jerk_mean"]) == 0
     assert float(rows[4]["ape_mean"]) == 0 and float(rows[4]["jerk_mean"]) > 0
     assert (out / "table1.png").stat().st_size > 5000
@@ -264,7 +266,10 @@ def test_run_names_are_stable_and_config_specific(tmp_path, tiny_corpus, scripts
 def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
     tmp_path, tiny_corpus, scripts
 ):
-    """``--setting converged_cpu`` at 2 epochs: the cap ends both runs; the table reports it."""
+    """``--setting converged_cpu`` at 2 epochs: the cap ends both runs; the table reports it.
+
+    The networks are shrunk by overrides (test_config checks the variant's paper sizes): the
+    schedule, not the width, is under test here."""
     out, results = tmp_path / "runs", tmp_path / "results"
     scripts["table1_features"].main(
         [
@@ -279,9 +284,13 @@ def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
             "mfcc",
             "--no-progress",
             "--no-beats",
+            "--no-rigid",
             "--config.seeds=1",
             "--config.dae.epochs=1",
             "--config.speech.epochs=2",
+            "--config.speech.hidden=16",
+            "--config.dae.code_size=8",
+            "--config.data.context=5",
         ]
     )
     assert not list(results.glob("*/checkpoints")) and len(list(out.glob("*/checkpoints"))) == 2
@@ -293,7 +302,7 @@ def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
     assert [r["model"] for r in trained] == ["proposed", "baseline"]
     for r in trained:
         config = json.loads((Path(r["workdir"]) / "config.json").read_text())
-        assert config["speech"]["hidden"] == 256 and config["speech"]["patience"] > 0
+        assert config["speech"]["hidden"] == 16 and config["speech"]["patience"] > 0
         frames = json.loads((Path(r["workdir"]) / "dataset.json").read_text())["frames"]["train"]
         per_epoch = frames // min(config["speech"]["batch_size"], frames)
         assert r["speech_epochs"] == "2" and r["stopped"] == "cap"

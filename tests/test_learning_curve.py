@@ -16,6 +16,7 @@ TINY = [
     "--quick",
     "--no-progress",
     "--no-beats",
+    "--no-rigid",
     "--config.seeds=1",
     "--config.dae.epochs=1",
     "--config.speech.hidden=8",

@@ -19,7 +19,10 @@ from test_reliability import GESTURE_JAX, REPO, assert_states_equal, subprocess_
 
 from gesture_jax import run, train
 
-pytestmark = pytest.mark.usefixtures("no_loss_plots")
+pytestmark = [
+    pytest.mark.usefixtures("no_loss_plots"),
+    pytest.mark.xdist_group("processes"),  # conftest: one multi-process test at a time
+]
 
 # long enough a speech stage that SIGTERM lands in it, and a chunk far longer than one epoch: the
 # stop comes at the next epoch, not the next regular checkpoint

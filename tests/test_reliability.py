@@ -955,8 +955,9 @@ def test_same_config_and_seed_twice_is_bitwise_identical(rel_corpus, rel_trained
     again = train.fit(tiny_config(rel_corpus), tmp_path, progress=False)
     assert_states_equal(again.states, reference.states)
     assert (tmp_path / "metrics.jsonl").read_text() == (reference_dir / "metrics.jsonl").read_text()
-    a = evaluate.evaluate(tmp_path, fgd=False, beats=False)
-    b = evaluate.evaluate(reference_dir, fgd=False, beats=False)
+    quick = dict(fgd=False, beats=False, rigid_output=False, follows=False)  # per_seed, mean
+    a = evaluate.evaluate(tmp_path, **quick)
+    b = evaluate.evaluate(reference_dir, **quick)
     assert json.dumps(a["per_seed"]) == json.dumps(b["per_seed"]) and a["mean"] == b["mean"]
 
 
