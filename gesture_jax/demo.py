@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from gesture_jax import config as config_lib
@@ -33,12 +33,15 @@ def demo_config(model: str, corpus: Path, seeds: int):
     return config
 
 
-def train_and_evaluate(model: str, corpus: Path, seeds: int, work: Path) -> dict:
-    """Train ``model``'s demo config in ``work`` (resuming) and evaluate it; returns the report.
-
-    The rigid (.bvh) scoring is left out: it fits every seed's output for every test file
-    (≈ 70 s per model on the demo); ``gesture-jax evaluate --workdir W`` adds it."""
+def train_model(model: str, corpus: Path, seeds: int, work: Path) -> None:
+    """Train ``model``'s demo config in ``work`` (resuming)."""
     train.fit(demo_config(model, corpus, seeds), work, progress=False)
+
+
+def evaluate_model(work: Path) -> dict:
+    """Evaluate the run in ``work``; returns the report. The rigid (.bvh) scoring is left out: it
+    fits every seed's output for every test file (≈ 70 s per model on the demo); ``gesture-jax
+    evaluate --workdir W`` adds it."""
     return evaluate.evaluate(work, rigid_output=False)
 
 
@@ -53,19 +56,32 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     if not (corpus / "split.json").is_file():
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
         synthetic.write_corpus(corpus, utterances=utterances, **DEMO_CORPUS)
+    test_name = json.loads((corpus / "split.json").read_text())["test"][0]
     print(
         f"[demo] training and evaluating {' and '.join(MODELS)} ({seeds} seeds each, one "
-        "compiled call per stage) in a worker process each",
+        f"compiled call per stage), then generating gestures for held-out {test_name}.wav, in "
+        f"{len(MODELS)} worker processes",
         flush=True,
     )
-    # two processes: a training step of these small networks keeps about one core busy
+    # two processes: a training step of these small networks keeps about one core busy. Each
+    # model's evaluation starts as soon as it is trained, and the generation beside the
+    # proposed model's evaluation (it finishes last: it has a DAE stage before its speech stage)
     with ProcessPoolExecutor(len(MODELS), mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(train_and_evaluate, m, corpus, seeds, root / m) for m in MODELS]
-        reports = [f.result() for f in futures]
-    test_name = json.loads((corpus / "split.json").read_text())["test"][0]
-    prefix = root / "gestures" / test_name
-    print(f"[demo] generating gestures for held-out {test_name}.wav", flush=True)
-    outputs = generate.generate_files(root / "proposed", corpus / f"{test_name}.wav", prefix)
+        training = {pool.submit(train_model, m, corpus, seeds, root / m): m for m in MODELS}
+        evaluations = {}
+        for trained in as_completed(training):
+            model = training[trained]
+            trained.result()
+            evaluations[model] = pool.submit(evaluate_model, root / model)
+            if model == "proposed":
+                generation = pool.submit(
+                    generate.generate_files,
+                    root / model,
+                    corpus / f"{test_name}.wav",
+                    root / "gestures" / test_name,
+                )
+        reports = [evaluations[m].result() for m in MODELS]
+        outputs = generation.result()
     table = evaluate.markdown_table(reports) + "\n\n" + evaluate.follows_table(reports)
     write_text(root / "results.md", table + "\n")
     print("\n" + table + "\n")
