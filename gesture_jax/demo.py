@@ -39,10 +39,11 @@ def train_model(model: str, corpus: Path, seeds: int, work: Path) -> None:
 
 
 def evaluate_model(work: Path) -> dict:
-    """Evaluate the run in ``work``; returns the report. The rigid (.bvh) scoring is left out: it
-    fits every seed's output for every test file (≈ 70 s per model on the demo); ``gesture-jax
-    evaluate --workdir W`` adds it."""
-    return evaluate.evaluate(work, rigid_output=False)
+    """Evaluate the run in ``work``; returns the report. Two parts the demo's tables do not show
+    are left out: the rigid (.bvh) scoring, which fits every seed's output for every test file
+    (≈ 70 s per model on the demo), and FGD, which trains a feature extractor per run;
+    ``gesture-jax evaluate --workdir W`` adds both."""
+    return evaluate.evaluate(work, fgd=False, rigid_output=False)
 
 
 def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = None) -> dict:
