@@ -14,25 +14,35 @@ REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
 
 
-_XLA_CACHE = pytest.StashKey[str]()
+# JAX's persistent compilation cache for the tests: the folder named by this variable, else a
+# temporary folder made (and removed) by the session that finds the variable unset, which sets it
+# for its pytest-xdist workers and subprocesses: they all share one cache.
+CACHE_VARIABLE = "GESTURE_JAX_TEST_XLA_CACHE"
+_OWN_CACHE = pytest.StashKey[str]()
 
 
 def pytest_configure(config):
-    """Share compiled programs between tests that build identical training stages (in a
-    temporary folder, removed when the session ends)."""
+    """Share compiled programs between tests (and workers) that build identical programs."""
+    import os
     import tempfile
 
     import jax
 
-    config.stash[_XLA_CACHE] = tempfile.mkdtemp(prefix="gesture-jax-xla-")
-    jax.config.update("jax_compilation_cache_dir", config.stash[_XLA_CACHE])
+    cache = os.environ.get(CACHE_VARIABLE)
+    if not cache:
+        cache = config.stash[_OWN_CACHE] = tempfile.mkdtemp(prefix="gesture-jax-xla-")
+        os.environ[CACHE_VARIABLE] = cache
+    jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def pytest_unconfigure(config):
+    import os
     import shutil
 
-    shutil.rmtree(config.stash.get(_XLA_CACHE, ""), ignore_errors=True)
+    if own := config.stash.get(_OWN_CACHE, ""):
+        shutil.rmtree(own, ignore_errors=True)
+        os.environ.pop(CACHE_VARIABLE, None)
 
 
 @pytest.fixture(scope="session")
