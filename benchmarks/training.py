@@ -25,7 +25,7 @@ import numpy as np
 from benchmarks.common import Session, median, seconds, serve
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
-from gesture_jax import stages
+from gesture_jax import stages, threefry
 
 CONTEXT = 30
 WINDOW = data_lib.window_width(CONTEXT)
@@ -219,15 +219,24 @@ def torch_peer_names() -> list[str]:
     return list(peers.PEERS)
 
 
+JAX_THREEFRY = "windows_jax_threefry"  # the windows side with JAX's own threefry lowering
+
+
 def epoch_worker(spec: dict) -> dict:
     """One side of the training comparison, served to a :class:`benchmarks.common.Session`:
-    ``spec["side"]`` is a batching (gesture-jax) or a PyTorch peer, with ``_1thread`` for
-    PyTorch on one thread; each "epoch" request answers the epoch's seconds."""
+    ``spec["side"]`` is a batching (gesture-jax), :data:`JAX_THREEFRY` or a PyTorch peer, with
+    ``_1thread`` for PyTorch on one thread; each "epoch" request answers the epoch's seconds."""
     size, side = spec["size"], spec["side"]
     data = random_speech_data(
         size["batch"] * size["steps"], 1, size["feature_dim"], size["out_dim"]
     )
-    if side in config_lib.BATCHINGS:
+    if side == JAX_THREEFRY:
+        # this worker process only: dropout keys stay raw threefry keys, so JAX draws the same
+        # bits with its own lowering (a rolled loop on CPU) instead of gesture_jax.threefry's
+        threefry.fast = lambda raw_key: raw_key
+        trainer = JaxSpeechTrainer(size, data=data)
+        ready = {"compile_s": trainer.compile_s}
+    elif side in config_lib.BATCHINGS:
         trainer = JaxSpeechTrainer(size, data=data, batching=side)
         ready = {"compile_s": trainer.compile_s}
     else:
@@ -277,7 +286,12 @@ def bench_train(size: dict) -> dict:
         # one OpenMP thread can beat two on a loaded machine (each parallel region waits for the
         # descheduled thread): the headline peer at one thread too
         peers.append("stock_torch_1thread")
-    sides = {"jax": "windows", "runs": "runs", **{name: name for name in peers}}
+    sides = {
+        "jax": "windows",
+        "runs": "runs",
+        "jax_threefry": JAX_THREEFRY,
+        **{name: name for name in peers},
+    }
     peak, matmul = [], matmul_timer(size["matmul"])
 
     def machine_limit(name):  # the machine's matmul FLOP/s, side by side with the epochs
@@ -308,6 +322,11 @@ def bench_train(size: dict) -> dict:
         "runs_speedup": median(times["jax"]) / median(times["runs"]),
         "runs_length": size["run_length"],
         "runs_per_batch": size["batch"] // size["run_length"],
+        # issue 20: gesture_jax.threefry's fused hash against JAX's own threefry lowering, the
+        # same dropout bits (before issue 20 the fused hash replaced JAX's lowering globally)
+        "jax_threefry_train_samples_per_s": n / median(times["jax_threefry"]),
+        "jax_threefry_train_epoch_s": times["jax_threefry"],
+        "train_ratio_vs_jax_threefry": median(times["jax_threefry"]) / median(times["jax"]),
         "train_sides": "each in a process of its own, one at a time, alternated; in each round "
         "a side's second of two back-to-back epochs is timed",
         "train_epoch_after_switch_s": after_switch,
