@@ -48,27 +48,40 @@ TRAIN_FILES = 6
 REAL = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "067_Speech_2_x_1_0"
 
 
+def speed_and_loudness(positions: np.ndarray, hands, signal, sr) -> tuple[np.ndarray, np.ndarray]:
+    """The hands' mean speed and the loudness envelope of ``signal``, both at 20 fps."""
+    speed = metrics.joint_speed_series(positions, 20.0, hands)
+    return speed, metrics.loudness_envelope(signal, sr, len(speed))
+
+
 def _speed_loudness_r(positions: np.ndarray, hands, signal, sr) -> float:
     """Pearson r of the hands' mean speed with the loudness envelope, at 20 fps."""
-    speed = metrics.joint_speed_series(positions, 20.0, hands)
-    return metrics.pearson(speed, metrics.loudness_envelope(signal, sr, len(speed)))
+    return metrics.pearson(*speed_and_loudness(positions, hands, signal, sr))
+
+
+def real_take() -> tuple[np.ndarray, int, np.ndarray, np.ndarray] | None:
+    """The ZEGGS recording (signal, rate), its motion capture resampled to 20 fps and that
+    skeleton's hand joints (None without ../shared)."""
+    if not REAL.with_suffix(".wav").is_file():
+        return None
+    signal, sr = audio.read_audio(REAL.with_suffix(".wav"))
+    clip = bvh.read(REAL.with_suffix(".bvh"))
+    mocap = motion.resample(kinematics.positions(clip), clip.fps, 20.0)
+    return signal, sr, mocap, metrics.joint_groups(clip.joint_names)["hands"]
 
 
 def real_speech_score(work: Path) -> dict | None:
     """Hand speed vs loudness on the real ZEGGS speech: every seed's output, and the take's own
     motion capture resampled to 20 fps (None without ../shared)."""
-    if not REAL.with_suffix(".wav").is_file():
+    if (take := real_take()) is None:
         return None
-    signal, sr = audio.read_audio(REAL.with_suffix(".wav"))
+    signal, sr, mocap, real_hands = take
     run = load_trained(work)
     hands = metrics.joint_groups(run.skeleton.joint_names)["hands"]
     generated = [
         _speed_loudness_r(Generator(run, s)(signal, sr), hands, signal, sr)
         for s in range(run.config.seeds)
     ]
-    clip = bvh.read(REAL.with_suffix(".bvh"))
-    mocap = motion.resample(kinematics.positions(clip), clip.fps, 20.0)
-    real_hands = metrics.joint_groups(clip.joint_names)["hands"]
     return {
         "generated_per_seed": generated,
         "generated_mean": float(np.mean(generated)),

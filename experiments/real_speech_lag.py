@@ -18,9 +18,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from follows_ablation import REAL
+from follows_ablation import REAL, real_take, speed_and_loudness
 
-from gesture_jax import audio, bvh, kinematics, metrics, motion
+from gesture_jax import metrics
 from gesture_jax.fileio import write_json, write_text
 from gesture_jax.generate import Generator
 from gesture_jax.run import load_trained
@@ -37,8 +37,7 @@ def lagged_r(speed: np.ndarray, loudness: np.ndarray, lag: int) -> float:
 
 
 def lag_profile(positions: np.ndarray, hands, signal, sr) -> dict[int, float]:
-    speed = metrics.joint_speed_series(positions, float(audio.FPS), hands)
-    loudness = metrics.loudness_envelope(signal, sr, len(speed))
+    speed, loudness = speed_and_loudness(positions, hands, signal, sr)
     return {lag: lagged_r(speed, loudness, lag) for lag in LAGS}
 
 
@@ -61,12 +60,9 @@ def main(argv=None) -> int:
     p.add_argument("--demo", required=True, help="a finished demo's work directory")
     p.add_argument("--results", required=True, help="where real_speech_lag.md/json go")
     args = p.parse_args(argv)
-    if not REAL.with_suffix(".wav").is_file():
+    if (take := real_take()) is None:
         sys.exit(f"error: {REAL.with_suffix('.wav')}: the real recording is not present")
-    signal, sr = audio.read_audio(REAL.with_suffix(".wav"))
-    clip = bvh.read(REAL.with_suffix(".bvh"))
-    mocap = motion.resample(kinematics.positions(clip), clip.fps, float(audio.FPS))
-    real_hands = metrics.joint_groups(clip.joint_names)["hands"]
+    signal, sr, mocap, real_hands = take
     rows = [
         {"source": "real motion capture (ZEGGS)", "r": lag_profile(mocap, real_hands, signal, sr)}
     ]
