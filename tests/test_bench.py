@@ -219,6 +219,16 @@ _MULTI_DEVICE = textwrap.dedent("""
     size = dict(suite.QUICK, batch=8, hidden=8, out_dim=4)
     n = 24
     report = {}
+
+    def max_diff(one, many):
+        diff, same_nans = 0.0, True
+        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)):
+            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+            same_nans &= bool(np.array_equal(np.isnan(a), np.isnan(b)))
+            d = np.abs(a - b)[np.isfinite(a)]
+            diff = max(diff, float(d.max()) if d.size else 0.0)
+        return diff, same_nans
+
     for seeds, group in ((4, "all"), (6, "auto")):
         cfg = training.speech_config(size, seeds)
         keys = stages.seed_keys(cfg)
@@ -226,17 +236,15 @@ _MULTI_DEVICE = textwrap.dedent("""
         stage = stages.speech_stage(cfg, size["out_dim"], n, 1, per_seed_targets=True)
         init, run = stages.make_runner(stage, seed_group=group)
         one = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
+        if group == "auto":  # one device, one seed after another: the reference for 5 seeds too
+            six = (one, data)
         mesh = sharding.seed_mesh(seeds)
-        init_m, run_m = stages.make_runner(stage, seed_group=group, mesh=mesh)
-        states, sharded_data = sharding.shard_seeds(init_m(keys, data), data, stage.data_axes, mesh)
+        _, run_m = stages.make_runner(stage, seed_group=group, mesh=mesh)
+        # (the init of make_runner does not depend on the mesh: the one compiled above)
+        states, sharded_data = sharding.shard_seeds(init(keys, data), data, stage.data_axes, mesh)
         many = run_m(states, sharded_data, jnp.asarray(1, jnp.int32))
         many = run_m(many, sharded_data, jnp.asarray(1, jnp.int32))
-        diff, same_nans = 0.0, True
-        for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(many)):
-            a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-            same_nans &= bool(np.array_equal(np.isnan(a), np.isnan(b)))
-            d = np.abs(a - b)[np.isfinite(a)]
-            diff = max(diff, float(d.max()) if d.size else 0.0)
+        diff, same_nans = max_diff(one, many)
         kernel = many.params["out"]["kernel"]
         report[f"{seeds}-{group}"] = {
             "diff": diff, "same_nans": same_nans, "mesh": int(mesh.devices.size),
@@ -244,19 +252,24 @@ _MULTI_DEVICE = textwrap.dedent("""
             "shard_rows": int(kernel.addressable_shards[0].data.shape[0]),
         }
     # seeds that do not split evenly (5 on 4 devices; 1 takes the same branch): train_stage
-    # splits each batch instead
+    # splits each batch instead. Their one-device results: the first 5 of the 6 seeds above (the
+    # same keys and data; each seed trains on its own, one after another)
     for seeds in (5,):
         cfg = training.speech_config(size, seeds)
         keys = stages.seed_keys(cfg)
         data = training.random_speech_data(n, seeds, size["feature_dim"], size["out_dim"])
         stage = stages.speech_stage(cfg, size["out_dim"], n, 1, per_seed_targets=True)
-        init, run = stages.make_runner(stage)
-        one = run(init(keys, data), data, jnp.asarray(2, jnp.int32))
+        first = lambda tree: jax.tree_util.tree_map(lambda a: a[:seeds], tree)
+        assert np.array_equal(keys, stages.seed_keys(training.speech_config(size, 6))[:seeds])
+        for k, axis in stage.data_axes.items():
+            assert np.array_equal(data[k], six[1][k][:seeds] if axis == 0 else six[1][k]), k
+        one = first(six[0])
         many = train.train_stage(
             stage, data, keys, checkpoint_every=1, stop_after_epochs=2, progress=False
         )
         mesh = sharding.batch_mesh(stage.batch_size)
         init_b, run_b = stages.make_runner(stage, batch_mesh=mesh)
+        # the programs train_stage compiled: loaded from the compilation cache
         states, placed = sharding.replicate((init_b(keys, data), data), mesh)
         hlo = run_b.lower(states, placed, jnp.asarray(1, jnp.int32)).compile().as_text()
         diff = max(float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
@@ -274,6 +287,8 @@ def test_seeds_or_batches_shard_over_four_host_devices_with_one_device_results()
         XLA_FLAGS="--xla_force_host_platform_device_count=4",
         PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
     )
+    if cache := jax.config.jax_compilation_cache_dir:  # the session's (tests/conftest.py)
+        env.update(JAX_COMPILATION_CACHE_DIR=cache, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
     proc = subprocess.run(
         [sys.executable, "-c", _MULTI_DEVICE],
         capture_output=True,
