@@ -32,6 +32,7 @@ from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
 
 BEFORE_UTTERANCES = 30  # the demo corpus before the follow variant (1.6 min of training speech)
+MFCC = "data.mfcc_coefficients"
 # (row, variant, corpus utterances, overrides): the smoke config, one change each, the variant
 ROWS = (
     ("smoke (before)", "smoke", BEFORE_UTTERANCES, {}),
@@ -40,8 +41,12 @@ ROWS = (
     ("+ 80 epochs", "smoke", BEFORE_UTTERANCES, {"speech.epochs": "80"}),
     ("+ larger corpus (100 files)", "smoke", demo.DEMO_UTTERANCES, {}),
     ("+ motion-space loss", "smoke", BEFORE_UTTERANCES, {"speech.loss_space": "motion"}),
+    ("+ MFCC c0–c7 only", "smoke", BEFORE_UTTERANCES, {MFCC: "8"}),
     ("follow − motion-space loss", "follow", demo.DEMO_UTTERANCES, {"speech.loss_space": "code"}),
-    ("follow (all five)", "follow", demo.DEMO_UTTERANCES, {}),
+    ("follow − MFCC c0–c7 only", "follow", demo.DEMO_UTTERANCES, {MFCC: "26"}),
+    ("follow with MFCC c0–c3", "follow", demo.DEMO_UTTERANCES, {MFCC: "4"}),
+    ("follow with MFCC c0–c12", "follow", demo.DEMO_UTTERANCES, {MFCC: "13"}),
+    ("follow (all six)", "follow", demo.DEMO_UTTERANCES, {}),
 )
 KEYS = ("ape", "corr_beat", "hand_speed_corr", "r2_upper_body")
 TRAIN_FILES = 6

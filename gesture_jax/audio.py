@@ -38,6 +38,7 @@ import scipy.fft
 import scipy.signal
 import soundfile
 
+from gesture_jax.config import MFCC_COEFFICIENTS  # data.mfcc_coefficients keeps c0 … c(K-1)
 from gesture_jax.errors import AudioError
 
 FPS = 20
@@ -53,7 +54,7 @@ FEATURE_DIMS = {
 MIN_SAMPLE_RATE = 4000  # below this Praat's 600 Hz pitch ceiling and the mel bands make no sense
 
 # python_speech_features 0.6 as the authors called it: mfcc(winlen=0.02, winstep=0.01, numcep=26).
-_MFCC_WINLEN, _MFCC_WINSTEP, _NUM_CEP, _NUM_FILT = 0.02, 0.01, 26, 26
+_MFCC_WINLEN, _MFCC_WINSTEP, _NUM_CEP, _NUM_FILT = 0.02, 0.01, MFCC_COEFFICIENTS, 26
 _PSF_NFFT, _PREEMPH, _CEPLIFTER = 512, 0.97, 22
 _INT16_SCALE = 32768.0  # the authors' scipy.io.wavfile gave raw int16 values
 # IVA'19 spectrogram: librosa 0.7.1 melspectrogram (centred with its then-default reflect padding).
@@ -230,8 +231,11 @@ def _psf_filterbank(nfft: int, sr: int) -> np.ndarray:
     return rise + fall
 
 
-def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
-    """(T, 26) float32 MFCCs at 20 fps: python_speech_features 0.6 as the authors ran it.
+def mfcc(
+    signal, sr: int, faithful: bool = True, coefficients: int = MFCC_COEFFICIENTS
+) -> np.ndarray:
+    """(T, coefficients) float32 MFCCs c0 … at 20 fps: python_speech_features 0.6 as the authors
+    ran it (26 coefficients; fewer keep the first ones, the spectral envelope's coarse shape).
 
     ``faithful=True`` reproduces ``psf.mfcc(x * 32768, sr, winlen=0.02, winstep=0.01, numcep=26)``
     (int16-scale samples, so c0 = log frame energy matches theirs; rectangular window; nfft 512,
@@ -239,6 +243,8 @@ def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
     then means of 5. ``faithful=False`` fixes the truncation and the leakage: nfft is the next
     power of two >= the frame length and frames get a Hann window; all else is the same.
     """
+    if not 1 <= coefficients <= _NUM_CEP:
+        raise ValueError(f"MFCC coefficients must be 1 … {_NUM_CEP}, got {coefficients}")
     x, sr = check_signal(signal, sr)
     length, step = mfcc_frame_samples(sr)
     if faithful:
@@ -268,7 +274,7 @@ def mfcc(signal, sr: int, faithful: bool = True) -> np.ndarray:
         cep = scipy.fft.dct(np.log(bands), type=2, axis=1, norm="ortho")[:, :_NUM_CEP] * lift
         cep[:, 0] = np.log(energy)
         out[a : a + _CHUNK] = cep
-    return to_frame_rate(out, 5).astype(np.float32)
+    return to_frame_rate(out[:, :coefficients], 5).astype(np.float32)
 
 
 def spectrogram(signal, sr: int) -> np.ndarray:
@@ -350,13 +356,26 @@ def _components(kind: str) -> list[str]:
     return kind.split("_")  # the names already read mfcc, spectro, pros in concatenation order
 
 
-def features(signal, sr: int, kind: str, faithful_mfcc: bool = True) -> np.ndarray:
-    """(T, FEATURE_DIMS[kind]) float32: the kind's components concatenated in the order
-    mfcc, spectro, pros after cutting to their common length (all give ``n_frames(n, sr)``)."""
+def feature_dim(kind: str, mfcc_coefficients: int = MFCC_COEFFICIENTS) -> int:
+    """Columns of :func:`features` for ``kind`` with ``mfcc_coefficients`` MFCCs."""
+    parts = _components(kind)
+    return FEATURE_DIMS[kind] - ("mfcc" in parts) * (MFCC_COEFFICIENTS - mfcc_coefficients)
+
+
+def features(
+    signal,
+    sr: int,
+    kind: str,
+    faithful_mfcc: bool = True,
+    mfcc_coefficients: int = MFCC_COEFFICIENTS,
+) -> np.ndarray:
+    """(T, feature_dim(kind, mfcc_coefficients)) float32: the kind's components concatenated in
+    the order mfcc, spectro, pros after cutting to their common length (all give
+    ``n_frames(n, sr)``)."""
     parts = _components(kind)
     x, sr = check_signal(signal, sr)
     compute = {
-        "mfcc": lambda: mfcc(x, sr, faithful=faithful_mfcc),
+        "mfcc": lambda: mfcc(x, sr, faithful=faithful_mfcc, coefficients=mfcc_coefficients),
         "spectro": lambda: spectrogram(x, sr),
         "pros": lambda: prosody(x, sr),
     }
@@ -365,12 +384,16 @@ def features(signal, sr: int, kind: str, faithful_mfcc: bool = True) -> np.ndarr
     return np.concatenate([b[:t] for b in blocks], axis=1)
 
 
-def silence(kind: str, sr: int, faithful_mfcc: bool = True) -> np.ndarray:
-    """(FEATURE_DIMS[kind],) float32 feature vector of digital silence (pads context windows).
+def silence(
+    kind: str, sr: int, faithful_mfcc: bool = True, mfcc_coefficients: int = MFCC_COEFFICIENTS
+) -> np.ndarray:
+    """(feature_dim(kind, mfcc_coefficients),) float32 feature vector of digital silence (pads
+    context windows).
 
     Computed from one second of zeros: MFCC [ln(eps), 0, ...], spectrogram ln(1e-10), prosody 0.
     """
-    return features(np.zeros(int(sr), np.float32), sr, kind, faithful_mfcc=faithful_mfcc)[0]
+    zeros = np.zeros(int(sr), np.float32)
+    return features(zeros, sr, kind, faithful_mfcc, mfcc_coefficients)[0]
 
 
 def add_white_noise(

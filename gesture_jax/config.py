@@ -33,6 +33,7 @@ VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "converged_cpu", "smoke",
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
 BATCHINGS = ("windows", "runs")
+MFCC_COEFFICIENTS = 26  # python_speech_features' numcep as the authors called it
 
 # paper_cpu's speech schedule: optimiser steps per run, batch size, and the epochs that give those
 # steps on 5 minutes of training speech (6,000 frames at 20 fps).
@@ -68,6 +69,7 @@ ADDED_FIELDS = {
     "speech.centre_taps": 0,
     "speech.loss_space": "code",
     "data.future_context": -1,
+    "data.mfcc_coefficients": MFCC_COEFFICIENTS,
 }
 
 
@@ -99,6 +101,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.data.split_seed = 0  # ratio split shuffle seed
     c.data.features = "mfcc"  # speech features (paper Table 1 rows)
     c.data.faithful_mfcc = True  # reproduce the authors' python_speech_features quirks
+    c.data.mfcc_coefficients = MFCC_COEFFICIENTS  # MFCCs kept, c0 … c(K-1); paper: 26
     c.data.augment_noise = False  # code: train audio duplicated with white noise (vol 0.01)
     c.data.context = 30  # paper: 30 past + current + 30 future frames = 61
     # future frames per window (latency: future_context / 20 s); -1 = data.context (the paper)
@@ -215,6 +218,9 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             c.speech.epochs = 80  # 3,200 steps on the demo corpus (smoke: 360 on 30 files);
             # at 60 the dev loss was still falling for every seed (best epochs 48-60)
             c.speech.loss_space = "motion"  # proposed: SpeechE trained through frozen MotionD
+            # c0-c7 only: the higher MFCCs describe the synthetic voice's timbre, which real
+            # voices do not share (on the ZEGGS speech several flip their relation to loudness)
+            c.data.mfcc_coefficients = 8
     return c
 
 
@@ -456,6 +462,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
         "must be normalized or denormalized",
     )
     need(0 <= config.dae.input_dropout < 1, "dae.input_dropout", "must be in [0, 1)")
+    need(
+        1 <= config.data.mfcc_coefficients <= MFCC_COEFFICIENTS,
+        "data.mfcc_coefficients",
+        f"must be between 1 and {MFCC_COEFFICIENTS}",
+    )
     need(config.speech.hidden >= 1, "speech.hidden", "must be at least 1")
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")
     need(

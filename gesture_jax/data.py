@@ -228,7 +228,7 @@ def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[st
 
 
 def _feature_settings(data_config) -> dict:
-    return {
+    settings = {
         "features": data_config.features,
         "faithful_mfcc": bool(data_config.faithful_mfcc),
         "fps": float(audio.FPS),
@@ -236,6 +236,10 @@ def _feature_settings(data_config) -> dict:
         "root_translation": bool(data_config.root_translation),
         "version": CACHE_VERSION,
     }
+    # left out at the default, so that caches made before the field existed stay valid
+    if (coefficients := int(data_config.mfcc_coefficients)) != audio.MFCC_COEFFICIENTS:
+        settings["mfcc_coefficients"] = coefficients
+    return settings
 
 
 def cache_key(pair: Pair, settings: dict, noise_seed: int | None) -> str:
@@ -257,10 +261,10 @@ def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[s
     signal, sr = audio.read_audio(pair.audio)
     if noise_seed is not None:
         signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
-    speech = audio.features(
-        signal, sr, settings["features"], faithful_mfcc=settings["faithful_mfcc"]
-    )
-    silence = audio.silence(settings["features"], sr, faithful_mfcc=settings["faithful_mfcc"])
+    kind = settings["features"]
+    mfcc = (settings["faithful_mfcc"], settings.get("mfcc_coefficients", audio.MFCC_COEFFICIENTS))
+    speech = audio.features(signal, sr, kind, *mfcc)
+    silence = audio.silence(kind, sr, *mfcc)
     clip = bvh.read(pair.motion)
     moves = motion.clip_features(
         clip,

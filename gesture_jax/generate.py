@@ -133,6 +133,7 @@ class Generator:
         self.predictor = Predictor(run, [seed_index], use_best)
         self.kind = run.config.data.features
         self.faithful_mfcc = bool(run.config.data.faithful_mfcc)
+        self.mfcc_coefficients = int(run.config.data.mfcc_coefficients)
 
     @property
     def fps(self) -> float:
@@ -140,10 +141,12 @@ class Generator:
 
     def features(self, signal: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
         """Speech features and the silence vector of this run's kind at this sample rate."""
-        return (
-            audio.features(signal, sr, self.kind, faithful_mfcc=self.faithful_mfcc),
-            audio.silence(self.kind, sr, faithful_mfcc=self.faithful_mfcc),
-        )
+        args = (self.faithful_mfcc, self.mfcc_coefficients)
+        return audio.features(signal, sr, self.kind, *args), self.silence(sr)
+
+    def silence(self, sr: int) -> np.ndarray:
+        """The feature vector of digital silence at ``sr`` (pads context windows)."""
+        return audio.silence(self.kind, sr, self.faithful_mfcc, self.mfcc_coefficients)
 
     def __call__(self, signal: np.ndarray, sr: int) -> np.ndarray:
         """Mono speech (any rate) → (T, J, 3) float32 positions at 20 fps, T = one per 50 ms

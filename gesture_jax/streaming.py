@@ -66,7 +66,7 @@ def _grid(i: np.ndarray, sr: int, rate: int, step: int) -> np.ndarray:
 
 
 def _components(
-    kind: str, sr: int, faithful_mfcc: bool, prosody_margin_s: float
+    kind: str, sr: int, faithful_mfcc: bool, mfcc_coefficients: int, prosody_margin_s: float
 ) -> list[_Component]:
     """The components of a feature kind in :func:`gesture_jax.audio.features` order."""
     out = []
@@ -75,7 +75,9 @@ def _components(
             length, step = audio.mfcc_frame_samples(sr)
             out.append(
                 _Component(
-                    compute=functools.partial(audio.mfcc, faithful=faithful_mfcc),
+                    compute=functools.partial(
+                        audio.mfcc, faithful=faithful_mfcc, coefficients=mfcc_coefficients
+                    ),
                     period=Fraction(sr, FPS * step).denominator,
                     left=lambda k, step=step: (
                         _grid(5 * k, sr, 100, step) - 1
@@ -125,7 +127,12 @@ class IncrementalFeatures:
     """
 
     def __init__(
-        self, kind: str, sr: int, faithful_mfcc: bool = True, prosody_margin_s: float = 0.25
+        self,
+        kind: str,
+        sr: int,
+        faithful_mfcc: bool = True,
+        prosody_margin_s: float = 0.25,
+        mfcc_coefficients: int = audio.MFCC_COEFFICIENTS,
     ):
         _, self.sr = audio.check_signal(np.zeros(1, np.float32), sr, name="sample rate")
         if kind not in audio.FEATURE_DIMS:
@@ -134,8 +141,10 @@ class IncrementalFeatures:
             )
         if not prosody_margin_s >= 0:
             raise ValueError(f"prosody_margin_s must be >= 0, got {prosody_margin_s}")
-        self.kind, self.dim = kind, audio.FEATURE_DIMS[kind]
-        self.components = _components(kind, self.sr, faithful_mfcc, prosody_margin_s)
+        self.kind, self.dim = kind, audio.feature_dim(kind, mfcc_coefficients)
+        self.components = _components(
+            kind, self.sr, faithful_mfcc, mfcc_coefficients, prosody_margin_s
+        )
         self.exact = all(c.exact for c in self.components)
         self.reset()
 
@@ -257,13 +266,15 @@ class StreamingGenerator:
         pred = gen.predictor
         first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
         self.generator = gen
-        self.features = IncrementalFeatures(gen.kind, sr, gen.faithful_mfcc, prosody_margin_s)
+        self.features = IncrementalFeatures(
+            gen.kind, sr, gen.faithful_mfcc, prosody_margin_s, gen.mfcc_coefficients
+        )
         self.context, self.future = pred.context, pred.future  # past / future frames per window
         self.window = data_lib.window_width(self.context, self.future)
         self._speech, self._dae, self._norm = pred.speech, pred.dae, gen.run.norm
         self._speech_vars = first(pred.speech_vars)
         self._dae_vars = first(pred.dae_vars) if pred.dae is not None else None
-        silence = audio.silence(gen.kind, self.features.sr, faithful_mfcc=gen.faithful_mfcc)
+        silence = gen.silence(self.features.sr)
         self._silence_proj = self._projections(silence[None])
         self.num_joints = gen.run.motion_dim // 6
         self.push_log: list[tuple[int, int, float]] = []

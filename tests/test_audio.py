@@ -212,6 +212,24 @@ def test_features_concatenate_components_in_name_order(speech16):
         np.testing.assert_array_equal(got, np.hstack([parts[p] for p in kind.split("_")]))
 
 
+@pytest.mark.parametrize("kind", ["mfcc", "mfcc_pros", "mfcc_spectro_pros"])
+def test_fewer_mfcc_coefficients_drop_the_last_ones(speech16, kind):
+    x = speech16[: 2 * 16000] / 32768.0
+    full, silence = audio.features(x, 16000, kind), audio.silence(kind, 16000)
+    keep = np.r_[0:8, 26 : full.shape[1]]  # c0 … c7, then the other components unchanged
+    got = audio.features(x, 16000, kind, mfcc_coefficients=8)
+    assert got.shape == (40, audio.feature_dim(kind, 8)) == (40, full.shape[1] - 18)
+    np.testing.assert_array_equal(got, full[:, keep])
+    np.testing.assert_array_equal(audio.silence(kind, 16000, mfcc_coefficients=8), silence[keep])
+    assert audio.feature_dim("spectro_pros", 8) == audio.FEATURE_DIMS["spectro_pros"]
+
+
+@pytest.mark.parametrize("count", [0, 27])
+def test_mfcc_coefficients_outside_1_to_26_are_refused(count):
+    with pytest.raises(ValueError, match=f"MFCC coefficients must be 1 … 26, got {count}"):
+        audio.mfcc(np.zeros(16000, np.float32), 16000, coefficients=count)
+
+
 def test_unknown_kind_lists_valid_kinds():
     with pytest.raises(ValueError, match="mfcc_spectro_pros"):
         audio.features(np.zeros(16000, np.float32), 16000, "mel")

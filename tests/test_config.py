@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from gesture_jax import config as config_lib
+from gesture_jax.errors import ConfigError
 
 
 @pytest.mark.parametrize("model", config_lib.MODELS)
@@ -63,10 +64,21 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
     changed = {k: follow[k] for k in follow if follow[k] != smoke[k]}
     assert changed == {
         "data.context": 5,
+        "data.mfcc_coefficients": 8,
         "speech.centre_taps": 4,
         "speech.epochs": 80,
         "speech.loss_space": "motion",
     }
     for variant in config_lib.FEATURE_KINDS + ("iva19_code", "paper_cpu", "smoke"):
-        speech = config_lib.get_config(model, variant).speech  # the paper's variants as they were
+        config = config_lib.get_config(model, variant)  # the paper's variants as they were
+        speech = config.speech
         assert (speech.centre_taps, speech.loss_space, speech.input_norm) == (0, "code", False)
+        assert config.data.mfcc_coefficients == 26
+
+
+@pytest.mark.parametrize("count", [0, 27])
+def test_mfcc_coefficients_outside_1_to_26_are_a_config_error(count):
+    config = config_lib.get_config("proposed", "smoke")
+    config.data.mfcc_coefficients = count
+    with pytest.raises(ConfigError, match="data.mfcc_coefficients: must be between 1 and 26"):
+        config_lib.validate(config)

@@ -491,6 +491,20 @@ def test_a_damaged_feature_cache_entry_is_recomputed(rel_corpus, tmp_path):
             np.testing.assert_array_equal(f["speech"], fresh["speech"])
 
 
+def test_fewer_mfcc_coefficients_are_their_own_cache_entry(rel_corpus, tmp_path):
+    config = tiny_config(rel_corpus)
+    pair = data_lib.discover(rel_corpus, "generic")[0]
+    (full,) = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+    config.data.mfcc_coefficients = 8
+    (low,) = data_lib.extract_all([(pair, None)], config.data, tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+    np.testing.assert_array_equal(low["speech"], full["speech"][:, :8])
+    np.testing.assert_array_equal(low["silence"], full["silence"][:8])
+    np.testing.assert_array_equal(low["motion"], full["motion"])
+    # at the default the settings, and so every cache key, are those of before the field existed
+    assert "mfcc_coefficients" not in data_lib._feature_settings(tiny_config(rel_corpus).data)
+
+
 # ----------------------------------------------------------------------------- configs
 
 

@@ -38,6 +38,16 @@ def test_incremental_mfcc_and_spectrogram_are_exact(speech, sr, chunk_s):
     assert inc.num_samples == 0 and inc.num_frames == 0  # flush reset the stream
 
 
+def test_incremental_features_keep_the_runs_mfcc_coefficients(speech):
+    signal = speech[: int(2.1 * SR)]
+    inc = streaming.IncrementalFeatures("mfcc_spectro", SR, mfcc_coefficients=8)
+    got = np.concatenate(_stream(inc, signal, SR // 10))
+    assert got.shape[1] == inc.dim == 8 + 64
+    np.testing.assert_array_equal(
+        got, audio.features(signal, SR, "mfcc_spectro", mfcc_coefficients=8)
+    )
+
+
 def test_features_become_final_only_with_their_samples(speech):
     assert streaming.IncrementalFeatures("mfcc_spectro", SR).exact
     assert not streaming.IncrementalFeatures("mfcc_pros", SR).exact
