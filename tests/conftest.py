@@ -143,3 +143,16 @@ def rel_trained(rel_corpus, tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
         return workdir, train.fit(tiny_config(rel_corpus), workdir, progress=False)
+
+
+@pytest.fixture(scope="session")
+def rel_trained_two_seeds(rel_corpus, tmp_path_factory):
+    """The tiny system with 2 seeds trained without interruption in this one process: (workdir,
+    TrainedRun), the reference of the two-process runs (tests/test_distributed.py,
+    tests/test_preemption.py)."""
+    from gesture_jax import train
+
+    workdir = tmp_path_factory.mktemp("rel_reference_two_seeds")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        return workdir, train.fit(tiny_config(rel_corpus, seeds=2), workdir, progress=False)

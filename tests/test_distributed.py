@@ -91,12 +91,10 @@ def _finish(procs: list[subprocess.Popen], logs: Path) -> list[str]:
 
 
 @pytest.fixture(scope="module")
-def one_process(rel_corpus, tmp_path_factory):
-    """The reference: the tiny system with 2 seeds trained in this one process."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
-        workdir = tmp_path_factory.mktemp("one_process")
-        return train.fit(tiny_config(rel_corpus, seeds=SEEDS), workdir, progress=False)
+def one_process(rel_trained_two_seeds):
+    """The reference: the tiny system with 2 seeds trained in this one process (conftest)."""
+    assert rel_trained_two_seeds[1].config.seeds == SEEDS
+    return rel_trained_two_seeds[1]
 
 
 @pytest.fixture(scope="module")

@@ -24,9 +24,12 @@ pytestmark = [
     pytest.mark.xdist_group("processes"),  # conftest: one multi-process test at a time
 ]
 
-# long enough a speech stage that SIGTERM lands in it, and a chunk far longer than one epoch: the
-# stop comes at the next epoch, not the next regular checkpoint
-LONG = {"dae.epochs": 2, "speech.epochs": 300, "checkpoint_every": 100}
+# the SIGTERM is sent once the DAE stage is done, seconds before the speech stage's first epoch
+# ends (it stops after epoch 1); a chunk of all its epochs: the stop comes at the next epoch, not
+# the next regular checkpoint. Otherwise the tiny system of test_reliability and
+# test_distributed, whose compiled programs these runs reuse
+EPOCHS = EVERY = 3
+LONG = {"dae.epochs": 2, "speech.epochs": EPOCHS, "checkpoint_every": EVERY}
 STOPPED = re.compile(
     r"error: (?P<dir>\S+): stopped by SIGTERM after epoch (?P<epoch>\d+) of (?P<of>\d+) "
     r"of stage (?P<stage>\w+), checkpoint saved; rerun the same command to resume"
@@ -89,25 +92,28 @@ def _stopped_line(proc: subprocess.Popen, sent: float) -> re.Match:
 def _check_stopped(match: re.Match, work: Path) -> tuple[str, int]:
     stage, epoch = match["stage"], int(match["epoch"])
     assert Path(match["dir"]) == (work / "checkpoints" / stage).absolute()
-    assert stage == "speech" and 0 < epoch < 300 and int(match["of"]) == 300
+    assert stage == "speech" and 0 < epoch < EPOCHS and int(match["of"]) == EPOCHS
     saved = sorted(int(p.name) for p in (work / "checkpoints" / stage).iterdir() if p.is_dir())
-    assert saved[-1] == epoch and saved == [e for e in (100, 200) if e < epoch] + [epoch]
+    assert saved[-1] == epoch and saved == list(range(EVERY, epoch, EVERY)) + [epoch]
     return stage, epoch
 
 
 @pytest.mark.slow
-def test_sigterm_saves_stops_with_one_line_and_resumes_bitwise(rel_corpus, tmp_path):
+def test_sigterm_saves_stops_with_one_line_and_resumes_bitwise(rel_corpus, rel_trained, tmp_path):
     work = tmp_path / "W"
     proc = _popen(_train_command(work, rel_corpus, 1))
     _sigterm_once_training([proc], work)
     _check_stopped(_stopped_line(proc, time.monotonic()), work)
     resumed = train.fit(tiny_config(rel_corpus, **LONG), work, progress=False)
-    reference = train.fit(tiny_config(rel_corpus, **LONG), tmp_path / "ref", progress=False)
-    assert_states_equal(resumed.states, reference.states)
+    # the reference: the same system trained uninterrupted (conftest; its checkpoints come every
+    # epoch, which changes no state: the trainer makes one call per epoch whatever the chunk)
+    assert_states_equal(resumed.states, rel_trained[1].states)
 
 
 @pytest.mark.slow
-def test_sigterm_stops_two_processes_at_the_same_epoch_and_resumes_bitwise(rel_corpus, tmp_path):
+def test_sigterm_stops_two_processes_at_the_same_epoch_and_resumes_bitwise(
+    rel_corpus, rel_trained_two_seeds, tmp_path
+):
     work = tmp_path / "W"
 
     def start(workdir: Path) -> list[subprocess.Popen]:
@@ -126,13 +132,15 @@ def test_sigterm_stops_two_processes_at_the_same_epoch_and_resumes_bitwise(rel_c
     matches = [_stopped_line(p, sent) for p in procs]
     assert matches[0].groups() == matches[1].groups()  # the same sync point on both
     _check_stopped(matches[0], work)
-    # the same command again goes on from there; the reference: the same command, uninterrupted
-    # (two processes: a speech-stage checkpoint of two processes resumed in one is not bitwise
-    # the two-process run)
-    for proc in start(work) + start(tmp_path / "ref"):
+    # the same command again goes on from there (two processes: a speech-stage checkpoint of two
+    # processes resumed in one is not bitwise the two-process run)
+    for proc in start(work):
         _, err = proc.communicate(timeout=TIMEOUT)
         assert proc.returncode == 0, err[-3000:]
-    assert_states_equal(run.load_trained(work).states, run.load_trained(tmp_path / "ref").states)
+    # the reference: the same system trained uninterrupted in one process (conftest): two processes
+    # train it bit for bit as one (tests/test_distributed.py), and its checkpoint every epoch
+    # changes no state (the trainer makes one call per epoch whatever the chunk)
+    assert_states_equal(run.load_trained(work).states, rel_trained_two_seeds[1].states)
 
 
 def test_two_processes_with_unshared_work_directories_both_stop_within_seconds(
