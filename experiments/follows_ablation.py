@@ -41,11 +41,12 @@ ROWS = (
     ("+ 80 epochs", "smoke", BEFORE_UTTERANCES, {"speech.epochs": "80"}),
     ("+ larger corpus (100 files)", "smoke", demo.DEMO_UTTERANCES, {}),
     ("+ motion-space loss", "smoke", BEFORE_UTTERANCES, {"speech.loss_space": "motion"}),
-    ("+ MFCC c0–c7 only", "smoke", BEFORE_UTTERANCES, {MFCC: "8"}),
+    ("+ MFCC c0–c3 only", "smoke", BEFORE_UTTERANCES, {MFCC: "4"}),
     ("follow − motion-space loss", "follow", demo.DEMO_UTTERANCES, {"speech.loss_space": "code"}),
-    ("follow − MFCC c0–c7 only", "follow", demo.DEMO_UTTERANCES, {MFCC: "26"}),
-    ("follow with MFCC c0–c3", "follow", demo.DEMO_UTTERANCES, {MFCC: "4"}),
+    ("follow − MFCC c0–c3 only (all 26)", "follow", demo.DEMO_UTTERANCES, {MFCC: "26"}),
     ("follow with MFCC c0–c12", "follow", demo.DEMO_UTTERANCES, {MFCC: "13"}),
+    ("follow with MFCC c0–c7", "follow", demo.DEMO_UTTERANCES, {MFCC: "8"}),
+    ("follow with MFCC c0–c1", "follow", demo.DEMO_UTTERANCES, {MFCC: "2"}),
     ("follow (all six)", "follow", demo.DEMO_UTTERANCES, {}),
 )
 KEYS = ("ape", "corr_beat", "hand_speed_corr", "r2_upper_body")

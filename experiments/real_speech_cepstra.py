@@ -1,12 +1,12 @@
 """Which MFCCs carry over from the synthetic voice to real speech: the diagnosis behind the
-``follow`` variant's ``data.mfcc_coefficients = 8``.
+``follow`` variant's ``data.mfcc_coefficients = 4``.
 
     python experiments/real_speech_cepstra.py \
         --runs runs/follows_ablation/row8-proposed runs/follows_ablation/row8-baseline \
         --results experiments/results/follows_ablation
 
 RUNS are models trained on all 26 MFCCs of the synthetic corpus (the follows ablation's
-"follow − MFCC c0–c7 only" row). Two measurements, written to
+"follow − MFCC c0–c3 only (all 26)" row). Two measurements, written to
 RESULTS/real_speech_cepstra.{md,json}:
 
 1. For every coefficient, its Pearson r with the loudness envelope (RMS per 50 ms) on the ZEGGS

@@ -218,9 +218,10 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             c.speech.epochs = 80  # 3,200 steps on the demo corpus (smoke: 360 on 30 files);
             # at 60 the dev loss was still falling for every seed (best epochs 48-60)
             c.speech.loss_space = "motion"  # proposed: SpeechE trained through frozen MotionD
-            # c0-c7 only: the higher MFCCs describe the synthetic voice's timbre, which real
-            # voices do not share (on the ZEGGS speech several flip their relation to loudness)
-            c.data.mfcc_coefficients = 8
+            # c0-c3 only: the higher MFCCs describe the synthetic voice's timbre, which real
+            # voices do not share (on the ZEGGS speech several flip their relation to loudness);
+            # of 2 / 4 / 8 / 13 / 26 kept, 4 follows the held-out synthetic speech best
+            c.data.mfcc_coefficients = 4
     return c
 
 

@@ -64,7 +64,7 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
     changed = {k: follow[k] for k in follow if follow[k] != smoke[k]}
     assert changed == {
         "data.context": 5,
-        "data.mfcc_coefficients": 8,
+        "data.mfcc_coefficients": 4,
         "speech.centre_taps": 4,
         "speech.epochs": 80,
         "speech.loss_space": "motion",

@@ -170,7 +170,7 @@ def test_the_follow_variant_follows_the_speech(tiny_corpus, tmp_path):
     train.fit(config, tmp_path, progress=False)
     report = evaluate.evaluate(tmp_path, fgd=False, beats=False, rigid_output=False)
     own, swapped = (report["follows_speech"][k]["mean"] for k in ("own", "swapped"))
-    # measured: beat band 0.24 vs -0.03, hand speed 0.34 vs 0.14 (all 26 MFCCs: 0.22 / 0.32)
+    # measured: beat band 0.38 vs 0.01, hand speed 0.43 vs 0.13 (all 26 MFCCs: 0.22 / 0.32)
     assert own["ape"] < report["static_mean_pose"]["ape"]
     assert own["corr_beat"] > swapped["corr_beat"] + 0.1
     assert own["hand_speed_corr"] > swapped["hand_speed_corr"] + 0.1
