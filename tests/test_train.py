@@ -207,10 +207,13 @@ def test_patience_stops_resumes_identically_and_zero_trains_to_the_cap(
     record = json.loads((tmp_path / "resumed" / "training.json").read_text())["speech"]
     assert record["epochs"] == done and len(record["epoch_wall_s"]) == done
 
-    # patience 0 (the default): the same epochs, then on to the cap
-    off = train.fit(_patience_config(tiny_corpus, 0, done + 2), tmp_path / "off", progress=False)
+    # patience 0 (the default): the same epochs, then on to the cap (the same cap: the programs
+    # compiled above; one chunk, no checkpoint in between)
+    off_config = _patience_config(tiny_corpus, 0, 40)
+    off_config.checkpoint_every = 40
+    off = train.fit(off_config, tmp_path / "off", progress=False)
     o = off.states["speech"]
-    assert int(np.asarray(o.epoch)[0]) == done + 2
+    assert int(np.asarray(o.epoch)[0]) == 40
     np.testing.assert_array_equal(np.asarray(o.dev_loss)[:, :done], dev[:, :done])
     record = json.loads((tmp_path / "off" / "training.json").read_text())["speech"]
     assert record["stopped"] == "epochs" and not record["cap_hit"]
