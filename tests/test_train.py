@@ -67,7 +67,7 @@ def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpu
     assert (workdir / "loss.png").stat().st_size > 1000
 
 
-def test_baseline_learns(tiny_corpus, tmp_path):
+def test_baseline_learns(tiny_corpus, tmp_path, no_loss_plots):
     run = train.fit(smoke_config(tiny_corpus, "baseline", seeds=2), tmp_path, progress=False)
     losses = np.asarray(run.states["speech"].train_loss)
     assert np.all(losses[:, -1] < 0.5 * losses[:, 0])
@@ -115,7 +115,7 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
 
 
-def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
+def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path, no_loss_plots):
     config = smoke_config(
         tiny_corpus,
         seeds=2,
@@ -139,7 +139,7 @@ def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path):
     )
 
 
-def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path):
+def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path, no_loss_plots):
     config = smoke_config(tiny_corpus, seeds=1, **{"dae.epochs": 1, "speech.epochs": 1})
     train.fit(config, tmp_path, progress=False)
     other = smoke_config(tiny_corpus, seeds=2, **{"dae.epochs": 1, "speech.epochs": 1})
@@ -229,7 +229,9 @@ def test_patience_zero_leaves_recorded_configs_and_hashes_unchanged(tiny_corpus)
     assert loaded.speech.patience == 0
 
 
-def test_motion_space_loss_trains_speech_through_the_frozen_decoder(tiny_corpus, tmp_path):
+def test_motion_space_loss_trains_speech_through_the_frozen_decoder(
+    tiny_corpus, tmp_path, no_loss_plots
+):
     """speech.loss_space = "motion": the speech stage's dev loss is the MSE of MotionD(SpeechE(x))
     against the normalized motion (recomputed here), the DAE is left as it was, and the run
     restores and generates like any other."""
