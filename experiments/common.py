@@ -2,15 +2,15 @@
 ``fig4_histograms``, ``seed_variance``).
 
 * one command-line shape for all four scripts (:func:`parse_args`): ``--data DIR --out OUT
-  [--results DIR] [--layout L] [--seeds N] [--quick | --setting converged_cpu]
-  [--config.a.b=value ...]``;
+  [--results DIR] [--layout L] [--seeds N] [--row-seeds KIND=N,...]
+  [--quick | --setting converged_cpu] [--config.a.b=value ...]``;
 * corpus selection: ``--data`` if given, else (``--quick`` or ``--setting converged_cpu``) a
   synthetic corpus written once into ``OUT/corpus`` (small, or ``config.CONVERGED_CPU_CORPUS``);
 * :class:`Experiment`: builds each run's config (paper config, the ``smoke`` config in quick
   mode or the ``converged_cpu`` config; then the data, the seed count, the user's ``--config``
-  overrides, and finally the experiment's own settings such as the feature kind or the code
-  size), trains it with :func:`gesture_jax.train.fit` and evaluates it with
-  :func:`gesture_jax.evaluate.evaluate`;
+  overrides, the ``--row-seeds`` count of the run's feature kind, and finally the experiment's
+  own settings such as the feature kind or the code size), trains it with
+  :func:`gesture_jax.train.fit` and evaluates it with :func:`gesture_jax.evaluate.evaluate`;
 * every run lives in ``OUT/<name>/``, a normal gesture-jax work directory. ``<name>`` is
   ``{model}-{features}[-d{code}]-{hash}``, the hash being of the whole resolved config, so the same
   (model, kind, overrides) always maps to the same folder whichever script asks for it: the four
@@ -120,6 +120,23 @@ def feature_list(text: str) -> list[str]:
     return list(dict.fromkeys(kinds))
 
 
+def row_seeds(text: str) -> dict[str, int]:
+    """``--row-seeds``: ``KIND=N,...`` → {feature kind: seed count}."""
+    out = {}
+    for item in csv_list(text):
+        kind, _, count = item.partition("=")
+        if kind not in config_lib.FEATURE_KINDS:
+            raise ConfigError(
+                "--row-seeds",
+                f"unknown feature kind {kind!r} in {item!r} "
+                f"(valid: {', '.join(config_lib.FEATURE_KINDS)})",
+            )
+        if not count.isdigit() or int(count) < 1:
+            raise ConfigError("--row-seeds", f"{item!r}: the seed count must be an integer >= 1")
+        out[kind] = int(count)
+    return out
+
+
 def int_list(text: str, flag: str) -> list[int]:
     try:
         values = [int(t) for t in csv_list(text)]
@@ -172,6 +189,15 @@ def build_parser(description: str) -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="re-trainings per configuration, trained together (default 5; 3 with --quick)",
+    )
+    p.add_argument(
+        "--row-seeds",
+        type=row_seeds,
+        default={},
+        metavar="KIND=N,...",
+        help="re-trainings of the runs (proposed and baseline) with these speech features, over "
+        "--seeds and --config.seeds: e.g. mfcc=3 reuses a finished 3-seed MFCC pair in a table "
+        "whose other rows train 2",
     )
     p.add_argument(
         "--quick",
@@ -332,6 +358,7 @@ class Experiment:
         self.quick = bool(args.quick)
         self.layout = args.layout
         self.seeds = args.seeds
+        self.row_seeds = dict(args.row_seeds)
         self.overrides = dict(overrides)
         self.fgd = bool(args.fgd)
         self.beats = bool(args.beats)
@@ -370,14 +397,16 @@ class Experiment:
         return corpus
 
     def config(self, model: str, features: str, code_size: int | None = None):
-        """The resolved config of one run: base → data → seeds → --config overrides → this run's
-        settings."""
+        """The resolved config of one run: base → data → seeds → --config overrides → the feature
+        kind's --row-seeds → this run's settings."""
         config = config_lib.get_config(model, "smoke" if self.quick else self.variant or features)
         config.data.root = str(self.data)
         config.data.layout = self.layout
         if self.seeds is not None:
             config.seeds = int(self.seeds)
         config_lib.apply_overrides(config, self.overrides)
+        if features in self.row_seeds:
+            config.seeds = self.row_seeds[features]
         config.data.features = features
         if code_size is not None:
             config.dae.code_size = int(code_size)
@@ -422,6 +451,15 @@ class Experiment:
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
         c = self.config("proposed", "mfcc")
+        seeds = next(
+            (
+                self.config("proposed", k).seeds
+                for k in config_lib.FEATURE_KINDS
+                if k not in self.row_seeds
+            ),
+            c.seeds,
+        )
+        rows = ", ".join(f"{k}: {n}" for k, n in self.row_seeds.items())
         mode = (
             "quick (smoke config)"
             if self.quick
@@ -434,7 +472,10 @@ class Experiment:
         extra = " ".join(f"--config.{k}={v}" for k, v in self.overrides.items())
         return (
             f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
-            f"{c.seeds}" + (f"; overrides: `{extra}`" if extra else "") + "."
+            f"{seeds}"
+            + (f" ({rows})" if rows else "")
+            + (f"; overrides: `{extra}`" if extra else "")
+            + "."
         )
 
 

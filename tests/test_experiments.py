@@ -322,6 +322,36 @@ def test_quick_without_data_synthesises_a_corpus(tmp_path, scripts):
     assert exp.config("proposed", "mfcc").seeds == 3  # the smoke config's default
 
 
+def test_row_seeds_set_one_kinds_seed_count_over_seeds_and_overrides(
+    tmp_path, tiny_corpus, scripts
+):
+    common = scripts["common"]
+    argv = ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--seeds", "4"]
+    argv += ["--config.seeds=2", "--row-seeds", "mfcc=3,pros=1"]
+    exp = common.Experiment("t", *common.parse_args(common.build_parser("x"), argv))
+    seeds = {
+        (m, k): exp.config(m, k).seeds
+        for m in ("proposed", "baseline")
+        for k in ("mfcc", "pros", "spectro")
+    }
+    assert seeds == {
+        ("proposed", "mfcc"): 3,
+        ("baseline", "mfcc"): 3,
+        ("proposed", "pros"): 1,
+        ("baseline", "pros"): 1,
+        ("proposed", "spectro"): 2,
+        ("baseline", "spectro"): 2,
+    }
+    # the mfcc runs are the ones a plain 3-seed experiment trains (so its finished runs are reused)
+    plain = ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--seeds", "3"]
+    exp3 = common.Experiment("t", *common.parse_args(common.build_parser("x"), plain))
+    for model in ("proposed", "baseline"):
+        assert common.run_name(exp.config(model, "mfcc")) == common.run_name(
+            exp3.config(model, "mfcc")
+        )
+    assert "seeds per configuration: 2 (mfcc: 3, pros: 1)" in exp.header()
+
+
 def test_user_errors_are_one_line(tmp_path, tiny_corpus, scripts, capsys):
     table1 = scripts["table1_features"]
     common = scripts["common"]
@@ -329,6 +359,8 @@ def test_user_errors_are_one_line(tmp_path, tiny_corpus, scripts, capsys):
         ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--config.dae.nope=1"],
         ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--features", "mfcc,bogus"],
         ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--config.seeds=two"],
+        ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--row-seeds", "mfcc=0"],
+        ["--data", str(tiny_corpus), "--out", str(tmp_path), "--quick", "--row-seeds", "mel=2"],
         ["--out", str(tmp_path)],  # full mode needs --data
         ["--data", str(tmp_path / "missing"), "--out", str(tmp_path), "--quick"],
     ]
