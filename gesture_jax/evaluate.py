@@ -57,9 +57,19 @@ def _group_histograms(
     return {g: per_joint[:, idx].sum(axis=1) for g, idx in groups.items() if len(idx)}
 
 
-def _test_pairs(config) -> list[data_lib.Pair]:
+def _test_pairs(config) -> dict[str, data_lib.Pair]:
+    """The run's test split, by label."""
     pairs = data_lib.discover(config.data.root, config.data.layout)
-    return data_lib.split(pairs, config.data, config.data.root)["test"]
+    return {p.label: p for p in data_lib.split(pairs, config.data, config.data.root)["test"]}
+
+
+def _pair_audio(pair: data_lib.Pair) -> tuple[np.ndarray, int]:
+    """(mono signal, sample rate) of a pair's recording, cut to its segment where it has one."""
+    signal, sr = audio.read_audio(pair.audio)
+    if pair.segment is not None:
+        start, end = pair.segment
+        signal = signal[int(round(start * sr)) : int(round(end * sr))]
+    return signal, sr
 
 
 def evaluate(
@@ -142,12 +152,14 @@ def evaluate(
     report["hellinger"] = hellinger
     if fgd:
         report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
-    signals = _test_audio(config, test) if beats or follows else None
-    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals or ()]
+    by_label = _test_pairs(config) if beats or follows else {}
+    test_pairs = [by_label[name] for name in test.names] if by_label else []
+    signals = [_pair_audio(p) for p in test_pairs]
+    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals]
     if beats:
         report["beat_alignment"] = _beat_report(onsets, gts, preds, seeds, fps, groups)
     if follows and len(gts) >= 2:
-        oracles = _oracles(config, test, [len(g) for g in gts])
+        oracles = _oracles(config, test_pairs, [len(g) for g in gts])
         report["follows_speech"] = follows_speech_report(
             lambda speech, i: predictor.positions(speech, features[i][1]),
             [speech for speech, _ in features],
@@ -225,25 +237,13 @@ def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
     }
 
 
-def _test_audio(config, test) -> list[tuple[np.ndarray, int]]:
-    """(mono signal, sample rate) of every test file, cut to its segment where it has one."""
-    pairs = {p.label: p for p in _test_pairs(config)}
-    out = []
-    for name in test.names:
-        signal, sr = audio.read_audio(pairs[name].audio)
-        if pairs[name].segment is not None:
-            start, end = pairs[name].segment
-            signal = signal[int(round(start * sr)) : int(round(end * sr))]
-        out.append((signal, sr))
-    return out
-
-
-def _oracles(config, test, lengths: list[int]) -> list[np.ndarray] | None:
+def _oracles(
+    config, test_pairs: Sequence[data_lib.Pair], lengths: list[int]
+) -> list[np.ndarray] | None:
     """(T, J, 3) plan-oracle positions of every test file (``synthetic.oracle_path``), processed
     like the ground truth; None unless every test file has one (a synthetic corpus)."""
-    pairs = {p.label: p for p in _test_pairs(config)}
-    paths = [synthetic.oracle_path(pairs[name].motion) for name in test.names]
-    if not all(p.is_file() for p in paths) or any(pairs[n].segment for n in test.names):
+    paths = [synthetic.oracle_path(p.motion) for p in test_pairs]
+    if not all(p.is_file() for p in paths) or any(p.segment for p in test_pairs):
         return None
     out = []
     for path, n in zip(paths, lengths):
@@ -368,7 +368,7 @@ def write_viewer(
     """
     work = Workdir(workdir)
     run = load_trained(work.root)
-    pairs = {p.label: p for p in _test_pairs(run.config)}
+    pairs = _test_pairs(run.config)
     if not pairs:
         raise DatasetError(run.config.data.root, "the test split is empty; nothing to view")
     label = next(iter(pairs)) if test_file is None else test_file
@@ -377,12 +377,11 @@ def write_viewer(
             label, f"is not a test file of {work.root} (its test files: {', '.join(pairs)})"
         )
     pair = pairs[label]
-    signal, sr = audio.read_audio(pair.audio)
+    signal, sr = _pair_audio(pair)
     clip = bvh.read(pair.motion)
     truth = kinematics.positions(clip, root_translation=bool(run.config.data.root_translation))
     if pair.segment is not None:
         start, end = pair.segment
-        signal = signal[int(round(start * sr)) : int(round(end * sr))]
         truth = truth[int(round(start * clip.fps)) : int(round(end * clip.fps))]
     seconds = min(len(signal) / sr, len(truth) / clip.fps)
     signal, truth = signal[: int(round(seconds * sr))], truth[: int(round(seconds * clip.fps))]
@@ -391,7 +390,7 @@ def write_viewer(
     ]
     runs = [(workdir, run)] + [(w, load_trained(w)) for w in compare]
     for path, other in runs:
-        if other is not run and label not in {p.label for p in _test_pairs(other.config)}:
+        if other is not run and label not in _test_pairs(other.config):
             warnings.warn(f"{path}: {label} is not in this run's test split", stacklevel=2)
         skeleton = other.skeleton
         tracks.append(
