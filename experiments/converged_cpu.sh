@@ -15,6 +15,8 @@ results=${RESULTS:-experiments/results/converged_cpu}
 table1=mfcc,mfcc_pros,pros,spectro,spectro_pros
 common=(--setting converged_cpu --out "$out" --no-progress)
 "$py" experiments/table1_features.py "${common[@]}" --results "$results/comparison" --features mfcc
+"$py" experiments/fig4_histograms.py "${common[@]}" --results "$results/comparison" --features mfcc \
+    --quantity acceleration
 rows=(--features "$table1" --seeds 2 --row-seeds mfcc=3)
 "$py" experiments/table1_features.py "${common[@]}" --results "$results" "${rows[@]}"
 "$py" experiments/fig4_histograms.py "${common[@]}" --results "$results" "${rows[@]}" \

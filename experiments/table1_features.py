@@ -46,18 +46,19 @@ def build_parser():
     return p
 
 
+def row_label(run: common.Run) -> str:
+    """A run's row name: its feature kind (proposed) or "Baseline (kind)"."""
+    kind = FEATURE_LABELS[run.features]
+    return f"Baseline ({kind})" if run.model == "baseline" else kind
+
+
 def rows(runs: list[common.Run]) -> list[dict]:
     """Table rows: each run, then the static mean pose and the ground truth (from the first run)."""
     out = []
     for r in runs:
         rep = r.report
-        label = (
-            f"Baseline ({FEATURE_LABELS[r.features]})"
-            if r.model == "baseline"
-            else FEATURE_LABELS[r.features]
-        )
         row = {
-            "row": label,
+            "row": row_label(r),
             "model": r.model,
             "features": r.features,
             "seeds": len(rep["seeds"]),
@@ -100,7 +101,35 @@ def rows(runs: list[common.Run]) -> list[dict]:
     return out
 
 
-def markdown(table: list[dict], header: str) -> str:
+def follows_section(runs: list[common.Run]) -> str:
+    """The follows-the-speech table of the runs that have the report (``gesture-jax evaluate``'s:
+    own vs another test file's speech), under a heading; "" when none has it."""
+    from gesture_jax import evaluate
+
+    followed = [r for r in runs if "follows_speech" in r.report]
+    if not followed:
+        return ""
+    table = evaluate.follows_table([r.report for r in followed], [row_label(r) for r in followed])
+    return "\n".join(
+        [
+            "## Following the speech (own vs another test file's speech)",
+            "",
+            "Mean ± std over seeds on the test files, as `gesture-jax evaluate` reports it: each "
+            "model driven by the file's own speech and by another test file's (a model that "
+            "ignored its input would score the same on both); hands r per band (in brackets the "
+            "generated amplitude as a multiple of the truth's), the hands' speed r, and beat "
+            "alignment. The reference rows are the static mean pose, the speech's loudness "
+            "envelope as a predictor of hand speed, and the synthetic corpus's plan oracle (the "
+            "motion with only the part the speech determines: the ceiling). R² and r are "
+            "within-file, files weighted equally.",
+            "",
+            table,
+            "",
+        ]
+    )
+
+
+def markdown(table: list[dict], header: str, follows: str = "") -> str:
     has_fgd = any(r.get("fgd_mean") is not None for r in table)
     heads = [
         "model / feature",
@@ -157,6 +186,7 @@ def markdown(table: list[dict], header: str) -> str:
             "",
             ours,
             "",
+            *([follows] if follows else []),
             "## The paper's Table 1 (Takeuchi data, 5 re-trainings) for comparison",
             "",
             "Kucherenko et al., IVA 2019. Numbers are only comparable on the same data, split and "
@@ -231,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     for model, kind in plan:  # the tables are rewritten after every run: partial results on disk
         runs.append(exp.run(model, kind))
         table = rows(runs)
-        text = markdown(table, f"`{command}`\n\n{exp.header()}")
+        text = markdown(table, f"`{command}`\n\n{exp.header()}", follows_section(runs))
         write_text(exp.results / "table1.md", text)
         common.write_csv(exp.results / "table1.csv", CSV_COLUMNS, table)
         plot(exp.results / "table1.png", table)

@@ -449,17 +449,18 @@ def _follow_cells(row: dict, spread: dict | None = None) -> list[str]:
     return cells
 
 
-def follows_table(reports: list[dict]) -> str:
-    """The follows-the-speech table: each report on its own and on another file's speech, then
-    the reference rows (static mean pose, loudness envelope, plan oracle) of the first report."""
+def follows_table(reports: list[dict], labels: Sequence[str] | None = None) -> str:
+    """The follows-the-speech table: each report (named by ``labels``, default its model) on its
+    own and on another file's speech, then the reference rows (static mean pose, loudness
+    envelope, plan oracle) of the first report."""
     head = "| model | speech | " + " | ".join(FOLLOW_LABELS.values()) + " |"
     lines = [head, "|---|---|" + "---|" * len(FOLLOW_LABELS)]
-    for r in reports:
+    for r, label in zip(reports, labels or [r["model"] for r in reports], strict=True):
         f = r["follows_speech"]
         for which in ("own", "swapped"):
             cells = _follow_cells(f[which]["mean"], f[which]["std"])
             lines.append(
-                f"| {r['model']} ({len(r['seeds'])} seeds) | {which} | " + " | ".join(cells) + " |"
+                f"| {label} ({len(r['seeds'])} seeds) | {which} | " + " | ".join(cells) + " |"
             )
     first = reports[0]["follows_speech"]
     for key, label in (

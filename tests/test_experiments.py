@@ -81,6 +81,11 @@ def test_table1_outputs(table1_out):
     ):
         assert row in md, row
     assert "The paper's Table 1" in md and "7.66 ± 0.2" in md  # the reference numbers
+    follows = md[md.index("## Following the speech") : md.index("## The paper's Table 1")]
+    for label in ("MFCC", "Prosodic", "Baseline (MFCC)"):
+        for speech in ("own", "swapped"):
+            assert f"| {label} (2 seeds) | {speech} | " in follows, (label, speech)
+    assert "| plan oracle | own | " in follows  # the tiny corpus is synthetic
     columns, rows = _read_csv(out / "table1.csv")
     for col in (
         "row",
