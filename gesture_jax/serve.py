@@ -40,7 +40,7 @@ import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from gesture_jax import audio, bvh, retarget, rigid
+from gesture_jax import audio, bvh, retarget, rigid, viewer
 from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.generate import Generator
 from gesture_jax.run import load_trained
@@ -56,7 +56,7 @@ MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` rea
 # 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames fill two STREAM_BUCKETs, one solve per
 # second of speech, the CPU cost of a stream's fit several times below that of 4-frame groups
 RIGID_GROUP = MAX_RIGID_GROUP = 20
-PAGE = Path(__file__).with_name("live.html")
+PAGE = Path(__file__).with_name("live.html")  # served with viewer.with_drawing
 
 # Close codes (RFC 6455 §7.4.1); 1009 (message too big) comes from websockets itself.
 UNSUPPORTED, INVALID, POLICY, TRY_AGAIN_LATER = 1003, 1007, 1008, 1013
@@ -106,11 +106,13 @@ def read_token(path: str | os.PathLike) -> str:
 
 
 def skeleton_json(clip: bvh.Clip) -> dict:
-    """A skeleton as the ``ready`` message describes it: node names, parents, offsets (cm),
-    each node's BVH channels (empty for End Sites) and which nodes are End Sites."""
+    """A skeleton as the ``ready`` message describes it: node names, parents, which nodes are on
+    the left (by name, as the viewer draws them), offsets (cm), each node's BVH channels (empty
+    for End Sites) and which nodes are End Sites."""
     return {
         "names": list(clip.joint_names),
         "parents": [int(p) for p in clip.parents],
+        "left": viewer.left_side(clip.joint_names),
         "offsets": np.asarray(clip.offsets, float).round(6).tolist(),
         "channels": [list(j.channels) for j in clip.joints],
         "end_sites": [bool(j.is_end_site) for j in clip.joints],
@@ -179,7 +181,8 @@ class GestureServer:
         if headers.get("Upgrade", "").lower() != "websocket":
             if url.path not in ("/", "/index.html"):
                 return connection.respond(http.HTTPStatus.NOT_FOUND, "not found\n")
-            response = connection.respond(http.HTTPStatus.OK, PAGE.read_text(encoding="utf-8"))
+            page = viewer.with_drawing(PAGE.read_text(encoding="utf-8"))
+            response = connection.respond(http.HTTPStatus.OK, page)
             del response.headers["Content-Type"]
             response.headers["Content-Type"] = "text/html; charset=utf-8"
             response.headers["Cache-Control"] = "no-store"

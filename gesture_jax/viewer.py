@@ -44,9 +44,24 @@ from gesture_jax.fileio import read_npy, write_text
 MAX_MISMATCH_S = 0.5  # seconds a clip and the speech may differ in duration
 AUDIO_RATE = 16000  # the page's speech is resampled down to this rate (never up)
 _TEMPLATE = Path(__file__).with_name("viewer.html")
+_DRAWING = Path(__file__).with_name("skeleton.js")  # shared with the live page (serve.py)
+_DRAWING_MARK = "/*__SKELETON_JS__*/"
 _DATA_MARK = "__VIEWER_DATA__"
 _TITLE_MARK = "__VIEWER_TITLE__"
 _LEFT = re.compile(r"left|(^|[^a-z])l([^a-z]|$)")  # LeftArm, L_UpperArm, upperarm_l, mixamorig:
+
+
+def left_side(names: Sequence[str]) -> list[bool]:
+    """Which nodes are on the skeleton's left (drawn lighter), from their names."""
+    return [bool(_LEFT.search(n.lower())) for n in names]
+
+
+def with_drawing(template: str) -> str:
+    """A page template (``viewer.html``, ``live.html``) with the shared skeleton drawing
+    (``skeleton.js``) inlined where it marks it, so the page stays one self-contained file."""
+    if _DRAWING_MARK not in template:
+        raise ValueError(f"the page template has no {_DRAWING_MARK} mark")
+    return template.replace(_DRAWING_MARK, _DRAWING.read_text(encoding="utf-8"), 1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -199,7 +214,7 @@ def _track_json(track: Track) -> dict:
         "fps": track.fps,
         "frames": track.num_frames,
         "parents": track.parents.tolist(),
-        "left": [bool(_LEFT.search(n.lower())) for n in names] or [False] * len(track.parents),
+        "left": left_side(names) or [False] * len(track.parents),
         "center": ((lo + hi) / 2).tolist(),
         "radius": extent / 2 if extent > 0 else 1.0,
         "floor": float(lo[1]),
@@ -220,7 +235,7 @@ def page(tracks: Sequence[Track], speech: tuple[np.ndarray, int] | None = None) 
     }
     text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
     title = html.escape("gesture-jax viewer: " + ", ".join(Path(t.name).name for t in tracks))
-    template = _TEMPLATE.read_text(encoding="utf-8")
+    template = with_drawing(_TEMPLATE.read_text(encoding="utf-8"))
     return template.replace(_TITLE_MARK, title).replace(_DATA_MARK, text)
 
 

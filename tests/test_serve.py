@@ -20,7 +20,18 @@ import soundfile
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
-from gesture_jax import bvh, cli, client, generate, kinematics, retarget, rigid, serve, synthetic
+from gesture_jax import (
+    bvh,
+    cli,
+    client,
+    generate,
+    kinematics,
+    retarget,
+    rigid,
+    serve,
+    synthetic,
+    viewer,
+)
 
 SR = 16000
 TOKEN = "s3cret-token-0123456789"
@@ -101,6 +112,10 @@ def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed)
     ready = got.ready
     assert ready["fps"] == 20 and ready["outputs"] == ["positions", "bvh"]
     assert ready["bvh"]["names"] == trained_proposed[1].skeleton.joint_names
+    names = ready["positions"]["names"]
+    assert ready["positions"]["left"] == viewer.left_side(names)
+    assert ready["positions"]["left"][names.index("LeftHand")]
+    assert not ready["positions"]["left"][names.index("RightHand")]
     assert got.end == {"type": "end", "utterance": 0, "frames": len(offline[0])}
     stream_latency = ready["latency_s"]["positions"]
     assert stream_latency == pytest.approx(15 / 20 + 0.01)

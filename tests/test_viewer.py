@@ -130,6 +130,24 @@ def test_names_cannot_break_out_of_the_page():
     assert "<title>gesture-jax viewer: script&gt;&lt;b&gt;x &amp; y, &lt;i&gt;z</title>" in text
 
 
+def test_both_pages_inline_the_one_skeleton_drawing():
+    drawing = (Path(viewer.__file__).parent / "skeleton.js").read_text(encoding="utf-8")
+    track = viewer.Track("a", np.zeros((2, 2, 3)), np.array([-1, 0]), 20.0)
+    live = viewer.with_drawing((Path(viewer.__file__).parent / "live.html").read_text())
+    for text in (viewer.page([track]), live):
+        assert text.count(drawing) == 1 and "__SKELETON_JS__" not in text
+        assert text.count("function drawSkeleton(") == 1 and text.count("function projector(") == 1
+    with pytest.raises(ValueError, match="SKELETON_JS"):
+        viewer.with_drawing("<script></script>")
+    assert viewer.left_side(["LeftArm", "L_UpperArm", "upperarm_l", "RightArm", "Hips"]) == [
+        True,
+        True,
+        True,
+        False,
+        False,
+    ]
+
+
 def _write_bad(files: Path, case: str) -> tuple[list[Path], Path | None, Path | None]:
     """(clips, audio, skeleton) for one kind of bad input."""
     wav, bvh_clip, npy = files / "speech.wav", files / "motion.bvh", files / "gen.npy"
