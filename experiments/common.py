@@ -396,16 +396,18 @@ class Experiment:
             synthetic.write_corpus(corpus, **kw)
         return corpus
 
-    def config(self, model: str, features: str, code_size: int | None = None):
+    def config(
+        self, model: str, features: str, code_size: int | None = None, *, row_seeds: bool = True
+    ):
         """The resolved config of one run: base → data → seeds → --config overrides → the feature
-        kind's --row-seeds → this run's settings."""
+        kind's --row-seeds (unless ``row_seeds`` is False) → this run's settings."""
         config = config_lib.get_config(model, "smoke" if self.quick else self.variant or features)
         config.data.root = str(self.data)
         config.data.layout = self.layout
         if self.seeds is not None:
             config.seeds = int(self.seeds)
         config_lib.apply_overrides(config, self.overrides)
-        if features in self.row_seeds:
+        if row_seeds and features in self.row_seeds:
             config.seeds = self.row_seeds[features]
         config.data.features = features
         if code_size is not None:
@@ -450,15 +452,7 @@ class Experiment:
 
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
-        c = self.config("proposed", "mfcc")
-        seeds = next(
-            (
-                self.config("proposed", k).seeds
-                for k in config_lib.FEATURE_KINDS
-                if k not in self.row_seeds
-            ),
-            c.seeds,
-        )
+        c = self.config("proposed", "mfcc", row_seeds=False)
         rows = ", ".join(f"{k}: {n}" for k, n in self.row_seeds.items())
         mode = (
             "quick (smoke config)"
@@ -472,7 +466,7 @@ class Experiment:
         extra = " ".join(f"--config.{k}={v}" for k, v in self.overrides.items())
         return (
             f"Mode: {mode}; data: `{self.data}` ({self.layout} layout); seeds per configuration: "
-            f"{seeds}"
+            f"{c.seeds}"
             + (f" ({rows})" if rows else "")
             + (f"; overrides: `{extra}`" if extra else "")
             + "."

@@ -152,8 +152,10 @@ def evaluate(
     report["hellinger"] = hellinger
     if fgd:
         report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
-    by_label = _test_pairs(config) if beats or follows else {}
-    test_pairs = [by_label[name] for name in test.names] if by_label else []
+    test_pairs = []
+    if beats or follows:
+        by_label = _test_pairs(config)
+        test_pairs = [by_label[name] for name in test.names]
     signals = [_pair_audio(p) for p in test_pairs]
     onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals]
     if beats:
