@@ -2,10 +2,12 @@
 # Issue 18's results at the converged_cpu setting, most valuable first: the proposed vs baseline
 # comparison (MFCC, 3 seeds), Table 1 (the other feature rows at 2 seeds, the issue's minimum: on
 # CPU the seeds run one after another, so a seed costs a third of a 3-seed row's ~2 quiet hours),
-# Fig. 4 (hand acceleration). Each step reuses finished runs and resumes unfinished ones from
-# their last checkpoint, so rerunning this continues where it stopped. Work directories go to $OUT
-# (default runs/converged_cpu, git-ignored), tables and figures to $RESULTS (default
-# experiments/results/converged_cpu). Start it in the background, on idle CPU only:
+# Fig. 4 (hand acceleration), then the linear probe of each feature set beside the trained
+# networks (experiments/feature_probe.py: nothing retrained). Each step reuses finished runs and
+# resumes unfinished ones from their last checkpoint, so rerunning this continues where it
+# stopped. Work directories go to $OUT (default runs/converged_cpu, git-ignored), tables and
+# figures to $RESULTS (default experiments/results/converged_cpu). Start it in the background, on
+# idle CPU only:
 #   nohup nice -n 19 bash experiments/converged_cpu.sh > runs/converged_cpu/driver.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,3 +23,5 @@ rows=(--features "$table1" --seeds 2 --row-seeds mfcc=3)
 "$py" experiments/table1_features.py "${common[@]}" --results "$results" "${rows[@]}"
 "$py" experiments/fig4_histograms.py "${common[@]}" --results "$results" "${rows[@]}" \
     --quantity acceleration
+"$py" experiments/feature_probe.py --results "$results" \
+    --runs "$out"/proposed-{mfcc,mfcc_pros,pros,spectro,spectro_pros}-d325-*
