@@ -32,12 +32,13 @@ import numpy as np  # noqa: E402
 from numpy.lib.stride_tricks import sliding_window_view  # noqa: E402
 
 from gesture_jax import audio, metrics, motion  # noqa: E402
+from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax import data as data_lib  # noqa: E402
 from gesture_jax.errors import DatasetError  # noqa: E402
 from gesture_jax.fileio import write_json, write_text  # noqa: E402
 from gesture_jax.workdir import Workdir  # noqa: E402
 
-PROSODY_PARTS = {"intensity + Δ": (0, 1), "pitch + Δ": (2, 3)}  # audio.prosody's columns
+PROSODY_PARTS = {"Prosodic: intensity + Δ": (0, 1), "Prosodic: pitch + Δ": (2, 3)}  # columns
 PENALTIES = 10.0 ** np.arange(-4, 3)  # ridge penalties, as multiples of the mean Gram eigenvalue
 
 
@@ -118,11 +119,21 @@ def probe_report(dataset: data_lib.Dataset, groups, columns=None) -> dict:
     ]
     score = lambda preds: metrics.speech_following(gts, preds, float(audio.FPS), groups)
     return {
+        "window_frames": int(test.width),
         "window_dims": int(features[0][0].shape[1] * test.width),
         "penalty": penalty,
         "own": score(own),
         "swapped": score(swapped),
     }
+
+
+def feature_label(data_config) -> str:
+    """The Table 1 name of a run's features, with the MFCCs kept where not all 26."""
+    label = common.FEATURE_LABELS[data_config.features]
+    kept = int(data_config.mfcc_coefficients)
+    if "mfcc" in data_config.features and kept != config_lib.MFCC_COEFFICIENTS:
+        label += f" (MFCC c0–c{kept - 1})"
+    return label
 
 
 def network_row(work: Workdir) -> dict | None:
@@ -152,23 +163,27 @@ def markdown(rows: list[dict], command: str) -> str:
         "",
         f"Made by `{command}`.",
         "",
-        "A ridge regression from the flattened 61-frame window to the joint positions, fitted on "
-        "the training files (penalty chosen on the dev files), scored on the test files with "
-        "`gesture-jax evaluate`'s follows-the-speech measures (swapped: another test file's "
-        "speech), beside the trained network (the proposed model, mean over its seeds) on the "
-        "same files. Measures are within-file and files weighted equally, as in Table 1.",
+        "A ridge regression from the flattened window (the frames SpeechE reads) to the joint "
+        "positions, fitted on the training files (penalty chosen on the dev files), scored on "
+        "the test files with `gesture-jax evaluate`'s follows-the-speech measures (swapped: "
+        "another test file's speech), beside the run's trained network (mean over its seeds) "
+        "on the same files. Measures are within-file and files weighted "
+        "equally, as in Table 1.",
         "",
-        "| features | window dims | penalty | "
+        "| features | window frames × dims | penalty | "
         + " | ".join(f"probe {h}" for h in heads)
         + " | "
+        + " | network | "
         + " | ".join(f"network {h}" for h in heads)
         + " |",
-        "|---|---|---|" + "---|" * (2 * len(heads)),
+        "|---|---|---|" + "---|" * (2 * len(heads) + 1),
     ]
     for row in rows:
         lines.append(
-            f"| {row['label']} | {row['probe']['window_dims']} | {row['probe']['penalty']:g} | "
-            + " | ".join(cells(row["probe"]) + cells(row["network"]))
+            f"| {row['label']} | {row['probe']['window_frames']} × "
+            f"{row['probe']['window_dims'] // row['probe']['window_frames']} | "
+            f"{row['probe']['penalty']:g} | "
+            + " | ".join(cells(row["probe"]) + [row["model"] or "–"] + cells(row["network"]))
             + " |"
         )
     return "\n".join(lines) + "\n"
@@ -189,13 +204,14 @@ def main(argv=None) -> int:
             raise DatasetError(path, "the probe needs dev files and at least two test files")
         groups = metrics.joint_groups(dataset.skeleton.joint_names)
         kind = config.data.features
-        parts = {kind: None} | (PROSODY_PARTS if kind == "pros" else {})
+        parts = {feature_label(config.data): None} | (PROSODY_PARTS if kind == "pros" else {})
         for label, columns in parts.items():
             print(f"[probe] {label}", file=sys.stderr, flush=True)
             rows.append(
                 {
                     "label": label,
                     "run": str(path),
+                    "model": config.model if columns is None else None,
                     "probe": probe_report(dataset, groups, columns),
                     "network": network_row(work) if columns is None else None,
                 }

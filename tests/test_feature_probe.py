@@ -79,18 +79,25 @@ def test_probe_of_a_synthetic_corpus_follows_its_speech(probe, tiny_corpus, tmp_
     results = tmp_path / "results"
     assert probe.main(["--runs", str(work.root), "--results", str(results)]) == 0
     rows = json.loads((results / "feature_probe.json").read_text())["rows"]
-    assert [r["label"] for r in rows] == ["pros", *probe.PROSODY_PARTS]
+    assert [r["label"] for r in rows] == ["Prosodic", *probe.PROSODY_PARTS]
     dataset = data_lib.load_dataset(work.load_config().data, work.cache)
     train, test = dataset.splits["train"], dataset.splits["test"]
     mean_pose = motion.positions_from_features(train.motion).mean(axis=0)
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
     static = metrics.evaluate_static(gts, mean_pose)["ape"]
     full = rows[0]["probe"]
-    assert full["window_dims"] == 4 * test.width
+    assert (full["window_frames"], full["window_dims"]) == (test.width, 4 * test.width)
     assert full["own"]["ape"] < static
     assert full["own"]["r2_upper_body"] > full["swapped"]["r2_upper_body"] + 0.1
     assert rows[0]["network"] is None  # the run was never evaluated
-    assert "| pros | " in (results / "feature_probe.md").read_text()
+    assert f"| Prosodic | {test.width} × 4 | " in (results / "feature_probe.md").read_text()
+
+
+def test_feature_labels_name_the_mfccs_kept(probe):
+    config = smoke_config(Path("unused"), **{"data.features": "mfcc_pros"})
+    assert probe.feature_label(config.data) == "MFCC + Pros."
+    config.data.mfcc_coefficients = 4
+    assert probe.feature_label(config.data) == "MFCC + Pros. (MFCC c0–c3)"
 
 
 def test_network_columns_come_from_the_runs_evaluation(probe, tmp_path):
