@@ -1,11 +1,11 @@
 """How much of the motion each speech feature set predicts linearly: a ridge probe on the same
 61-frame windows SpeechE reads, beside the trained networks' results.
 
-    python experiments/feature_probe.py \
-        --runs runs/converged_cpu/proposed-{mfcc,mfcc_pros,pros,spectro,spectro_pros}-d325-* \
+    python experiments/feature_probe.py --index experiments/results/converged_cpu/table1_runs.json \
         --results experiments/results/converged_cpu
 
-RUNS are work directories of trained runs (their config, feature cache and ``eval/metrics.json``);
+The runs are the proposed-model work directories that INDEX (an experiment's ``*_runs.json``)
+lists, or those given as ``--runs``: their config, feature cache and ``eval/metrics.json``;
 nothing is retrained. For each run's feature set, and for the prosodic run's intensity and pitch
 columns alone, a ridge regression from the flattened window (every column standardised on the
 training files) to the joint positions is fitted on the training files, its penalty chosen on the
@@ -22,6 +22,7 @@ say which of the two prosodic signals carries it.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -34,7 +35,7 @@ from numpy.lib.stride_tricks import sliding_window_view  # noqa: E402
 from gesture_jax import audio, metrics, motion  # noqa: E402
 from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax import data as data_lib  # noqa: E402
-from gesture_jax.errors import DatasetError  # noqa: E402
+from gesture_jax.errors import DatasetError, UsageError  # noqa: E402
 from gesture_jax.fileio import write_json, write_text  # noqa: E402
 from gesture_jax.workdir import Workdir  # noqa: E402
 
@@ -127,6 +128,18 @@ def probe_report(dataset: data_lib.Dataset, groups, columns=None) -> dict:
     }
 
 
+def indexed_runs(index: Path) -> list[str]:
+    """The proposed-model work directories an experiment's ``*_runs.json`` lists."""
+    try:
+        entries = json.loads(index.read_text())
+        paths = [e["workdir"] for e in entries if e["model"] == "proposed"]
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise UsageError(index, f"not an experiment's runs index ({err!r})") from None
+    if not paths:
+        raise UsageError(index, "not an experiment's runs index with a proposed run")
+    return paths
+
+
 def feature_label(data_config) -> str:
     """The Table 1 name of a run's features, with the MFCCs kept where not all 26."""
     label = common.FEATURE_LABELS[data_config.features]
@@ -191,11 +204,14 @@ def markdown(rows: list[dict], command: str) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--runs", nargs="+", required=True, help="trained work directories")
+    runs = p.add_mutually_exclusive_group(required=True)
+    runs.add_argument("--runs", nargs="+", help="trained work directories")
+    runs.add_argument("--index", help="an experiment's *_runs.json: its proposed runs")
     p.add_argument("--results", required=True, help="where feature_probe.md/json go")
     args = p.parse_args(argv)
+    paths = args.runs or indexed_runs(Path(args.index))
     rows = []
-    for path in args.runs:
+    for path in paths:
         work = Workdir(path)
         config = work.load_config()
         dataset = data_lib.load_dataset(config.data, work.cache)
@@ -217,7 +233,8 @@ def main(argv=None) -> int:
                 }
             )
     results = Path(args.results)
-    command = "python experiments/feature_probe.py --runs " + " ".join(args.runs)
+    runs_flag = f"--index {args.index}" if args.index else "--runs " + " ".join(args.runs)
+    command = f"python experiments/feature_probe.py {runs_flag} --results {args.results}"
     write_json(results / "feature_probe.json", {"command": command, "rows": rows})
     write_text(results / "feature_probe.md", markdown(rows, command))
     print(markdown(rows, command))

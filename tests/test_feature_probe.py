@@ -108,6 +108,16 @@ def test_network_columns_come_from_the_runs_evaluation(probe, tmp_path):
     assert probe.network_row(work) == {"own": {"ape": 1.0}, "swapped": {"ape": 2.0}}
 
 
+def test_an_index_names_its_proposed_runs(probe, tmp_path):
+    index = tmp_path / "table1_runs.json"
+    runs = [{"workdir": "a", "model": "proposed"}, {"workdir": "b", "model": "baseline"}]
+    index.write_text(json.dumps(runs))
+    assert probe.indexed_runs(index) == ["a"]
+    index.write_text("{}")
+    with pytest.raises(probe.UsageError, match="not an experiment's runs index"):
+        probe.indexed_runs(index)
+
+
 def test_a_folder_without_a_run_is_a_one_line_error(probe, tmp_path, capsys):
     missing = tmp_path / "none"
     argv = ["--runs", str(missing), "--results", str(tmp_path / "out")]
