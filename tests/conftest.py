@@ -12,6 +12,21 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 REAL_DATA = REPO.parent / "shared" / "data" / "real"
+EXPERIMENTS = REPO / "experiments"
+
+
+def load_experiment(name: str):
+    """The module of ``experiments/<name>.py``, imported as its script would be (the experiments
+    folder on ``sys.path`` for the helpers the scripts import, such as ``common``)."""
+    import importlib.util
+    import sys
+
+    if str(EXPERIMENTS) not in sys.path:
+        sys.path.insert(0, str(EXPERIMENTS))
+    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", EXPERIMENTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 # JAX's persistent compilation cache for the tests: the folder named by this variable, else a

@@ -2,24 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_experiment
 
 from gesture_jax import synthetic
-
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "corpus_stats.py"
 
 
 @pytest.fixture(scope="module")
 def cs():
-    spec = importlib.util.spec_from_file_location("_corpus_stats", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("corpus_stats")
 
 
 def test_hand_speed_is_cm_per_second(cs):

@@ -7,14 +7,13 @@ baseline and trains only code 16.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_experiment
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
 TINY = [
     "--quick",
     "--no-progress",
@@ -29,17 +28,10 @@ TINY = [
 ]
 
 
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def scripts():
     loaded = {
-        name: _load(name)
+        name: load_experiment(name)
         for name in ("table1_features", "fig3_code_size", "fig4_histograms", "seed_variance")
     }
     loaded["common"] = sys.modules["common"]  # the helper module the scripts themselves import

@@ -2,27 +2,21 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import smoke_config
+from conftest import load_experiment, smoke_config
 
 from gesture_jax import data as data_lib
 from gesture_jax import metrics, motion
 from gesture_jax.workdir import Workdir
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "feature_probe.py"
-
 
 @pytest.fixture(scope="module")
 def probe():
-    spec = importlib.util.spec_from_file_location("_feature_probe", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("feature_probe")
 
 
 def test_file_windows_are_the_training_windows_flattened(probe):

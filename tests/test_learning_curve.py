@@ -4,14 +4,12 @@ on a quick run (smoke config, tiny corpus, one seed)."""
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
+from conftest import load_experiment
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "learning_curve.py"
 TINY = [
     "--quick",
     "--no-progress",
@@ -29,11 +27,7 @@ TINY = [
 
 @pytest.fixture(scope="module")
 def lc():
-    sys.path.insert(0, str(SCRIPT.parent))
-    spec = importlib.util.spec_from_file_location("_learning_curve", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_experiment("learning_curve")
 
 
 def test_nested_splits_share_dev_and_test(lc, tiny_corpus, tmp_path):
