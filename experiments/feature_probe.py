@@ -185,7 +185,6 @@ def markdown(rows: list[dict], command: str) -> str:
         "",
         "| features | window frames × dims | penalty | "
         + " | ".join(f"probe {h}" for h in heads)
-        + " | "
         + " | network | "
         + " | ".join(f"network {h}" for h in heads)
         + " |",

@@ -84,7 +84,9 @@ def test_probe_of_a_synthetic_corpus_follows_its_speech(probe, tiny_corpus, tmp_
     assert full["own"]["ape"] < static
     assert full["own"]["r2_upper_body"] > full["swapped"]["r2_upper_body"] + 0.1
     assert rows[0]["network"] is None  # the run was never evaluated
-    assert f"| Prosodic | {test.width} × 4 | " in (results / "feature_probe.md").read_text()
+    table = [line for line in (results / "feature_probe.md").read_text().splitlines() if "|" in line]
+    assert table[0].count("|") == table[1].count("|") == table[2].count("|")  # head, rule, row
+    assert table[2].startswith(f"| Prosodic | {test.width} × 4 | ")
 
 
 def test_feature_labels_name_the_mfccs_kept(probe):
