@@ -84,7 +84,8 @@ def test_probe_of_a_synthetic_corpus_follows_its_speech(probe, tiny_corpus, tmp_
     assert full["own"]["ape"] < static
     assert full["own"]["r2_upper_body"] > full["swapped"]["r2_upper_body"] + 0.1
     assert rows[0]["network"] is None  # the run was never evaluated
-    table = [line for line in (results / "feature_probe.md").read_text().splitlines() if "|" in line]
+    lines = (results / "feature_probe.md").read_text().splitlines()
+    table = [line for line in lines if "|" in line]
     assert table[0].count("|") == table[1].count("|") == table[2].count("|")  # head, rule, row
     assert table[2].startswith(f"| Prosodic | {test.width} × 4 | ")
 
