@@ -1,5 +1,5 @@
-"""How much of the motion each speech feature set predicts linearly: a ridge probe on the same
-61-frame windows SpeechE reads, beside the trained networks' results.
+"""How much of the motion each speech feature set predicts linearly: a ridge probe on the windows
+SpeechE reads (61 frames in the paper's setting), beside the trained networks' results.
 
     python experiments/feature_probe.py --index experiments/results/converged_cpu/table1_runs.json \
         --results experiments/results/converged_cpu
