@@ -142,11 +142,11 @@ def indexed_runs(index: Path) -> list[str]:
 
 def feature_label(data_config) -> str:
     """The Table 1 name of a run's features, with the MFCCs kept where not all 26."""
-    label = common.FEATURE_LABELS[data_config.features]
+    kind, label = data_config.features, common.FEATURE_LABELS[data_config.features]
     kept = int(data_config.mfcc_coefficients)
-    if "mfcc" in data_config.features and kept != config_lib.MFCC_COEFFICIENTS:
-        label += f" (MFCC c0–c{kept - 1})"
-    return label
+    if "mfcc" not in kind or kept == config_lib.MFCC_COEFFICIENTS:
+        return label
+    return f"MFCC c0–c{kept - 1}" if kind == "mfcc" else f"{label} (MFCC c0–c{kept - 1})"
 
 
 def network_row(work: Workdir) -> dict | None:

@@ -95,6 +95,8 @@ def test_feature_labels_name_the_mfccs_kept(probe):
     assert probe.feature_label(config.data) == "MFCC + Pros."
     config.data.mfcc_coefficients = 4
     assert probe.feature_label(config.data) == "MFCC + Pros. (MFCC c0–c3)"
+    config.data.features = "mfcc"
+    assert probe.feature_label(config.data) == "MFCC c0–c3"
 
 
 def test_network_columns_come_from_the_runs_evaluation(probe, tmp_path):
