@@ -180,8 +180,7 @@ def markdown(rows: list[dict], command: str) -> str:
         "positions, fitted on the training files (penalty chosen on the dev files), scored on "
         "the test files with `gesture-jax evaluate`'s follows-the-speech measures (swapped: "
         "another test file's speech), beside the run's trained network (mean over its seeds) "
-        "on the same files. Measures are within-file and files weighted "
-        "equally, as in Table 1.",
+        "on the same files. Measures are within-file and files weighted equally, as in Table 1.",
         "",
         "| features | window frames × dims | penalty | "
         + " | ".join(f"probe {h}" for h in heads)
