@@ -39,3 +39,6 @@ rows=(--features "$table1" --seeds 2 --row-seeds mfcc=3)
     --config.speech.loss_space=motion
 "$py" experiments/feature_probe.py --index "$results/follow_network/table1_runs.json" \
     --results "$results/follow_network"
+# The motion-space loss alone at the paper's windows (the run above did not train). Proposed.
+"$py" experiments/table1_features.py "${common[@]}" --results "$results/follow_loss" \
+    --features mfcc --seeds 2 --no-baseline --config.speech.loss_space=motion
