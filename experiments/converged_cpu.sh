@@ -4,11 +4,11 @@
 # CPU the seeds run one after another, so a seed costs a third of a 3-seed row's ~2 quiet hours),
 # Fig. 4 (hand acceleration), the linear probe of each feature set beside the trained networks
 # (experiments/feature_probe.py: nothing retrained), then the follow variant's changes at this
-# setting and the two network changes alone, with their probes. Each step reuses finished runs and
-# resumes unfinished ones from their last checkpoint, so rerunning this continues where it
-# stopped. Work directories go to $OUT (default runs/converged_cpu, git-ignored), tables and
-# figures to $RESULTS (default experiments/results/converged_cpu). Start it in the background, on
-# idle CPU only:
+# setting with their probe, and parts of them alone (the paper's windows: the probe of Table 1's
+# MFCC run is theirs). Each step reuses finished runs and resumes unfinished ones from their last
+# checkpoint, so rerunning this continues where it stopped. Work directories go to $OUT (default
+# runs/converged_cpu, git-ignored), tables and figures to $RESULTS (default
+# experiments/results/converged_cpu). Start it in the background, on idle CPU only:
 #   nohup nice -n 19 bash experiments/converged_cpu.sh > runs/converged_cpu/driver.log 2>&1 &
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,8 +37,6 @@ rows=(--features "$table1" --seeds 2 --row-seeds mfcc=3)
 "$py" experiments/table1_features.py "${common[@]}" --results "$results/follow_network" \
     --features mfcc --seeds 2 --no-baseline --config.speech.centre_taps=4 \
     --config.speech.loss_space=motion
-"$py" experiments/feature_probe.py --index "$results/follow_network/table1_runs.json" \
-    --results "$results/follow_network"
 # The motion-space loss alone at the paper's windows (the run above did not train). Proposed.
 "$py" experiments/table1_features.py "${common[@]}" --results "$results/follow_loss" \
     --features mfcc --seeds 2 --no-baseline --config.speech.loss_space=motion

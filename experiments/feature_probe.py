@@ -233,9 +233,10 @@ def main(argv=None) -> int:
     results = Path(args.results)
     runs_flag = f"--index {args.index}" if args.index else "--runs " + " ".join(args.runs)
     command = f"python experiments/feature_probe.py {runs_flag} --results {args.results}"
+    text = markdown(rows, command)
     write_json(results / "feature_probe.json", {"command": command, "rows": rows})
-    write_text(results / "feature_probe.md", markdown(rows, command))
-    print(markdown(rows, command))
+    write_text(results / "feature_probe.md", text)
+    print(text)
     return 0
 
 
