@@ -31,8 +31,10 @@ import itertools
 import json
 import logging
 import os
+import signal
 import socket
 import struct
+import sys
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
@@ -57,6 +59,7 @@ MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` rea
 # second of speech, the CPU cost of a stream's fit several times below that of 4-frame groups
 RIGID_GROUP = MAX_RIGID_GROUP = 20
 PAGE = Path(__file__).with_name("live.html")  # served with viewer.with_drawing
+HEALTH_PATH = "/healthz"
 
 # Close codes (RFC 6455 §7.4.1); 1009 (message too big) comes from websockets itself.
 UNSUPPORTED, INVALID, POLICY, TRY_AGAIN_LATER = 1003, 1007, 1008, 1013
@@ -172,9 +175,15 @@ class GestureServer:
         return host.rsplit(":", 1)[0].lower() in LOOPBACK_NAMES
 
     def process_request(self, connection: ServerConnection, request):
-        """The page at ``/``; refuse a WebSocket handshake with a wrong token, Host or Origin."""
+        """``GET /healthz`` (for load balancers and orchestrators: "ok", no token needed, nothing
+        about the run), the page at ``/``; refuse a WebSocket handshake with a wrong token, Host or
+        Origin."""
         url = urlsplit(request.path)
         headers = request.headers
+        if url.path == HEALTH_PATH and headers.get("Upgrade", "").lower() != "websocket":
+            response = connection.respond(http.HTTPStatus.OK, "ok\n")  # says nothing about the run
+            response.headers["Cache-Control"] = "no-store"
+            return response
         host = headers.get("Host", "")
         if not self._allowed_host(host):  # DNS rebinding: a foreign name resolving to us
             return connection.respond(http.HTTPStatus.FORBIDDEN, f"host {host!r} not allowed\n")
@@ -421,17 +430,39 @@ def check_host(host: str, token_file) -> None:
 
 
 async def run_server(server: GestureServer, host: str, port: int, ready=None) -> None:
-    """Serve until cancelled; ``ready(server)`` is called once it listens."""
-    async with await server.serve(host, port) as ws_server:
-        if ready is not None:
-            ready(server)
-        await ws_server.serve_forever()
+    """Serve until cancelled or until SIGTERM / SIGINT: then every connection is closed with
+    1001 (going away) and this returns. ``ready(server)`` is called once it listens."""
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    signals = (signal.SIGTERM, signal.SIGINT)
+    for sig in signals:
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        async with await server.serve(host, port) as ws_server:
+            if ready is not None:
+                ready(server)
+            await stop.wait()
+            ws_server.close()  # close_connections: 1001 to every client, then wait for them
+            await ws_server.wait_closed()
+    finally:
+        for sig in signals:
+            loop.remove_signal_handler(sig)
 
 
 def serve_until_interrupted(server: GestureServer, host: str, port: int) -> None:
-    """``gesture-jax serve``: log to stderr, serve until Ctrl-C."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    """``gesture-jax serve``: log to stderr, serve until SIGTERM or Ctrl-C (then exit 0).
+
+    The log lines (one per refused handshake, one per closed connection with its code) go to a
+    handler of the ``gesture_jax.serve`` logger itself: the root logger's configuration (which
+    a dependency may have set to WARNING before this runs) does not decide whether they appear.
+    """
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
     logging.getLogger("gesture_jax.serve.websockets").setLevel(logging.WARNING)
+    previous = log.level, log.propagate
+    log.addHandler(handler)
+    log.setLevel(logging.INFO)
+    log.propagate = False
 
     def ready(s: GestureServer) -> None:
         shown = f"[{host}]" if ":" in host else host
@@ -439,9 +470,12 @@ def serve_until_interrupted(server: GestureServer, host: str, port: int) -> None
 
     try:
         asyncio.run(run_server(server, host, port, ready))
-    except KeyboardInterrupt:
         print("stopped", flush=True)
     except OSError as exc:
         if exc.errno is None:
             raise
         raise ConfigError("--port", f"cannot listen on {host}:{port} ({exc.strerror})") from None
+    finally:
+        log.removeHandler(handler)
+        log.setLevel(previous[0])
+        log.propagate = previous[1]

@@ -11,8 +11,14 @@ import asyncio
 import contextlib
 import json
 import logging
+import os
+import signal
 import socket
+import subprocess
+import sys
 import threading
+import urllib.error
+import urllib.request
 
 import numpy as np
 import pytest
@@ -377,3 +383,57 @@ def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
     assert got.positions is None and got.ready["bvh"]["names"] == target.joint_names
     assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
     np.testing.assert_allclose(got.values, expected.values, rtol=0, atol=DEG_ATOL)
+
+
+def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_path):
+    """``gesture-jax serve`` as a process: ``/healthz`` without the token (nothing about the run),
+    the refusal and close lines on its stderr whatever the root logger's configuration, and
+    SIGTERM closes every connection with 1001, then exits 0."""
+    token_file = tmp_path / "token"
+    token_file.write_text(TOKEN)
+    cmd = [sys.executable, "-m", "gesture_jax.cli", "serve", "--workdir", str(trained_proposed[0])]
+    cmd += ["--port", "0", "--token-file", str(token_file)]
+    # what a dependency does at import: the root logger at WARNING before serve configures logging
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    boot = "import logging, runpy, sys; logging.basicConfig(level=logging.WARNING); "
+    boot += "sys.argv = ['gesture-jax'] + sys.argv[1:]; runpy.run_module('gesture_jax.cli', "
+    boot += "run_name='__main__')"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", boot, *cmd[3:]],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("serving on http://127.0.0.1:"), line + proc.stderr.read()
+        port = int(line.split("127.0.0.1:")[1].split("/")[0])
+        url = f"ws://127.0.0.1:{port}"
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=30) as r:
+            assert (r.status, r.read()) == (200, b"ok\n")
+        with pytest.raises(urllib.error.HTTPError) as exc:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz/x", timeout=30)
+        assert exc.value.code == 404
+
+        async def go():
+            with pytest.raises(InvalidStatus):
+                await connect(url)  # no token: refused in the handshake
+            got = await client.stream(url, speech[:SR], SR, token=TOKEN)
+            ws = await connect(url, additional_headers={"Authorization": f"Bearer {TOKEN}"})
+            await ws.send(HELLO)
+            assert json.loads(await ws.recv())["type"] == "ready"
+            proc.send_signal(signal.SIGTERM)
+            return got, await _close_of(ws)
+
+        got, (code, _) = asyncio.run(go())
+        assert len(got.positions) == 20 and code == 1001
+        assert proc.wait(60) == 0
+        err = proc.stderr.read().splitlines()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert sum("refused a handshake without the token" in m for m in err) == 1, err
+    closed = [m.split(" closed: ")[1].split()[0] for m in err if " closed: " in m]
+    assert closed == ["1000", "1001"], err
