@@ -26,7 +26,9 @@ is in the authors' features too.
 
 from __future__ import annotations
 
+import dataclasses
 import decimal
+import math
 import os
 import warnings
 from pathlib import Path
@@ -350,6 +352,60 @@ def prosody(signal, sr: int) -> np.ndarray:
     return to_frame_rate(stacked, 10).astype(np.float32)
 
 
+# Level-relative MFCC c0 (``data.level_relative``; docs/following-the-speech.md): c0 is the frame's
+# absolute log energy, so a quieter recording of the same speech shifts it by 2 ln(gain) and
+# nothing else (c1 … are differences of log band energies: gain-free). Relative to a causal
+# running level, c0 is the same at every gain, offline and streamed.
+LEVEL_TIME_CONSTANT_S = 2.0  # the running level's memory: a 1 s pause lowers it by 0.5 nats
+LEVEL_FLOOR = 12.0  # nats (52 dB) below the level: quieter frames read as silence (-LEVEL_FLOOR)
+_SILENCE_LOG_ENERGY = math.log(np.finfo(float).eps)  # c0 of digital silence (psf's eps floor)
+# the level never goes below this, so digital silence always reads -LEVEL_FLOOR (1 nat of margin
+# for the float32 rounding of the silent c0); only a signal whose speech has less energy than
+# e^(ln eps + 13) ≈ 1e-10 int16-scale units per frame reaches it
+_LEVEL_MIN = _SILENCE_LOG_ENERGY + LEVEL_FLOOR + 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelState:
+    """The running level's state after some frames: the exponentially weighted sums of frame
+    energies (``weighted``) and of weights (``weights``); the start of a signal is all zeros."""
+
+    weighted: float = 0.0
+    weights: float = 0.0
+
+
+def running_level(log_energy, state: LevelState = LevelState()) -> tuple[np.ndarray, LevelState]:
+    """(T,) causal level (nats) of per-frame log energies, and the state after them.
+
+    ``level[t] = ln(Σ_s≤t a^(t-s) e^(log_energy[s]) / Σ_s≤t a^(t-s))``, ``a = exp(-1 / (20 fps ·
+    LEVEL_TIME_CONSTANT_S))``: the log of a (bias-corrected) exponential mean of energies, so loud
+    frames dominate and pauses lower it slowly. Adding ``c`` to every log energy adds ``c`` to
+    the level (a gain is a shift of the log energies). One plain float64 recursion frame by
+    frame: continuing from ``state`` gives bit for bit the levels of the whole sequence, whatever
+    the chunking (streaming relies on it).
+    """
+    a = math.exp(-1.0 / (FPS * LEVEL_TIME_CONSTANT_S))
+    weighted, weights = state.weighted, state.weights
+    out = np.empty(len(log_energy))
+    for t, e in enumerate(np.asarray(log_energy, dtype=np.float64).tolist()):
+        weighted = a * weighted + (1.0 - a) * math.exp(e)
+        weights = a * weights + (1.0 - a)
+        out[t] = math.log(weighted / weights)
+    return out, LevelState(weighted, weights)
+
+
+def relative_c0(
+    frames: np.ndarray, state: LevelState = LevelState()
+) -> tuple[np.ndarray, LevelState]:
+    """MFCC frames (T, K) float32 with c0 replaced by ``max(c0 − level, −LEVEL_FLOOR)`` against
+    :func:`running_level` (floored at a level digital silence never reaches); the state after."""
+    level, state = running_level(frames[:, 0], state)
+    out = np.array(frames, dtype=np.float32, copy=True)
+    relative = frames[:, 0].astype(np.float64) - np.maximum(level, _LEVEL_MIN)
+    out[:, 0] = np.maximum(relative, -LEVEL_FLOOR)
+    return out, state
+
+
 def _components(kind: str) -> list[str]:
     if kind not in FEATURE_DIMS:
         raise ValueError(f"unknown feature kind {kind!r}; valid kinds: {', '.join(FEATURE_DIMS)}")
@@ -362,18 +418,30 @@ def feature_dim(kind: str, mfcc_coefficients: int = MFCC_COEFFICIENTS) -> int:
     return FEATURE_DIMS[kind] - ("mfcc" in parts) * (MFCC_COEFFICIENTS - mfcc_coefficients)
 
 
+def check_level_relative(kind: str, level_relative: bool) -> None:
+    """Refuse level-relative features for a kind with other components than MFCCs (the
+    spectrogram and Praat's intensity would still carry the absolute level)."""
+    if level_relative and kind != "mfcc":
+        raise ValueError(f"level-relative features are MFCCs only, not feature kind {kind!r}")
+
+
 def features(
     signal,
     sr: int,
     kind: str,
     faithful_mfcc: bool = True,
     mfcc_coefficients: int = MFCC_COEFFICIENTS,
+    level_relative: bool = False,
 ) -> np.ndarray:
     """(T, feature_dim(kind, mfcc_coefficients)) float32: the kind's components concatenated in
     the order mfcc, spectro, pros after cutting to their common length (all give
-    ``n_frames(n, sr)``)."""
+    ``n_frames(n, sr)``). ``level_relative`` (kind "mfcc" only): c0 relative to the causal
+    running level (:func:`relative_c0`), the same at any gain."""
     parts = _components(kind)
+    check_level_relative(kind, level_relative)
     x, sr = check_signal(signal, sr)
+    if level_relative:
+        return relative_c0(mfcc(x, sr, faithful=faithful_mfcc, coefficients=mfcc_coefficients))[0]
     compute = {
         "mfcc": lambda: mfcc(x, sr, faithful=faithful_mfcc, coefficients=mfcc_coefficients),
         "spectro": lambda: spectrogram(x, sr),
@@ -385,15 +453,20 @@ def features(
 
 
 def silence(
-    kind: str, sr: int, faithful_mfcc: bool = True, mfcc_coefficients: int = MFCC_COEFFICIENTS
+    kind: str,
+    sr: int,
+    faithful_mfcc: bool = True,
+    mfcc_coefficients: int = MFCC_COEFFICIENTS,
+    level_relative: bool = False,
 ) -> np.ndarray:
     """(feature_dim(kind, mfcc_coefficients),) float32 feature vector of digital silence (pads
     context windows).
 
-    Computed from one second of zeros: MFCC [ln(eps), 0, ...], spectrogram ln(1e-10), prosody 0.
+    Computed from one second of zeros: MFCC [ln(eps), 0, ...] (level-relative: [-LEVEL_FLOOR,
+    0, ...]), spectrogram ln(1e-10), prosody 0.
     """
     zeros = np.zeros(int(sr), np.float32)
-    return features(zeros, sr, kind, faithful_mfcc, mfcc_coefficients)[0]
+    return features(zeros, sr, kind, faithful_mfcc, mfcc_coefficients, level_relative)[0]
 
 
 def add_white_noise(

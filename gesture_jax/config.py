@@ -70,6 +70,7 @@ ADDED_FIELDS = {
     "speech.loss_space": "code",
     "data.future_context": -1,
     "data.mfcc_coefficients": MFCC_COEFFICIENTS,
+    "data.level_relative": False,
 }
 
 
@@ -102,6 +103,9 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     c.data.features = "mfcc"  # speech features (paper Table 1 rows)
     c.data.faithful_mfcc = True  # reproduce the authors' python_speech_features quirks
     c.data.mfcc_coefficients = MFCC_COEFFICIENTS  # MFCCs kept, c0 … c(K-1); paper: 26
+    # MFCC c0 relative to a causal running level (audio.relative_c0): the same features at any
+    # gain, offline and streamed; MFCC features only. Paper: absolute c0 (False)
+    c.data.level_relative = False
     c.data.augment_noise = False  # code: train audio duplicated with white noise (vol 0.01)
     c.data.context = 30  # paper: 30 past + current + 30 future frames = 61
     # future frames per window (latency: future_context / 20 s); -1 = data.context (the paper)
@@ -222,6 +226,8 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             # voices do not share (on the ZEGGS speech several flip their relation to loudness);
             # of 2 / 4 / 8 / 13 / 26 kept, 4 follows the held-out synthetic speech best
             c.data.mfcc_coefficients = 4
+            # a recording at any level gives the same gestures (docs/following-the-speech.md)
+            c.data.level_relative = True
     return c
 
 
@@ -467,6 +473,11 @@ def validate(config: ml_collections.ConfigDict) -> None:
         1 <= config.data.mfcc_coefficients <= MFCC_COEFFICIENTS,
         "data.mfcc_coefficients",
         f"must be between 1 and {MFCC_COEFFICIENTS}",
+    )
+    need(
+        not config.data.level_relative or config.data.features == "mfcc",
+        "data.level_relative",
+        f"needs data.features 'mfcc' (got {config.data.features!r})",
     )
     need(config.speech.hidden >= 1, "speech.hidden", "must be at least 1")
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")

@@ -239,6 +239,8 @@ def _feature_settings(data_config) -> dict:
     # left out at the default, so that caches made before the field existed stay valid
     if (coefficients := int(data_config.mfcc_coefficients)) != audio.MFCC_COEFFICIENTS:
         settings["mfcc_coefficients"] = coefficients
+    if data_config.level_relative:
+        settings["level_relative"] = True
     return settings
 
 
@@ -262,7 +264,11 @@ def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[s
     if noise_seed is not None:
         signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
     kind = settings["features"]
-    mfcc = (settings["faithful_mfcc"], settings.get("mfcc_coefficients", audio.MFCC_COEFFICIENTS))
+    mfcc = (
+        settings["faithful_mfcc"],
+        settings.get("mfcc_coefficients", audio.MFCC_COEFFICIENTS),
+        settings.get("level_relative", False),
+    )
     speech = audio.features(signal, sr, kind, *mfcc)
     silence = audio.silence(kind, sr, *mfcc)
     clip = bvh.read(pair.motion)

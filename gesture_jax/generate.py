@@ -134,6 +134,7 @@ class Generator:
         self.kind = run.config.data.features
         self.faithful_mfcc = bool(run.config.data.faithful_mfcc)
         self.mfcc_coefficients = int(run.config.data.mfcc_coefficients)
+        self.level_relative = bool(run.config.data.level_relative)
 
     @property
     def fps(self) -> float:
@@ -141,12 +142,13 @@ class Generator:
 
     def features(self, signal: np.ndarray, sr: int) -> tuple[np.ndarray, np.ndarray]:
         """Speech features and the silence vector of this run's kind at this sample rate."""
-        args = (self.faithful_mfcc, self.mfcc_coefficients)
+        args = (self.faithful_mfcc, self.mfcc_coefficients, self.level_relative)
         return audio.features(signal, sr, self.kind, *args), self.silence(sr)
 
     def silence(self, sr: int) -> np.ndarray:
         """The feature vector of digital silence at ``sr`` (pads context windows)."""
-        return audio.silence(self.kind, sr, self.faithful_mfcc, self.mfcc_coefficients)
+        args = (self.faithful_mfcc, self.mfcc_coefficients, self.level_relative)
+        return audio.silence(self.kind, sr, *args)
 
     def __call__(self, signal: np.ndarray, sr: int) -> np.ndarray:
         """Mono speech (any rate) → (T, J, 3) float32 positions at 20 fps, T = one per 50 ms

@@ -122,7 +122,8 @@ class IncrementalFeatures:
     """Speech features of a growing signal: ``push`` returns the frames that became final.
 
     Concatenated ``push`` outputs and ``flush`` equal ``audio.features(whole_signal, sr, kind)``
-    (exactly for MFCC and spectrogram components, see the module notes for prosody).
+    (exactly for MFCC and spectrogram components, see the module notes for prosody; with
+    ``level_relative`` the running level is carried from push to push, so also exactly).
     ``flush`` ends the stream and resets the object for the next one.
     """
 
@@ -133,12 +134,15 @@ class IncrementalFeatures:
         faithful_mfcc: bool = True,
         prosody_margin_s: float = 0.25,
         mfcc_coefficients: int = audio.MFCC_COEFFICIENTS,
+        level_relative: bool = False,
     ):
         _, self.sr = audio.check_signal(np.zeros(1, np.float32), sr, name="sample rate")
         if kind not in audio.FEATURE_DIMS:
             raise ValueError(
                 f"unknown feature kind {kind!r}; valid kinds: {', '.join(audio.FEATURE_DIMS)}"
             )
+        audio.check_level_relative(kind, level_relative)
+        self.level_relative = level_relative
         if not prosody_margin_s >= 0:
             raise ValueError(f"prosody_margin_s must be >= 0, got {prosody_margin_s}")
         self.kind, self.dim = kind, audio.feature_dim(kind, mfcc_coefficients)
@@ -154,6 +158,7 @@ class IncrementalFeatures:
         self._base = 0  # absolute index of self._buffer[0]
         self.num_samples = 0  # samples pushed so far
         self.num_frames = 0  # feature frames returned so far
+        self._level = audio.LevelState()  # the running level after the frames returned
 
     @property
     def lookahead_s(self) -> float:
@@ -192,7 +197,10 @@ class IncrementalFeatures:
         keep = min(self._aligned_start(c, until) for c in self.components) * self.sr // FPS
         self._buffer = self._buffer[keep - self._base :]
         self._base = keep
-        return np.concatenate(parts, axis=1).astype(np.float32)
+        frames = np.concatenate(parts, axis=1).astype(np.float32)
+        if self.level_relative:  # the same recursion as offline, continued: bit for bit
+            frames, self._level = audio.relative_c0(frames, self._level)
+        return frames
 
     def push(self, chunk) -> np.ndarray:
         """Append ``chunk`` (1-D float samples in [-1, 1] at ``sr``) → newly final (k, D) frames."""
@@ -267,7 +275,12 @@ class StreamingGenerator:
         first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
         self.generator = gen
         self.features = IncrementalFeatures(
-            gen.kind, sr, gen.faithful_mfcc, prosody_margin_s, gen.mfcc_coefficients
+            gen.kind,
+            sr,
+            gen.faithful_mfcc,
+            prosody_margin_s,
+            gen.mfcc_coefficients,
+            gen.level_relative,
         )
         self.context, self.future = pred.context, pred.future  # past / future frames per window
         self.window = data_lib.window_width(self.context, self.future)

@@ -389,3 +389,68 @@ def test_check_signal_refuses_bad_arrays(signal, sr, message):
     assert str(info.value).startswith("speech.npy: ")
     with pytest.raises(AudioError, match=message):
         audio.features(signal, sr, "mfcc")
+
+
+# ---------------------------------------------------------------- level-relative MFCCs
+
+GAINS_DB = (-30.0, -20.0, -10.0, 0.0)
+
+
+@pytest.fixture(scope="module")
+def utterance_at_full_scale() -> np.ndarray:
+    from gesture_jax import synthetic
+
+    x, _ = synthetic.utterance(np.random.default_rng(5), 4.0, sr=16000)
+    return (x / np.abs(x).max()).astype(np.float32)
+
+
+def test_level_relative_mfccs_are_the_same_at_every_gain(utterance_at_full_scale):
+    x = utterance_at_full_scale
+    ref = audio.features(x, 16000, "mfcc", mfcc_coefficients=4, level_relative=True)
+    absolute = audio.features(x, 16000, "mfcc", mfcc_coefficients=4)
+    # The only difference between the gains is float32's rounding of x·g: at most 2^-24 of each
+    # sample, so at most 2^-23 of each frame energy, far under one float32 ulp of log energies of
+    # magnitude > 1. The rest is rounding to float32 after float64 arithmetic: c1… once (½ ulp
+    # each side), c0 - level twice (c0 itself, then the difference). 4 ulps of each column's
+    # largest value bound all of it.
+    tol = 4 * np.spacing(np.abs(ref).max(axis=0))
+    for db in GAINS_DB:
+        g = 10 ** (db / 20)
+        y = (x * g).astype(np.float32)
+        got = audio.features(y, 16000, "mfcc", mfcc_coefficients=4, level_relative=True)
+        assert np.all(np.abs(got - ref) <= tol), db
+        # while the absolute c0 moves by the energy's 2 ln g (the gain the feature removes)
+        shifted = audio.features(y, 16000, "mfcc", mfcc_coefficients=4)[:, 0] - absolute[:, 0]
+        np.testing.assert_allclose(shifted, 2 * np.log(g), atol=1e-4)
+    assert ref[:, 0].max() > 0 > ref[:, 0].min() >= -audio.LEVEL_FLOOR  # speech above, pauses below
+
+
+def test_running_level_is_a_causal_exponential_mean_of_energies():
+    rng = np.random.default_rng(0)
+    e = rng.normal(15.0, 4.0, 300)
+    level, state = audio.running_level(e)
+    a = np.exp(-1.0 / (audio.FPS * audio.LEVEL_TIME_CONSTANT_S))
+    for t in (0, 1, 57, 299):  # the closed form, term by term
+        w = a ** (t - np.arange(t + 1))
+        assert level[t] == pytest.approx(np.log(np.sum(w * np.exp(e[: t + 1])) / np.sum(w)))
+    shifted, _ = audio.running_level(e + 3.5)  # a gain is a shift of the log energies
+    np.testing.assert_allclose(shifted, level + 3.5, rtol=0, atol=1e-12)
+    changed, _ = audio.running_level(np.concatenate([e[:100], e[100:] + 9.0]))
+    np.testing.assert_array_equal(changed[:100], level[:100])  # causal
+    first, mid = audio.running_level(e[:123])
+    rest, end = audio.running_level(e[123:], mid)  # continued: bit for bit the whole sequence
+    np.testing.assert_array_equal(np.concatenate([first, rest]), level)
+    assert end == state
+
+
+def test_level_relative_silence_and_refusals():
+    for sr in (16000, 44100):
+        vector = audio.silence("mfcc", sr, mfcc_coefficients=4, level_relative=True)
+        np.testing.assert_array_equal(vector, [-audio.LEVEL_FLOOR, 0, 0, 0])
+    # digital silence inside speech reads as the silence vector's c0
+    tone = harmonic_tone(150.0, 16000, 1.0)
+    x = np.concatenate([tone, np.zeros(16000, np.float32), tone])
+    c0 = audio.features(x, 16000, "mfcc", level_relative=True)[:, 0]
+    assert np.all(c0[22:38] == -audio.LEVEL_FLOOR) and c0[:18].max() > -1
+    with pytest.raises(ValueError, match="MFCCs only, not feature kind 'mfcc_pros'"):
+        audio.features(x, 16000, "mfcc_pros", level_relative=True)

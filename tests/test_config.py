@@ -65,6 +65,7 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
     assert changed == {
         "data.context": 5,
         "data.mfcc_coefficients": 4,
+        "data.level_relative": True,
         "speech.centre_taps": 4,
         "speech.epochs": 80,
         "speech.loss_space": "motion",
@@ -73,7 +74,7 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
         config = config_lib.get_config(model, variant)  # the paper's variants as they were
         speech = config.speech
         assert (speech.centre_taps, speech.loss_space, speech.input_norm) == (0, "code", False)
-        assert config.data.mfcc_coefficients == 26
+        assert config.data.mfcc_coefficients == 26 and config.data.level_relative is False
 
 
 @pytest.mark.parametrize("count", [0, 27])
@@ -81,4 +82,12 @@ def test_mfcc_coefficients_outside_1_to_26_are_a_config_error(count):
     config = config_lib.get_config("proposed", "smoke")
     config.data.mfcc_coefficients = count
     with pytest.raises(ConfigError, match="data.mfcc_coefficients: must be between 1 and 26"):
+        config_lib.validate(config)
+
+
+def test_level_relative_features_are_mfccs_only():
+    config = config_lib.get_config("proposed", "follow")
+    config_lib.validate(config)  # the demo's variant uses them
+    config.data.features = "mfcc_spectro"
+    with pytest.raises(ConfigError, match="data.level_relative: needs data.features 'mfcc'"):
         config_lib.validate(config)

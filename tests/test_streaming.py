@@ -139,3 +139,56 @@ def test_short_utterance_and_bad_chunks(offline, trained_proposed):
         streaming.StreamingGenerator(gen, 2000)
     with pytest.raises(ValueError, match="seed index 9"):
         streaming.StreamingGenerator(trained_proposed[1], SR, seed_index=9)
+
+
+# ----------------------------------------------------------------------------- level-relative
+
+GAINS_DB = (-30.0, -20.0, -10.0, 0.0)
+
+
+@pytest.mark.parametrize("chunk_s", [0.01, 0.37, 10.0])
+def test_incremental_level_relative_mfccs_are_exact(speech, chunk_s):
+    inc = streaming.IncrementalFeatures("mfcc", SR, mfcc_coefficients=4, level_relative=True)
+    parts = _stream(inc, speech, max(1, int(chunk_s * SR)))
+    expected = audio.features(speech, SR, "mfcc", mfcc_coefficients=4, level_relative=True)
+    np.testing.assert_array_equal(np.concatenate(parts), expected)  # the level carried over
+    again = np.concatenate(_stream(inc, speech, SR // 2))  # flush reset the level too
+    np.testing.assert_array_equal(again, expected)
+    with pytest.raises(ValueError, match="MFCCs only"):
+        streaming.IncrementalFeatures("mfcc_spectro", SR, level_relative=True)
+
+
+@pytest.fixture(scope="module")
+def level_relative_generator(trained_proposed):
+    """The tiny trained run read with level-relative features (its network is a function of any
+    26 features; what is checked is that the gain never reaches it)."""
+    import copy
+    import dataclasses
+
+    run = trained_proposed[1]
+    config = copy.deepcopy(run.config)
+    with config.unlocked():
+        config.data.level_relative = True
+    return generate.Generator(dataclasses.replace(run, config=config), seed_index=1)
+
+
+def test_gestures_are_the_same_at_every_gain_offline_and_streamed(
+    level_relative_generator, trained_proposed, speech
+):
+    gen = level_relative_generator
+    x = (speech / np.abs(speech).max()).astype(np.float32)
+    expected = gen(x, SR)
+    absolute = generate.Generator(trained_proposed[1], seed_index=1)  # the same network, paper c0
+    quiet = (x * 10 ** (GAINS_DB[0] / 20)).astype(np.float32)
+    assert np.abs(absolute(quiet, SR) - absolute(x, SR)).max() > 0.01  # the gain reaches it there
+    for db in GAINS_DB:
+        y = (x * 10 ** (db / 20)).astype(np.float32)
+        offline = gen(y, SR)
+        stream = streaming.StreamingGenerator(gen, SR)
+        streamed = np.concatenate(_stream(stream, y, 1600))
+        # streamed = offline at this gain: the features are bit for bit the same (above), the
+        # network's float32 rounding differs with its batching: the streaming bound above
+        np.testing.assert_allclose(streamed, offline, rtol=5e-7, atol=1e-5)
+        # every gain = full scale: the features differ by a few float32 ulps (test_audio), which
+        # the network carries to the positions; the issue's bar, 1e-4 cm
+        np.testing.assert_allclose(offline, expected, rtol=0, atol=1e-4)

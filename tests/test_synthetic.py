@@ -258,3 +258,125 @@ def test_corpus_writes_each_oracle_beside_its_pair(corpus):
         rng.uniform(CORPUS["min_seconds"], CORPUS["max_seconds"])  # write_corpus's duration draw
         expected = synthetic.utterance_with_oracle(rng, clip.num_frames / clip.fps, fps=clip.fps)[2]
         np.testing.assert_allclose(oracle.values, expected.values, atol=1e-4)  # BVH text precision
+
+
+# ----------------------------------------------------------------------------- the wide corpus
+
+WIDE = dict(utterances=8, seed=4, min_seconds=4.0, max_seconds=6.0, voices="wide")
+
+
+@pytest.fixture(scope="module")
+def wide_corpus(tmp_path_factory):
+    return synthetic.write_corpus(tmp_path_factory.mktemp("wide"), **WIDE)
+
+
+def _median_f0(audio, sr):
+    """Median autocorrelation F0 (60-500 Hz) of the loud 40 ms frames (independent of the code)."""
+    win = int(0.04 * sr)
+    frames = np.lib.stride_tricks.sliding_window_view(audio, win)[:: win // 2]
+    energy = np.sqrt((frames**2).mean(axis=1))
+    lo, hi = sr // 500, sr // 60
+    out = []
+    for frame in frames[energy > 0.3 * energy.max()]:
+        frame = frame - frame.mean()
+        ac = np.correlate(frame, frame, "full")[win - 1 :]
+        lag = lo + int(np.argmax(ac[lo:hi]))
+        if ac[lag] > 0.3 * ac[0]:
+            out.append(sr / lag)
+    return float(np.median(out))
+
+
+def test_wide_corpus_has_many_voices_and_levels_in_the_same_formats(wide_corpus, tmp_path):
+    peaks, f0s = [], []
+    for i, name in enumerate(_names(WIDE["utterances"])):
+        info = soundfile.info(wide_corpus / f"{name}.wav")
+        assert (info.samplerate, info.channels, info.subtype) == (16000, 1, "PCM_16")
+        clip = bvh.read(wide_corpus / f"{name}.bvh")
+        assert len(clip.joints) == 64
+        assert info.frames / 16000 == pytest.approx(clip.num_frames / clip.fps)
+        assert synthetic.oracle_path(wide_corpus / f"{name}.bvh").is_file()
+        audio, sr = soundfile.read(wide_corpus / f"{name}.wav")
+        peaks.append(20 * np.log10(np.abs(audio).max()))
+        f0s.append(_median_f0(audio, sr))
+        # the voice is the utterance's first draws
+        rng = np.random.default_rng(np.random.SeedSequence(WIDE["seed"], spawn_key=(0, i)))
+        rng.uniform(WIDE["min_seconds"], WIDE["max_seconds"])  # write_corpus's duration draw
+        assert peaks[-1] == pytest.approx(synthetic._voice(rng).peak_db, abs=0.05)
+    lo, hi = synthetic.WIDE_PEAK_DB
+    assert all(lo - 0.05 <= p <= hi + 0.01 for p in peaks) and np.ptp(peaks) > 8.0
+    assert max(f0s) > 1.5 * min(f0s)  # speakers from low to high voices
+    again = synthetic.write_corpus(tmp_path / "again", **dict(WIDE, utterances=2))
+    for name in _names(2):  # deterministic from the seed, and its first pairs as ever
+        for ext in (".wav", ".bvh"):
+            assert (again / (name + ext)).read_bytes() == (wide_corpus / (name + ext)).read_bytes()
+    with pytest.raises(ConfigError, match="voices"):
+        synthetic.write_corpus(tmp_path / "bad", utterances=2, voices="many")
+    assert not (tmp_path / "bad").exists()
+
+
+def test_wide_hand_speed_still_follows_loudness(wide_corpus):
+    pairs = _envelopes(wide_corpus, _names(WIDE["utterances"]))
+    loud, speed = [p[0] for p in pairs], [p[1] for p in pairs]
+    r = max(_pooled_r(loud, speed, lag) for lag in range(0, 13))
+    n = len(pairs)
+    shuffled = np.mean([_pooled_r(loud, speed[k:] + speed[:k], 6) for k in range(1, n)])
+    assert r > 0.35 and shuffled < 0.5 * r, (r, shuffled)
+
+
+def _voice(**changes):
+    base = dict(
+        f0_base=120.0,
+        formant_scale=1.0,
+        breathiness=0.0,
+        jitter=0.0,
+        shimmer=0.0,
+        rate_scale=1.0,
+        filler_rate=0.0,
+        pause_median=0.45,
+        snr_db=np.inf,
+        noise_colour="white",
+        rt60=0.0,
+        band="full",
+        peak_db=-6.0,
+    )
+    return synthetic.Voice(**{**base, **changes})
+
+
+def test_fillers_pauses_and_rate_in_the_plan():
+    plain = synthetic._plan(np.random.default_rng(1), 20.0, _voice())
+    hesitant = synthetic._plan(np.random.default_rng(1), 20.0, _voice(filler_rate=1.0))
+    fast = synthetic._plan(np.random.default_rng(1), 20.0, _voice(rate_scale=1.3))
+    schwa = np.all(np.isclose(hesitant.formants, [500.0, 1500.0, 2500.0]), axis=1)
+    assert not np.all(np.isclose(plain.formants, [500.0, 1500.0, 2500.0]), axis=1).any()
+    # a filler opens every phrase longer than 1 s: weak, unstressed, unaccented, voiced
+    long_phrases = np.sum(np.diff(hesitant.phrases, axis=1) > 1.0)
+    assert schwa.sum() == long_phrases > 0
+    assert not hesitant.stressed[schwa].any() and not hesitant.accent[schwa].any()
+    assert np.all(hesitant.voice_on[schwa] == hesitant.syllables[schwa, 0])
+    syllable_rate = lambda p: len(p.syllables) / np.sum(np.diff(p.phrases, axis=1))
+    assert syllable_rate(fast) > 1.1 * syllable_rate(plain)
+    pauses = plain.phrases[1:, 0] - plain.phrases[:-1, 1]
+    assert np.all((pauses >= 0.15) & (pauses <= 2.5))
+
+
+def test_channel_noise_band_and_level():
+    rng = np.random.default_rng(2)
+    plan = synthetic._plan(rng, 6.0, _voice())
+    clean = synthetic._audio(np.random.default_rng(3), plan, 6 * 16000, 16000, _voice())
+    assert 20 * np.log10(np.abs(clean).max()) == pytest.approx(-6.0, abs=1e-3)
+    noisy = synthetic._audio(np.random.default_rng(3), plan, 6 * 16000, 16000, _voice(snr_db=10.0))
+    # the same draws up to the noise: fit the clean speech's scale, what is left is the noise
+    k = float(np.dot(noisy, clean) / np.dot(clean, clean))
+    inside = np.zeros(len(clean), bool)
+    for s, e in np.round(plan.phrases * 16000).astype(int):
+        inside[s:e] = True
+    snr = 10 * np.log10(np.mean((k * clean[inside]) ** 2) / np.mean((noisy - k * clean) ** 2))
+    assert snr == pytest.approx(10.0, abs=0.5)
+    phone = synthetic._audio(
+        np.random.default_rng(3), plan, 6 * 16000, 16000, _voice(band="telephone")
+    )
+    power = lambda x, f: np.abs(np.fft.rfft(x)) ** 2
+    f = np.fft.rfftfreq(len(clean), 1 / 16000)
+    outside = (f < 200) | (f > 4500)
+    share = lambda x: power(x, f)[outside].sum() / power(x, f).sum()
+    assert share(phone) < 0.02 < share(clean)
