@@ -107,14 +107,28 @@ def unbacked_figures(doc: Path) -> list[str]:
     return problems
 
 
+def anchors(path: Path) -> set[str]:
+    """The anchors of a markdown file: GitHub's heading slugs and explicit ``<a id>``s."""
+    text = re.sub(r"```.*?```", "", path.read_text(encoding="utf-8"), flags=re.S)
+    slugs = {
+        re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
+        for heading in re.findall(r"^#+ (.+)$", text, flags=re.M)
+    }
+    return slugs | set(re.findall(r'<a id="([^"]+)"', text))
+
+
 def broken_links(doc: Path) -> list[str]:
+    """Relative links of `doc` to a missing file, or to a missing heading of a markdown file."""
     text = re.sub(r"```.*?```", "", doc.read_text(encoding="utf-8"), flags=re.S)
-    return [
-        f"{doc.name}: {written}"
-        for unit in _units(text)
-        for written, target in _targets(doc, unit).items()
-        if not target.exists()
-    ]
+    out = []
+    for unit in _units(text):
+        for written, target in _targets(doc, unit).items():
+            anchor = written.partition("#")[2]
+            if not target.exists():
+                out.append(f"{doc.name}: {written}")
+            elif anchor and target.suffix == ".md" and anchor not in anchors(target):
+                out.append(f"{doc.name}: {written} (no such heading)")
+    return out
 
 
 @pytest.mark.parametrize("doc", _docs(), ids=lambda p: p.name)
@@ -157,3 +171,6 @@ def test_the_check_fails_on_an_altered_figure(tmp_path, monkeypatch):
     assert len(check(f"0.80 × ({json_cite})\n")) == 1
     check("- 8.50 ([gone](experiments/results/missing.md), [t](experiments/results/t.md))\n")
     assert broken_links(doc) == ["README.md: experiments/results/missing.md"]
+    (tmp_path / "page.md").write_text("# Close codes, `1008`\n", encoding="utf-8")
+    doc.write_text("[a](page.md#close-codes-1008) [b](page.md#close)\n", encoding="utf-8")
+    assert broken_links(doc) == ["README.md: page.md#close (no such heading)"]
