@@ -1,0 +1,414 @@
+"""The sampled speech-to-motion model: conditional flow matching in the DAE's motion-code space.
+
+Why this family: a rectified flow (conditional flow matching with straight noise → data paths)
+trains with one regression loss (no adversary, no codebook, no ELBO weighting), samples in a few
+Euler steps (1 step is the conditional mean, i.e. a regressor; more steps add the variation the
+speech leaves open), and needs only an explicit noise key to be reproducible bit for bit. It sits
+on the paper's representation learning: it generates MotionE codes that the frozen MotionD
+decodes, so the DAE is the latent space.
+
+What it generates is a chunk's codes *relative to the last frame before it* (the anchor; at a
+file's start, where there is none, the training codes' mean), divided by the training set's std
+of those offsets per chunk position and code dimension: the noise then lives at the scale of the
+motion's change over a chunk, not of the whole pose, so a sample is smooth where the motion is
+and an untrained direction cannot throw the pose across the code space (measured: the absolute
+codes at the same training budget sampled nearly independent frames, 60 × the truth's jerk).
+The statistics (codes' mean and std, offsets' std) travel with the checkpoint.
+
+The model (:class:`FlowModel`) generates ``sampling.chunk`` frames at a time, conditioned on
+
+- the speech: a SpeechE-like encoder (:class:`gesture_jax.models.SpeechEncoder`, ``config.speech``
+  sizes) gives one vector per frame from that frame's context window (for a chunk, its windows as
+  one run of consecutive windows, ``SpeechEncoder.runs``);
+- the motion so far: the codes of the ``sampling.previous`` (≥ 1) frames before the chunk (a
+  validity flag per frame: none exist at a file's start), the last of them also the anchor. In
+  training they are the true codes with a little noise (``sampling.previous_noise`` code stds),
+  so the sampler's own slightly-off frames are inside the training distribution.
+
+The sampler (:func:`sample_codes`) runs chunk after chunk; chunk c's starting noise is drawn from
+``fold_in(key, c)``, so a frame's sample depends only on the key, the speech up to its chunk's
+look-ahead and the earlier chunks: padding a sequence (length buckets) or streaming it chunk by
+chunk gives the same frames.
+
+Training is a stage like the others (:func:`flow_stage`, seeds in one compiled call through
+:func:`gesture_jax.stages.make_runner`): the loss is the flow-matching MSE between the network's
+velocity at ``x_τ = (1 − τ) x₀ + τ x₁`` and ``x₁ − x₀`` (x₀ ~ N(0, I), τ ~ U(0, 1)); the dev loss
+is the same on the dev split with one fixed draw of x₀ and τ per seed, so epochs compare.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+from flax import linen as nn
+
+from gesture_jax import data as data_lib
+from gesture_jax import models, stages
+
+Array = jax.Array
+TIME_FREQUENCIES = 16  # sinusoidal features of the flow time τ
+DEV_KEY = 7  # folded into a seed's stage key: the one noise draw of every epoch's dev loss
+
+
+def is_sampled(config) -> bool:
+    """Whether a config describes the sampled model (it has a ``sampling`` group)."""
+    return "sampling" in config
+
+
+class FlowModel(nn.Module):
+    """Velocity field v(x_τ, τ | speech, previous codes) over a chunk of standardised codes.
+
+    Variables: ``params`` (the speech encoder as ``encoder``, the velocity MLP) and
+    ``batch_stats`` (the encoder's BatchNorm statistics, and ``code_mean`` / ``code_std`` (C,):
+    the training codes' per-dimension statistics, ``offset_std`` (chunk, C): their offsets' from
+    the anchor; set once by :func:`flow_stage`'s init).
+    """
+
+    code_dim: int
+    chunk: int
+    previous: int
+    hidden: int
+    blocks: int
+    encoder: models.SpeechEncoder
+
+    def setup(self):
+        c = self.code_dim
+        self.code_mean = self.variable("batch_stats", "code_mean", jnp.zeros, (c,))
+        self.code_std = self.variable("batch_stats", "code_std", jnp.ones, (c,))
+        self.offset_std = self.variable("batch_stats", "offset_std", jnp.ones, (self.chunk, c))
+        self.time_in = nn.Dense(self.hidden)
+        self.input = nn.Dense(self.hidden)
+        self.norms = [nn.LayerNorm() for _ in range(self.blocks)]
+        self.films = [nn.Dense(2 * self.hidden) for _ in range(self.blocks)]
+        self.inner = [nn.Dense(self.hidden) for _ in range(self.blocks)]
+        self.outer = [nn.Dense(self.hidden) for _ in range(self.blocks)]
+        self.out_norm = nn.LayerNorm()
+        self.out = nn.Dense(self.chunk * c, kernel_init=nn.initializers.zeros)
+        # v = MLP + g(τ) ⊙ x: the part of the velocity linear in x (for Gaussian data all of it,
+        # −x₀'s share) needs no pass through the MLP's width, which is below chunk × C at the
+        # paper's sizes (measured: without it samples kept most of their noise)
+        self.skip = nn.Dense(self.chunk * c, kernel_init=nn.initializers.zeros)
+
+    def standardize(self, codes: Array) -> Array:
+        """Codes (…, C) in code stds about the mean: how the previous frames are read."""
+        return (codes - self.code_mean.value) / self.code_std.value
+
+    def anchor(self, prev: Array, valid: Array) -> Array:
+        """(…, P, C) previous codes, (…, P) flags → (…, C): the last one, or the codes' mean."""
+        return jnp.where(valid[..., -1:] > 0, prev[..., -1, :], self.code_mean.value)
+
+    def to_offsets(self, chunk: Array, anchor: Array) -> Array:
+        """A chunk's codes (…, chunk, C) → the flow's space: offsets from the anchor (…, C)."""
+        return (chunk - anchor[..., None, :]) / self.offset_std.value
+
+    def from_offsets(self, x: Array, anchor: Array) -> Array:
+        return anchor[..., None, :] + x * self.offset_std.value
+
+    def speech_runs(self, frames: Array, train: bool) -> Array:
+        """(B, chunk + window − 1, D) distinct frames of a chunk's windows → (B, chunk, cond)."""
+        return self.encoder.runs(frames, self.chunk, train)
+
+    def velocity(self, x, tau, cond, prev, valid) -> Array:
+        """x (B, chunk, C) at flow times tau (B,), speech cond (B, chunk, E), previous codes
+        (B, P, C) with flags valid (B, P) → velocity (B, chunk, C)."""
+        b = x.shape[0]
+        freqs = jnp.exp(jnp.linspace(0.0, jnp.log(1000.0), TIME_FREQUENCIES))
+        angle = tau[:, None] * freqs[None, :]
+        t_emb = nn.silu(self.time_in(jnp.concatenate([jnp.sin(angle), jnp.cos(angle)], -1)))
+        flat = lambda a: a.reshape(b, -1)
+        prev = self.standardize(prev) * valid[..., None]
+        h = self.input(jnp.concatenate([flat(x), flat(cond), flat(prev), valid], axis=-1))
+        for norm, film, inner, outer in zip(self.norms, self.films, self.inner, self.outer):
+            scale, shift = jnp.split(film(t_emb), 2, axis=-1)
+            r = inner(norm(h)) * (1.0 + scale) + shift
+            h = h + outer(nn.silu(r))
+        out = self.out(nn.silu(self.out_norm(h))) + self.skip(t_emb) * flat(x)
+        return out.reshape(x.shape)
+
+    def __call__(self, frames, x, tau, prev, valid, train: bool) -> Array:
+        """The velocity of a batch of training chunks from their speech frames."""
+        return self.velocity(x, tau, self.speech_runs(frames, train), prev, valid)
+
+
+def flow_model(config: ml_collections.ConfigDict) -> FlowModel:
+    """The flow model a sampled config describes (``config.sampling``, ``config.speech``)."""
+    s = config.sampling
+    return FlowModel(
+        code_dim=int(config.dae.code_size),
+        chunk=int(s.chunk),
+        previous=int(s.previous),
+        hidden=int(s.hidden),
+        blocks=int(s.blocks),
+        encoder=models.speech_model(config, int(s.cond)),
+    )
+
+
+def encoder_variables(variables: dict) -> dict:
+    """The speech encoder's own variables out of a flow model's (for per-frame inference)."""
+    return {
+        "params": variables["params"]["encoder"],
+        "batch_stats": variables["batch_stats"]["encoder"],
+    }
+
+
+def flow_loss(x1: Array, v: Array, x0: Array) -> Array:
+    """Per-chunk flow-matching loss: mean squared error of the velocity against x₁ − x₀."""
+    return jnp.mean(jnp.square(v - (x1 - x0)), axis=(-2, -1))
+
+
+def _interpolate(x0, x1, tau):
+    return (1.0 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
+
+
+# ----------------------------------------------------------------------------- the sampler
+
+
+def euler(velocity, x0: Array, steps: int) -> Array:
+    """Integrate dx/dτ = velocity(x, τ) from τ = 0 to 1 in ``steps`` equal Euler steps."""
+    dt = 1.0 / steps
+
+    def step(i, x):
+        tau = jnp.full((x.shape[0],), i * dt, x.dtype)
+        return x + dt * velocity(x, tau)
+
+    return jax.lax.fori_loop(0, steps, step, x0)
+
+
+def sample_codes(model: FlowModel, variables: dict, cond: Array, key: Array, steps: int) -> Array:
+    """Sample codes for a sequence: per-frame speech encodings (T, E), T a multiple of the chunk,
+    one PRNG key → (T, C) MotionE codes, chunk after chunk.
+
+    Chunk c starts from ``normal(fold_in(key, c))``; it is conditioned on the last
+    ``previous`` frames sampled before it (none, flagged invalid, at the start)."""
+    L, P, C = model.chunk, model.previous, model.code_dim
+    n = cond.shape[0] // L
+
+    def chunk(carry, c):
+        prev, valid = carry
+        cond_c = jax.lax.dynamic_slice_in_dim(cond, c * L, L)[None]
+        x0 = jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond.dtype)
+        v = lambda x, tau: model.apply(
+            variables, x, tau, cond_c, prev[None], valid[None], method="velocity"
+        )
+        anchor = model.apply(variables, prev, valid, method="anchor")
+        x = model.apply(variables, euler(v, x0, steps)[0], anchor, method="from_offsets")
+        prev = jnp.concatenate([prev, x])[-P:]
+        valid = jnp.concatenate([valid, jnp.ones((L,), valid.dtype)])[-P:]
+        return (prev, valid), x
+
+    init = (jnp.zeros((P, C), cond.dtype), jnp.zeros((P,), cond.dtype))
+    _, x = jax.lax.scan(chunk, init, jnp.arange(n))
+    return x.reshape(n * L, C)
+
+
+def sequence_conditions(
+    model: FlowModel, variables: dict, padded: Array, window: int, batch_size: int
+) -> Array:
+    """Per-frame speech encodings of a padded sequence (T + window − 1, D) → (T, E)."""
+    return models.encode_sequence(
+        model.encoder, encoder_variables(variables), padded, window=window, batch_size=batch_size
+    )
+
+
+# ----------------------------------------------------------------------------- the stage
+
+
+def chunk_starts(split: data_lib.WindowedSet, chunk: int) -> np.ndarray:
+    """(M,) int32 frames whose chunk of ``chunk`` frames lies inside their own file."""
+    _, last = split.file_bounds()
+    frames = np.arange(split.num_frames)
+    return frames[frames + chunk - 1 <= last].astype(np.int32)
+
+
+def flow_data(
+    train: data_lib.WindowedSet,
+    codes: Array,
+    dev: data_lib.WindowedSet | None,
+    dev_codes: Array | None,
+    chunk: int,
+) -> dict:
+    """Arrays the flow stage consumes: padded speech features, window starts, chunk starts and
+    each frame's file start per split, and each seed's MotionE codes (S, N, C) with their
+    training mean and std (S, C) and the std (S, chunk, C) of a chunk's offsets from the frame
+    before it (chunks with one). Without a dev split the training split stands in."""
+    codes = jnp.asarray(codes)
+    if dev is None:
+        dev, dev_codes = train, codes
+    starts = chunk_starts(train, chunk)
+    starts = starts[starts > train.file_bounds()[0][starts]]  # those with a frame before them
+    if starts.size == 0:
+        raise ValueError(f"no training file has {chunk + 1} frames")
+    offsets = codes[:, starts[:, None] + np.arange(chunk)] - codes[:, starts - 1][:, :, None]
+    out = {
+        "code_mean": jnp.mean(codes, axis=1),
+        "code_std": jnp.std(codes, axis=1) + 1e-6,
+        "offset_std": jnp.std(offsets, axis=1) + 1e-6,
+    }
+    for prefix, split, c in (("", train, codes), ("dev_", dev, jnp.asarray(dev_codes))):
+        starts = chunk_starts(split, chunk)
+        if starts.size == 0:
+            raise ValueError(f"no file of the {prefix or 'train_'}split has {chunk} frames")
+        out |= {
+            prefix + "padded": jnp.asarray(split.padded),
+            prefix + "starts": jnp.asarray(split.starts),
+            prefix + "chunk_starts": jnp.asarray(starts),
+            prefix + "file_first": jnp.asarray(split.file_bounds()[0]),
+            prefix + "codes": c,
+        }
+    return out
+
+
+def flow_data_like(config, feature_dim: int, seeds: int) -> dict:
+    """A flow data dict of the right structure and dtypes (one file of one chunk), for restores."""
+    chunk, code = int(config.sampling.chunk), int(config.dae.code_size)
+    item = {
+        "speech": np.zeros((chunk + 1, feature_dim), np.float32),
+        "silence": np.zeros((feature_dim,), np.float32),
+        "motion": np.zeros((chunk + 1, 1), np.float32),
+    }
+    split = data_lib.build_windowed_set(
+        ["shape"], [item], config.data.context, data_lib.future_frames(config.data)
+    )
+    codes = np.zeros((seeds, chunk + 1, code), np.float32)
+    return flow_data(split, codes, split, codes, chunk)
+
+
+DATA_AXES = {
+    "code_mean": 0,
+    "code_std": 0,
+    "offset_std": 0,
+    "codes": 0,
+    "dev_codes": 0,
+    **{
+        p + k: None
+        for p in ("", "dev_")
+        for k in ("padded", "starts", "chunk_starts", "file_first")
+    },
+}
+
+
+def _gather(d: dict, prefix: str, t: Array, chunk: int, previous: int, width: int):
+    """A batch of chunks starting at frames ``t`` (B,): their speech frames (B, chunk + width − 1,
+    D), codes (B, chunk, C), previous codes (B, P, C) and their validity (B, P)."""
+    rows = d[prefix + "starts"][t][:, None] + jnp.arange(chunk + width - 1)
+    frames = d[prefix + "padded"][rows]
+    codes = d[prefix + "codes"]
+    x1 = codes[t[:, None] + jnp.arange(chunk)]
+    p = t[:, None] - previous + jnp.arange(previous)
+    valid = (p >= d[prefix + "file_first"][t][:, None]).astype(codes.dtype)
+    prev = codes[jnp.maximum(p, 0)]
+    return frames, x1, prev, valid
+
+
+def _targets(model, variables, x1, prev, valid, noise, previous_noise):
+    """Noisy previous codes (``noise`` × ``previous_noise`` code stds) and the chunk's offsets
+    from their anchor."""
+    prev = prev + (previous_noise * variables["batch_stats"]["code_std"]) * noise
+    anchor = model.apply(variables, prev, valid, method="anchor")
+    return model.apply(variables, x1, anchor, method="to_offsets"), prev
+
+
+def _draws(key, b: int, chunk: int, previous: int, code_dim: int):
+    """One batch's flow noise x₀ (b, chunk, C), times τ (b,) and previous-code noise (b, P, C)."""
+    k0, kt, kp = jax.random.split(key, 3)
+    x0 = jax.random.normal(k0, (b, chunk, code_dim))
+    return x0, jax.random.uniform(kt, (b,)), jax.random.normal(kp, (b, previous, code_dim))
+
+
+def dev_loss(config, variables: dict, d: dict, key: Array, batch: int = 1024) -> Array:
+    """The flow-matching loss over every dev chunk of :func:`flow_data` ``d`` (one seed's codes),
+    example i's draws from ``fold_in(key, i)``: the same number whatever the batch."""
+    s = config.sampling
+    model = flow_model(config)
+    width = data_lib.window_width(config.data.context, data_lib.future_frames(config.data))
+    chunk, previous = int(s.chunk), int(s.previous)
+    dev_starts = d["dev_chunk_starts"]
+
+    def dev_sum(idx, m):
+        frames, x1, prev, valid = _gather(d, "dev_", dev_starts[idx], chunk, previous, width)
+        one = lambda i: _draws(jax.random.fold_in(key, i), 1, chunk, previous, model.code_dim)
+        x0, tau, noise = (a[:, 0] for a in jax.vmap(one)(idx))
+        x1, prev = _targets(model, variables, x1, prev, valid, noise, s.previous_noise)
+        v = model.apply(variables, frames, _interpolate(x0, x1, tau), tau, prev, valid, False)
+        return jnp.sum(m * flow_loss(x1, v, x0))
+
+    return stages.batched_mean(dev_sum, dev_starts.shape[0], min(batch, dev_starts.shape[0]))
+
+
+def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) -> stages.Stage:
+    """The sampled model's training stage for one seed (``num_train`` / ``num_dev`` chunk starts,
+    :func:`chunk_starts`); data from :func:`flow_data`. Its dev loss: :func:`dev_loss` with the
+    seed's ``fold_in(key, DEV_KEY)``, the same draws every epoch."""
+    s = config.sampling
+    model = flow_model(config)
+    width = data_lib.window_width(config.data.context, data_lib.future_frames(config.data))
+    chunk, previous = int(s.chunk), int(s.previous)
+    tx = optax.adam(s.learning_rate, b1=0.9, b2=0.999, eps=1e-7)
+    batch = min(int(s.batch_size), num_train)
+
+    def loss_fn(params, batch_stats, d, t, key):
+        noise_key, drop_key = jax.random.split(key)
+        frames, x1, prev, valid = _gather(d, "", t, chunk, previous, width)
+        variables = {"params": params, "batch_stats": batch_stats}
+        x0, tau, noise = _draws(noise_key, t.shape[0], chunk, previous, model.code_dim)
+        x1, prev = _targets(model, variables, x1, prev, valid, noise, s.previous_noise)
+        v, updates = model.apply(
+            variables,
+            frames,
+            _interpolate(x0, x1, tau),
+            tau,
+            prev,
+            valid,
+            train=True,
+            rngs={"dropout": drop_key},
+            mutable=["batch_stats"],
+        )
+        return jnp.mean(flow_loss(x1, v, x0)), updates["batch_stats"]
+
+    def init(key, d):
+        frames, x1, prev, valid = _gather(d, "", d["chunk_starts"][:1], chunk, previous, width)
+        x1 = x1 - prev[:, -1:]  # the right shape (the values are not read)
+        variables = model.init(
+            {"params": jax.random.fold_in(key, 0)},
+            frames,
+            x1,
+            jnp.zeros((1,)),
+            prev,
+            valid,
+            train=False,
+        )
+        stats = dict(variables["batch_stats"])
+        for name in ("code_mean", "code_std", "offset_std"):
+            stats[name] = d[name]
+        return stages.new_state(key, variables["params"], stats, tx, s.epochs)
+
+    def epoch(state, d, shard_batch):
+        def step(carry, idx):
+            params, batch_stats, opt_state, n = carry
+            k = stages.step_key(state.key, n)
+            t = shard_batch(d["chunk_starts"][idx])
+            (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(
+                params, batch_stats, d, t, k
+            )
+            updates, opt_state = tx.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), batch_stats, opt_state, n + 1), loss
+
+        batches = stages.shuffled_batches(state.key, state.epoch, num_train, batch)
+        carry = (state.params, state.batch_stats, state.opt_state, state.step)
+        (params, batch_stats, opt_state, n), losses = jax.lax.scan(step, carry, batches)
+        variables = {"params": params, "batch_stats": batch_stats}
+        dev = dev_loss(config, variables, d, jax.random.fold_in(state.key, DEV_KEY))
+        return stages.finish_epoch(state, jnp.mean(losses), dev, params, batch_stats, opt_state, n)
+
+    return stages.Stage(
+        "flow",
+        int(s.epochs),
+        init,
+        epoch,
+        data_axes=DATA_AXES,
+        batch_size=batch,
+        patience=int(s.patience),
+    )
