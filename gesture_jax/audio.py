@@ -33,7 +33,6 @@ import os
 import warnings
 from pathlib import Path
 
-import librosa
 import numpy as np
 import parselmouth
 import scipy.fft
@@ -42,6 +41,7 @@ import soundfile
 
 from gesture_jax.config import MFCC_COEFFICIENTS  # data.mfcc_coefficients keeps c0 … c(K-1)
 from gesture_jax.errors import AudioError
+from gesture_jax.numba_cache import librosa
 
 FPS = 20
 FEATURE_DIMS = {
@@ -296,9 +296,10 @@ def spectrogram(signal, sr: int) -> np.ndarray:
     y = np.pad(x.astype(np.float64), _N_FFT // 2, mode="reflect")
     total = int(idx[-1]) + 1
     mel = np.empty((total, _N_MELS))
+    melspectrogram = librosa().feature.melspectrogram
     for a in range(0, total, _CHUNK):
         b = min(a + _CHUNK, total)
-        mel[a:b] = librosa.feature.melspectrogram(
+        mel[a:b] = melspectrogram(
             y=y[a * hop : (b - 1) * hop + _N_FFT],
             sr=sr,
             n_fft=_N_FFT,

@@ -10,14 +10,14 @@ speech (README, "Following the speech").
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from pathlib import Path
 
 from gesture_jax import config as config_lib
 from gesture_jax import evaluate, generate, synthetic, train
 from gesture_jax.fileio import write_text
+from gesture_jax.step_pool import StepPool
 
 DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (30 gave 1.6, too few for beats)
 DEMO_SEEDS = 3
@@ -69,15 +69,20 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
     # two processes: a training step of these small networks keeps about one core busy. Each
     # model's evaluation starts as soon as it is trained, and the generation beside the
     # proposed model's evaluation (it finishes last: it has a DAE stage before its speech stage)
-    with ProcessPoolExecutor(len(MODELS), mp_context=multiprocessing.get_context("spawn")) as pool:
-        training = {pool.submit(train_model, m, corpus, seeds, root / m): m for m in MODELS}
+    rerun = f"rerun `gesture-jax demo --workdir {root}` to resume"
+    with StepPool(len(MODELS), root / "logs", rerun) as pool:
+        training = {
+            pool.submit(f"train {m}", train_model, m, corpus, seeds, root / m): m for m in MODELS
+        }
         evaluations = {}
         for trained in as_completed(training):
             model = training[trained]
             trained.result()
-            evaluations[model] = pool.submit(evaluate_model, root / model)
+            print(f"[demo] {model} trained ({time.time() - started:.0f} s)", flush=True)
+            evaluations[model] = pool.submit(f"evaluate {model}", evaluate_model, root / model)
             if model == "proposed":
                 generation = pool.submit(
+                    "generate",
                     generate.generate_files,
                     root / model,
                     corpus / f"{test_name}.wav",

@@ -59,3 +59,16 @@ class Preempted(Exception):
 
     def __reduce__(self):
         return type(self), (self.path, self.problem)
+
+
+class WorkerDied(Exception):
+    """Not a mistake: a worker process of a multi-process command ended abruptly (a crash, the
+    out-of-memory killer). ``str(err)`` is ``"<worker log>: <which step died; how to resume>"``.
+    The CLI prints it as one line and exits 1."""
+
+    def __init__(self, path: str | os.PathLike, problem: str):
+        self.path, self.problem = os.fspath(path), problem
+        super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.problem)

@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from scipy.signal import argrelextrema, butter, sosfiltfilt
 
+from gesture_jax import numba_cache
 from gesture_jax.errors import DatasetError
 
 UNITS = {
@@ -458,14 +459,14 @@ def beat_alignment(
 
 
 def audio_beats(signal, sr: float, preset: str = "beat") -> np.ndarray:
-    """Audio beat times in seconds from a mono signal, with librosa.
+    """Audio beat times in seconds from a mono signal, with librosa (its kernels compiled under
+    :func:`gesture_jax.numba_cache.librosa`'s lock).
 
     "beat": ``onset_detect`` at 16 kHz, hop 512 (BEAT/EMAGE). "aist": ``beat_track`` (tightness
     100, start tempo from ``feature.tempo``) on the onset envelope at 60 frames/s (30720 Hz,
     hop 512), as AIST++.
     """
-    import librosa
-
+    librosa = numba_cache.librosa()
     y = np.asarray(signal, dtype=np.float32)
     if y.ndim != 1:
         raise ValueError(f"expected a mono signal, got shape {y.shape}")

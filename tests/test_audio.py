@@ -7,7 +7,7 @@ import pytest
 import soundfile
 from scipy.signal import resample_poly
 
-from gesture_jax import audio
+from gesture_jax import audio, numba_cache
 from gesture_jax.errors import AudioError
 
 EPS = np.finfo(float).eps
@@ -86,8 +86,7 @@ def test_mfcc_c0_is_int16_scale_log_energy():
 
 def reference_spectrogram(x: np.ndarray, sr: int) -> np.ndarray:
     """Numpy STFT (reflect-centred, periodic Hann, power 2) + librosa's mel filters, means of 10."""
-    import librosa
-
+    librosa = numba_cache.librosa()  # never librosa's own cache, which xdist workers would race on
     hop, n_fft = sr // 200, 2048
     y = np.pad(x.astype(np.float64), n_fft // 2, mode="reflect")
     n_stft = 1 + (len(y) - n_fft) // hop
