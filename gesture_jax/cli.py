@@ -13,7 +13,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from gesture_jax import config as config_lib
-from gesture_jax.errors import ConfigError, GestureError, Preempted, UsageError
+from gesture_jax.errors import ConfigError, GestureError, Preempted, UsageError, WorkerDied
 
 
 class _Parser(argparse.ArgumentParser):
@@ -353,7 +353,8 @@ def run_reporting_errors(
     ``error: <file>: <problem>`` line and gives 2; warnings print as one ``warning:`` line each;
     Ctrl-C prints ``interrupted`` and gives 130; training stopped by SIGTERM (checkpoint saved)
     prints one ``error:`` line saying so and gives 143 (128 + SIGTERM, as if the signal had ended
-    it: not a finished run). Shared by ``gesture-jax`` and the experiment scripts.
+    it: not a finished run); a worker process that died prints one ``error:`` line naming the step
+    and its log and gives 1. Shared by ``gesture-jax`` and the experiment scripts.
     """
     try:
         with warnings.catch_warnings():
@@ -368,6 +369,9 @@ def run_reporting_errors(
     except Preempted as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 143
+    except WorkerDied as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     except OSError as exc:
         if exc.filename is None:  # not about a path the user gave: a bug, keep the traceback
             raise
