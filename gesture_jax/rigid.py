@@ -25,6 +25,7 @@ OFFSET, so bone lengths never change.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from collections.abc import Callable
 from typing import NamedTuple
@@ -40,7 +41,7 @@ ITERATIONS = 6  # Levenberg–Marquardt iterations
 SMOOTHNESS = 2.0  # λ, cm² per unit of squared Frobenius distance between neighbouring rotations
 _BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse compiled programs
 _FRAMES_PER_SOLVE = 8  # frames whose normal equations are formed and solved together
-_MU_MIN = 1e-2  # smallest damping (relative to JᵀJ's diagonal)
+_MU_START, _MU_DECAY, _MU_MIN = 0.1, 3.0, 1e-2  # damping schedule (relative to JᵀJ's diagonal)
 _MAX_TURN = 0.3  # radians: the most one joint turns in one step
 
 
@@ -243,23 +244,16 @@ def _neighbours(local: jax.Array) -> tuple[jax.Array, jax.Array]:
 def _solve(structure, offsets, local, root, target, weights, lam, iterations):
     """Levenberg–Marquardt from (local (T, N, 3, 3), root (T, 3)) towards target (T, N, 3).
 
-    ``weights`` (T, 2): whether the previous / next frame is a neighbour (0 at the clip's ends
-    and across its padding).
+    ``weights`` (T, 2): whether the previous / next frame is a neighbour (0 at a clip's ends,
+    across padding and between the independent windows of a batch). Every step is taken, with
+    the damping of a fixed schedule (``_damping``): no accept/reject test, so the result is a
+    continuous function of ``target`` (an input changed by rounding changes it by a bounded
+    amount, see :func:`sensitivity`).
     """
     tables = _tables(structure)
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, root.dtype)
     count = weights.sum(1)
-
-    def objective(local, root, prev, nxt):
-        """Per-frame cost: squared node distances + λ Σ_neighbours ‖L − L_s‖² (neighbours fixed)."""
-        trans = jnp.broadcast_to(offsets, target.shape).at[:, 0].set(root)
-        pos, glob = _chain(structure, local, trans)
-        smooth = sum(
-            w[:, None] * jnp.sum((local[:, free] - s[:, free]) ** 2, axis=(-2, -1))
-            for s, w in ((prev, weights[:, 0]), (nxt, weights[:, 1]))
-        )
-        return pos, glob, jnp.sum((pos - target) ** 2, axis=(1, 2)) + (lam * smooth).sum(1)
 
     def step(pos, glob, tgt, s_vee, n, mu):
         # halved gradient and Hessian of λ Σ_s ‖L exp([v]×) − L_s‖² at v = 0, with ω = G v
@@ -269,10 +263,12 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
         damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
         return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
 
-    def body(_, state):
-        local, root, mu = state
+    def body(k, state):
+        local, root = state
+        mu = jnp.full(count.shape, _damping(k), root.dtype)
         prev, nxt = _neighbours(local)
-        pos, glob, cost = objective(local, root, prev, nxt)
+        trans = jnp.broadcast_to(offsets, target.shape).at[:, 0].set(root)
+        pos, glob = _chain(structure, local, trans)
         lt = jnp.swapaxes(local[:, free], -1, -2)
         s_vee = weights[:, 0, None, None] * _vee_skew(lt @ prev[:, free]) + weights[
             :, 1, None, None
@@ -284,19 +280,15 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
         size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
         omega = omega * jnp.minimum(1.0, _MAX_TURN / jnp.maximum(size, 1e-12))
         v = jnp.einsum("taji,taj->tai", glob[:, free], omega)  # Gᵀω: the increment in local axes
-        cand_local = local.at[:, free].set(local[:, free] @ _exp(v))
-        cand_root = root + delta[:, -3:] * axes
-        _, _, cand_cost = objective(cand_local, cand_root, prev, nxt)
-        better = cand_cost < cost
-        return (
-            jnp.where(better[:, None, None, None], cand_local, local),
-            jnp.where(better[:, None], cand_root, root),
-            jnp.where(better, jnp.maximum(mu / 3.0, _MU_MIN), mu * 4.0),
-        )
+        return local.at[:, free].set(local[:, free] @ _exp(v)), root + delta[:, -3:] * axes
 
-    mu = jnp.full(root.shape[:1], _MU_MIN, root.dtype)
-    local, root, _ = jax.lax.fori_loop(0, iterations, body, (local, root, mu))
-    return local, root
+    return jax.lax.fori_loop(0, iterations, body, (local, root))
+
+
+def _damping(k):
+    """Levenberg–Marquardt damping of iteration k (relative to JᵀJ's diagonal): a fixed schedule
+    from ``_MU_START`` down to ``_MU_MIN``, the same for every frame and input."""
+    return jnp.maximum(_MU_START / _MU_DECAY**k, _MU_MIN)
 
 
 def fit(
@@ -313,30 +305,48 @@ def fit(
     ``smoothness`` (0 turns it off)."""
     init = kinematics.solve_rotations(skeleton, positions, frame_time)
     structure = _structure(skeleton)
-    t = init.num_frames
-    if t == 0 or not structure.free:
+    if init.num_frames == 0 or not structure.free:
         return init
-    values, _ = _refine(skeleton, structure, init, positions, None, iterations, smoothness, _BUCKET)
+    p = np.asarray(positions, dtype=np.float64)
+    values = _refine(
+        skeleton, structure, init.values, p, [len(p)], [None], iterations, smoothness, _BUCKET
+    )
     return init.with_values(values)
+
+
+def _root_values(skeleton: Clip, values: np.ndarray) -> np.ndarray:
+    """The root's translation (T, 3) for channel values (T, C): its position channels, else its
+    OFFSET."""
+    root_joint = skeleton.joints[0]
+    root = np.broadcast_to(root_joint.offset, (len(values), 3)).copy()
+    for k, c in enumerate(root_joint.channels):
+        if c.endswith("position"):
+            root[:, "XYZ".index(c[0])] = values[:, k]
+    return root
 
 
 def _refine(
     skeleton: Clip,
     structure: _Structure,
-    init: Clip,
+    init: np.ndarray,
     positions: np.ndarray,
-    origin: np.ndarray | None,
+    lengths: list[int],
+    origins: list[np.ndarray | None],
     iterations: int,
     smoothness: float,
-    bucket: int,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Channel values (T, C) of the Levenberg–Marquardt fit of consecutive frames from the
-    analytic solve ``init``, the first and last frame taken as the clip's ends; and the origin
-    used (the first frame's root unless given: a stream keeps its first frame's)."""
-    t = init.num_frames
-    p = np.asarray(positions, dtype=np.float64)
+    bucket: Callable[[int], int] | int,
+) -> np.ndarray:
+    """Channel values (T, C) of the Levenberg–Marquardt fit, from the analytic solve's values
+    ``init`` (T, C), of consecutive windows of ``lengths`` frames (their sum is T), each fitted
+    on its own (its first and last frame taken as ends) in one compiled call, the frames padded
+    to ``bucket(T)`` (or a multiple of ``bucket``). Each window is centred on its origin (its
+    first frame's root where None) so float32 keeps sub-micrometre steps far from the origin.
+    Rotation channels come out continuous within each window, the first frame in (−180°, 180°],
+    as a whole-clip fit gives them.
+    """
+    t = len(init)
     starts = skeleton.channel_starts
-    values = init.values.copy()
+    values = init.copy()
     local = np.broadcast_to(np.eye(3), (t, len(skeleton.joints), 3, 3)).copy()
     for j, joint in enumerate(skeleton.joints):
         cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
@@ -346,29 +356,32 @@ def _refine(
             for k, c in enumerate(joint.channels):
                 if c.endswith("position"):
                     values[:, starts[j] + k] = joint.offset["XYZ".index(c[0])]
-    root_joint = skeleton.joints[0]
-    root = np.broadcast_to(root_joint.offset, (t, 3)).copy()
-    for k, c in enumerate(root_joint.channels):
-        if c.endswith("position"):
-            root[:, "XYZ".index(c[0])] = values[:, k]
-    # centre on the first frame's root so float32 keeps sub-micrometre steps far from the origin
-    origin = root[0].copy() if origin is None else origin
-    padded = -(-t // bucket) * bucket
+    root = _root_values(skeleton, values)
+    bounds = np.cumsum([0, *lengths])
+    origin = np.concatenate(
+        [
+            np.broadcast_to(root[a] if o is None else o, (b - a, 3))
+            for a, b, o in zip(bounds[:-1], bounds[1:], origins)
+        ]
+    )
+    padded = bucket(t) if callable(bucket) else -(-t // bucket) * bucket
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
     weights = np.zeros((padded, 2), np.float32)
     weights[1:t, 0] = weights[: t - 1, 1] = 1.0
+    weights[bounds[1:-1], 0] = weights[bounds[1:-1] - 1, 1] = 0.0  # windows are independent
     new_local, new_root = _solve(
         structure,
         jnp.asarray(skeleton.offsets, jnp.float32),
         jnp.asarray(pad(local)),
         jnp.asarray(pad(root - origin)),
-        jnp.asarray(pad(p - origin)),
+        jnp.asarray(pad(positions - origin[:, None])),
         jnp.asarray(weights),
         jnp.full((len(structure.free),), smoothness, jnp.float32),
         iterations=int(iterations),
     )
     new_local = np.asarray(new_local, np.float64)[:t]
     new_root = np.asarray(new_root, np.float64)[:t] + origin
+    root_joint = skeleton.joints[0]
     for k, c in enumerate(root_joint.channels):
         if c.endswith("position"):
             values[:, k] = new_root[:, "XYZ".index(c[0])]
@@ -379,10 +392,34 @@ def _refine(
         values[:, starts[j] + np.array(cols)] = kinematics.matrices_to_channels(
             new_local[:, j], axes
         )
-    return values, origin
+    return values
 
 
-STREAM_BUCKET = 16  # frames: a stream's window lengths are padded to a multiple of this
+STREAM_BUCKET = 16  # frames: the fewest a batched streaming solve is padded to
+MAX_BATCH_FRAMES = 1024  # frames per batched streaming solve (more: several solves)
+
+
+def stream_bucket(frames: int) -> int:
+    """Padded length of a batched streaming solve: a power of two from ``STREAM_BUCKET`` to
+    ``MAX_BATCH_FRAMES``, beyond that a multiple of it (few compiled programs)."""
+    if frames > MAX_BATCH_FRAMES:
+        return -(-frames // MAX_BATCH_FRAMES) * MAX_BATCH_FRAMES
+    return max(STREAM_BUCKET, 1 << (max(1, frames) - 1).bit_length())
+
+
+@dataclasses.dataclass
+class Window:
+    """Frames one :class:`StreamingFit` has ready to solve: clip frames ``start … until − 1``
+    (``positions``) of which ``first … until − 1`` are final once solved; ``end``: the clip ends
+    here. Made by :meth:`StreamingFit.prepare`, solved (with other streams' windows) by
+    :func:`solve_windows`, given back with :meth:`StreamingFit.finish`."""
+
+    fit: StreamingFit
+    start: int
+    first: int
+    until: int
+    positions: np.ndarray
+    end: bool
 
 
 class StreamingFit:
@@ -393,14 +430,15 @@ class StreamingFit:
     t − iterations … t + iterations alone: frame t is final once frame t + iterations exists,
     and solving a window that starts ``iterations`` frames before the first frame still to give
     reproduces the whole-clip fit there. Concatenated ``push`` and ``flush`` outputs equal
-    ``onto(fit(skeleton, positions)).values`` for the whole clip (float32 rounding of the
-    differently padded solves aside). ``onto`` maps a fitted clip onto the output skeleton
+    ``onto(fit(skeleton, positions)).values`` for the whole clip, up to float32 rounding of the
+    differently padded solves (the fit is continuous in its input: :func:`sensitivity`).
+    ``onto`` maps a fitted clip onto the output skeleton
     (:func:`gesture_jax.retarget.retarget` bound to a target, or nothing); Euler angles are made
     continuous with the frames already given, as the whole-clip ``np.unwrap`` does.
 
-    A solve costs about the same for any window up to ``STREAM_BUCKET`` frames, so ``group``
-    holds final frames back until that many are ready (fewer solves, up to ``group − 1`` frames
-    more latency).
+    ``group`` holds final frames back until that many are ready (fewer, larger solves, up to
+    ``group − 1`` frames more latency). ``prepare`` / ``finish`` split a push in two so that a
+    server solves the windows of all its streams in one call (:func:`solve_windows`).
     """
 
     def __init__(
@@ -436,48 +474,105 @@ class StreamingFit:
         self._last = None  # the last values row given (continuity of the Euler angles)
         self.num_frames = 0  # frames given so far
 
-    def _emit(self, until: int) -> np.ndarray:
-        if until <= self.num_frames:
-            return np.zeros((0, self.output_skeleton.num_channels))
+    def prepare(self, positions: np.ndarray, end: bool = False) -> Window | None:
+        """Append (k, N, 3) positions; the window to solve now (None: no group is ready yet).
+        ``end``: the clip ends after them (the window holds every remaining frame)."""
+        positions = np.asarray(positions, dtype=np.float64)
+        self._positions = np.concatenate([self._positions, positions])
+        total = self._base + len(self._positions)
+        until = total if end else total - self.lookahead
+        if not end and until - self.num_frames < self.group:
+            return None
         start = max(0, self.num_frames - self.lookahead)
         window = self._positions[start - self._base :]
-        init = kinematics.solve_rotations(self.skeleton, window)
-        values = init.values
-        if self.structure.free:
-            values, self._origin = _refine(
-                self.skeleton,
-                self.structure,
-                init,
-                window,
-                self._origin,
-                self.iterations,
-                self.smoothness,
-                STREAM_BUCKET,
-            )
-        keep = slice(self.num_frames - start, until - start)
-        values = self.onto(init.with_values(values[keep])).values
-        if self._last is not None:
-            rot = self._rotation
-            values[:, rot] = np.unwrap(
-                np.concatenate([self._last[None, rot], values[:, rot]]), period=360.0, axis=0
-            )[1:]
-        self._last = values[-1].copy()
-        self.num_frames = until
-        drop = max(0, until - self.lookahead) - self._base
-        self._positions, self._base = self._positions[drop:], self._base + drop
+        return Window(self, start, self.num_frames, max(until, self.num_frames), window, end)
+
+    def finish(self, window: Window, values: np.ndarray) -> np.ndarray:
+        """The (m, C) output channel values of the window's final frames, from its solved
+        values (the window's frames × the fit skeleton's channels); after an ``end`` window,
+        reset."""
+        keep = slice(window.first - window.start, window.until - window.start)
+        if window.until > window.first:
+            values = self.onto(self.skeleton.with_values(values[keep])).values
+            if self._last is not None:
+                rot = self._rotation
+                values[:, rot] = np.unwrap(
+                    np.concatenate([self._last[None, rot], values[:, rot]]), period=360.0, axis=0
+                )[1:]
+            self._last = values[-1].copy()
+        else:
+            values = np.zeros((0, self.output_skeleton.num_channels))
+        self.num_frames = window.until
+        if window.end:
+            self.reset()
+        else:
+            drop = max(0, window.until - self.lookahead) - self._base
+            self._positions, self._base = self._positions[drop:], self._base + drop
         return values
 
     def push(self, positions: np.ndarray) -> np.ndarray:
         """Append (k, N, 3) positions → (m, C) channel values of the frames now final."""
-        positions = np.asarray(positions, dtype=np.float64)
-        self._positions = np.concatenate([self._positions, positions])
-        total = self._base + len(self._positions)
-        if total - self.lookahead - self.num_frames < self.group:
+        window = self.prepare(positions)
+        if window is None:
             return np.zeros((0, self.output_skeleton.num_channels))
-        return self._emit(total - self.lookahead)
+        return self.finish(window, solve_windows([window])[0])
 
     def flush(self) -> np.ndarray:
         """The clip ends here: the remaining frames' values; then reset."""
-        out = self._emit(self._base + len(self._positions))
-        self.reset()
-        return out
+        window = self.prepare(np.zeros((0, len(self.skeleton.joints), 3)), end=True)
+        return self.finish(window, solve_windows([window])[0])
+
+
+def solve_windows(windows: list[Window]) -> list[np.ndarray]:
+    """Solved channel values (frames × the fit skeleton's channels) of every window, windows of
+    streams on one skeleton solved together: one analytic start and one compiled
+    Levenberg–Marquardt call per ``MAX_BATCH_FRAMES`` frames (a window never shares a frame with
+    another: each is fitted as its own clip)."""
+    out: list[np.ndarray | None] = [None] * len(windows)
+    groups: dict[tuple, list[int]] = {}
+    for i, w in enumerate(windows):
+        f = w.fit
+        key = (id(f.skeleton), f.structure, f.iterations, f.smoothness)
+        groups.setdefault(key, []).append(i)
+    for members in groups.values():
+        batch: list[int] = []
+        for i in [*members, None]:
+            frames = sum(len(windows[b].positions) for b in batch)
+            if batch and (i is None or frames + len(windows[i].positions) > MAX_BATCH_FRAMES):
+                for b, values in zip(batch, _solve_batch([windows[b] for b in batch])):
+                    out[b] = values
+                batch = []
+            if i is not None:
+                batch.append(i)
+    return out
+
+
+def _solve_batch(windows: list[Window]) -> list[np.ndarray]:
+    fit = windows[0].fit
+    lengths = [len(w.positions) for w in windows]
+    bounds = np.cumsum([0, *lengths])
+    positions = np.concatenate([w.positions for w in windows])
+    values = kinematics.solve_rotations(fit.skeleton, positions).values
+    if fit.structure.free and len(positions):
+        for w, a in zip(windows, bounds):  # a stream keeps its first frame's root as the origin
+            if w.fit._origin is None and len(w.positions):
+                w.fit._origin = _root_values(fit.skeleton, values[a : a + 1])[0]
+        origins = [w.fit._origin for w in windows]
+        values = _refine(
+            fit.skeleton,
+            fit.structure,
+            values,
+            positions,
+            lengths,
+            origins,
+            fit.iterations,
+            fit.smoothness,
+            stream_bucket,
+        )
+    # angles were unwrapped across the windows: undo whole turns, so that each window starts in
+    # (−180°, 180°] as a clip of its own does (finish makes later windows continuous again)
+    rotation = np.array([c.endswith("rotation") for j in fit.skeleton.joints for c in j.channels])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b > a:
+            values[a:b, rotation] -= 360.0 * np.round(values[a, rotation] / 360.0)
+    return np.split(values, bounds[1:-1])

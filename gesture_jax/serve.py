@@ -54,9 +54,9 @@ KINDS = {"positions": 1, "bvh": 2}
 FORMATS = {"pcm16": np.dtype("<i2"), "float32": np.dtype("<f4")}
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` reads up to 96 kHz)
-# BVH frames solved together by default (rigid.StreamingFit ``group``; a hello's "bvh_group",
-# 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames fill two STREAM_BUCKETs, one solve per
-# second of speech, the CPU cost of a stream's fit several times below that of 4-frame groups
+# BVH frames a stream's fit holds back by default (rigid.StreamingFit ``group``; a hello's
+# "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames per window, one window per
+# second of speech; the windows of all connections are solved together (_FitBatcher)
 RIGID_GROUP = MAX_RIGID_GROUP = 20
 PAGE = Path(__file__).with_name("live.html")  # served with viewer.with_drawing
 HEALTH_PATH = "/healthz"
@@ -157,15 +157,22 @@ class GestureServer:
         self.token, self.limits = token, limits
         self.pool = concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 2)
         self.active: dict[int, _Session] = {}
+        self.fits = _FitBatcher(self.pool)
         self._ids = itertools.count(1)
         self.host, self.port = "127.0.0.1", 0
 
     def warmup(self) -> None:
-        """Compile the programs the first connections would otherwise wait for."""
+        """Compile the programs the first connections would otherwise wait for: the network's,
+        and the batched rigid solves of up to ``max_connections`` one-second windows."""
         StreamingGenerator(self.generator, 16000).warmup()
-        for size in (1, 2, 3):  # the rigid windows of pushes up to ~1 s and of the flush
-            fit = rigid.StreamingFit(self.skeleton, self.onto)
-            fit.push(np.zeros((size * rigid.STREAM_BUCKET, len(self.skeleton.joints), 3)))
+        fit = rigid.StreamingFit(self.skeleton)
+        window = RIGID_GROUP + 2 * fit.lookahead
+        most = rigid.stream_bucket(self.limits.max_connections * window)
+        frames = rigid.STREAM_BUCKET
+        while frames <= min(most, rigid.MAX_BATCH_FRAMES):
+            fit.push(np.zeros((frames, len(self.skeleton.joints), 3)))
+            fit.reset()
+            frames *= 2
 
     # ------------------------------------------------------------------ handshake
 
@@ -347,17 +354,27 @@ class _Session:
                 out.append(head + row.tobytes())
         return out
 
-    def _push(self, samples: np.ndarray | None) -> list:
-        """Compute (in the pool): the messages for audio samples, or with None the rest of the
-        utterance and its ``end`` message."""
+    def _poses(self, samples: np.ndarray | None) -> np.ndarray:
+        """Compute (in the pool): the pose frames of audio samples, or with None the rest of
+        the utterance."""
+        return self.stream.flush() if samples is None else self.stream.push(samples)
+
+    async def _push(self, samples: np.ndarray | None) -> list:
+        """The messages for audio samples, or with None the rest of the utterance and its
+        ``end`` message; the BVH windows solved with those of the other connections."""
+        loop = asyncio.get_running_loop()
         first, end = self.stream.num_frames, samples is None
-        poses = self.stream.flush() if end else self.stream.push(samples)
+        poses = await loop.run_in_executor(self.server.pool, self._poses, samples)
         values, vfirst = None, 0
         if self.fit is not None:
             vfirst = self.fit.num_frames
-            values = self.fit.push(poses)
-            if end:
-                values = np.concatenate([values, self.fit.flush()])
+            window = self.fit.prepare(poses, end=end)
+            values = np.zeros((0, self.fit.output_skeleton.num_channels))
+            if window is not None:
+                solved = await self.server.fits.solve(window)
+                values = await loop.run_in_executor(
+                    self.server.pool, self.fit.finish, window, solved
+                )
         messages = self._frames(poses, first, values, vfirst)
         if end:
             done = {"type": "end", "utterance": self.utterance, "frames": first + len(poses)}
@@ -380,7 +397,6 @@ class _Session:
             self.queue.task_done()
 
     async def run(self) -> None:
-        loop = asyncio.get_running_loop()
         self._sender = asyncio.create_task(self._send())
         try:
             async for message in self.connection:
@@ -404,7 +420,7 @@ class _Session:
                         )
                     samples = None
                 try:
-                    out = await loop.run_in_executor(self.server.pool, self._push, samples)
+                    out = await self._push(samples)
                 except AudioError as exc:  # e.g. float samples beyond [-1, 1]
                     raise _Refused(INVALID, exc.problem) from None
                 self._enqueue(out)
@@ -417,6 +433,49 @@ class _Session:
             self._sender.cancel()
         while not self.queue.empty():
             self.queue.get_nowait()
+
+
+class _FitBatcher:
+    """The rigid fits of all connections in one call: windows submitted while a solve runs are
+    solved together in the next (:func:`gesture_jax.rigid.solve_windows`), so under load a
+    solve covers every waiting stream rather than one stream per call."""
+
+    def __init__(self, pool: concurrent.futures.Executor):
+        self.pool = pool
+        self._waiting: list[tuple[rigid.Window, asyncio.Future]] = []
+        self._running = False
+        self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
+
+    async def solve(self, window: rigid.Window) -> np.ndarray:
+        """The window's solved channel values (as ``solve_windows`` gives them)."""
+        future = asyncio.get_running_loop().create_future()
+        self._waiting.append((window, future))
+        if not self._running:
+            self._running = True
+            self._task = asyncio.create_task(self._drain())  # held: the loop keeps weak refs
+        return await future
+
+    async def _drain(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            while self._waiting:
+                batch, self._waiting = self._waiting, []
+                self.batch_sizes.append(len(batch))
+                try:
+                    solved = await loop.run_in_executor(
+                        self.pool, rigid.solve_windows, [w for w, _ in batch]
+                    )
+                except Exception as exc:  # every waiting stream gets the failure
+                    solved = [exc] * len(batch)
+                for (_, future), values in zip(batch, solved):
+                    if future.done():
+                        continue
+                    if isinstance(values, Exception):
+                        future.set_exception(values)
+                    else:
+                        future.set_result(values)
+        finally:
+            self._running = False
 
 
 def check_host(host: str, token_file) -> None:
