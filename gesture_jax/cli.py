@@ -91,6 +91,9 @@ def _cmd_generate(args) -> None:
         start_pose=args.start_pose,
         end_pose=args.end_pose,
         blend_frames=args.blend_frames,
+        samples=args.samples,
+        sample_seed=args.sample_seed,
+        steps=args.steps,
     )
     for p in paths:
         print(f"wrote {p}")
@@ -277,6 +280,18 @@ def build_parser() -> argparse.ArgumentParser:
         )
     p.add_argument(
         "--blend-frames", type=int, default=None, help="frames --start/--end-pose blend (10)"
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="a sampled run: K motions for the speech (PREFIX.sample0 … when K > 1; default 1)",
+    )
+    p.add_argument(
+        "--sample-seed", type=int, default=None, help="a sampled run: its noise seed (default 0)"
+    )
+    p.add_argument(
+        "--steps", type=int, default=None, help="a sampled run: Euler steps (default the run's)"
     )
     p.set_defaults(func=_cmd_generate)
 

@@ -30,6 +30,10 @@ FEATURE_KINDS = (
     "mfcc_spectro_pros",
 )
 VARIANTS = FEATURE_KINDS + ("iva19_code", "paper_cpu", "converged_cpu", "smoke", "follow")
+# The sampled model (gesture_jax.sampling): each variant is its parent's config plus a "sampling"
+# group (the parent's fields stay as they are; only the proposed model has one).
+SAMPLED_VARIANTS = {"sampled": "follow", "sampled_paper": "converged_cpu"}
+VARIANTS += tuple(SAMPLED_VARIANTS)
 MODELS = ("proposed", "baseline")
 LAYOUTS = ("generic", "takeuchi", "trinity")
 BATCHINGS = ("windows", "runs")
@@ -87,6 +91,13 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         raise ConfigError(
             None, f"unknown config variant {variant!r} (valid: {', '.join(VARIANTS)})"
         )
+    if variant in SAMPLED_VARIANTS:
+        if model != "proposed":
+            raise ConfigError(
+                None,
+                f"variant {variant!r} is a proposed-model variant (the DAE is its latent space)",
+            )
+        return _sampled(get_config(model, SAMPLED_VARIANTS[variant]), variant)
     c = ml_collections.ConfigDict()
     c.model = model  # "proposed" (DAE + SpeechE) or "baseline" (speech → pos+vel)
     c.seeds = 5  # paper: mean ± std over five re-trainings, vmapped together
@@ -231,6 +242,29 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     return c
 
 
+def _sampled(c: ml_collections.ConfigDict, variant: str) -> ml_collections.ConfigDict:
+    """``c`` with the sampled model's ``sampling`` group (see gesture_jax.sampling): the flow
+    replaces the speech stage; its speech encoder takes ``c.speech``'s sizes and windows."""
+    s = c.sampling = ml_collections.ConfigDict()
+    s.method = "flow"  # rectified flow (conditional flow matching) in MotionE's code space
+    s.chunk = 4  # frames sampled jointly per flow sample (0.2 s at 20 fps)
+    s.previous = 4  # generated frames before a chunk that condition it
+    s.cond = 32  # per-frame speech encoding width (the SpeechE-like encoder's output)
+    s.hidden = 256  # velocity MLP width
+    s.blocks = 3  # residual blocks of the velocity MLP
+    s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
+    s.steps = 4  # Euler steps per chunk when sampling (1 = the conditional mean)
+    s.epochs = c.speech.epochs  # like the speech stage it replaces; with a patience, the cap
+    s.patience = c.speech.patience  # 0 = off
+    s.batch_size = c.speech.batch_size  # chunks per optimiser step
+    s.learning_rate = 1e-3
+    if variant == "sampled_paper":  # the paper's sizes: code 325, width 256, 61-frame windows
+        s.cond = 256  # SpeechE's width
+        s.hidden = 1024
+        s.blocks = 4
+    return c
+
+
 def load_spec(spec: str) -> ml_collections.ConfigDict:
     """Load ``FILE.py[:variant]`` (flax-examples style) by calling the file's ``get_config``.
 
@@ -311,7 +345,8 @@ def _check_keys(config: ml_collections.ConfigDict, path: str) -> None:
                 else [prefix + k]
             )
 
-    have, want = set(leaves(config)), set(leaves(get_config(model)))
+    reference = get_config(model, "sampled") if "sampling" in config else get_config(model)
+    have, want = set(leaves(config)), set(leaves(reference))
     if want - have:
         raise ConfigError(path, f"missing config fields: {', '.join(sorted(want - have)[:8])}")
     if have - want:
@@ -515,3 +550,13 @@ def validate(config: ml_collections.ConfigDict) -> None:
     need(config.eval.histogram_width > 0, "eval.histogram_width", "must be positive")
     need(config.eval.fgd_steps >= 1, "eval.fgd_steps", "must be at least 1")
     need(config.eval.batch_frames >= 1, "eval.batch_frames", "must be at least 1")
+    if "sampling" in config:
+        s = config.sampling
+        need(s.method == "flow", "sampling.method", "must be flow")
+        for key in ("chunk", "cond", "hidden", "blocks", "steps", "epochs", "batch_size"):
+            need(s[key] >= 1, f"sampling.{key}", "must be at least 1")
+        need(s.previous >= 1, "sampling.previous", "must be at least 1 (the anchor frame)")
+        need(s.patience >= 0, "sampling.patience", "must be non-negative (0 = off)")
+        need(s.previous_noise >= 0, "sampling.previous_noise", "must be non-negative")
+        need(s.learning_rate > 0, "sampling.learning_rate", "must be positive")
+        need(config.model == "proposed", "model", "the sampled model is a proposed-model variant")

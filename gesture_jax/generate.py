@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.signal
 
-from gesture_jax import audio, bvh, kinematics, models, motion, poses, retarget, rigid
+from gesture_jax import audio, bvh, kinematics, models, motion, poses, retarget, rigid, sampling
 from gesture_jax import data as data_lib
 from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.fileio import atomic_path, read_npy, write_npy
@@ -52,8 +52,49 @@ def _predict_padded(
     return jax.vmap(one_seed)(speech_vars, dae_vars)
 
 
+@functools.partial(jax.jit, static_argnames=("flow", "dae", "window", "batch_size", "steps"))
+def _sample_padded(
+    flow: sampling.FlowModel,
+    dae: models.MotionAutoencoder | None,
+    flow_vars,
+    dae_vars,
+    padded: jax.Array,
+    keys: jax.Array,
+    window: int,
+    batch_size: int,
+    steps: int,
+) -> jax.Array:
+    """(S, …) stacked variables, padded features, (K,) sample keys → (S, K, T, out) sampled
+    normalized motion (or codes without ``dae``). Samples run one after another (``lax.map``),
+    so sample k is the same program's output whatever K."""
+
+    def one_seed(fv, dv):
+        cond = sampling.sequence_conditions(flow, fv, padded, window, batch_size)
+
+        def one_sample(key):
+            codes = sampling.sample_codes(flow, fv, cond, key, steps)
+            if dae is None:
+                return codes
+            return dae.apply(dv, codes, train=False, method=models.MotionAutoencoder.decode)
+
+        return jax.lax.map(one_sample, keys)
+
+    return jax.vmap(one_seed)(flow_vars, dae_vars)
+
+
+def sample_keys(sample_seed: int, samples: int) -> jax.Array:
+    """(K, 2) keys of samples 0 … K − 1 of ``sample_seed``: ``fold_in(PRNGKey(seed), k)``."""
+    base = jax.random.PRNGKey(sample_seed)
+    return jnp.stack([jax.random.fold_in(base, k) for k in range(samples)])
+
+
 class Predictor:
-    """Batched inference for all (or some) seeds of a trained run."""
+    """Batched inference for all (or some) seeds of a trained run.
+
+    A sampled run (:mod:`gesture_jax.sampling`) draws its motion: sample k of ``sample_seed``
+    (default 0) uses the key ``fold_in(PRNGKey(sample_seed), k)`` and ``steps`` Euler steps
+    (default ``config.sampling.steps``); with the same seed it returns bitwise the same motion.
+    """
 
     def __init__(
         self,
@@ -61,8 +102,17 @@ class Predictor:
         seed_indices: list[int] | None = None,
         use_best: bool = True,
         batch_size: int = 4096,
+        sample_seed: int | None = None,
+        steps: int | None = None,
     ):
         self.run = run
+        self.sampled = sampling.is_sampled(run.config)
+        if not self.sampled and (sample_seed is not None or steps is not None):
+            raise ValueError("sample_seed / steps: this run is deterministic (not a sampled model)")
+        if steps is not None and steps < 1:
+            raise ValueError(f"steps must be at least 1, got {steps}")
+        self.sample_seed = 0 if sample_seed is None else int(sample_seed)
+        self.steps = int(steps or (run.config.sampling.steps if self.sampled else 1))
         take = (
             (lambda tree: tree)
             if seed_indices is None
@@ -70,8 +120,13 @@ class Predictor:
         )
         proposed = run.config.model == "proposed"
         out_dim = run.config.dae.code_size if proposed else run.motion_dim
-        self.speech = models.speech_model(run.config, out_dim)
-        self.speech_vars = take(run.variables("speech", use_best))
+        if self.sampled:  # the flow model and its encoder in place of SpeechE
+            self.flow = sampling.flow_model(run.config)
+            self.speech = self.flow.encoder
+            self.speech_vars = take(run.variables("flow", use_best))
+        else:
+            self.speech = models.speech_model(run.config, out_dim)
+            self.speech_vars = take(run.variables("speech", use_best))
         self.dae = models.dae_model(run.config) if proposed else None
         self.dae_vars = (
             take(run.variables("dae", use_best))
@@ -87,16 +142,43 @@ class Predictor:
         return int(jax.tree_util.tree_leaves(self.speech_vars)[0].shape[0])
 
     def network_outputs(
-        self, speech: np.ndarray, silence: np.ndarray, decode: bool = True
+        self,
+        speech: np.ndarray,
+        silence: np.ndarray,
+        decode: bool = True,
+        samples: int | None = None,
     ) -> np.ndarray:
         """(T, D) speech features → (S, T, out) network outputs, one frame per input frame:
         normalized pos+vel (the proposed model's MotionD output, or the baseline's), or with
-        ``decode=False`` SpeechE's codes (the proposed model)."""
+        ``decode=False`` SpeechE's codes (the proposed model; a sampled run: the sampled codes).
+
+        ``samples`` = K (sampled runs only): (S, K, T, out), samples 0 … K − 1; None: sample 0,
+        (S, T, out)."""
+        if samples is not None and not self.sampled:
+            raise ValueError("samples: this run is deterministic (not a sampled model)")
+        if samples is not None and samples < 1:
+            raise ValueError(f"samples must be at least 1, got {samples}")
         n = len(speech)
         bucket = -(-n // BUCKET) * BUCKET
+        if self.sampled:  # whole chunks; frames past n never change the first n (causal)
+            bucket = -(-bucket // self.flow.chunk) * self.flow.chunk
         padded = data_lib.pad_sequence(
             speech, silence, self.context, tail=bucket - n, future=self.future
         )
+        if self.sampled:
+            out = _sample_padded(
+                self.flow,
+                self.dae if decode else None,
+                self.speech_vars,
+                self.dae_vars,
+                jnp.asarray(padded),
+                sample_keys(self.sample_seed, samples or 1),
+                data_lib.window_width(self.context, self.future),
+                min(self.batch_size, bucket),
+                self.steps,
+            )
+            out = np.asarray(out)[:, :, :n]
+            return out if samples is not None else out[:, 0]
         out = _predict_padded(
             self.speech,
             self.dae if decode else None,
@@ -108,29 +190,46 @@ class Predictor:
         )
         return np.asarray(out)[:, :n]
 
-    def motion_features(self, speech: np.ndarray, silence: np.ndarray) -> np.ndarray:
-        """(T, D) speech features → (S, T, J*6) de-normalized pos+vel, one frame per input frame."""
-        out = self.network_outputs(speech, silence)
+    def motion_features(
+        self, speech: np.ndarray, silence: np.ndarray, samples: int | None = None
+    ) -> np.ndarray:
+        """(T, D) speech features → (S, T, J*6) de-normalized pos+vel, one frame per input frame
+        (``samples`` = K: (S, K, T, J*6), see :meth:`network_outputs`)."""
+        out = self.network_outputs(speech, silence, samples=samples)
         if self.run.norm is not None:
             out = self.run.norm.denormalize(out)
         return out.astype(np.float32)
 
-    def positions(self, speech: np.ndarray, silence: np.ndarray) -> np.ndarray:
-        """(T, D) speech features → (S, T, J, 3) global positions in cm."""
-        feats = self.motion_features(speech, silence)
-        return np.stack([motion.positions_from_features(f) for f in feats])
+    def positions(
+        self, speech: np.ndarray, silence: np.ndarray, samples: int | None = None
+    ) -> np.ndarray:
+        """(T, D) speech features → (S, T, J, 3) global positions in cm (``samples`` = K:
+        (S, K, T, J, 3))."""
+        return motion.positions_from_features(self.motion_features(speech, silence, samples))
 
 
 class Generator:
-    """``positions = gen(signal, sr)``: a trained run as a function of speech audio (one seed)."""
+    """``positions = gen(signal, sr)``: a trained run as a function of speech audio (one seed).
 
-    def __init__(self, run: TrainedRun, seed_index: int = 0, use_best: bool = True):
+    A sampled run's call returns sample 0 of ``sample_seed`` and :meth:`samples` K of them (see
+    :class:`Predictor`); the same seed gives bitwise the same motion."""
+
+    def __init__(
+        self,
+        run: TrainedRun,
+        seed_index: int = 0,
+        use_best: bool = True,
+        sample_seed: int | None = None,
+        steps: int | None = None,
+    ):
         if not 0 <= seed_index < run.config.seeds:
             raise ValueError(
                 f"seed index {seed_index} out of range (the run has {run.config.seeds} seeds)"
             )
         self.run = run
-        self.predictor = Predictor(run, [seed_index], use_best)
+        self.predictor = Predictor(
+            run, [seed_index], use_best, sample_seed=sample_seed, steps=steps
+        )
         self.kind = run.config.data.features
         self.faithful_mfcc = bool(run.config.data.faithful_mfcc)
         self.mfcc_coefficients = int(run.config.data.mfcc_coefficients)
@@ -155,6 +254,12 @@ class Generator:
         frame."""
         speech, silence = self.features(signal, sr)
         return self.predictor.positions(speech, silence)[0]
+
+    def samples(self, signal: np.ndarray, sr: int, count: int) -> np.ndarray:
+        """Mono speech → (count, T, J, 3) float32 positions: samples 0 … count − 1 of the
+        sample seed (a sampled run only)."""
+        speech, silence = self.features(signal, sr)
+        return self.predictor.positions(speech, silence, samples=count)[0]
 
 
 def load_generator(workdir: str | Path, seed_index: int = 0, use_best: bool = True) -> Generator:
@@ -206,9 +311,17 @@ def generate_files(
     start_pose: str | None = None,
     end_pose: str | None = None,
     blend_frames: int | None = None,
+    samples: int | None = None,
+    sample_seed: int | None = None,
+    steps: int | None = None,
 ) -> list[Path]:
     """Speech file → ``PREFIX.npy``, ``PREFIX.bvh`` (, ``PREFIX.mp4``) and ``PREFIX.raw.npy``;
     returns the paths written, in that order.
+
+    A sampled run (:mod:`gesture_jax.sampling`) writes ``samples`` motions of ``sample_seed``
+    (defaults 1 and 0; ``steps``: Euler steps, default the run's): one under ``PREFIX``, or K > 1
+    under ``PREFIX.sample0`` … ``PREFIX.sample{K-1}``, in that order; the same seed writes the
+    same motion. A deterministic run refuses the three.
 
     One frame per complete 50 ms of audio: ``T = floor(20 · samples / sr)`` (0.1 s → 2 frames, each
     predicted from a context padded with silence as in training); audio shorter than one frame is
@@ -248,7 +361,21 @@ def generate_files(
             f"is {1000 * len(signal) / sr:.1f} ms long: shorter than one "
             "50 ms frame, so there is no gesture frame to generate",
         )
+    if samples is not None and samples < 1:
+        raise ConfigError("--samples", f"must be at least 1, got {samples}")
+    if steps is not None and steps < 1:
+        raise ConfigError("--steps", f"must be at least 1, got {steps}")
     run = load_trained(workdir)
+    if not sampling.is_sampled(run.config):
+        for flag, value in (
+            ("--samples", samples),
+            ("--sample-seed", sample_seed),
+            ("--steps", steps),
+        ):
+            if value is not None:
+                raise ConfigError(
+                    flag, f"the run in {workdir} is deterministic (not a sampled model)"
+                )
     if not 0 <= seed_index < run.config.seeds:
         raise ConfigError(
             "--seed-index",
@@ -268,32 +395,38 @@ def generate_files(
         None if pose is None else _pose_values(pose, workdir, run, out, retarget_onto)
         for pose in (start_pose, end_pose)
     ]
-    generator = Generator(run, seed_index)
-    raw = generator(signal, sr)
-    if smooth:
-        raw = smooth_positions(raw)
-    clip = retarget_onto(rigid.fit(run.skeleton, raw, 1.0 / generator.fps))
-    if start_pose or end_pose:
-        clip = poses.blend_ends(clip, *ends, frames=blend_frames)
-    positions = kinematics.positions(clip).astype(np.float32)
-    prefix = os.fspath(out_prefix)
-    paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")]
-    paths += [Path(prefix + ".mp4")] if video else []
-    paths += [Path(prefix + ".raw.npy")]
+    generator = Generator(run, seed_index, sample_seed=sample_seed, steps=steps)
+    if generator.predictor.sampled:
+        raws = list(generator.samples(signal, sr, samples or 1))
+    else:
+        raws = [generator(signal, sr)]
+    prefixes = [os.fspath(out_prefix)]
+    if len(raws) > 1:
+        prefixes = [f"{prefixes[0]}.sample{k}" for k in range(len(raws))]
+    all_paths = []
     with contextlib.ExitStack() as stack:
-        tmp = [stack.enter_context(atomic_path(p)) for p in paths]
-        write_npy(tmp[0], positions)
-        bvh.write(clip, tmp[1])
-        write_npy(tmp[-1], raw.astype(np.float32))
-        if video:
-            from gesture_jax import render
+        for k, (raw, prefix) in enumerate(zip(raws, prefixes)):
+            if smooth:
+                raw = smooth_positions(raw)
+            clip = retarget_onto(rigid.fit(run.skeleton, raw, 1.0 / generator.fps))
+            if start_pose or end_pose:
+                clip = poses.blend_ends(clip, *ends, frames=blend_frames)
+            positions = kinematics.positions(clip).astype(np.float32)
+            paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")]
+            paths += [Path(prefix + ".mp4")] if video else []
+            paths += [Path(prefix + ".raw.npy")]
+            tmp = [stack.enter_context(atomic_path(p)) for p in paths]
+            write_npy(tmp[0], positions)
+            bvh.write(clip, tmp[1])
+            write_npy(tmp[-1], raw.astype(np.float32))
+            if video:
+                from gesture_jax import render
 
-            render.render_video(
-                positions,
-                clip.parents,
-                generator.fps,
-                (signal, sr),
-                tmp[2],
-                title=f"{Path(audio_path).name} (seed index {seed_index})",
-            )
-    return paths
+                title = f"{Path(audio_path).name} (seed index {seed_index})"
+                if generator.predictor.sampled:
+                    title = title[:-1] + f", sample {k} of seed {generator.predictor.sample_seed})"
+                render.render_video(
+                    positions, clip.parents, generator.fps, (signal, sr), tmp[2], title=title
+                )
+            all_paths += paths
+    return all_paths

@@ -640,3 +640,35 @@ def speech_following(
             row["beat_alignment"] = beat_alignment(pred, onsets[i], fps, preset="aist", mask=upper)
         rows.append(row)
     return _mean_of(rows)
+
+
+# ----------------------------------------------------------------------------- sampled models
+
+
+def mean_pairwise_distance(samples, mask=None, fps: float | None = None, band=None) -> float:
+    """Mean over the pairs of K motions (K, T, J, 3) of the mean per-joint Euclidean distance
+    (cm) over frames and the joints in ``mask`` (a boolean (J,) array or index list; None: all):
+    how far apart K samples for one speech are. With ``band`` ((low, high) Hz, see
+    :func:`band_filter`; ``fps`` needed) each motion is band-filtered first."""
+    x = np.asarray(samples, dtype=np.float64)
+    if x.ndim != 4 or x.shape[-1] != 3 or x.shape[0] < 2:
+        raise ValueError(f"need (K >= 2, T, J, 3) motions, got shape {x.shape}")
+    if mask is not None:
+        x = x[:, :, _joint_index(mask, x.shape[2])]
+    if band is not None:
+        if fps is None:
+            raise ValueError("a band needs the frame rate (fps)")
+        x = np.stack([band_filter(m, fps, band) for m in x])
+    k = x.shape[0]
+    pairs = [np.linalg.norm(x[i] - x[j], axis=-1).mean() for i in range(k) for j in range(i + 1, k)]
+    return float(np.mean(pairs))
+
+
+def diversity_ratio(samples, redraws, mask=None, fps: float | None = None, band=None) -> float:
+    """A sampler's diversity for one speech against the truth's: the mean pairwise distance of
+    its K samples over that of K true re-draws of the same utterance (``synthetic``'s re-draws:
+    same plan and speech, new draws of what the speech does not determine). 0 for a deterministic
+    model, about 1 for a sampler of the true conditional distribution; NaN when the re-draws do
+    not differ."""
+    truth = mean_pairwise_distance(redraws, mask, fps, band)
+    return mean_pairwise_distance(samples, mask, fps, band) / truth if truth > 0 else math.nan

@@ -12,7 +12,7 @@ from pathlib import Path
 import jax
 import ml_collections
 
-from gesture_jax import bvh, motion, stages
+from gesture_jax import bvh, motion, sampling, stages
 from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.errors import WorkdirError
@@ -65,6 +65,9 @@ def load_trained(workdir: str | Path) -> TrainedRun:
             ),
         )
     }
+    if sampling.is_sampled(config):  # the flow stage in place of the speech stage
+        like_flow = sampling.flow_data_like(config, feature_dim, len(keys))
+        shapes = {"flow": (sampling.flow_stage(config, 1, 1), like_flow)}
     if proposed:
         shapes = {
             "dae": (stages.dae_stage(config, 1, 1), stages.dae_data_like(motion_dim)),

@@ -36,7 +36,7 @@ import optax
 from gesture_jax import data as data_lib
 from gesture_jax import models, motion, sharding, threefry
 
-STAGE_IDS = {"dae": 1, "speech": 2}
+STAGE_IDS = {"dae": 1, "speech": 2, "flow": 3}  # flow: the sampled model (sampling.py)
 
 
 @flax.struct.dataclass

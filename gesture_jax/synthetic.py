@@ -443,15 +443,22 @@ def _motion(
     frames: int,
     fps: float,
     audible_only: bool = False,
+    unheard_rng: np.random.Generator | None = None,
 ) -> np.ndarray:
     """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls.
 
     ``audible_only`` (the plan oracle) makes the same draws but leaves out the parts that the
     speech does not determine: gesticulation paths, idle sway of spine and arms, head and root
-    drift, and the small noise on every joint.
+    drift, and the small noise on every joint. ``unheard_rng`` (a re-draw, :func:`redraws`)
+    takes those parts from its own draws; ``rng`` still makes every draw, so the rest is the same.
     """
     unheard = 0.0 if audible_only else 1.0
     t = np.arange(frames) / fps
+
+    def unheard_sines(channels: int, fmin: float, fmax: float) -> np.ndarray:
+        own = _sines(rng, t, channels, fmin, fmax)
+        return own if unheard_rng is None else _sines(unheard_rng, t, channels, fmin, fmax)
+
     columns = {}
     for joint in joints:
         for channel in joint.channels:
@@ -486,11 +493,11 @@ def _motion(
     )  # loudness, led like the lift
     idle = 1.0 - 0.7 * lift
 
-    values += unheard * 0.3 * _sines(rng, t, values.shape[1], 0.2, 1.5)  # small noise everywhere
+    values += unheard * 0.3 * unheard_sines(values.shape[1], 0.2, 1.5)  # small noise everywhere
     for side, m in _SIDES:
         w = weight[side] * amp
-        gest = unheard * 0.4 * _sines(rng, t, 4, 0.5, 1.5) * energy[:, None] * w
-        sway = unheard * _sines(rng, t, 2, 0.08, 0.3) * idle[:, None]
+        gest = unheard * 0.4 * unheard_sines(4, 0.5, 1.5) * energy[:, None] * w
+        sway = unheard * unheard_sines(2, 0.08, 0.3) * idle[:, None]
         rest_down = rng.uniform(73.0, 77.0)
         add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-1.0, 1.0) + 4.0 * w * lift))
         add(
@@ -541,13 +548,13 @@ def _motion(
                     "Zrotation",
                     -m * curl * (0.5 if finger == "Thumb" else 1.0),
                 )
-    spine = unheard * _sines(rng, t, 3, 0.08, 0.3)
+    spine = unheard * unheard_sines(3, 0.08, 0.3)
     twist = 1.0 if dominant == "Right" else -1.0
     for name, share in (("Spine", 0.4), ("Spine1", 0.3), ("Spine2", 0.3)):
         add(name, "Zrotation", share * 3.0 * spine[:, 0] * idle)
         add(name, "Yrotation", share * (3.0 * spine[:, 1] * idle - 6.0 * twist * amp * lift))
         add(name, "Xrotation", share * (2.0 * spine[:, 2] + 4.0 * amp * lift))
-    head = unheard * _sines(rng, t, 3, 0.1, 0.5)
+    head = unheard * unheard_sines(3, 0.1, 0.5)
     add("Neck", "Xrotation", rng.uniform(-3.0, 3.0) + 0.3 * rng.uniform(4.0, 8.0) * amp * nods)
     add(
         "Head",
@@ -560,7 +567,7 @@ def _motion(
         for name in (f"{side}UpLeg", f"{side}Leg", f"{side}Foot"):
             for channel in JOINT_CHANNELS:
                 values[:, columns[name, channel]] *= 0.3
-    root = unheard * _sines(rng, t, 6, 0.05, 0.25)
+    root = unheard * unheard_sines(6, 0.05, 0.25)
     values[:, 0:6] = root * np.array([0.4, 0.2, 0.4, 0.2, 0.2, 0.3])  # sway, feet (nearly) planted
     values[:, 1] += HIP_HEIGHT
     return values
@@ -688,3 +695,45 @@ def write_corpus(
         bvh.write(oracle, oracle_path(out / f"{name}.bvh"))
     fileio.write_json(out / "split.json", split)
     return out
+
+
+def redraws(
+    corpus_seed: int,
+    index: int,
+    count: int,
+    redraw_seed: int = 0,
+    min_seconds: float = 6.0,
+    max_seconds: float = 14.0,
+    sr: int = 16000,
+    voices: str = "narrow",
+) -> tuple[np.ndarray, bvh.Clip, bvh.Clip, list[bvh.Clip]]:
+    """Utterance ``index`` of ``write_corpus(seed=corpus_seed, ...)`` (same keyword values) and
+    ``count`` **re-draws** of its motion: the same plan, speech and style constants, new draws of
+    what the speech does not determine (gesticulation paths, idle sway, head and root drift,
+    joint noise). Returns (audio, the corpus clip, its plan oracle, the re-draws); re-draw k
+    draws from ``SeedSequence(redraw_seed, spawn_key=(corpus_seed, index, k))``.
+
+    The re-draws sample the true conditional distribution of the motion given the speech: what a
+    perfect sampler would produce, the reference of :func:`gesture_jax.metrics.diversity_ratio`.
+    """
+    if count < 1:
+        raise ConfigError("count", f"must be at least 1, got {count}")
+    rng = np.random.default_rng(np.random.SeedSequence(corpus_seed, spawn_key=(0, index)))
+    fps = 24 if index % 2 == 0 else 60  # as write_corpus draws utterance ``index``
+    step = math.gcd(int(sr), fps)
+    duration = round(rng.uniform(min_seconds, max_seconds) * step) / step
+    replay = copy.deepcopy(rng)
+    audio, clip, oracle = utterance_with_oracle(rng, duration, sr=sr, fps=fps, voices=voices)
+    frames = int(round(duration * fps))  # the draws utterance_with_oracle makes before the motion
+    voice = _voice(replay) if voices == "wide" else None
+    plan = _plan(replay, frames / fps, voice)
+    _audio(replay, plan, int(round(frames * sr / fps)), sr, voice)
+    joints = _joints()
+    out = []
+    for k in range(count):
+        unheard = np.random.default_rng(
+            np.random.SeedSequence(redraw_seed, spawn_key=(corpus_seed, index, k))
+        )
+        values = _motion(copy.deepcopy(replay), plan, joints, frames, fps, unheard_rng=unheard)
+        out.append(bvh.Clip(joints=joints, frame_time=1.0 / fps, values=values))
+    return audio, clip, oracle, out

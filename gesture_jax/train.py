@@ -19,7 +19,7 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, distributed, motion, preemption, sharding, stages
+from gesture_jax import audio, bvh, distributed, motion, preemption, sampling, sharding, stages
 from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
@@ -316,6 +316,17 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
         # several processes: ``dae`` is split over them, so each computes its own seeds' codes
         dae_vars = {"params": dae.best_params if config.speech.use_best_dae else dae.params}
         out_dim = config.dae.code_size
+        if sampling.is_sampled(config):  # the flow stage replaces the speech stage
+            codes = stages.dae_codes(config, dae_vars, train_norm)
+            dev_codes = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
+            flow = sampling.flow_data(train, codes, dev, dev_codes, config.sampling.chunk)
+            stage = sampling.flow_stage(
+                config, flow["chunk_starts"].shape[0], flow["dev_chunk_starts"].shape[0]
+            )
+            run(stage, flow)
+            return TrainedRun(
+                config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
+            )
         if stages.decodes_outputs(config):  # SpeechE trained through the frozen MotionD
             targets, dev_targets, per_seed = train_norm, dev_norm, False
             decoder = dae_vars["params"]
