@@ -279,6 +279,7 @@ def _hinge(ratio: float, low: float, high: float, width: float = 0.3) -> float:
     return (max(0.0, math.log(low) - x, x - math.log(high)) / width) ** 2
 
 
+MAX_COST = 12.0  # a lower/upper bone ratio ~2× off the human one (3.5 σ of the prior)
 _ARM_PRIOR = dict(ratio=0.85, before=(0.25, 1.5), after=(0.05, 1.0))
 _LEG_PRIOR = dict(ratio=0.95, before=(1e-3, 0.6), after=(0.1, 1.0))
 
@@ -326,7 +327,7 @@ def _split_limb(tree: _Tree, path: list[int], roles: tuple[str, ...], pins: dict
                             cost += 0.5
                 if ok and cost < best_cost:
                     best, best_cost = (s - 1 if s >= 2 else None, s, e, w), cost
-    return best
+    return best if best_cost <= MAX_COST else None
 
 
 def _find_body(
@@ -404,32 +405,45 @@ def _find_body(
             sides[end] = pinned.pop()
         elif votes["left"] != votes["right"]:
             sides[end] = max(votes, key=votes.get)
-    for kind, pair in (("arm", hands), ("leg", feet)):
-        if {sides.get(e) for e in pair} == {"left", "right"}:
+    other = {"left": "right", "right": "left"}
+    pairs = {"arm": hands, "leg": feet}
+    for pair in pairs.values():
+        known = [e for e in pair if e in sides]
+        if len(known) == 1 or (len(known) == 2 and sides[pair[0]] == sides[pair[1]]):
+            a = known[0]
+            sides[pair[1] if a == pair[0] else pair[0]] = other[sides[a]]
+
+    def root_of(e):
+        return tree.rest[tree.path(chest if e in hands else hips, e)[1]]
+
+    for kind, pair in pairs.items():
+        if all(e in sides for e in pair):
             continue
-        forward = np.zeros(3)
-        for f in feet:
-            foot = dict(limbs[f][2])["foot"]
-            v = tree.rest[f] - tree.rest[foot]
-            forward += v - up * (v @ up)
-        leg = tree.distance(hips, feet[0])
-        if np.linalg.norm(forward) < 0.05 * leg:
-            names = ", ".join(
-                tree.name(tree.path(chest if kind == "arm" else hips, e)[1]) for e in pair
-            )
-            source = "LeftArm" if kind == "arm" else "LeftUpLeg"
-            first = tree.name(
-                dict(limbs[pair[0]][2])["upper arm" if kind == "arm" else "upper leg"]
-            )
-            refuse(
-                f"cannot tell the left {kind} from the right ({names}: neither the names nor "
-                f"the feet say); map one with --name-map, e.g. {json.dumps({first: source})}"
-            )
-        left_dir = np.cross(up, forward)
+        done = [p for p in pairs.values() if all(e in sides for e in p)]
+        if done:  # the other pair's sides give the left direction
+            a, b = sorted(done[0], key=lambda e: sides[e] != "left")
+            left_dir = root_of(a) - root_of(b)
+        else:  # the feet's facing
+            forward = np.zeros(3)
+            for f in feet:
+                v = tree.rest[f] - tree.rest[dict(limbs[f][2])["foot"]]
+                forward += v - up * (v @ up)
+            if np.linalg.norm(forward) < 0.05 * tree.distance(hips, feet[0]):
+                names = ", ".join(
+                    tree.name(tree.path(chest if kind == "arm" else hips, e)[1]) for e in pair
+                )
+                role = "upper arm" if kind == "arm" else "upper leg"
+                first = tree.name(dict(limbs[pair[0]][2])[role])
+                source = "LeftArm" if kind == "arm" else "LeftUpLeg"
+                refuse(
+                    f"cannot tell the left {kind} from the right ({names}: neither the names "
+                    f"nor the feet say); map one with --name-map, e.g. "
+                    + json.dumps({first: source})
+                )
+            left_dir = np.cross(up, forward)
         a, b = pair
-        ra = tree.rest[tree.path(tree.lca(a, b), a)[1]] @ left_dir
-        rb = tree.rest[tree.path(tree.lca(a, b), b)[1]] @ left_dir
-        sides[a], sides[b] = ("left", "right") if ra > rb else ("right", "left")
+        left_a = (root_of(a) - root_of(b)) @ left_dir > 0
+        sides[a], sides[b] = ("left", "right") if left_a else ("right", "left")
     left = np.zeros(3)
     for end, (kind, nodes, landmarks) in limbs.items():
         role = "upper arm" if kind == "arm" else "upper leg"
@@ -663,13 +677,16 @@ def match(
             sources[k] = (src_names[s], src_names[s], 0.0)
             how[k] = "name map"
             p_src[k] = ss.rest[src_names[s]]
+    forks = _fork_pairs(body_t, body_s, ts, ss, p_src, nexts)
     align = {}
     for k in range(len(target.joints)):  # parents first
         if k not in sources:
             continue
         s = sources[k][0]
         pairs = []
-        if k in nexts and k in p_src:
+        if k in forks:
+            pairs = forks[k]
+        elif k in nexts and k in p_src:
             pairs += [
                 (ts.rest[c] - ts.rest[k], p_src[c] - p_src[k]) for c in nexts[k] if c in p_src
             ]
@@ -684,6 +701,10 @@ def match(
             while p >= 0 and p not in align:
                 p = ts.parents[p]
             rot = align[p] if p >= 0 else np.eye(3)
+        if k in lasts and rot is not None:
+            extra = _match_digits(ts, ss, sources, how, k, lasts[k], rot, world)
+            if extra:
+                rot = _rotation([(u, world @ v) for u, v in pairs + extra])
         align[k] = rot
     legs = [c for c in ("left leg", "right leg")]
     height_t = np.mean(
@@ -694,6 +715,92 @@ def match(
     )
     scale = float(height_t / height_s) if height_s > 1e-9 and height_t > 1e-9 else 1.0
     return Matching(source, target, body_s, body_t, sources, align, how, world, scale)
+
+
+def _digits(tree: _Tree, k: int) -> list[list[int]]:
+    """The single-child runs of joints starting at each child of ``k`` (fingers, toes)."""
+    out = []
+    for c in tree.children[k]:
+        run = []
+        while not tree.clip.joints[c].is_end_site:
+            run.append(c)
+            if len(tree.children[c]) != 1:
+                break
+            c = tree.children[c][0]
+        if run:
+            out.append(run)
+    return out
+
+
+def _match_digits(ts, ss, sources, how, k, s, rot, world, max_deg=25.0) -> list:
+    """Give the target's unmatched digits below ``k`` the source's below ``s`` whose rest base
+    direction (after the rest alignment ``rot``) is nearest, within ``max_deg``; joint by joint
+    along each. Returns the matched bases' direction pairs (to refine ``k``'s alignment)."""
+    free_t = [d for d in _digits(ts, k) if not any(j in sources for j in d)]
+    taken = {sources[j][0] for j in sources}
+    free_s = [d for d in _digits(ss, s) if not any(j in taken for j in d)]
+    if not free_t or not free_s:
+        return []
+
+    def unit(v):
+        n = np.linalg.norm(v)
+        return None if n < 1e-9 else v / n
+
+    cands = []
+    for i, dt in enumerate(free_t):
+        u = unit(rot @ (ts.rest[dt[0]] - ts.rest[k]))
+        for j, dsrc in enumerate(free_s):
+            v = unit(world @ (ss.rest[dsrc[0]] - ss.rest[s]))
+            if u is not None and v is not None:
+                cands.append((float(np.degrees(np.arccos(np.clip(u @ v, -1, 1)))), i, j))
+    pairs, used_t, used_s = [], set(), set()
+    for angle, i, j in sorted(cands):
+        if angle > max_deg or i in used_t or j in used_s:
+            continue
+        used_t.add(i)
+        used_s.add(j)
+        dt, dsrc = free_t[i], free_s[j]
+        for n, joint in enumerate(dt):
+            sj = dsrc[min(n, len(dsrc) - 1)]
+            sources[joint] = (sj, sj, 0.0)
+            how[joint] = "digit direction"
+        pairs.append((ts.rest[dt[0]] - ts.rest[k], ss.rest[dsrc[0]] - ss.rest[s]))
+    return pairs
+
+
+def _fork_pairs(body_t: Body, body_s: Body, ts: _Tree, ss: _Tree, p_src, nexts) -> dict:
+    """Rest directions of the hips and the chest: along the spine (or neck) and from the right
+    limb to the left. Where the limbs branch, their bones' rest directions need not agree
+    between two rigs (clavicles up or level, hip bones down or level); these two axes do."""
+    out = {}
+    for fork, along, limb, role in (
+        ("hips", "spine", "leg", "upper leg"),
+        ("chest", "neck", "arm", "upper arm"),
+    ):
+        tc = body_t.chains["spine"]
+        k = tc.node(fork)
+        chain_t, chain_s = body_t.chains.get(along), body_s.chains.get(along)
+        pairs = []
+        if chain_t is not None and chain_s is not None:
+            nxt = [c for c in nexts.get(k, ()) if c in chain_t.path]
+            far = chain_t.path[-1] if fork == "chest" else tc.node("chest")
+            for c in nxt + [far]:
+                u, v = ts.rest[c] - ts.rest[k], p_src[c] - p_src[k]
+                if np.linalg.norm(u) > 1e-6 and np.linalg.norm(v) > 1e-6:
+                    pairs.append((u, v))
+                    break
+        sides = [body_t.chains.get(f"{side} {limb}") for side in ("left", "right")]
+        srcs = [body_s.chains.get(f"{side} {limb}") for side in ("left", "right")]
+        if all(c is not None for c in sides + srcs):
+            pairs.append(
+                (
+                    ts.rest[sides[0].node(role)] - ts.rest[sides[1].node(role)],
+                    ss.rest[srcs[0].node(role)] - ss.rest[srcs[1].node(role)],
+                )
+            )
+        if pairs:
+            out[k] = pairs
+    return out
 
 
 def _direct_pairs(ts: _Tree, ss: _Tree, sources, k: int, s: int, skip: set[int]):

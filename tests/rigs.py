@@ -109,6 +109,8 @@ def build(
     for i in range(1, neck + 1):
         add(f"neck{i}", parent, chest_pos + (i / (neck + 1)) * (head - chest_pos) * 1.4)
         parent = f"neck{i}"
+    if arms_on == "neck1":  # Biped: the neck joint at the base of the neck, clavicles off it
+        nodes[-1] = ("neck1", nodes[-1][1], np.array([0.0, 150.0, -0.5]))
     add("head", parent, head if neck == 0 else nodes[-1][2] + [0, 7, 0.5])
     add("head_end", "head", nodes[-1][2] + [0, 16, 0])
     for side, m in (("L", 1.0), ("R", -1.0)):
@@ -175,6 +177,15 @@ def build(
         else:
             add(f"{side}_foot_end", f"{side}_foot", ankle + [0, -7, 15])
     world = _turn(up)
+    kids: dict[str | None, list] = {}
+    for node in nodes:
+        kids.setdefault(node[1], []).append(node)
+    ordered, stack = [], list(reversed(kids[None]))
+    while stack:  # depth-first, as a BVH file lists them
+        node = stack.pop()
+        ordered.append(node)
+        stack.extend(reversed(kids.get(node[0], [])))
+    nodes = ordered
     index = {key: i for i, (key, _, _) in enumerate(nodes)}
     has_children = {p for _, p, _ in nodes if p is not None}
     joints = []

@@ -1,4 +1,5 @@
-"""Retargeting: name matching, name maps, real and hand-made target skeletons."""
+"""Retargeting: chains matched by structure on rigs of ten conventions, names, name maps,
+refusals, real skeletons."""
 
 from __future__ import annotations
 
@@ -6,17 +7,15 @@ import json
 
 import numpy as np
 import pytest
+import rigs
 
 from gesture_jax import bvh, kinematics, retarget, synthetic
 from gesture_jax.bvh import Clip, Joint
 from gesture_jax.errors import BvhError, ConfigError
 
-ROT = lambda axes: tuple(f"{a}rotation" for a in axes)
-POS = ("Xposition", "Yposition", "Zposition")
-
-
-def _j(name, parent, offset, channels=(), end=False):
-    return Joint(name, parent, np.asarray(offset, dtype=np.float64), tuple(channels), end)
+# The issue's bound for every rig: arm bones within 3° of the source's (mean over frames), elbow
+# angle within 3°, hand speed relative to the shoulder correlating at r >= 0.95.
+MAX_DEG, MIN_R = 3.0, 0.95
 
 
 @pytest.fixture(scope="module")
@@ -25,86 +24,231 @@ def source() -> Clip:
     return synthetic.utterance(np.random.default_rng(7), 4.0, fps=20)[1]
 
 
-def _game_rig() -> Clip:
-    """A hand-made rig: other names (engine, Mixamo and Max conventions), other channel orders
-    (XYZ, ZXY, YXZ, 6-channel joints), 1.2× longer bones, arms in an A-pose (45° down), a joint
-    the source lacks in the spine and an extra joint under the left hand."""
-    a = np.array([np.cos(np.pi / 4), -np.sin(np.pi / 4), 0.0])
-    joints = [
-        _j("pelvis", -1, [0, 110, 0], POS + ROT("YXZ")),
-        _j("spine_01", 0, [0, 10, -1], ROT("XYZ")),
-        _j("spine_02", 1, [0, 12, 0], ROT("ZXY")),
-        _j("chest", 2, [0, 25, 0], ROT("ZYX")),
-        _j("neck", 3, [0, 14, 1], ROT("ZXY")),
-        _j("mixamorig:Head", 4, [0, 11, 1], POS + ROT("ZXY")),
-        _j("", 5, [0, 18, 1], end=True),
-    ]
-    for side, m, names in (
-        ("l", 1.0, ("clavicle_l", "L_UpperArm", "lowerarm_l", "hand_l")),
-        ("r", -1.0, ("clavicle_r", "R_UpperArm", "lowerarm_r", "hand_r")),
-    ):
-        base = len(joints)
-        joints += [
-            _j(names[0], 3, [4 * m, 10, 0], ROT("XYZ")),
-            _j(names[1], base, [17 * m, 0, 0], POS + ROT("ZXY")),
-            _j(names[2], base + 1, 34 * a * [m, 1, 1], ROT("YXZ")),
-            _j(names[3], base + 2, 30 * a * [m, 1, 1], ROT("ZXY")),
-            _j("", base + 3, 12 * a * [m, 1, 1], end=True),
-        ]
-        if side == "l":
-            joints += [
-                _j("prop_l", base + 3, [0, -5, 5], ROT("ZXY")),
-                _j("", base + 5, [0, -9, 0], end=True),
-            ]
-    for names, m in (
-        (("thigh_l", "calf_l", "foot_l"), 1.0),
-        (("thigh_r", "calf_r", "foot_r"), -1.0),
-    ):
-        base = len(joints)
-        joints += [
-            _j(names[0], 0, [11 * m, -6, 0], ROT("ZXY")),
-            _j(names[1], base, [0, -50, 0], ROT("XYZ")),
-            _j(names[2], base + 1, [0, -48, 0], ROT("ZXY")),
-            _j("", base + 2, [0, -8, 17], end=True),
-        ]
-    joints = tuple(
-        j
-        if not j.is_end_site
-        else Joint(f"{joints[j.parent].name}_End", j.parent, j.offset, (), True)
-        for j in joints
-    )
-    return Clip(joints, 1 / 30, np.zeros((1, sum(len(j.channels) for j in joints))))
+def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    cos = np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def _root_relative(clip: Clip, positions: np.ndarray, name: str) -> np.ndarray:
-    return positions[:, clip.joint_index(name)] - positions[:, 0]
+def _hand_end(clip: Clip, pos: np.ndarray, hand: int) -> np.ndarray:
+    """Where the hand bone points: the mean of the hand's children that lie away from it."""
+    kids = [k for k, j in enumerate(clip.joints) if j.parent == hand]
+    kids = [k for k in kids if np.linalg.norm(clip.joints[k].offset) > 1e-9]
+    return pos[:, kids].mean(axis=1)
 
 
-def _assert_follows(source, out, pairs, min_corr=0.9):
-    """Each named target joint moves like its source joint (root-relative, on every moving axis)."""
+def arm_measures(source: Clip, out: Clip, rig: rigs.Rig) -> dict[str, dict[str, float]]:
+    """Per side: the mean angle (°) between each arm bone of ``out`` and the source's turned into
+    the rig's world, the mean elbow-angle error (°), and the correlation of hand speed relative to
+    the shoulder."""
     sp, tp = kinematics.positions(source), kinematics.positions(out)
-    for target_name, source_name in pairs:
-        a = _root_relative(out, tp, target_name)
-        b = _root_relative(source, sp, source_name)
-        for k in range(3):
-            if b[:, k].std() > 1.0:  # cm
-                assert np.corrcoef(a[:, k], b[:, k])[0, 1] > min_corr, (target_name, "XYZ"[k])
+    result = {}
+    for side in ("left", "right"):
+        names = [rig.landmarks[f"{side} {r}"] for r in ("upper arm", "forearm", "hand")]
+        t = [out.joint_index(n) for n in names]
+        s = [source.joint_index(side.title() + n) for n in ("Arm", "ForeArm", "Hand")]
+
+        def bones(clip, pos, i):
+            return [
+                pos[:, i[1]] - pos[:, i[0]],
+                pos[:, i[2]] - pos[:, i[1]],
+                _hand_end(clip, pos, i[2]) - pos[:, i[2]],
+            ]
+
+        bt = bones(out, tp, t)
+        bs = [b @ rig.world.T for b in bones(source, sp, s)]
+        speed_t = np.linalg.norm(np.diff(tp[:, t[2]] - tp[:, t[0]], axis=0), axis=-1)
+        speed_s = np.linalg.norm(np.diff(sp[:, s[2]] - sp[:, s[0]], axis=0), axis=-1)
+        result[side] = {
+            "upper arm": float(_angle(bt[0], bs[0]).mean()),
+            "forearm": float(_angle(bt[1], bs[1]).mean()),
+            "hand": float(_angle(bt[2], bs[2]).mean()),
+            "elbow": float(np.abs(_angle(bt[0], bt[1]) - _angle(bs[0], bs[1])).mean()),
+            "r": float(np.corrcoef(speed_t, speed_s)[0, 1]),
+        }
+    return result
 
 
-def _assert_bones_and_rest(out: Clip, unmatched: list[str]):
+def _assert_rigid_with_followers_at_rest(out: Clip, report: dict):
+    """Bones keep the target's lengths; joints the report says follow their parent have zero
+    local rotation."""
     pos = kinematics.positions(out)
     lengths = np.linalg.norm(pos[:, 1:] - pos[:, out.parents[1:]], axis=-1)
     bones = np.linalg.norm(out.offsets[1:], axis=-1)
-    np.testing.assert_allclose(lengths, np.broadcast_to(bones, lengths.shape), atol=1e-9)
-    for name in unmatched:
-        j = out.joint_index(name)
-        joint = out.joints[j]
-        cols = [
-            out.channel_starts[j] + k
-            for k, c in enumerate(joint.channels)
-            if c.endswith("rotation")
-        ]
-        np.testing.assert_allclose(out.values[:, cols], 0.0, atol=1e-9)
+    np.testing.assert_allclose(
+        lengths, np.broadcast_to(bones, lengths.shape), atol=1e-9 * bones.max()
+    )
+    for name, entry in report["joints"].items():
+        if entry["source"] is None:
+            j = out.joint_index(name)
+            cols = [
+                out.channel_starts[j] + k
+                for k, c in enumerate(out.joints[j].channels)
+                if c.endswith("rotation")
+            ]
+            np.testing.assert_allclose(out.values[:, cols], 0.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("make", rigs.CONVENTIONS, ids=lambda f: f.__name__)
+def test_conventions(source, make):
+    """Every convention's arms follow the source's within the issue's bounds, Z-up rigs in their
+    own world; the report names each arm landmark's source joint."""
+    rig = make()
+    matching = retarget.match(source, rig.clip)
+    out = matching.apply(source)
+    assert out.joints == rig.clip.joints and out.num_frames == source.num_frames
+    report = matching.report(source, out)
+    up = rig.world @ [0.0, 1.0, 0.0]
+    assert report["target_up"] == ("+" if up.sum() > 0 else "-") + "XYZ"[int(np.abs(up).argmax())]
+    for side in ("left", "right"):
+        chain = report["chains"][f"{side} arm"]
+        for role, src in (("upper arm", "Arm"), ("forearm", "ForeArm"), ("hand", "Hand")):
+            assert chain["target"][role] == rig.landmarks[f"{side} {role}"]
+            assert report["joints"][rig.landmarks[f"{side} {role}"]]["source"] == (
+                side.title() + src
+            )
+        m = arm_measures(source, out, rig)[side]
+        assert max(m["upper arm"], m["forearm"], m["hand"]) <= MAX_DEG, (side, m)
+        assert m["elbow"] <= MAX_DEG and m["r"] >= MIN_R, (side, m)
+    _assert_rigid_with_followers_at_rest(out, report)
+
+
+def test_one_chest_gets_the_composed_spine_and_a_long_spine_shares_it(source):
+    """A target with one spine bone (Hips → Chest) and one with six: the chest turns exactly as
+    the source's Spine3 (the composition of its four spine joints); the six share the bend out,
+    none turning more against its parent than the source's most-turned spine joint."""
+    names = rigs.biovision().clip.joint_names
+    assert "Chest" in names
+    src_glob = kinematics.global_rotations(source)
+    for segments in (1, 6):
+        rig = rigs.build(
+            f"spine{segments}",
+            {
+                **rigs._sided(
+                    {
+                        "collar": "{side}Collar",
+                        "upper": "{side}UpArm",
+                        "fore": "{side}LowArm",
+                        "hand": "{side}Hand",
+                    },
+                    rigs.SIDE["Left"],
+                ),
+                "hips": "Hips",
+                "chest": "Chest",
+            },
+            spine=segments,
+        )
+        out = retarget.match(source, rig.clip).apply(source)
+        glob = kinematics.global_rotations(out)
+        chest = out.joint_index("Chest")
+        # from the first frame on, the chest turns (in the world) as Spine3 does
+        rel_t = glob[:, chest] @ np.swapaxes(glob[:1, chest], -1, -2)
+        s3 = source.joint_index("Spine3")
+        rel_s = src_glob[:, s3] @ np.swapaxes(src_glob[:1, s3], -1, -2)
+        np.testing.assert_allclose(rel_t, rel_s, atol=1e-6)
+        if segments == 6:  # Hips, five Bone_ joints, Chest
+            spine_t = [0] + [k for k, n in enumerate(out.joint_names) if n.startswith("Bone_")][:5]
+            spine_t.append(chest)
+            assert [out.parents[k] for k in spine_t[1:]] == spine_t[:-1]
+            names = ("Hips", "Spine", "Spine1", "Spine2", "Spine3")
+            spine_s = [source.joint_index(n) for n in names]
+            steps_t = _motion_steps(glob, spine_t)
+            steps_s = _motion_steps(src_glob, spine_s)
+            assert steps_t.shape[1] == 6 and np.all(steps_t.max(axis=0) > 0)
+            assert steps_t.max() <= steps_s.max() + 1e-6
+
+
+def _motion_steps(glob: np.ndarray, chain: list[int]) -> np.ndarray:
+    """Per frame, the angle (°) between consecutive joints' turns since the first frame (in the
+    world): how the chain's bend is shared out along it."""
+    turn = glob[:, chain] @ np.swapaxes(glob[:1, chain], -1, -2)
+    rel = turn[:, 1:] @ np.swapaxes(turn[:, :-1], -1, -2)
+    cos = (np.trace(rel, axis1=-2, axis2=-1) - 1) / 2
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def test_rest_poses_are_aligned(source):
+    """The source's T-pose drives an A-pose rig into a T-pose: its upper arms turn to ±X."""
+    rig = rigs.unity()
+    rest = source.with_values(np.zeros((1, source.num_channels)))
+    pos = kinematics.positions(retarget.retarget(rest, rig.clip))
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        arm = rig.clip.joint_index(rig.landmarks[f"{side} upper arm"])
+        fore = rig.clip.joint_index(rig.landmarks[f"{side} forearm"])
+        bone = pos[0, fore] - pos[0, arm]
+        np.testing.assert_allclose(bone / np.linalg.norm(bone), [sign, 0, 0], atol=1e-9)
+
+
+def test_up_flag_overrides_detection(source):
+    """``up`` gives the target's up axis: a Z-up rig told it is Y-up stands on its back (its
+    head moves off +Z), told Z-up matches what detection found."""
+    rig = rigs.rigify()
+    found = retarget.match(source, rig.clip)
+    told = retarget.match(source, rig.clip, up="+z")
+    np.testing.assert_allclose(told.world, found.world)
+    wrong = retarget.match(source, rig.clip, up="y")
+    assert not np.allclose(wrong.world, found.world)
+    with pytest.raises(ConfigError, match="--up"):
+        retarget.parse_up("sideways")
+
+
+def _sideless(arms: int = 3) -> Clip:
+    """A rig whose limbs have no side in their names and whose feet point straight down (nothing
+    says which side is left); with ``arms`` < 3 the first arm is too short to hold a forearm."""
+    names = {"hips": "Root", "chest": "Torso", "neck1": "Neck", "head": "Head"}
+    for side, letter in (("L", "A"), ("R", "B")):
+        names.update(
+            {
+                f"{side}_collar": f"Clav{letter}",
+                f"{side}_upper": f"Arm{letter}",
+                f"{side}_fore": f"Fore{letter}",
+                f"{side}_hand": f"Paw{letter}",
+                f"{side}_thigh": f"Thigh{letter}",
+                f"{side}_shin": f"Shin{letter}",
+                f"{side}_foot": f"Hoof{letter}",
+            }
+        )
+    rig = rigs.build("sideless", names, spine=1).clip
+    drop = rig.joint_index("PawA") if arms < 3 else None  # its End Site then ends ForeA
+    keep = [k for k in range(len(rig.joints)) if k != drop]
+    joints = []
+    for k in keep:
+        j = rig.joints[k]
+        offset, parent = j.offset, j.parent
+        if j.is_end_site and rig.joints[parent].name.startswith("Hoof"):
+            offset = np.array([0.0, -8.0, 0.0])  # the feet point down
+        if drop is not None and parent == drop:
+            parent, offset = rig.joints[drop].parent, offset + rig.joints[drop].offset
+        joints.append(
+            Joint(
+                j.name, -1 if parent < 0 else keep.index(parent), offset, j.channels, j.is_end_site
+            )
+        )
+    return Clip(tuple(joints), rig.frame_time, np.zeros((1, sum(len(j.channels) for j in joints))))
+
+
+def test_unmatchable_arms_are_refused_with_a_fix(source, tmp_path):
+    """No side in the names and feet pointing down: one line naming the arms and a name-map
+    entry; that entry settles it."""
+    rig = _sideless()
+    with pytest.raises(BvhError) as err:
+        retarget.match(source, rig, target_path="sideless.bvh")
+    line = str(err.value)
+    assert "\n" not in line and line.startswith("sideless.bvh: cannot tell the left arm")
+    assert "ClavA" in line and "ClavB" in line
+    entry = json.loads(line[line.index("{") :])
+    matching = retarget.match(source, rig, entry)
+    report = matching.report(source)
+    assert report["joints"][next(iter(entry))]["source"] == entry[next(iter(entry))]
+    out = matching.apply(source)
+    assert not np.allclose(out.values[:, 3:], 0.0)
+
+
+def test_an_arm_too_short_is_refused(source, tmp_path):
+    path = tmp_path / "short.bvh"
+    bvh.write(_sideless(arms=2), path)
+    with pytest.raises(BvhError, match="cannot be matched: its joints ClavA, ArmA, ForeA") as err:
+        retarget.match(source, bvh.read(path), target_path=path)
+    assert "\n" not in str(err.value)
 
 
 @pytest.mark.parametrize(
@@ -120,10 +264,14 @@ def _assert_bones_and_rest(out: Clip, unmatched: list[str]):
         ("index_01_l", "left index 1"),
         ("LeftHandIndex1", "left index 1"),
         ("DEF-thigh.L", "left upleg"),
+        ("DEF-upper_arm.L.001", "left arm 1"),
+        ("J_Bip_L_UpperArm", "left arm"),
+        ("J_Bip_C_Hips", "hips"),
         ("calf_r", "right leg"),
         ("pelvis", "hips"),
         ("LHipJoint", "left hips"),
         ("clavicle_l", "left shoulder"),
+        ("SHOULDER_LEFT", "left shoulder"),
     ],
 )
 def test_canonical_names(name, key):
@@ -135,96 +283,25 @@ def test_same_skeleton_is_identity(source):
     np.testing.assert_allclose(kinematics.positions(out), kinematics.positions(source), atol=1e-9)
 
 
-def test_hand_made_rig(source):
-    rig = _game_rig()
-    out = retarget.retarget(source, rig)
-    assert out.joints == rig.joints and out.frame_time == source.frame_time
-    assert out.num_frames == source.num_frames
-    matches = retarget.match_joints(source, rig)
-    assert {rig.joints[t].name: source.joints[s].name for t, s in matches.items()} == {
-        "pelvis": "Hips",
-        "spine_01": "Spine1",
-        "spine_02": "Spine2",
-        "neck": "Neck",
-        "mixamorig:Head": "Head",
-        "clavicle_l": "LeftShoulder",
-        "L_UpperArm": "LeftArm",
-        "lowerarm_l": "LeftForeArm",
-        "hand_l": "LeftHand",
-        "clavicle_r": "RightShoulder",
-        "R_UpperArm": "RightArm",
-        "lowerarm_r": "RightForeArm",
-        "hand_r": "RightHand",
-        "thigh_l": "LeftUpLeg",
-        "calf_l": "LeftLeg",
-        "foot_l": "LeftFoot",
-        "thigh_r": "RightUpLeg",
-        "calf_r": "RightLeg",
-        "foot_r": "RightFoot",
-    }
-    _assert_follows(
-        source,
-        out,
-        [(f"hand_{s}", f"{side}Hand") for s, side in (("l", "Left"), ("r", "Right"))]
-        + [(f"lowerarm_{s}", f"{side}ForeArm") for s, side in (("l", "Left"), ("r", "Right"))]
-        + [("mixamorig:Head", "Head")],
-    )
-    _assert_bones_and_rest(out, ["chest", "prop_l"])
-
-
-def test_rest_poses_are_aligned(source):
-    """The source's T-pose drives the A-pose rig into a T-pose: its upper arms turn to ±X."""
-    rig = _game_rig()
-    rest = source.with_values(np.zeros((1, source.num_channels)))
-    pos = kinematics.positions(retarget.retarget(rest, rig))
-    for arm, fore, sign in (("L_UpperArm", "lowerarm_l", 1.0), ("R_UpperArm", "lowerarm_r", -1.0)):
-        bone = pos[0, rig.joint_index(fore)] - pos[0, rig.joint_index(arm)]
-        np.testing.assert_allclose(bone / np.linalg.norm(bone), [sign, 0, 0], atol=1e-9)
-
-
-@pytest.mark.parametrize(
-    "file, unmatched, min_corr",
-    [
-        (
-            "067_Speech_2_x_1_0.bvh",
-            ["Neck1", "RightHandIndex4", "LeftForeArmEnd", "LeftToeBase"],
-            0.95,
-        ),
-        # CMU has two spine joints for the source's four: the bend of the other two is lost
-        ("cmu_example.bvh", ["LowerBack", "LHipJoint", "LThumb", "RightFingerBase"], 0.8),
-    ],
-)
-def test_real_skeletons(source, real_data, file, unmatched, min_corr):
-    target = bvh.read(real_data / file)
-    out = retarget.retarget(source, target)
-    assert out.joints == target.joints and out.num_frames == source.num_frames
-    pairs = [(n, n) for n in ("LeftHand", "RightHand", "LeftForeArm", "RightForeArm", "Head")]
-    _assert_follows(source, out, pairs, min_corr)
-    _assert_bones_and_rest(out, unmatched)
-
-
-def test_name_map_settles_unknown_names(source, tmp_path):
-    rig = _game_rig()
-    renamed = tuple(
-        Joint("Bone_007", j.parent, j.offset, j.channels) if j.name == "hand_l" else j
-        for j in rig.joints
-    )
-    rig = Clip(renamed, rig.frame_time, rig.values)
-    assert "Bone_007" not in {rig.joints[t].name for t in retarget.match_joints(source, rig)}
+def test_name_map_pins_and_releases_joints(source, tmp_path):
+    rig = rigs.mixamo().clip
     path = tmp_path / "map.json"
-    path.write_text(json.dumps({"Bone_007": "LeftHand", "neck": None}))
-    name_map = retarget.read_name_map(path)
-    matches = retarget.match_joints(source, rig, name_map)
-    names = {rig.joints[t].name: source.joints[s].name for t, s in matches.items()}
-    assert names["Bone_007"] == "LeftHand" and "neck" not in names
+    path.write_text(
+        json.dumps({"mixamorig:Neck": None, "mixamorig:LeftHandIndex1": "LeftHandRing1"})
+    )
+    matching = retarget.match(source, rig, retarget.read_name_map(path))
+    joints = matching.report(source)["joints"]
+    assert joints["mixamorig:Neck"]["source"] is None
+    assert joints["mixamorig:LeftHandIndex1"]["source"] == "LeftHandRing1"
+    assert joints["mixamorig:LeftArm"]["source"] == "LeftArm"
 
 
-def test_bad_name_maps_and_unmappable_skeletons(source, tmp_path):
-    rig = _game_rig()
+def test_bad_name_maps(source, tmp_path):
+    rig = rigs.mixamo().clip
     with pytest.raises(ConfigError, match="target skeleton does not have: nothere"):
-        retarget.match_joints(source, rig, {"nothere": "LeftHand"}, map_path="m.json")
+        retarget.match(source, rig, {"nothere": "LeftHand"}, map_path="m.json")
     with pytest.raises(ConfigError, match="source skeleton does not have: LeftPaw"):
-        retarget.match_joints(source, rig, {"hand_l": "LeftPaw"}, map_path="m.json")
+        retarget.match(source, rig, {"mixamorig:LeftHand": "LeftPaw"}, map_path="m.json")
     bad = tmp_path / "bad.json"
     bad.write_text('{"hand_l": ')
     with pytest.raises(ConfigError, match="not valid JSON"):
@@ -233,9 +310,32 @@ def test_bad_name_maps_and_unmappable_skeletons(source, tmp_path):
     with pytest.raises(ConfigError, match="JSON object"):
         retarget.read_name_map(bad)
     alien = Clip(
-        (_j("Bone_001", -1, [0, 1, 0], ROT("ZXY")), _j("Bone_002", 0, [0, 5, 0], ROT("ZXY"))),
+        (
+            Joint("Bone_001", -1, np.array([0.0, 1, 0]), ("Zrotation",), False),
+            Joint("Bone_001_End", 0, np.array([0.0, 5, 0]), (), True),
+        ),
         0.05,
-        np.zeros((1, 6)),
+        np.zeros((1, 1)),
     )
-    with pytest.raises(BvhError, match="no joint matches"):
+    with pytest.raises(BvhError, match="alien.bvh: has 1 end points"):
         retarget.retarget(source, alien, target_path="alien.bvh")
+
+
+@pytest.mark.parametrize("file", ["067_Speech_2_x_1_0.bvh", "cmu_example.bvh"])
+def test_real_skeletons(source, real_data, file):
+    target = bvh.read(real_data / file)
+    matching = retarget.match(source, target)
+    out = matching.apply(source)
+    report = matching.report(source, out)
+    assert out.joints == target.joints and out.num_frames == source.num_frames
+    for side in ("left", "right"):
+        chain = report["chains"][f"{side} arm"]["target"]
+        side_name = side.title()
+        assert (chain["upper arm"], chain["forearm"], chain["hand"]) == (
+            f"{side_name}Arm",
+            f"{side_name}ForeArm",
+            f"{side_name}Hand",
+        )
+        bones = report["chains"][f"{side} arm"]["bones_deg"]
+        assert bones["upper arm → forearm"] < 1e-3 and bones["forearm → hand"] < 1e-3
+    _assert_rigid_with_followers_at_rest(out, report)
