@@ -339,3 +339,36 @@ def test_real_skeletons(source, real_data, file):
         bones = report["chains"][f"{side} arm"]["bones_deg"]
         assert bones["upper arm → forearm"] < 1e-3 and bones["forearm → hand"] < 1e-3
     _assert_rigid_with_followers_at_rest(out, report)
+
+
+def test_generate_reports_refuses_and_takes_the_fix(rel_trained, tmp_path, capfd):
+    """``generate --skeleton``: an arm it cannot place is one error line (exit 2, nothing
+    written) whose name-map entry then works; the report is printed and written beside the
+    output; ``--up`` is taken."""
+    from test_cli import assert_error_line, run_cli
+    from test_reliability import write_audio
+
+    workdir, _ = rel_trained
+    argv = ["generate", "--workdir", workdir, "--audio", write_audio("clip_0_1s", tmp_path)]
+    argv.append("--no-video")
+    sideless = tmp_path / "sideless.bvh"
+    bvh.write(_sideless(), sideless)
+    rc, _, err = run_cli(capfd, *argv, "--out", tmp_path / "a" / "g", "--skeleton", sideless)
+    line = assert_error_line(rc, err, str(sideless), "cannot tell the left arm", "--name-map")
+    assert not (tmp_path / "a").exists()
+    (tmp_path / "map.json").write_text(line[line.index("{") :])
+    fixed = ["--skeleton", sideless, "--name-map", tmp_path / "map.json"]
+    rc, out, err = run_cli(capfd, *argv, "--out", tmp_path / "b" / "g", *fixed)
+    assert rc == 0, err
+    report = json.loads((tmp_path / "b" / "g.retarget.json").read_text())
+    assert report["joints"]["ArmA"] == {"source": "LeftArm", "how": "name map"}
+    assert report["chains"]["left arm"]["target"]["forearm"] == "ForeA"
+    assert "left arm: Torso←Spine3, ClavA←LeftShoulder, ArmA←LeftArm, ForeA←LeftForeArm" in out
+    rigify = tmp_path / "rigify.bvh"
+    bvh.write(rigs.rigify().clip, rigify)
+    rc, out, err = run_cli(
+        capfd, *argv, "--out", tmp_path / "c" / "g", "--skeleton", rigify, "--up=-y"
+    )
+    assert rc == 0 and "retargeting: target up -Y (source +Y)" in out, err
+    rc, _, err = run_cli(capfd, *argv, "--out", tmp_path / "d" / "g", "--up", "z")
+    assert_error_line(rc, err, "--up", "only applies with --skeleton")
