@@ -148,6 +148,7 @@ def test_training_learns_beyond_a_speech_blind_flow(sampled_run, rel_corpus):
     assert not np.array_equal(np.asarray(p[0]), np.asarray(p[1]))
 
 
+@pytest.mark.slow
 def test_checkpoints_restore_and_an_interrupted_run_resumes_bitwise(sampled_run, tmp_path):
     workdir, trained = sampled_run
     same = lambda a, b: jax.tree_util.tree_all(
@@ -206,6 +207,7 @@ def test_deterministic_runs_refuse_sampling_arguments():
         generate.Predictor(fake, sample_seed=1)
 
 
+@pytest.mark.slow
 def test_generate_cli_writes_k_samples_and_repeats_a_seed(
     sampled_run, rel_corpus, tmp_path, capsys
 ):
