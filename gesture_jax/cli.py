@@ -7,6 +7,7 @@ Errors a user can cause (bad file, bad flag, bad config) print one line
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import warnings
 from collections.abc import Callable
@@ -88,6 +89,7 @@ def _cmd_generate(args) -> None:
         video=not args.no_video,
         skeleton=args.skeleton,
         name_map=args.name_map,
+        up=args.up,
         start_pose=args.start_pose,
         end_pose=args.end_pose,
         blend_frames=args.blend_frames,
@@ -96,6 +98,10 @@ def _cmd_generate(args) -> None:
         steps=args.steps,
     )
     for p in paths:
+        if p.name.endswith(".retarget.json"):
+            from gesture_jax import retarget
+
+            print("\n".join(retarget.format_report(json.loads(p.read_text(encoding="utf-8")))))
         print(f"wrote {p}")
 
 
@@ -117,16 +123,25 @@ def _cmd_serve(args) -> None:
 
         target = bvh.read(args.skeleton)
         names = None if args.name_map is None else retarget.read_name_map(args.name_map)
-    elif args.name_map is not None:
-        raise UsageError("--name-map", "only applies with --skeleton (the skeleton it maps)")
+    else:
+        for flag, value in (("--name-map", args.name_map), ("--up", args.up)):
+            if value is not None:
+                raise UsageError(flag, "only applies with --skeleton (the skeleton it maps)")
     server = serve.GestureServer(
         args.workdir,
         seed_index=args.seed_index,
         target=target,
         name_map=names,
+        up=args.up,
+        target_path=args.skeleton,
         token=token,
         limits=serve.Limits(max_connections=args.max_connections),
     )
+    if server.matching is not None:
+        from gesture_jax import retarget
+
+        report = server.matching.report(server.skeleton)
+        print("\n".join(retarget.format_report(report)), flush=True)
     server.warmup()
     serve.serve_until_interrupted(server, args.host, args.port)
 
@@ -263,12 +278,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--skeleton",
         default=None,
         help="retarget onto this BVH's skeleton (its hierarchy, names, offsets, channel order; "
-        "joints matched by name)",
+        "chains matched by structure, names as hints; report in PREFIX.retarget.json)",
     )
     p.add_argument(
         "--name-map",
         default=None,
-        help='JSON {"<--skeleton joint>": "<training joint>" or null} for names not matched',
+        help='JSON {"<--skeleton joint>": "<training joint>" or null} pinning joints (and '
+        "sides) the matching by structure cannot settle",
+    )
+    p.add_argument(
+        "--up",
+        default=None,
+        help="the --skeleton's up axis (y, z, --up=-z …; default: found from its rest pose)",
     )
     for end in ("start", "end"):
         p.add_argument(
@@ -331,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-index", type=int, default=0)
     p.add_argument("--skeleton", default=None, help="retarget the BVH output onto this BVH")
     p.add_argument("--name-map", default=None, help="JSON name map for --skeleton")
+    p.add_argument("--up", default=None, help="the --skeleton's up axis (default: found)")
     p.add_argument("--max-connections", type=int, default=32)
     p.set_defaults(func=_cmd_serve)
 

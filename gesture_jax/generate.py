@@ -22,7 +22,7 @@ import scipy.signal
 from gesture_jax import audio, bvh, kinematics, models, motion, poses, retarget, rigid, sampling
 from gesture_jax import data as data_lib
 from gesture_jax.errors import AudioError, ConfigError
-from gesture_jax.fileio import atomic_path, read_npy, write_npy
+from gesture_jax.fileio import atomic_path, read_npy, write_json, write_npy
 from gesture_jax.run import TrainedRun, load_trained
 from gesture_jax.workdir import Workdir
 
@@ -308,6 +308,7 @@ def generate_files(
     video: bool = True,
     skeleton: str | os.PathLike | None = None,
     name_map: str | os.PathLike | None = None,
+    up: str | None = None,
     start_pose: str | None = None,
     end_pose: str | None = None,
     blend_frames: int | None = None,
@@ -333,12 +334,15 @@ def generate_files(
       not keep the skeleton's bone lengths, so no BVH can reproduce them.
     - ``.bvh``: at 20 fps, the rigid motion closest to them on the training skeleton
       (:func:`gesture_jax.rigid.fit`), or retargeted onto ``skeleton`` (any BVH: its hierarchy,
-      names, offsets and channel order; joints matched by name and the JSON ``name_map``, see
-      :mod:`gesture_jax.retarget`), optionally blended into the ``"rest"`` or ``"mean"`` (training
+      names, offsets and channel order; chains matched by structure, names and the JSON
+      ``name_map``, the target's ``up`` axis found or given, see :mod:`gesture_jax.retarget`),
+      optionally blended into the ``"rest"`` or ``"mean"`` (training
       mean) pose over its first / last ``blend_frames`` frames (default ``BLEND_FRAMES``,
       :func:`gesture_jax.poses.blend_ends`).
     - ``.npy``: float32 (T, N, 3) positions of every node of the ``.bvh`` (its forward kinematics),
       so the ``.npy``, ``.bvh`` and ``.mp4`` show the same motion.
+    - ``.retarget.json`` (with ``skeleton``): the matching report,
+      :meth:`gesture_jax.retarget.Matching.report`.
     - ``.mp4``: that motion as a stick figure with the speech as audio
       (:func:`gesture_jax.render.render_video`).
 
@@ -351,8 +355,9 @@ def generate_files(
     blend_frames = BLEND_FRAMES if blend_frames is None else blend_frames
     if blend_frames < 1:
         raise ConfigError("--blend-frames", f"must be at least 1, got {blend_frames}")
-    if name_map is not None and skeleton is None:
-        raise ConfigError("--name-map", "only applies with --skeleton (the skeleton it maps)")
+    for flag, value in (("--name-map", name_map), ("--up", up)):
+        if value is not None and skeleton is None:
+            raise ConfigError(flag, "only applies with --skeleton (the skeleton it maps)")
     signal, sr = audio.read_audio(audio_path)
     frames = audio.n_frames(len(signal), sr)
     if frames == 0:
@@ -383,14 +388,14 @@ def generate_files(
             f"{run.config.seeds} seeds (valid: 0 to {run.config.seeds - 1})",
         )
     out = run.skeleton
-    retarget_onto = lambda clip: clip
+    retarget_onto, matching = (lambda clip: clip), None
     if skeleton is not None:
         out = bvh.read(skeleton)
         names = None if name_map is None else retarget.read_name_map(name_map)
-        retarget_onto = functools.partial(
-            retarget.retarget, target=out, name_map=names, target_path=skeleton, map_path=name_map
+        matching = retarget.match(  # refuses a skeleton or name map it cannot use, now
+            run.skeleton, out, names, up=up, target_path=skeleton, map_path=name_map
         )
-        retarget_onto(run.skeleton)  # refuses a skeleton or name map it cannot use, now
+        retarget_onto = matching.apply
     ends = [
         None if pose is None else _pose_values(pose, workdir, run, out, retarget_onto)
         for pose in (start_pose, end_pose)
@@ -408,14 +413,19 @@ def generate_files(
         for k, (raw, prefix) in enumerate(zip(raws, prefixes)):
             if smooth:
                 raw = smooth_positions(raw)
-            clip = retarget_onto(rigid.fit(run.skeleton, raw, 1.0 / generator.fps))
+            fitted = rigid.fit(run.skeleton, raw, 1.0 / generator.fps)
+            clip = retarget_onto(fitted)
+            report = None if matching is None else matching.report(fitted, clip)
             if start_pose or end_pose:
                 clip = poses.blend_ends(clip, *ends, frames=blend_frames)
             positions = kinematics.positions(clip).astype(np.float32)
             paths = [Path(prefix + ".npy"), Path(prefix + ".bvh")]
             paths += [Path(prefix + ".mp4")] if video else []
             paths += [Path(prefix + ".raw.npy")]
+            paths += [] if report is None else [Path(prefix + ".retarget.json")]
             tmp = [stack.enter_context(atomic_path(p)) for p in paths]
+            if report is not None:
+                write_json(tmp.pop(), report)
             write_npy(tmp[0], positions)
             bvh.write(clip, tmp[1])
             write_npy(tmp[-1], raw.astype(np.float32))

@@ -127,8 +127,9 @@ class GestureServer:
     """The trained run in a work directory served over WebSocket (see the module notes).
 
     ``target`` retargets the ``bvh`` output onto another skeleton (what ``generate --skeleton``
-    does); ``token`` requires every connection to present it (``Authorization: Bearer`` header or
-    ``?token=`` in the URL). ``active`` holds the open connections' sessions.
+    does, with its ``name_map`` and ``up``; ``matching`` holds how); ``token`` requires every
+    connection to present it (``Authorization: Bearer`` header or ``?token=`` in the URL).
+    ``active`` holds the open connections' sessions.
     """
 
     def __init__(
@@ -138,6 +139,8 @@ class GestureServer:
         seed_index: int = 0,
         target: bvh.Clip | None = None,
         name_map: dict | None = None,
+        up: str | None = None,
+        target_path: str | os.PathLike | None = None,
         token: str | None = None,
         limits: Limits = Limits(),
         workers: int | None = None,
@@ -150,10 +153,12 @@ class GestureServer:
             )
         self.generator = Generator(run, seed_index)
         self.skeleton = run.skeleton
-        self.onto = None
-        if target is not None:
-            self.onto = lambda clip: retarget.retarget(clip, target, name_map)
-            self.onto(self.skeleton)  # refuses a skeleton or name map it cannot use, now
+        self.onto = self.matching = None
+        if target is not None:  # refuses a skeleton or name map it cannot use, now
+            self.matching = retarget.match(
+                self.skeleton, target, name_map, up=up, target_path=target_path
+            )
+            self.onto = self.matching.apply
         self.token, self.limits = token, limits
         self.pool = concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 2)
         self.active: dict[int, _Session] = {}

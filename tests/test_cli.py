@@ -155,7 +155,7 @@ ALIEN_BVH = (
     " End Site\n {\n  OFFSET 0 5 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.05\n0 0 0\n"
 )
 BAD_RETARGET = {  # --skeleton BVH text, --name-map text (or None), what the error line names
-    "nothing_mappable": (ALIEN_BVH, None, ("other.bvh", "no joint matches")),
+    "nothing_mappable": (ALIEN_BVH, None, ("other.bvh", "a body needs two hands and two feet")),
     "map_names_unknown_target_joint": (
         None,
         '{"LeftWing": "LeftHand"}',

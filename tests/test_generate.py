@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import soundfile
@@ -194,10 +196,16 @@ def test_retargeting_and_still_ends(trained_proposed, tmp_path):
     np.testing.assert_allclose(lengths[0], np.linalg.norm(rig.offsets[1:], axis=-1), atol=1e-3)
     rest = kinematics.positions(rig.with_values(np.zeros_like(rig.values)))[0]
     np.testing.assert_allclose(pos[0] - pos[0, 0], rest - rest[0], atol=1e-3)  # starts at rest
-    neck = rig.joint_index("Bone_007")
-    cols = rig.channel_starts[neck] + np.arange(3)
-    assert np.all(clip.values[:, cols] == 0.0)  # the unmatched joint is held at rest
-    assert _leftovers(tmp_path) == ["other.bvh", "out.bvh", "out.npy", "out.raw.npy"]
+    report = json.loads(paths[-1].read_text())  # the renamed neck found by structure
+    assert report["joints"]["Bone_007"]["source"] == "Neck"
+    assert report["joints"]["upperarm_l"]["source"] == "LeftArm"
+    assert _leftovers(tmp_path) == [
+        "other.bvh",
+        "out.bvh",
+        "out.npy",
+        "out.raw.npy",
+        "out.retarget.json",
+    ]
     paths = generate.generate_files(workdir, wav, tmp_path / "mean", video=False, end_pose="mean")
     pos, mean = np.load(paths[0]), np.load(workdir / "mean_pose.npy")
     gap = np.linalg.norm(pos - mean, axis=-1).mean(axis=1)
@@ -211,7 +219,7 @@ def test_bad_skeletons_and_name_maps_write_nothing(workdir, tmp_path):
         "HIERARCHY\nROOT Bone_001\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
         " End Site\n {\n  OFFSET 0 5 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.05\n0 0 0\n"
     )
-    with pytest.raises(BvhError, match="no joint matches") as err:
+    with pytest.raises(BvhError, match="a body needs two hands and two feet") as err:
         generate.generate_files(workdir, wav, tmp_path / "out", skeleton=alien)
     assert err.value.path == str(alien)
     name_map = tmp_path / "map.json"
