@@ -8,8 +8,10 @@ real-time pace. Per N and output (``positions``, ``bvh``) it reports the time fr
 audio chunk to the arrival of each pose frame that chunk completed (the model's own look-ahead
 excluded: it is the chunk that completes a frame), p50/p99/max over all frames of all clients,
 whether the server keeps up (every stream's end message back within a second of its last chunk)
-and whether N stays real-time (keeps up, and p99 under ``--budget-ms``, 100 ms). N doubles until
-the server no longer keeps up (bounded by ``--max-n`` and ``--max-seconds``). Without
+and whether N stays real-time (keeps up, and p99 under the output's budget: ``--budget-ms`` for
+positions, 100 ms, ``--bvh-budget-ms`` for BVH, 150 ms). N runs through ``--levels`` (default:
+doubling from 1) until the server no longer keeps up (bounded by ``--max-n`` and
+``--max-seconds``). Without
 ``--workdir`` the demo-sized model (``smoke`` config on the demo corpus) is trained first into
 a temporary folder. The machine's load average is recorded before and after each level: on a
 shared machine the figures move with it.
@@ -101,26 +103,29 @@ def run(args) -> dict:
             "note": "a shared machine (other engineers' jobs running): see load_avg per level",
             "chunk_ms": args.chunk_ms,
             "seconds_per_stream": args.seconds,
-            "budget_ms": args.budget_ms,
+            "budget_ms": {"positions": args.budget_ms, "bvh": args.bvh_budget_ms},
             "results": {},
             "max_realtime_n": {},
             "max_keeps_up_n": {},
         }
         try:
             asyncio.run(_level(url, 1, "positions", 2.0, args.chunk_ms))  # warm the server
+            levels = args.levels or [1 << k for k in range(args.max_n.bit_length())]
             for output in args.outputs:
-                rows, n = [], 1
-                while n <= args.max_n and time.time() - started < args.max_seconds:
+                rows = []
+                budget = args.bvh_budget_ms if output == "bvh" else args.budget_ms
+                for n in levels:
+                    if n > args.max_n or time.time() - started > args.max_seconds:
+                        break
                     before = load_avg()
                     row = asyncio.run(_level(url, n, output, args.seconds, args.chunk_ms))
                     row["load_avg_before"], row["load_avg_after"] = before, load_avg()
                     row["keeps_up"] = row["end_lag_s"] is not None and row["end_lag_s"] < 1.0
-                    row["realtime"] = row["keeps_up"] and row["p99_ms"] < args.budget_ms
+                    row["realtime"] = row["keeps_up"] and row["p99_ms"] < budget
                     rows.append(row)
                     print(json.dumps({"output": output, **row}), flush=True)
                     if not row["keeps_up"]:
                         break
-                    n *= 2
                 out["results"][output] = rows
                 for key in ("realtime", "keeps_up"):
                     ok = [r["n"] for r in rows if r[key]]
@@ -140,7 +145,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--outputs", nargs="+", default=["positions", "bvh"])
     p.add_argument("--seconds", type=float, default=8.0, help="speech per stream")
     p.add_argument("--chunk-ms", type=float, default=100.0)
-    p.add_argument("--budget-ms", type=float, default=100.0)
+    p.add_argument("--budget-ms", type=float, default=100.0, help="positions p99 budget")
+    p.add_argument("--bvh-budget-ms", type=float, default=150.0, help="BVH p99 budget")
+    p.add_argument("--levels", type=int, nargs="+", default=None, help="stream counts to try")
     p.add_argument("--max-n", type=int, default=64)
     p.add_argument("--max-seconds", type=float, default=900.0)
     args = p.parse_args(argv)

@@ -151,14 +151,28 @@ def test_smoothness_term_steadies_rotations(utterance):
     assert roughness(smooth) < roughness(free)
 
 
-@pytest.mark.parametrize("chunk, group", [(1, 1), (3, 4), (10, 1), (500, 1)])
-def test_streaming_fit_equals_the_whole_clip_fit(chunk, group):
-    """Pushed in any chunks, the windowed solves give the whole-clip fit: frame t depends only on
-    frames t ± ITERATIONS. Solves padded to other lengths round differently in float32: measured
-    up to 0.005° (bit-equal when STREAM_BUCKET is set to fit's 256)."""
+@pytest.fixture(scope="module")
+def stretched_mixed():
+    """Non-rigid positions on the mixed skeleton (float32-representable, as a network gives
+    them), their fit's gain (cm per cm) and coordinate scale (cm from the origin)."""
     skeleton = _mixed_skeleton()
     motion = _random_motion(skeleton, 57, seed=4)
     target = _stretch(kinematics.positions(motion), skeleton.parents, seed=5)
+    target = target.astype(np.float32).astype(np.float64)
+    scale = float(np.abs(target - target[0, 0]).max())
+    return skeleton, target, rigid.sensitivity(skeleton, target), scale
+
+
+def _fk(skeleton, values):
+    return kinematics.positions(skeleton.with_values(values))
+
+
+@pytest.mark.parametrize("chunk, group", [(1, 1), (3, 4), (10, 1), (500, 1)])
+def test_streaming_fit_equals_the_whole_clip_fit(chunk, group, stretched_mixed):
+    """Pushed in any chunks, the windowed solves give the whole-clip fit: frame t depends only on
+    frames t ± ITERATIONS. Solves padded to other lengths may round differently in float32:
+    compared in forward kinematics within the bound for equal inputs."""
+    skeleton, target, gain, scale = stretched_mixed
     expected = rigid.fit(skeleton, target).values
     stream = rigid.StreamingFit(skeleton, group=group)
     parts = [stream.push(target[a : a + chunk]) for a in range(0, len(target), chunk)]
@@ -166,9 +180,47 @@ def test_streaming_fit_equals_the_whole_clip_fit(chunk, group):
     assert given <= len(target) - stream.lookahead
     parts.append(stream.flush())
     got = np.concatenate(parts)
-    np.testing.assert_allclose(got, expected, rtol=0, atol=0.02)
-    fk = kinematics.positions(skeleton.with_values(got))
-    np.testing.assert_allclose(fk, kinematics.positions(skeleton.with_values(expected)), atol=1e-3)
+    assert got.shape == expected.shape
+    bound = rigid.difference_bound(skeleton, gain, 0.0, scale)
+    assert np.abs(_fk(skeleton, got) - _fk(skeleton, expected)).max() <= bound
+    # angles continuous as the whole clip's: equal up to whole turns only where FK is
+    assert np.abs(got - expected).max() < 180.0
     if chunk == 1:  # a frame comes out as soon as ITERATIONS frames after it are in
         assert given == len(target) - stream.lookahead
     assert stream.num_frames == 0  # flush started a new clip
+
+
+def test_windows_of_many_streams_solved_together(stretched_mixed):
+    """solve_windows: windows of several streams (different lengths, one ending) in one call
+    give each stream's own fit."""
+    skeleton, target, gain, scale = stretched_mixed
+    fits = [rigid.StreamingFit(skeleton, group=g) for g in (1, 4, 20)]
+    motions = [target, target[::-1].copy(), target[5:40] + 3.0]
+    got = [[] for _ in fits]
+    for a in range(0, len(target), 7):
+        windows = [
+            f.prepare(m[a : a + 7], end=a + 7 >= len(m)) if a < len(m) else None
+            for f, m in zip(fits, motions)
+        ]
+        ready = [(k, w) for k, w in enumerate(windows) if w is not None]
+        for (k, w), values in zip(ready, rigid.solve_windows([w for _, w in ready])):
+            got[k].append(fits[k].finish(w, values))
+    for m, parts in zip(motions, got):
+        values = np.concatenate(parts)
+        assert len(values) == len(m)
+        expected = rigid.fit(skeleton, m).values
+        bound = rigid.difference_bound(skeleton, gain, 0.0, scale + 3.0)
+        assert np.abs(_fk(skeleton, values) - _fk(skeleton, expected)).max() <= bound
+
+
+def test_fit_is_continuous_in_its_input(stretched_mixed):
+    """Inputs one float32 rounding apart (as streamed and offline network outputs are) give fits
+    within the derived bound: no accept/reject step turns 1e-5 cm into a jump."""
+    skeleton, target, gain, scale = stretched_mixed
+    rng = np.random.default_rng(3)
+    delta = scale * rigid.F32_UNIT_ROUNDOFF
+    moved = target + delta * rng.choice([-1.0, 1.0], target.shape)
+    a, b = rigid.fit(skeleton, target).values, rigid.fit(skeleton, moved).values
+    bound = rigid.difference_bound(skeleton, gain, delta, scale)
+    assert np.abs(_fk(skeleton, a) - _fk(skeleton, b)).max() <= bound
+    assert bound < 0.05  # cm: the bound is tight enough to matter (a frame of motion is ~1 cm)

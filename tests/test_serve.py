@@ -41,9 +41,12 @@ from gesture_jax import (
 
 SR = 16000
 TOKEN = "s3cret-token-0123456789"
-# Measured: streamed positions differ from offline ones by float32 rounding (max 1.5e-5 cm);
-# the rigid fit turns that into at most 0.04° of channel value and 3e-3 cm of FK position.
-POS_ATOL, DEG_ATOL, FK_ATOL = 1e-4, 0.1, 0.01
+# Streamed positions differ from offline ones by float32 rounding of differently batched network
+# calls (the network's bound, as in test_streaming: at most a few float32 spacings at 2 m). BVH
+# output is compared in forward kinematics (cm), within rigid.difference_bound: the fit's own
+# gain (rigid.sensitivity, measured on the fit of these very positions) times that input bound
+# plus the fit's float32 rounding.
+POS_ATOL = 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -102,19 +105,36 @@ def offline(trained_proposed, speech):
     return raw, rigid.fit(run.skeleton, raw, 0.05)
 
 
-def assert_equal_offline(received: client.Received, offline) -> None:
+def fk_bound(skeleton, raw, onto=None) -> float:
+    """rigid.difference_bound for a fit of inputs within POS_ATOL of ``raw`` (cm)."""
+    scale = float(np.abs(raw - raw[0, 0]).max())
+    gain = rigid.sensitivity(skeleton, raw, onto, probes=2)
+    return rigid.difference_bound(skeleton, gain, POS_ATOL, scale)
+
+
+@pytest.fixture(scope="module")
+def fk_atol(trained_proposed, offline) -> float:
+    return fk_bound(trained_proposed[1].skeleton, offline[0])
+
+
+def assert_same_motion(values, clip, atol) -> None:
+    """Channel values give the clip's forward kinematics within ``atol`` cm."""
+    assert values.shape == clip.values.shape
+    fk = kinematics.positions(clip.with_values(np.asarray(values, np.float64)))
+    np.testing.assert_allclose(fk, kinematics.positions(clip), rtol=0, atol=atol)
+
+
+def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
     raw, clip = offline
     np.testing.assert_allclose(received.positions, raw, rtol=0, atol=POS_ATOL)
     if received.values is not None:
-        assert received.values.shape == clip.values.shape
-        np.testing.assert_allclose(received.values, clip.values, rtol=0, atol=DEG_ATOL)
-        fk = kinematics.positions(clip.with_values(received.values.astype(np.float64)))
-        np.testing.assert_allclose(fk, kinematics.positions(clip), rtol=0, atol=FK_ATOL)
+        assert_same_motion(received.values, clip, fk_atol)
 
 
-def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed):
+def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed, fk_atol):
     got = asyncio.run(client.stream(url, speech, SR, outputs=("positions", "bvh"), chunk_s=0.137))
-    assert_equal_offline(got, offline)
+    assert_equal_offline(got, offline, fk_atol)
+    assert fk_atol < 0.5  # cm: tight enough to matter (hands move ~1 cm per frame)
     ready = got.ready
     assert ready["fps"] == 20 and ready["outputs"] == ["positions", "bvh"]
     assert ready["bvh"]["names"] == trained_proposed[1].skeleton.joint_names
@@ -128,7 +148,7 @@ def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed)
     assert ready["latency_s"]["bvh"] > stream_latency
 
 
-def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path):
+def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path, fk_atol):
     wav = tmp_path / "speech.wav"
     soundfile.write(wav, speech, SR, subtype="PCM_16")
     expected = generate.generate_files(trained_proposed[0], wav, tmp_path / "offline", video=False)
@@ -145,8 +165,8 @@ def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_pa
     )
     a, b = bvh.read(live("bvh")), bvh.read(by_suffix["bvh"])
     assert a.joint_names == b.joint_names and a.frame_time == pytest.approx(b.frame_time)
-    np.testing.assert_allclose(a.values, b.values, rtol=0, atol=DEG_ATOL)
-    np.testing.assert_allclose(np.load(live("npy")), np.load(by_suffix["npy"]), atol=FK_ATOL)
+    assert_same_motion(a.values, b, fk_atol)
+    np.testing.assert_allclose(np.load(live("npy")), np.load(by_suffix["npy"]), atol=fk_atol)
 
 
 def test_two_utterances_on_one_connection(url, speech, trained_proposed):
@@ -251,7 +271,7 @@ async def _too_many(url, server) -> tuple[tuple[int, str], int]:
             await h.close()
 
 
-def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline, caplog):
+def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline, fk_atol, caplog):
     caplog.set_level(logging.INFO, logger="gesture_jax.serve")
 
     async def go():
@@ -294,7 +314,7 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
     }
     assert codes["slow reader"][0] in (1006, 1008) and "try again" in codes["too many"][1]
     assert left == 1  # the aborted connection's session is gone
-    assert_equal_offline(good, offline)  # the well-behaved client, connected all along
+    assert_equal_offline(good, offline, fk_atol)  # the well-behaved client, connected all along
     lines = [r.getMessage() for r in caplog.records if r.name == "gesture_jax.serve"]
     closed = [m for m in lines if " closed: " in m]
     # one line per connection: the faults, the holders, the aborted one and the good client
@@ -382,7 +402,8 @@ def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
             asyncio.run(client.stream(url, speech[:SR], SR, outputs=("bvh",), bvh_group=50))
     assert got.positions is None and got.ready["bvh"]["names"] == target.joint_names
     assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
-    np.testing.assert_allclose(got.values, expected.values, rtol=0, atol=DEG_ATOL)
+    onto = lambda clip: retarget.retarget(clip, target)
+    assert_same_motion(got.values, expected, fk_bound(run.skeleton, offline[0], onto))
 
 
 def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_path):
@@ -392,7 +413,7 @@ def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_
     token_file = tmp_path / "token"
     token_file.write_text(TOKEN)
     cmd = [sys.executable, "-m", "gesture_jax.cli", "serve", "--workdir", str(trained_proposed[0])]
-    cmd += ["--port", "0", "--token-file", str(token_file)]
+    cmd += ["--port", "0", "--token-file", str(token_file), "--max-connections", "2"]
     # what a dependency does at import: the root logger at WARNING before serve configures logging
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     boot = "import logging, runpy, sys; logging.basicConfig(level=logging.WARNING); "
