@@ -16,8 +16,11 @@ Jacobian; every frame's damped step is one Cholesky solve, batched over frames. 
 term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised with the
 neighbouring frames held at the current iterate (block Jacobi), which keeps the frames independent
 within an iteration. Each joint turns by at most ``_MAX_TURN`` per step (a trust region: short
-finger bones far from their targets ask for turns the linear model mispredicts), and a step is
-kept per frame only if it lowers that frame's objective (the damping grows otherwise). Joints
+finger bones far from their targets ask for turns the linear model mispredicts), and every step
+is taken, with a damping that follows a fixed schedule (``_damping``): without a per-frame
+accept/reject test the fit is a continuous function of its input, so positions that differ by
+float32 rounding (streamed and offline network outputs) give fits within
+:func:`difference_bound` of each other, in any padding or batch of windows. Joints
 with one or two rotation channels, and joints below which every node coincides with the joint,
 keep the analytic solve's angles; position channels below the root are held at the joint's
 OFFSET, so bone lengths never change.

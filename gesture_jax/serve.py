@@ -1,5 +1,5 @@
 """``gesture-jax serve``: real-time gestures over WebSocket, one :class:`StreamingGenerator` per
-connection (the protocol is in the README, section "Real-time server").
+connection (the protocol and how to run it: docs/serving.md).
 
 A client sends a JSON hello (sample rate, sample format, outputs), gets a JSON ``ready`` (fps,
 skeletons, latency), then streams binary audio chunks of any size; every pose frame goes back as
@@ -10,13 +10,15 @@ utterance (``end`` comes back with its frame count) and the next chunk starts a 
 Outputs: ``positions`` are the network's (J, 3) global positions in cm (``generate``'s
 ``.raw.npy`` frames); ``bvh`` are the channel values of ``generate``'s ``.bvh`` (the rigid fit,
 optionally retargeted onto the server's ``--skeleton``), computed incrementally by
-:class:`gesture_jax.rigid.StreamingFit`, ``rigid.ITERATIONS`` frames later.
+:class:`gesture_jax.rigid.StreamingFit`, ``rigid.ITERATIONS`` frames later; the windows of all
+connections waiting for a fit are solved in one call (``_FitBatcher``).
 
 Built on ``websockets``: no dependencies of its own, the protocol's limits (message size, receive
-queue, write buffer) as arguments, and ``process_request`` to serve the live page and refuse a
-handshake (token, Host, Origin) before any audio is read. The network compute runs in a thread
-pool (JAX releases the GIL), so one connection's push never stalls another's I/O. Every
-connection ends with one log line giving its close code.
+queue, write buffer) as arguments, and ``process_request`` to serve the live page and
+``GET /healthz`` and to refuse a handshake (token, Host, Origin) before any audio is read. The
+network compute runs in a thread pool (JAX releases the GIL), so one connection's push never
+stalls another's I/O. Every refused handshake and every closed connection (with its close code)
+gives one log line; SIGTERM or Ctrl-C closes every connection with 1001 and exits 0.
 """
 
 from __future__ import annotations
