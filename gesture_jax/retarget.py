@@ -296,12 +296,12 @@ def _split_limb(tree: _Tree, path: list[int], roles: tuple[str, ...], pins: dict
     arc = np.concatenate([[0.0], np.cumsum(tree.length[path[1:]])])
     last = len(path) - 1
     branching = [i for i in range(1, last) if len(tree.children[path[i]]) >= 2]
-    lowest = max(branching) if branching and roles[0] == "collar" else 1
+    lowest = max(branching) if branching and roles[0] == "collar" else None
     names = [_roles(tree.name(k)) for k in path]
     best, best_cost = None, math.inf
     for s in range(1, last - 2):
         for e in range(s + 1, last - 1):
-            for w in range(max(e + 1, lowest), last):
+            for w in range(e + 1, last):
                 upper, lower = arc[e] - arc[s], arc[w] - arc[e]
                 before, after = arc[s], arc[last] - arc[w]
                 if upper <= 1e-9 or lower <= 1e-9:
@@ -309,7 +309,8 @@ def _split_limb(tree: _Tree, path: list[int], roles: tuple[str, ...], pins: dict
                 cost = (math.log(lower / upper / prior["ratio"]) / 0.2) ** 2
                 cost += _hinge(max(before, 1e-9) / upper, *prior["before"])
                 cost += _hinge(max(after, 1e-9) / upper, *prior["after"])
-                cost += -0.5 if branching and w == lowest and roles[0] == "collar" else 0.0
+                if lowest is not None:  # the hand where the fingers branch, not inside one
+                    cost += -0.5 if w == lowest else (2.0 if w > lowest else 0.0)
                 role_of = {s: roles[1], e: roles[2], w: roles[3]}
                 if s >= 2:
                     role_of[s - 1] = roles[0]
@@ -351,15 +352,20 @@ def _find_body(
     pairings = [((0, 1), (2, 3)), ((0, 2), (1, 3)), ((0, 3), (1, 2))]
     found = []
     for p, q in pairings:
-        for arms, legs in ((p, q), (q, p)):
-            chest = tree.lca(ends[arms[0]], ends[arms[1]])
-            hips = tree.lca(ends[legs[0]], ends[legs[1]])
-            if chest != hips and hips in tree.ancestors(chest):
-                found.append((chest, hips, [ends[i] for i in arms], [ends[i] for i in legs]))
+        a, b = (tree.lca(ends[i], ends[j]) for i, j in (p, q))
+        if a == b:
+            continue
+        common = tree.lca(a, b)  # the hips: b itself where the legs meet on the spine's way
+        if common == b or (common != a and tree.distance(common, a) > tree.distance(common, b)):
+            arms, legs, chest = p, q, a
+        else:
+            arms, legs, chest = q, p, b
+        found.append((chest, common, [ends[i] for i in arms], [ends[i] for i in legs]))
     if len(found) != 1:
         refuse(
-            "has no clear pair of arms and pair of legs (the two hands must meet below the "
-            f"joint where the two feet meet; end points {', '.join(tree.name(e) for e in ends)})"
+            "has no clear pair of arms and pair of legs (one pair of end points must meet "
+            f"farther from the hips than the other; end points "
+            f"{', '.join(tree.name(e) for e in ends)})"
         )
     chest, hips, hands, feet = found[0]
     chains: dict[str, Chain] = {}
@@ -534,6 +540,23 @@ def _mean_child(tree: _Tree, k: int) -> np.ndarray | None:
     return None if not kids else tree.rest[kids].mean(axis=0) - tree.rest[k]
 
 
+def _frame_rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
+    """The rotation turning the first pair's first direction exactly onto its second, and the
+    second pair's as near as that allows (None unless the two directions are independent)."""
+    (a, b), (c, d) = pairs[:2]
+
+    def frame(x, y):
+        x = x / np.linalg.norm(x)
+        y = y - x * (x @ y)
+        if np.linalg.norm(y) < 1e-6:
+            return None
+        y = y / np.linalg.norm(y)
+        return np.stack([x, y, np.cross(x, y)], axis=1)
+
+    ft, fs = frame(a, c), frame(b, d)
+    return None if ft is None or fs is None else fs @ ft.T
+
+
 def _rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
     """The rotation turning the first directions onto the second (Kabsch where two or more are
     independent, else the minimal rotation of the first pair); None without pairs."""
@@ -684,27 +707,33 @@ def match(
             continue
         s = sources[k][0]
         pairs = []
+        if k in forks and len(forks[k]) == 2:
+            rot = _frame_rotation([(u, world @ v) for u, v in forks[k]])
+            if rot is not None:
+                align[k] = rot
+                continue
         if k in forks:
             pairs = forks[k]
         elif k in nexts and k in p_src:
             pairs += [
                 (ts.rest[c] - ts.rest[k], p_src[c] - p_src[k]) for c in nexts[k] if c in p_src
             ]
+        direct = _direct_pairs(ts, ss, sources, k, s, skip=set(nexts.get(k, ())))
         if k in lasts and k in p_src:
             u, v = _mean_child(ts, k), _mean_child(ss, lasts[k])
             if u is not None and v is not None:
                 pairs.append((u, v))
-        pairs += _direct_pairs(ts, ss, sources, k, s, skip=set(nexts.get(k, ())))
-        rot = _rotation([(u, world @ v) for u, v in pairs])
+        rot = _rotation([(u, world @ v) for u, v in pairs + direct])
         if rot is None:
             p = ts.parents[k]
             while p >= 0 and p not in align:
                 p = ts.parents[p]
             rot = align[p] if p >= 0 else np.eye(3)
-        if k in lasts and rot is not None:
-            extra = _match_digits(ts, ss, sources, how, k, lasts[k], rot, world)
-            if extra:
-                rot = _rotation([(u, world @ v) for u, v in pairs + extra])
+        if k in lasts:  # a hand with fingers: aligned on them alone (palms differ between rigs)
+            digits = direct + _match_digits(ts, ss, sources, how, k, lasts[k], rot, world)
+            if len(digits) >= 2:
+                by_digits = _hand_rotation([(u, world @ v) for u, v in digits])
+                rot = rot if by_digits is None else by_digits
         align[k] = rot
     legs = [c for c in ("left leg", "right leg")]
     height_t = np.mean(
@@ -732,10 +761,36 @@ def _digits(tree: _Tree, k: int) -> list[list[int]]:
     return out
 
 
+def _hand_rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
+    """A hand's rest alignment from its digits: the mean knuckle direction exactly, the spread
+    between the two digits farthest apart as near as that allows."""
+    unit = [(u / np.linalg.norm(u), v / np.linalg.norm(v)) for u, v in pairs]
+    mean_t, mean_s = (np.sum([p[i] for p in unit], axis=0) for i in (0, 1))
+    i, j = max(
+        ((i, j) for i in range(len(unit)) for j in range(i + 1, len(unit))),
+        key=lambda ij: -unit[ij[0]][0] @ unit[ij[1]][0],
+    )
+    spread = (unit[i][0] - unit[j][0], unit[i][1] - unit[j][1])
+    return _frame_rotation([(mean_t, mean_s), spread])
+
+
+def _knuckle(tree: _Tree, k: int, run: list[int]) -> int:
+    """Where a digit starts to count: its first joint at least 40 % of the way from ``k`` to
+    the digit's tip (past metacarpals and carpals that sit by the wrist)."""
+    ends = [c for c in tree.children[run[-1]] if tree.clip.joints[c].is_end_site]
+    tip = tree.rest[ends[0] if ends else run[-1]]
+    far = np.linalg.norm(tip - tree.rest[k])
+    for i, j in enumerate(run):
+        if np.linalg.norm(tree.rest[j] - tree.rest[k]) >= 0.4 * far:
+            return i
+    return len(run) - 1
+
+
 def _match_digits(ts, ss, sources, how, k, s, rot, world, max_deg=25.0) -> list:
-    """Give the target's unmatched digits below ``k`` the source's below ``s`` whose rest base
-    direction (after the rest alignment ``rot``) is nearest, within ``max_deg``; joint by joint
-    along each. Returns the matched bases' direction pairs (to refine ``k``'s alignment)."""
+    """Give the target's unmatched digits below ``k`` the source's below ``s`` whose rest
+    direction from ``k`` to the knuckle (after the rest alignment ``rot``) is nearest, within
+    ``max_deg``; joint by joint from the knuckles on. Returns the matched knuckles' direction
+    pairs (to refine ``k``'s alignment)."""
     free_t = [d for d in _digits(ts, k) if not any(j in sources for j in d)]
     taken = {sources[j][0] for j in sources}
     free_s = [d for d in _digits(ss, s) if not any(j in taken for j in d)]
@@ -746,11 +801,13 @@ def _match_digits(ts, ss, sources, how, k, s, rot, world, max_deg=25.0) -> list:
         n = np.linalg.norm(v)
         return None if n < 1e-9 else v / n
 
+    knuckles_t = [_knuckle(ts, k, d) for d in free_t]
+    knuckles_s = [_knuckle(ss, s, d) for d in free_s]
     cands = []
     for i, dt in enumerate(free_t):
-        u = unit(rot @ (ts.rest[dt[0]] - ts.rest[k]))
+        u = unit(rot @ (ts.rest[dt[knuckles_t[i]]] - ts.rest[k]))
         for j, dsrc in enumerate(free_s):
-            v = unit(world @ (ss.rest[dsrc[0]] - ss.rest[s]))
+            v = unit(world @ (ss.rest[dsrc[knuckles_s[j]]] - ss.rest[s]))
             if u is not None and v is not None:
                 cands.append((float(np.degrees(np.arccos(np.clip(u @ v, -1, 1)))), i, j))
     pairs, used_t, used_s = [], set(), set()
@@ -759,12 +816,12 @@ def _match_digits(ts, ss, sources, how, k, s, rot, world, max_deg=25.0) -> list:
             continue
         used_t.add(i)
         used_s.add(j)
-        dt, dsrc = free_t[i], free_s[j]
-        for n, joint in enumerate(dt):
-            sj = dsrc[min(n, len(dsrc) - 1)]
+        dt, dsrc, kt, ks = free_t[i], free_s[j], knuckles_t[i], knuckles_s[j]
+        for n, joint in enumerate(dt[kt:]):  # joints before the knuckle follow the hand
+            sj = dsrc[min(ks + n, len(dsrc) - 1)]
             sources[joint] = (sj, sj, 0.0)
             how[joint] = "digit direction"
-        pairs.append((ts.rest[dt[0]] - ts.rest[k], ss.rest[dsrc[0]] - ss.rest[s]))
+        pairs.append((ts.rest[dt[kt]] - ts.rest[k], ss.rest[dsrc[ks]] - ss.rest[s]))
     return pairs
 
 

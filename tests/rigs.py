@@ -206,6 +206,8 @@ def build(
         landmarks[f"{word} upper arm"] = names[f"{side}_upper"]
         landmarks[f"{word} forearm"] = names[f"{side}_fore"]
         landmarks[f"{word} hand"] = names[f"{side}_hand"]
+        if fingers:  # the hand bone points to the middle finger's knuckle
+            landmarks[f"{word} knuckle"] = names.get(f"{side}_Middle1", f"{side}_Middle1")
     return Rig(name, clip, landmarks, world)
 
 

@@ -29,8 +29,11 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
 
 
-def _hand_end(clip: Clip, pos: np.ndarray, hand: int) -> np.ndarray:
-    """Where the hand bone points: the mean of the hand's children that lie away from it."""
+def _hand_end(clip: Clip, pos: np.ndarray, hand: int, knuckle: str | None) -> np.ndarray:
+    """Where the hand bone points: the middle finger's knuckle, else the mean of the hand's
+    children that lie away from it (an End Site)."""
+    if knuckle is not None:
+        return pos[:, clip.joint_index(knuckle)]
     kids = [k for k, j in enumerate(clip.joints) if j.parent == hand]
     kids = [k for k in kids if np.linalg.norm(clip.joints[k].offset) > 1e-9]
     return pos[:, kids].mean(axis=1)
@@ -47,15 +50,18 @@ def arm_measures(source: Clip, out: Clip, rig: rigs.Rig) -> dict[str, dict[str, 
         t = [out.joint_index(n) for n in names]
         s = [source.joint_index(side.title() + n) for n in ("Arm", "ForeArm", "Hand")]
 
-        def bones(clip, pos, i):
+        knuckle = rig.landmarks.get(f"{side} knuckle")
+
+        def bones(clip, pos, i, knuckle):
             return [
                 pos[:, i[1]] - pos[:, i[0]],
                 pos[:, i[2]] - pos[:, i[1]],
-                _hand_end(clip, pos, i[2]) - pos[:, i[2]],
+                _hand_end(clip, pos, i[2], knuckle) - pos[:, i[2]],
             ]
 
-        bt = bones(out, tp, t)
-        bs = [b @ rig.world.T for b in bones(source, sp, s)]
+        bt = bones(out, tp, t, knuckle)
+        source_knuckle = None if knuckle is None else side.title() + "HandMiddle1"
+        bs = [b @ rig.world.T for b in bones(source, sp, s, source_knuckle)]
         speed_t = np.linalg.norm(np.diff(tp[:, t[2]] - tp[:, t[0]], axis=0), axis=-1)
         speed_s = np.linalg.norm(np.diff(sp[:, s[2]] - sp[:, s[0]], axis=0), axis=-1)
         result[side] = {
