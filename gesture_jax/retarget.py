@@ -764,7 +764,13 @@ def _digits(tree: _Tree, k: int) -> list[list[int]]:
 def _hand_rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
     """A hand's rest alignment from its digits: the mean knuckle direction exactly, the spread
     between the two digits farthest apart as near as that allows."""
-    unit = [(u / np.linalg.norm(u), v / np.linalg.norm(v)) for u, v in pairs]
+    unit = [
+        (u / np.linalg.norm(u), v / np.linalg.norm(v))
+        for u, v in pairs
+        if np.linalg.norm(u) > 1e-6 and np.linalg.norm(v) > 1e-6
+    ]
+    if len(unit) < 2:
+        return None
     mean_t, mean_s = (np.sum([p[i] for p in unit], axis=0) for i in (0, 1))
     i, j = max(
         ((i, j) for i in range(len(unit)) for j in range(i + 1, len(unit))),
