@@ -3,7 +3,7 @@
 :func:`stream` sends a signal in chunks, at real-time pace or as fast as the server takes them,
 and returns what came back (positions, BVH channel values, per-frame latencies);
 :func:`write_outputs` writes them as ``generate`` would (``PREFIX.raw.npy``, and with BVH output
-``PREFIX.bvh`` and ``PREFIX.npy``), atomically. The wire format is in docs/serving.md and
+``PREFIX.bvh`` and ``PREFIX.npy``), atomically. The wire format is in docs/protocol.md and
 :mod:`gesture_jax.serve`.
 """
 

@@ -1,5 +1,5 @@
 """``gesture-jax serve``: real-time gestures over WebSocket, one :class:`StreamingGenerator` per
-connection (the protocol and how to run it: docs/serving.md).
+connection (the protocol: docs/protocol.md; running it: docs/serving.md).
 
 A client sends a JSON hello (sample rate, sample format, outputs), gets a JSON ``ready`` (fps,
 skeletons, latency), then streams binary audio chunks of any size; every pose frame goes back as
