@@ -536,6 +536,13 @@ def _ends(clip: Clip, k: int) -> list[int]:
 
 
 def _mean_child(tree: _Tree, k: int) -> np.ndarray | None:
+    """Where the bone from ``k`` points at rest: to the knuckle of its central digit where it
+    has two or more (a hand's middle finger; metacarpals by the wrist do not count), else to the
+    mean of its nearest nodes."""
+    runs = _digits(tree, k)
+    if len(runs) >= 2:
+        dirs = [tree.rest[r[_knuckle(tree, k, r)]] - tree.rest[k] for r in runs]
+        return dirs[_central(dirs)]
     kids = _ends(tree.clip, k)
     return None if not kids else tree.rest[kids].mean(axis=0) - tree.rest[k]
 
@@ -761,9 +768,16 @@ def _digits(tree: _Tree, k: int) -> list[list[int]]:
     return out
 
 
+def _central(dirs: list[np.ndarray]) -> int:
+    """The index of the direction nearest the mean of all (of five fingers, the middle one)."""
+    unit = [d / max(np.linalg.norm(d), 1e-12) for d in dirs]
+    mean = np.sum(unit, axis=0)
+    return int(np.argmax([u @ mean for u in unit]))
+
+
 def _hand_rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | None:
-    """A hand's rest alignment from its digits: the mean knuckle direction exactly, the spread
-    between the two digits farthest apart as near as that allows."""
+    """A hand's rest alignment from its digits: the central knuckle's direction exactly, the
+    spread between the two digits farthest apart as near as that allows."""
     unit = [
         (u / np.linalg.norm(u), v / np.linalg.norm(v))
         for u, v in pairs
@@ -771,7 +785,8 @@ def _hand_rotation(pairs: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray | N
     ]
     if len(unit) < 2:
         return None
-    mean_t, mean_s = (np.sum([p[i] for p in unit], axis=0) for i in (0, 1))
+    c = _central([u for u, _ in unit])
+    mean_t, mean_s = unit[c]
     i, j = max(
         ((i, j) for i in range(len(unit)) for j in range(i + 1, len(unit))),
         key=lambda ij: -unit[ij[0]][0] @ unit[ij[1]][0],

@@ -30,8 +30,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _hand_end(clip: Clip, pos: np.ndarray, hand: int, knuckle: str | None) -> np.ndarray:
-    """Where the hand bone points: the middle finger's knuckle, else the mean of the hand's
-    children that lie away from it (an End Site)."""
+    """Where the hand bone points: the middle finger's knuckle, else (a hand without fingers)
+    the mean of the hand's children that lie away from it (its End Site)."""
     if knuckle is not None:
         return pos[:, clip.joint_index(knuckle)]
     kids = [k for k, j in enumerate(clip.joints) if j.parent == hand]
@@ -60,7 +60,7 @@ def arm_measures(source: Clip, out: Clip, rig: rigs.Rig) -> dict[str, dict[str, 
             ]
 
         bt = bones(out, tp, t, knuckle)
-        source_knuckle = None if knuckle is None else side.title() + "HandMiddle1"
+        source_knuckle = side.title() + "HandMiddle1"
         bs = [b @ rig.world.T for b in bones(source, sp, s, source_knuckle)]
         speed_t = np.linalg.norm(np.diff(tp[:, t[2]] - tp[:, t[0]], axis=0), axis=-1)
         speed_s = np.linalg.norm(np.diff(sp[:, s[2]] - sp[:, s[0]], axis=0), axis=-1)
@@ -378,3 +378,13 @@ def test_generate_reports_refuses_and_takes_the_fix(rel_trained, tmp_path, capfd
     assert rc == 0 and "retargeting: target up -Y (source +Y)" in out, err
     rc, _, err = run_cli(capfd, *argv, "--out", tmp_path / "d" / "g", "--up", "z")
     assert_error_line(rc, err, "--up", "only applies with --skeleton")
+
+
+def test_the_measures_catch_a_limb_held_at_rest(source):
+    """The bounds can fail: the Biovision rig with its left forearm released by a name map
+    (following the upper arm, straight at the elbow) breaks them on that side only."""
+    rig = rigs.biovision()
+    out = retarget.match(source, rig.clip, {"LeftLowArm": None}).apply(source)
+    m = arm_measures(source, out, rig)
+    assert m["left"]["forearm"] > MAX_DEG and m["left"]["elbow"] > MAX_DEG
+    assert m["right"]["forearm"] <= MAX_DEG
