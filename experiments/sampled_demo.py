@@ -2,18 +2,18 @@
 against the corpus's true re-draws.
 
     python experiments/sampled_demo.py --workdir W --results experiments/results/sampled_demo \
-        [--seeds 2] [--epochs 40] [--samples 4]
+        [--seeds 2] [--epochs 40] [--samples 4] [--voices wide]
 
-W holds (or gets: trained here, resuming) the ``proposed:sampled`` run on the demo corpus
-(``gesture_jax.demo.DEMO_CORPUS``, written into W/corpus), with ``--seeds`` seeds and
-``--epochs`` flow epochs. For each step count (1, 2, 4, 8) every held-out file gets ``--samples``
-samples per seed; reported per seed then mean ± std over seeds: APE, acceleration and jerk (cm
-per frame², per frame³; the truth's beside), the diversity ratio (``metrics.diversity_ratio``:
-upper body; hands in the 1-4 Hz band) against as many true re-draws of the same utterance
-(``synthetic.redraws``), and sampling speed × real time per sample (after compilation; all test
-files one after another; the samples of all seeds and K in one call). Reference rows: the truth,
-a true re-draw (the APE floor of a perfect sampler), the static mean pose. Writes
-RESULTS/sampled_demo.{md,json}.
+W holds (or gets: trained here, resuming) the ``proposed:sampled`` run (W/run) on the demo
+corpus (``gesture_jax.demo.DEMO_CORPUS`` with ``--voices``, written into W/corpus), with
+``--seeds`` seeds and ``--epochs`` flow epochs. For each step count (1, 2, 4, 8) every held-out
+file gets ``--samples`` samples per seed; reported per seed then mean ± std over seeds: APE,
+acceleration and jerk (cm per frame², per frame³; the truth's beside), the diversity ratio
+(``metrics.diversity_ratio``: upper body; hands in the 1-4 Hz band) against as many true
+re-draws of the same utterance (``synthetic.redraws``), and sampling speed × real time per
+sample (after compilation; all test files one after another; the samples of all seeds and K in
+one call). Reference rows: the truth, a true re-draw (the APE floor of a perfect sampler), the
+static mean pose. Writes RESULTS/sampled_demo.{md,json}.
 """
 
 from __future__ import annotations
@@ -43,10 +43,11 @@ def _motion_summary(positions: list[np.ndarray]) -> dict[str, float]:
     }
 
 
-def measure(workdir: Path, seeds: int, epochs: int, samples: int) -> dict:
+def measure(workdir: Path, seeds: int, epochs: int, samples: int, voices: str) -> dict:
     corpus = workdir / "corpus"
+    corpus_kw = {**demo.DEMO_CORPUS, "voices": voices}
     if not (corpus / "split.json").is_file():
-        synthetic.write_corpus(corpus, utterances=demo.DEMO_UTTERANCES, **demo.DEMO_CORPUS)
+        synthetic.write_corpus(corpus, utterances=demo.DEMO_UTTERANCES, **corpus_kw)
     config = config_lib.get_config("proposed", "sampled")
     config.data.root = str(corpus)
     config.seeds, config.sampling.epochs = seeds, epochs
@@ -61,10 +62,10 @@ def measure(workdir: Path, seeds: int, epochs: int, samples: int) -> dict:
     files = list(zip(test.names, test.file_features()))
     truths = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
     redrawn = []
-    corpus_kw = {k: demo.DEMO_CORPUS[k] for k in ("min_seconds", "max_seconds", "voices")}
+    redraw_kw = {k: corpus_kw[k] for k in ("min_seconds", "max_seconds", "voices")}
     for (name, _), truth in zip(files, truths):
         _, clip, _, clips = synthetic.redraws(
-            demo.DEMO_CORPUS["seed"], int(name[3:]), samples, **corpus_kw
+            corpus_kw["seed"], int(name[3:]), samples, **redraw_kw
         )
         pos = [
             motion.positions_from_features(
@@ -78,11 +79,15 @@ def measure(workdir: Path, seeds: int, epochs: int, samples: int) -> dict:
             for c in [clip, *clips]
         ]
         if not np.allclose(pos[0], truth, atol=1e-3):  # %.6f BVH text; else not the same file
-            raise SystemExit(f"error: {name}: the re-made utterance differs from the corpus file")
+            raise SystemExit(
+                f"error: {name}: the re-made utterance differs from the corpus file by "
+                f"{np.abs(pos[0] - truth).max():.3g} cm"
+            )
         redrawn.append(np.stack(pos[1:]))
     frames = sum(len(t) for t in truths)
     mean_pose = motion.positions_from_features(train_split.motion).mean(axis=0)
     out = {
+        "corpus": corpus_kw,
         "seeds": seeds,
         "flow_epochs": epochs,
         "samples": samples,
@@ -174,8 +179,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--samples", type=int, default=4)
+    parser.add_argument(
+        "--voices",
+        default=demo.DEMO_CORPUS.get("voices", "narrow"),
+        help="the corpus's synthetic.write_corpus voices (default: the demo's)",
+    )
     args = parser.parse_args(argv)
-    out = measure(args.workdir.absolute(), args.seeds, args.epochs, args.samples)
+    out = measure(args.workdir.absolute(), args.seeds, args.epochs, args.samples, args.voices)
     write_json(args.results / "sampled_demo.json", out)
     write_text(args.results / "sampled_demo.md", markdown(out))
     print(markdown(out))
