@@ -604,7 +604,9 @@ class Matching:
     def report(self, motion: Clip, out: Clip | None = None) -> dict:
         """The matching as data: each target joint's source, the up axes, and per chain the
         retargeting error: the mean angle (degrees, over frames and the chain's bones) between
-        each target bone's direction and its source bone's, in the target's world."""
+        each target bone's direction and its source bone's, in the target's world, after the
+        rest alignment; per bone also that angle with the source at rest (where two rigs' bones
+        differ in shape, e.g. level against sloping hip bones, no rotation removes it)."""
         return _report(self, motion, self.apply(motion) if out is None else out)
 
 
@@ -725,7 +727,9 @@ def match(
             pairs += [
                 (ts.rest[c] - ts.rest[k], p_src[c] - p_src[k]) for c in nexts[k] if c in p_src
             ]
-        direct = _direct_pairs(ts, ss, sources, k, s, skip=set(nexts.get(k, ())))
+        direct = _direct_pairs(
+            ts, ss, sources, k, s, skip=set(nexts.get(k, ())), end_sites=k not in lasts
+        )
         if k in lasts and k in p_src:
             u, v = _mean_child(ts, k), _mean_child(ss, lasts[k])
             if u is not None and v is not None:
@@ -881,9 +885,9 @@ def _fork_pairs(body_t: Body, body_s: Body, ts: _Tree, ss: _Tree, p_src, nexts) 
     return out
 
 
-def _direct_pairs(ts: _Tree, ss: _Tree, sources, k: int, s: int, skip: set[int]):
+def _direct_pairs(ts: _Tree, ss: _Tree, sources, k: int, s: int, skip: set[int], end_sites=True):
     """Directions from target joint ``k`` to the nearest assigned joints below it whose sources
-    lie below ``s``, and to its End Sites when ``s`` has exactly one End Site."""
+    lie below ``s``, and (``end_sites``) to its End Sites when ``s`` has exactly one."""
     pairs = []
     ends = [c for c in ss.children[s] if ss.clip.joints[c].is_end_site]
     stack = [c for c in ts.children[k] if c not in skip]
@@ -894,7 +898,7 @@ def _direct_pairs(ts: _Tree, ss: _Tree, sources, k: int, s: int, skip: set[int])
             if sources[c][0] in below:
                 pairs.append((ts.rest[c] - ts.rest[k], ss.rest[sources[c][0]] - ss.rest[s]))
         elif ts.clip.joints[c].is_end_site:
-            if len(ends) == 1:
+            if len(ends) == 1 and end_sites:
                 pairs.append((ts.rest[c] - ts.rest[k], ss.rest[ends[0]] - ss.rest[s]))
         else:
             stack.extend(ts.children[c])
@@ -1027,6 +1031,8 @@ def _report(m: Matching, motion: Clip, out: Clip) -> dict:
             src = None
         joints[joint.name] = {"source": src, "how": m.how.get(k, "follows its parent")}
     errors = bone_errors(m, motion, out)
+    rest = m.source.with_values(np.zeros((1, m.source.num_channels)))
+    at_rest = bone_errors(m, rest, m.apply(rest))
     chains = {}
     for name, tc in m.body_target.chains.items():
         sc = m.body_source.chains.get(name)
@@ -1038,6 +1044,7 @@ def _report(m: Matching, motion: Clip, out: Clip) -> dict:
             else {r: None if k is None else names[k] for r, k in sc.landmarks},
             "error_deg": float(np.mean(list(bones.values()))) if bones else None,
             "bones_deg": bones,
+            "bones_at_rest_deg": at_rest.get(name, {}),
         }
     return {
         "target_up": _axis_name(m.body_target.up),
