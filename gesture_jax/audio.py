@@ -357,7 +357,7 @@ def prosody(signal, sr: int) -> np.ndarray:
 # absolute log energy, so a quieter recording of the same speech shifts it by 2 ln(gain) and
 # nothing else (c1 … are differences of log band energies: gain-free). Relative to a causal
 # running level, c0 is the same at every gain, offline and streamed.
-LEVEL_TIME_CONSTANT_S = 2.0  # the running level's memory: a 1 s pause lowers it by 0.5 nats
+LEVEL_DECAY = 0.1  # nats per second: how fast the running peak level forgets a louder past
 LEVEL_FLOOR = 12.0  # nats (52 dB) below the level: quieter frames read as silence (-LEVEL_FLOOR)
 _SILENCE_LOG_ENERGY = math.log(np.finfo(float).eps)  # c0 of digital silence (psf's eps floor)
 # the level never goes below this, so digital silence always reads -LEVEL_FLOOR (1 nat of margin
@@ -368,31 +368,29 @@ _LEVEL_MIN = _SILENCE_LOG_ENERGY + LEVEL_FLOOR + 1.0
 
 @dataclasses.dataclass(frozen=True)
 class LevelState:
-    """The running level's state after some frames: the exponentially weighted sums of frame
-    energies (``weighted``) and of weights (``weights``); the start of a signal is all zeros."""
+    """The running level after some frames (nats); the start of a signal has none (-inf)."""
 
-    weighted: float = 0.0
-    weights: float = 0.0
+    level: float = -math.inf
 
 
 def running_level(log_energy, state: LevelState = LevelState()) -> tuple[np.ndarray, LevelState]:
     """(T,) causal level (nats) of per-frame log energies, and the state after them.
 
-    ``level[t] = ln(Σ_s≤t a^(t-s) e^(log_energy[s]) / Σ_s≤t a^(t-s))``, ``a = exp(-1 / (20 fps ·
-    LEVEL_TIME_CONSTANT_S))``: the log of a (bias-corrected) exponential mean of energies, so loud
-    frames dominate and pauses lower it slowly. Adding ``c`` to every log energy adds ``c`` to
-    the level (a gain is a shift of the log energies). One plain float64 recursion frame by
-    frame: continuing from ``state`` gives bit for bit the levels of the whole sequence, whatever
-    the chunking (streaming relies on it).
+    ``level[t] = max(log_energy[t], level[t - 1] − LEVEL_DECAY / 20 fps)``: the loudest frame so
+    far, forgotten at LEVEL_DECAY nats per second (a recording's peak level once its first loud
+    syllable has passed, as the paper's peak-normalised corpora have it, and able to follow a
+    quieter speaker after tens of seconds). Adding ``c`` to every log energy adds ``c`` to the
+    level (a gain is a shift of the log energies). One plain float64 recursion frame by frame:
+    continuing from ``state`` gives bit for bit the levels of the whole sequence, whatever the
+    chunking (streaming relies on it).
     """
-    a = math.exp(-1.0 / (FPS * LEVEL_TIME_CONSTANT_S))
-    weighted, weights = state.weighted, state.weights
+    step = LEVEL_DECAY / FPS
+    level = state.level
     out = np.empty(len(log_energy))
     for t, e in enumerate(np.asarray(log_energy, dtype=np.float64).tolist()):
-        weighted = a * weighted + (1.0 - a) * math.exp(e)
-        weights = a * weights + (1.0 - a)
-        out[t] = math.log(weighted / weights)
-    return out, LevelState(weighted, weights)
+        level = max(e, level - step)
+        out[t] = level
+    return out, LevelState(level)
 
 
 def relative_c0(

@@ -22,9 +22,7 @@ from gesture_jax.step_pool import StepPool
 DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (30 gave 1.6, too few for beats)
 DEMO_SEEDS = 3
 MODELS = ("proposed", "baseline")
-DEMO_CORPUS = dict(  # 3-5 s each, every utterance its own voice, room, noise, band and level
-    seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2, voices="wide"
-)
+DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
 def demo_config(model: str, corpus: Path, seeds: int):

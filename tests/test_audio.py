@@ -421,17 +421,17 @@ def test_level_relative_mfccs_are_the_same_at_every_gain(utterance_at_full_scale
         # while the absolute c0 moves by the energy's 2 ln g (the gain the feature removes)
         shifted = audio.features(y, 16000, "mfcc", mfcc_coefficients=4)[:, 0] - absolute[:, 0]
         np.testing.assert_allclose(shifted, 2 * np.log(g), atol=1e-4)
-    assert ref[:, 0].max() > 0 > ref[:, 0].min() >= -audio.LEVEL_FLOOR  # speech above, pauses below
+    c0 = ref[:, 0]  # the loudest frames at the level, the pauses far under it
+    assert c0.max() == 0 and c0.min() >= -audio.LEVEL_FLOOR and np.mean(c0 < -6) >= 0.1
 
 
-def test_running_level_is_a_causal_exponential_mean_of_energies():
+def test_running_level_is_a_causal_decaying_peak_of_log_energies():
     rng = np.random.default_rng(0)
     e = rng.normal(15.0, 4.0, 300)
     level, state = audio.running_level(e)
-    a = np.exp(-1.0 / (audio.FPS * audio.LEVEL_TIME_CONSTANT_S))
-    for t in (0, 1, 57, 299):  # the closed form, term by term
-        w = a ** (t - np.arange(t + 1))
-        assert level[t] == pytest.approx(np.log(np.sum(w * np.exp(e[: t + 1])) / np.sum(w)))
+    step = audio.LEVEL_DECAY / audio.FPS
+    for t in (0, 1, 57, 299):  # the closed form: the loudest frame so far, less its decay since
+        assert level[t] == pytest.approx(np.max(e[: t + 1] - step * (t - np.arange(t + 1))))
     shifted, _ = audio.running_level(e + 3.5)  # a gain is a shift of the log energies
     np.testing.assert_allclose(shifted, level + 3.5, rtol=0, atol=1e-12)
     changed, _ = audio.running_level(np.concatenate([e[:100], e[100:] + 9.0]))
