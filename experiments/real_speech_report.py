@@ -173,11 +173,10 @@ def heldout_follows(demo_dir: Path, out: Path, seed: int, voices: str) -> dict:
         config["data"]["root"] = str(corpus.absolute())
         (work / "config.json").write_text(json.dumps(config, indent=2))
         follows = evaluate.evaluate(work, fgd=False, beats=False, rigid_output=False)
-        result[model] = {
-            k: follows["follows_speech"][k]["mean"]
-            for k in ("own", "swapped", "plan_oracle")
-            if k in follows["follows_speech"]
-        }
+        report = follows["follows_speech"]
+        result[model] = {"own": report["own"]["mean"], "swapped": report["swapped"]["mean"]}
+        for kind in ("own", "swapped"):
+            result[model][f"plan oracle, {kind}"] = report["plan_oracle"][kind]
     return result
 
 
@@ -241,15 +240,18 @@ def main(argv=None) -> int:
         }
     results = Path(args.results)
     page = markdown(result)
+    write_json(results / "real_speech_report.json", result)  # before the slow held-out part
+    write_text(results / "real_speech_report.md", page + "\n")
+    print(page, flush=True)
     if args.heldout_seed is not None:
         result["heldout"] = [
             heldout_follows(Path(args.demo), results, args.heldout_seed, voices)
             for voices in synthetic.VOICES
         ]
         page += "".join("\n\n" + heldout_markdown(h) for h in result["heldout"])
-    write_json(results / "real_speech_report.json", result)
-    write_text(results / "real_speech_report.md", page + "\n")
-    print(page)
+        write_json(results / "real_speech_report.json", result)
+        write_text(results / "real_speech_report.md", page + "\n")
+        print(page)
     return 0
 
 

@@ -237,8 +237,6 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
             # voices do not share (on the ZEGGS speech several flip their relation to loudness);
             # of 2 / 4 / 8 / 13 / 26 kept, 4 follows the held-out synthetic speech best
             c.data.mfcc_coefficients = 4
-            # a recording at any level gives the same gestures (docs/following-the-speech.md)
-            c.data.level_relative = True
     return c
 
 

@@ -65,7 +65,6 @@ def test_follow_differs_from_smoke_only_in_its_documented_changes(model):
     assert changed == {
         "data.context": 5,
         "data.mfcc_coefficients": 4,
-        "data.level_relative": True,
         "speech.centre_taps": 4,
         "speech.epochs": 80,
         "speech.loss_space": "motion",
@@ -87,7 +86,8 @@ def test_mfcc_coefficients_outside_1_to_26_are_a_config_error(count):
 
 def test_level_relative_features_are_mfccs_only():
     config = config_lib.get_config("proposed", "follow")
-    config_lib.validate(config)  # the demo's variant uses them
+    config.data.level_relative = True
+    config_lib.validate(config)
     config.data.features = "mfcc_spectro"
     with pytest.raises(ConfigError, match="data.level_relative: needs data.features 'mfcc'"):
         config_lib.validate(config)
