@@ -131,8 +131,12 @@ def run(args) -> dict:
                     ok = [r["n"] for r in rows if r[key]]
                     out[f"max_{key}_n"][output] = max(ok) if ok else 0
         finally:
-            proc.terminate()
-            proc.wait(30)
+            proc.terminate()  # SIGTERM: closes the connections with 1001, then exits
+            try:
+                proc.wait(60)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
         out["seconds"] = round(time.time() - started, 1)
         return out
 

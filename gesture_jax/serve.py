@@ -167,6 +167,7 @@ class GestureServer:
         self.fits = _FitBatcher(self.pool)
         self._ids = itertools.count(1)
         self.host, self.port = "127.0.0.1", 0
+        self.stopping = False  # set on SIGTERM: sessions read no further audio
 
     def warmup(self) -> None:
         """Compile the programs the first connections would otherwise wait for: the network's,
@@ -407,6 +408,8 @@ class _Session:
         self._sender = asyncio.create_task(self._send())
         try:
             async for message in self.connection:
+                if self.server.stopping:  # shutting down: what is queued is not computed
+                    break
                 self.message += 1
                 if isinstance(message, bytes):
                     if len(message) % self.dtype.itemsize:
@@ -443,12 +446,15 @@ class _Session:
 
 
 class _FitBatcher:
-    """The rigid fits of all connections in one call: windows submitted while a solve runs are
-    solved together in the next (:func:`gesture_jax.rigid.solve_windows`), so under load a
-    solve covers every waiting stream rather than one stream per call."""
+    """The rigid fits of all connections together: windows submitted while a solve runs are
+    solved together in the next (:func:`gesture_jax.rigid.solve_windows`, in ``parts`` calls
+    side by side, one per core), so under load a solve covers every waiting stream rather than
+    one stream per call."""
 
-    def __init__(self, pool: concurrent.futures.Executor):
+    def __init__(self, pool: concurrent.futures.Executor, parts: int | None = None):
         self.pool = pool
+        # one compiled solve runs on one core: the waiting windows are split across the cores
+        self.parts = parts or os.cpu_count() or 1
         self._waiting: list[tuple[rigid.Window, asyncio.Future]] = []
         self._running = False
         self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
@@ -468,10 +474,18 @@ class _FitBatcher:
             while self._waiting:
                 batch, self._waiting = self._waiting, []
                 self.batch_sizes.append(len(batch))
+                windows = [w for w, _ in batch]
+                step = -(-len(windows) // self.parts)
                 try:
-                    solved = await loop.run_in_executor(
-                        self.pool, rigid.solve_windows, [w for w, _ in batch]
+                    parts = await asyncio.gather(
+                        *(
+                            loop.run_in_executor(
+                                self.pool, rigid.solve_windows, windows[a : a + step]
+                            )
+                            for a in range(0, len(windows), step)
+                        )
                     )
+                    solved = [values for part in parts for values in part]
                 except Exception as exc:  # every waiting stream gets the failure
                     solved = [exc] * len(batch)
                 for (_, future), values in zip(batch, solved):
@@ -508,6 +522,7 @@ async def run_server(server: GestureServer, host: str, port: int, ready=None) ->
             if ready is not None:
                 ready(server)
             await stop.wait()
+            server.stopping = True
             ws_server.close()  # close_connections: 1001 to every client, then wait for them
             await ws_server.wait_closed()
     finally:
