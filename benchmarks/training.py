@@ -256,7 +256,7 @@ def alternate(size: dict, sides: dict, reps: int, between=None, log=None):
 
     In each round a side runs two epochs back to back and only the second is timed, as in a
     training run, one epoch after another: the first epoch after a switch between sides can be
-    slower (README, Performance).
+    slower (docs/performance.md).
     """
     with contextlib.ExitStack() as stack:
         sessions = {}

@@ -32,7 +32,7 @@ import common  # noqa: E402
 from gesture_jax import config as config_lib  # noqa: E402
 from gesture_jax.fileio import write_json, write_text  # noqa: E402
 
-RUNS_PER_BATCH = 32  # runs batching's R: fewer runs per batch cost quality (README, batching)
+RUNS_PER_BATCH = 32  # runs batching's R: fewer runs per batch cost quality (docs/performance.md)
 CANDIDATES = (
     ("windows", 32),
     ("windows", 128),

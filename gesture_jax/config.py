@@ -50,8 +50,8 @@ PAPER_CPU_EPOCHS = round(PAPER_CPU_STEPS * PAPER_CPU_BATCH / 6000)
 # 2048: 1.1 / 0.3 / 0.04; runs batching, R = 32 runs, from batch 128: 1.6) at 123 windows/s (i.i.d.
 # windows' best: 151 at batch 512; runs: 210–388), and after 3 epochs its dev loss is 47 cm² against
 # ≥ 1,300 for every larger batch: the raw-cm target needs steps, so batch 32 (paper_cpu's) with
-# windows (runs batching needs R = 32 runs per batch for its quality, README "Overlapping-window
-# batches", so it cannot go below batch 128). Patience 5 epochs = 2,850 steps on the 15.2 min of
+# windows (runs batching needs R = 32 runs per batch for its quality, docs/performance.md "Runs
+# batching", so it cannot go below batch 128). Patience 5 epochs = 2,850 steps on the 15.2 min of
 # training speech, 5.7 × paper_cpu's whole budget without a better dev loss for any seed; the cap,
 # 100 epochs = 57,000 steps, is 4.75 × the paper's ≈ 12,000. The corpus: 136 synthetic utterances of
 # 6–14 s, 70 / 10 / 20 % (95 / 14 / 27 files: 15.2 / 2.7 / 4.4 min), written into OUT/corpus by
@@ -163,7 +163,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
     # correlated; per-frame BatchNorm statistics are over the distinct frames (not batch × 61);
     # frames within run_length of a file end are drawn 0.5–1.5 × as often (a file shorter than
     # run_length: length / run_length); same steps and windows per epoch; dev loss on i.i.d.
-    # windows either way. README: "Overlapping-window batches" (speed, quality).
+    # windows either way. docs/training.md (what differs), docs/performance.md (speed, quality).
     c.speech.batching = "windows"
     c.speech.run_length = 64  # "runs": consecutive windows per run; must divide batch_size
 
@@ -227,7 +227,7 @@ def get_config(model: str = "proposed", variant: str = "mfcc") -> ml_collections
         )
         c.eval.fgd_steps = 200
         if variant == "follow":  # the demo's model: smoke sizes changed to follow the speech
-            # (README, "Following the speech": the diagnosis and each change's effect)
+            # (docs/following-the-speech.md: the diagnosis and each change's effect)
             c.data.context = 5  # 11-frame windows: the GRU's last state 5 frames past the centre
             c.speech.centre_taps = 4  # the head reads the centre frame and the 3 after directly
             c.speech.epochs = 80  # 3,200 steps on the demo corpus (smoke: 360 on 30 files);

@@ -4,7 +4,7 @@ synthesise a corpus → train the proposed model and the baseline (several seeds
 evaluate both on the held-out split → generate BVH + MP4 for one held-out utterance → print the
 results tables (the paper's metrics; follows the speech) and the paths. Sized to finish in minutes
 on two CPU cores: the ``follow`` config, smoke-sized networks changed so that they follow the
-speech (README, "Following the speech").
+speech (docs/following-the-speech.md).
 """
 
 from __future__ import annotations

@@ -396,7 +396,7 @@ def resolve_seed_group(
 
     "auto" is 1 on CPU (seeds one after another in one compiled ``lax.map``: XLA:CPU runs the
     unbatched matmuls faster than stacked ones, and memory stays at one seed's activations; see
-    README, Performance) and None elsewhere (GPU/TPU: one vmapped program).
+    docs/performance.md) and None elsewhere (GPU/TPU: one vmapped program).
     "all" or None: plain ``vmap`` over all seeds.
     """
     if seed_group == "auto":

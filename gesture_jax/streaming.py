@@ -16,7 +16,7 @@ margin, and only frames whose span lies inside the buffer are kept.
   sound it is given, takes the voicing threshold from the sound's global peak and picks the pitch
   path over the whole sound. It is computed over ``prosody_margin_s`` (0.25 s) of audio on each
   side of the frame: intensity stays close to offline, pitch less so, because the shorter
-  sounds' lower peaks let more frames pass as voiced (README, Streaming, has the measured
+  sounds' lower peaks let more frames pass as voiced (experiments/FINDINGS.md has the measured
   differences).
 
 The network side reuses per-frame sharing: each new feature frame goes through the per-frame

@@ -49,7 +49,7 @@ the model's 1.5 s future context. What is not audible - gesticulation paths, han
 offsets, noise - is irreducible error, as in real data, so a model can beat the static mean pose
 without reaching zero error. Hand speed correlates with the loudness envelope once the motion
 is shifted by the lead, far more than for shuffled audio/motion pairs (tests/test_synthetic.py
-checks it; README, "The synthetic corpus", has the measured correlations).
+checks it; experiments/FINDINGS.md, "Measured by hand", has the measured correlations).
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 On CPU JAX lowers the threefry2x32 hash as a rolled loop over its 5 × 4 rounds (to save compile
 time); XLA then runs each iteration as a separate pass over the full counter arrays, which makes
-dropout masks of (B, 61, 256) activations memory-bound (README, Performance). Written out, the
+dropout masks of (B, 61, 256) activations memory-bound (docs/performance.md). Written out, the
 hash is one fused elementwise kernel. :data:`IMPL` is a PRNG implementation of its own, made with
 the public ``jax.extend.random.define_prng_impl`` (nothing global changes: JAX's own threefry
 is untouched); :func:`fast` views a raw threefry key as one of it.
