@@ -88,20 +88,24 @@ def main(argv: list[str] | None = None) -> None:
     for i in range(args.trials):
         trials.append(trial(args.workers, args.pythonpath))
         print(f"[{args.label}] trial {i + 1}/{args.trials}: {trials[-1]}", flush=True)
-    record = {
-        "command": " ".join(["python", "experiments/numba_cache_stress.py", *sys.argv[1:]]),
-        "workers": args.workers,
-        "trials": args.trials,
-        "failed_trials": sum(t["failed"] for t in trials),
-        "wall_s": round(time.time() - started, 1),
-        "per_trial": trials,
-    }
-    results = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    results[args.label] = record
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(results, indent=1) + "\n")
-    tmp.replace(args.out)
+        record = {
+            "command": " ".join(["python", "experiments/numba_cache_stress.py", *sys.argv[1:]]),
+            "workers": args.workers,
+            "trials": len(trials),
+            "failed_trials": sum(t["failed"] for t in trials),
+            "wall_s": round(time.time() - started, 1),
+            "per_trial": trials,
+        }
+        _merge(args.out, args.label, record)  # after every trial: a long run keeps what it has
     print(json.dumps({k: v for k, v in record.items() if k != "per_trial"}))
+
+
+def _merge(path: Path, label: str, record: dict) -> None:
+    results = json.loads(path.read_text()) if path.is_file() else {}
+    results[label] = record
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=1) + "\n")
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
