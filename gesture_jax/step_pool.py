@@ -91,7 +91,8 @@ class StepPool:
     def died(self) -> WorkerDied:
         """The step that crashed (its fault handler wrote a fatal error), else every step that
         had not finished (a worker killed outright writes nothing)."""
-        unfinished = {n: _read(log) for n, log in self.steps.items() if _FINISHED not in _read(log)}
+        logs = {name: _read(log) for name, log in self.steps.items()}
+        unfinished = {name: text for name, text in logs.items() if _FINISHED not in text}
         crashed = {n: m for n, text in unfinished.items() if (m := _FATAL.search(text))}
         if crashed:
             name, match = next(iter(crashed.items()))
