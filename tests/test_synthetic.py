@@ -167,16 +167,7 @@ def test_audio_has_pauses_and_voice_within_the_f0_range(corpus):
             for run, s in zip(runs, starts)
         )
         # independent F0 estimate: autocorrelation peak in 50-500 Hz on loud 40 ms frames
-        win = int(0.04 * sr)
-        frames = np.lib.stride_tricks.sliding_window_view(audio, win)[:: win // 2]
-        energy = np.sqrt((frames**2).mean(axis=1))
-        lo, hi = sr // 500, sr // 50
-        for frame in frames[energy > 0.3 * energy.max()]:
-            frame = frame - frame.mean()
-            ac = np.correlate(frame, frame, "full")[win - 1 :]
-            lag = lo + int(np.argmax(ac[lo:hi]))
-            if ac[lag] > 0.5 * ac[0]:
-                estimates.append(sr / lag)
+        estimates += _f0_estimates(audio, sr, fmin=50, voicing=0.5)
     assert internal_pauses >= CORPUS["utterances"] // 2  # pauses (>= 0.3 s) between phrases
     estimates = np.array(estimates)
     assert len(estimates) > 200
@@ -270,20 +261,26 @@ def wide_corpus(tmp_path_factory):
     return synthetic.write_corpus(tmp_path_factory.mktemp("wide"), **WIDE)
 
 
-def _median_f0(audio, sr):
-    """Median autocorrelation F0 (60-500 Hz) of the loud 40 ms frames (independent of the code)."""
+def _f0_estimates(audio, sr, fmin, voicing):
+    """Autocorrelation F0s (fmin-500 Hz) of the loud 40 ms frames whose peak reaches ``voicing``
+    of the zero-lag value (independent of the code)."""
     win = int(0.04 * sr)
     frames = np.lib.stride_tricks.sliding_window_view(audio, win)[:: win // 2]
     energy = np.sqrt((frames**2).mean(axis=1))
-    lo, hi = sr // 500, sr // 60
+    lo, hi = sr // 500, int(sr // fmin)
     out = []
     for frame in frames[energy > 0.3 * energy.max()]:
         frame = frame - frame.mean()
         ac = np.correlate(frame, frame, "full")[win - 1 :]
         lag = lo + int(np.argmax(ac[lo:hi]))
-        if ac[lag] > 0.3 * ac[0]:
+        if ac[lag] > voicing * ac[0]:
             out.append(sr / lag)
-    return float(np.median(out))
+    return out
+
+
+def _median_f0(audio, sr):
+    """Median F0 (60-500 Hz) of the loud, voiced frames."""
+    return float(np.median(_f0_estimates(audio, sr, fmin=60, voicing=0.3)))
 
 
 def test_wide_corpus_has_many_voices_and_levels_in_the_same_formats(wide_corpus, tmp_path):
