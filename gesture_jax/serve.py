@@ -10,8 +10,8 @@ utterance (``end`` comes back with its frame count) and the next chunk starts a 
 Outputs: ``positions`` are the network's (J, 3) global positions in cm (``generate``'s
 ``.raw.npy`` frames); ``bvh`` are the channel values of ``generate``'s ``.bvh`` (the rigid fit,
 optionally retargeted onto the server's ``--skeleton``), computed incrementally by
-:class:`gesture_jax.rigid.StreamingFit`, ``rigid.ITERATIONS`` frames later; the windows of all
-connections waiting for a fit are solved in one call (``_FitBatcher``).
+:class:`gesture_jax.rigid_stream.StreamingFit`, ``rigid.ITERATIONS`` frames later; the windows
+of all connections waiting for a fit are solved in one call (``_FitBatcher``).
 
 Built on ``websockets``: no dependencies of its own, the protocol's limits (message size, receive
 queue, write buffer) as arguments, and ``process_request`` to serve the live page and
@@ -44,7 +44,7 @@ import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from gesture_jax import audio, bvh, retarget, rigid, viewer
+from gesture_jax import audio, bvh, retarget, rigid_stream, viewer
 from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.generate import Generator
 from gesture_jax.run import load_trained
@@ -56,7 +56,7 @@ KINDS = {"positions": 1, "bvh": 2}
 FORMATS = {"pcm16": np.dtype("<i2"), "float32": np.dtype("<f4")}
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "[::1]")
 MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` reads up to 96 kHz)
-# BVH frames a stream's fit holds back by default (rigid.StreamingFit ``group``; a hello's
+# BVH frames a stream's fit holds back by default (rigid_stream.StreamingFit ``group``; a hello's
 # "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames per window, one window per
 # second of speech; the windows of all connections are solved together (_FitBatcher)
 RIGID_GROUP = MAX_RIGID_GROUP = 20
@@ -173,11 +173,11 @@ class GestureServer:
         """Compile the programs the first connections would otherwise wait for: the network's,
         and the batched rigid solves of up to ``max_connections`` one-second windows."""
         StreamingGenerator(self.generator, 16000).warmup()
-        fit = rigid.StreamingFit(self.skeleton)
+        fit = rigid_stream.StreamingFit(self.skeleton)
         window = RIGID_GROUP + 2 * fit.lookahead
-        most = rigid.stream_bucket(self.limits.max_connections * window)
-        frames = rigid.STREAM_BUCKET
-        while frames <= min(most, rigid.MAX_BATCH_FRAMES):
+        most = rigid_stream.stream_bucket(self.limits.max_connections * window)
+        frames = rigid_stream.STREAM_BUCKET
+        while frames <= min(most, rigid_stream.MAX_BATCH_FRAMES):
             fit.push(np.zeros((frames, len(self.skeleton.joints), 3)))
             fit.reset()
             frames *= 2
@@ -328,7 +328,7 @@ class _Session:
             raise _Refused(UNSUPPORTED, f"bvh_group must be 1 to {MAX_RIGID_GROUP}, got {group!r}")
         self.fit = None
         if "bvh" in outputs:
-            self.fit = rigid.StreamingFit(server.skeleton, onto, group=group)
+            self.fit = rigid_stream.StreamingFit(server.skeleton, onto, group=group)
         self.queue: asyncio.Queue = asyncio.Queue(server.limits.max_pending)
         self.utterance = self.message = 0
         fps = audio.FPS
@@ -447,19 +447,19 @@ class _Session:
 
 class _FitBatcher:
     """The rigid fits of all connections together: windows submitted while a solve runs are
-    solved together in the next (:func:`gesture_jax.rigid.solve_windows`, in ``parts`` calls
-    side by side, one per core), so under load a solve covers every waiting stream rather than
-    one stream per call."""
+    solved together in the next (:func:`gesture_jax.rigid_stream.solve_windows`, in ``parts``
+    calls side by side, one per core), so under load a solve covers every waiting stream rather
+    than one stream per call."""
 
     def __init__(self, pool: concurrent.futures.Executor, parts: int | None = None):
         self.pool = pool
         # one compiled solve runs on one core: the waiting windows are split across the cores
         self.parts = parts or os.cpu_count() or 1
-        self._waiting: list[tuple[rigid.Window, asyncio.Future]] = []
+        self._waiting: list[tuple[rigid_stream.Window, asyncio.Future]] = []
         self._running = False
         self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
 
-    async def solve(self, window: rigid.Window) -> np.ndarray:
+    async def solve(self, window: rigid_stream.Window) -> np.ndarray:
         """The window's solved channel values (as ``solve_windows`` gives them)."""
         future = asyncio.get_running_loop().create_future()
         self._waiting.append((window, future))
@@ -480,7 +480,7 @@ class _FitBatcher:
                     parts = await asyncio.gather(
                         *(
                             loop.run_in_executor(
-                                self.pool, rigid.solve_windows, windows[a : a + step]
+                                self.pool, rigid_stream.solve_windows, windows[a : a + step]
                             )
                             for a in range(0, len(windows), step)
                         )

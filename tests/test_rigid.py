@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gesture_jax import bvh, kinematics, rigid, synthetic
+from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_stream, synthetic
 from gesture_jax.bvh import Clip, Joint
 
 
@@ -160,7 +160,7 @@ def stretched_mixed():
     target = _stretch(kinematics.positions(motion), skeleton.parents, seed=5)
     target = target.astype(np.float32).astype(np.float64)
     scale = float(np.abs(target - target[0, 0]).max())
-    return skeleton, target, rigid.sensitivity(skeleton, target), scale
+    return skeleton, target, rigid_bound.sensitivity(skeleton, target), scale
 
 
 def _fk(skeleton, values):
@@ -174,14 +174,14 @@ def test_streaming_fit_equals_the_whole_clip_fit(chunk, group, stretched_mixed):
     compared in forward kinematics within the bound for equal inputs."""
     skeleton, target, gain, scale = stretched_mixed
     expected = rigid.fit(skeleton, target).values
-    stream = rigid.StreamingFit(skeleton, group=group)
+    stream = rigid_stream.StreamingFit(skeleton, group=group)
     parts = [stream.push(target[a : a + chunk]) for a in range(0, len(target), chunk)]
     given = sum(len(p) for p in parts)
     assert given <= len(target) - stream.lookahead
     parts.append(stream.flush())
     got = np.concatenate(parts)
     assert got.shape == expected.shape
-    bound = rigid.difference_bound(skeleton, gain, 0.0, scale)
+    bound = rigid_bound.difference_bound(skeleton, gain, 0.0, scale)
     assert np.abs(_fk(skeleton, got) - _fk(skeleton, expected)).max() <= bound
     # angles continuous as the whole clip's: equal up to whole turns only where FK is
     assert np.abs(got - expected).max() < 180.0
@@ -194,7 +194,7 @@ def test_windows_of_many_streams_solved_together(stretched_mixed):
     """solve_windows: windows of several streams (different lengths, one ending) in one call
     give each stream's own fit."""
     skeleton, target, gain, scale = stretched_mixed
-    fits = [rigid.StreamingFit(skeleton, group=g) for g in (1, 4, 20)]
+    fits = [rigid_stream.StreamingFit(skeleton, group=g) for g in (1, 4, 20)]
     motions = [target, target[::-1].copy(), target[5:40] + 3.0]
     got = [[] for _ in fits]
     for a in range(0, len(target), 7):
@@ -203,13 +203,13 @@ def test_windows_of_many_streams_solved_together(stretched_mixed):
             for f, m in zip(fits, motions)
         ]
         ready = [(k, w) for k, w in enumerate(windows) if w is not None]
-        for (k, w), values in zip(ready, rigid.solve_windows([w for _, w in ready])):
+        for (k, w), values in zip(ready, rigid_stream.solve_windows([w for _, w in ready])):
             got[k].append(fits[k].finish(w, values))
     for m, parts in zip(motions, got):
         values = np.concatenate(parts)
         assert len(values) == len(m)
         expected = rigid.fit(skeleton, m).values
-        bound = rigid.difference_bound(skeleton, gain, 0.0, scale + 3.0)
+        bound = rigid_bound.difference_bound(skeleton, gain, 0.0, scale + 3.0)
         assert np.abs(_fk(skeleton, values) - _fk(skeleton, expected)).max() <= bound
 
 
@@ -218,9 +218,9 @@ def test_fit_is_continuous_in_its_input(stretched_mixed):
     within the derived bound: no accept/reject step turns 1e-5 cm into a jump."""
     skeleton, target, gain, scale = stretched_mixed
     rng = np.random.default_rng(3)
-    delta = scale * rigid.F32_UNIT_ROUNDOFF
+    delta = scale * rigid_bound.F32_UNIT_ROUNDOFF
     moved = target + delta * rng.choice([-1.0, 1.0], target.shape)
     a, b = rigid.fit(skeleton, target).values, rigid.fit(skeleton, moved).values
-    bound = rigid.difference_bound(skeleton, gain, delta, scale)
+    bound = rigid_bound.difference_bound(skeleton, gain, delta, scale)
     assert np.abs(_fk(skeleton, a) - _fk(skeleton, b)).max() <= bound
     assert bound < 0.05  # cm: the bound is tight enough to matter (a frame of motion is ~1 cm)

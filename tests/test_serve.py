@@ -34,6 +34,7 @@ from gesture_jax import (
     kinematics,
     retarget,
     rigid,
+    rigid_bound,
     serve,
     synthetic,
     viewer,
@@ -106,10 +107,10 @@ def offline(trained_proposed, speech):
 
 
 def fk_bound(skeleton, raw, onto=None) -> float:
-    """rigid.difference_bound for a fit of inputs within POS_ATOL of ``raw`` (cm)."""
+    """rigid_bound.difference_bound for a fit of inputs within POS_ATOL of ``raw`` (cm)."""
     scale = float(np.abs(raw - raw[0, 0]).max())
-    gain = rigid.sensitivity(skeleton, raw, onto, probes=2)
-    return rigid.difference_bound(skeleton, gain, POS_ATOL, scale)
+    gain = rigid_bound.sensitivity(skeleton, raw, onto, probes=2)
+    return rigid_bound.difference_bound(skeleton, gain, POS_ATOL, scale)
 
 
 @pytest.fixture(scope="module")
