@@ -1,10 +1,7 @@
 """The proposed system's configuration: `--config configs/proposed.py:VARIANT`.
 
-Variants: mfcc (default), pros, spectro, mfcc_pros, spectro_pros, mfcc_spectro, mfcc_spectro_pros
-(speech features, paper Table 1), iva19_code (the authors' code values), paper_cpu (the paper's
-architecture, a CPU-sized schedule), converged_cpu (the paper's architecture trained to a dev-loss
-patience on a CPU), smoke (tiny, for tests and the CPU demo). Every field, its
-value and its source are listed in `gesture_jax/config.py`.
+VARIANT (default mfcc) is one of `gesture_jax.config.VARIANTS`: a speech feature kind (the paper's
+Table 1 rows) or a file of `gesture_jax/variants/` (docs/training.md).
 """
 
 from gesture_jax import config

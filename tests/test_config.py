@@ -1,6 +1,11 @@
-"""The ``paper_cpu`` variant: the paper's architecture with only the schedule reduced."""
+"""The built-in config variants: the paper's CPU schedules keep its architecture, every variant is
+the config the old one-function get_config built, and recorded runs keep their hashes."""
 
 from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
 
 import pytest
 
@@ -91,3 +96,91 @@ def test_level_relative_features_are_mfccs_only():
     config.data.features = "mfcc_spectro"
     with pytest.raises(ConfigError, match="data.level_relative: needs data.features 'mfcc'"):
         config_lib.validate(config)
+
+
+# ----------------------------------------------------------------------------- variants as files
+
+# Every built-in (model, variant) config as the old one-function get_config built it, with its run
+# hash: generated once from that code (see the file's "about"), never from the code under test.
+FROZEN = json.loads((Path(__file__).parent / "data" / "config_hashes.json").read_text())["configs"]
+
+
+def _hash(resolved: dict) -> str:
+    """experiments/common.config_hash of a resolved config (the ``-{hash}`` of a run's folder)."""
+    comparable = config_lib.comparable(resolved)
+    return hashlib.sha1(json.dumps(comparable, sort_keys=True).encode()).hexdigest()[:8]
+
+
+@pytest.mark.parametrize("name", sorted(FROZEN))
+def test_every_variant_is_the_config_the_old_code_built(name):
+    model, variant = name.split(":")
+    text = config_lib.get_config(model, variant).to_json(sort_keys=True)
+    assert json.loads(text) == FROZEN[name]["config"]
+    assert _hash(json.loads(text)) == FROZEN[name]["hash"]  # also catches 1 turned into 1.0
+
+
+def test_the_variants_are_the_files_and_every_old_one_is_there():
+    files = Path(config_lib.__file__).parent / "variants"
+    modules = sorted(p.stem for p in files.glob("*.py") if p.stem not in ("__init__", "paper"))
+    assert config_lib.VARIANTS == config_lib.FEATURE_KINDS + tuple(modules)
+    assert {name.split(":")[1] for name in FROZEN} <= set(config_lib.VARIANTS)
+    with pytest.raises(ConfigError, match="'sampled' is a proposed-model variant"):
+        config_lib.get_config("baseline", "sampled")
+    with pytest.raises(ConfigError, match="unknown config variant 'paper'"):
+        config_lib.get_config("proposed", "paper")  # the root is reached through its feature kinds
+
+
+CONVERGED = "experiments/results/converged_cpu"
+FOLLOW = {"data.context": "5", "speech.centre_taps": "4", "speech.loss_space": "motion"}
+# Runs recorded in the results (their table1_runs.json) and the commands on their pages: the
+# converged_cpu config, the corpus the command wrote, the seeds and --config overrides it gave.
+RECORDED = [
+    (f"{CONVERGED}/table1_runs.json", "proposed-mfcc-d325-12e09890", 3, {}),
+    (f"{CONVERGED}/table1_runs.json", "proposed-pros-d325-41327907", 2, {}),
+    (f"{CONVERGED}/table1_runs.json", "proposed-spectro-d325-7997bfe3", 2, {}),
+    (f"{CONVERGED}/table1_runs.json", "proposed-mfcc_pros-d325-ec4b6def", 2, {}),
+    (f"{CONVERGED}/table1_runs.json", "proposed-spectro_pros-d325-51cc6fe4", 2, {}),
+    (f"{CONVERGED}/table1_runs.json", "baseline-mfcc-29f9aa21", 3, {}),
+    (
+        f"{CONVERGED}/follow_loss/table1_runs.json",
+        "proposed-mfcc-d325-3d60bd4c",
+        2,
+        {"speech.loss_space": "motion"},
+    ),
+    (
+        f"{CONVERGED}/follow_network/table1_runs.json",
+        "proposed-mfcc-d325-19eeecfb",
+        2,
+        {"speech.centre_taps": "4", "speech.loss_space": "motion"},
+    ),
+    (
+        f"{CONVERGED}/follow/table1_runs.json",
+        "proposed-mfcc-d325-90b5cb0c",
+        2,
+        {**FOLLOW, "data.mfcc_coefficients": "4"},
+    ),
+    (
+        f"{CONVERGED}/follow/table1_runs.json",
+        "baseline-mfcc-db2f30c4",
+        2,
+        {**FOLLOW, "data.mfcc_coefficients": "4"},
+    ),
+]
+
+
+@pytest.mark.parametrize(("index", "name", "seeds", "overrides"), RECORDED)
+def test_recorded_runs_keep_their_folder_names(index, name, seeds, overrides):
+    """The runs' folders are named by their config's hash: rebuilt as their command built them
+    (experiments/common.Experiment.config), the configs hash to the recorded names."""
+    root = Path(__file__).parents[1]
+    recorded = {r["name"]: r for r in json.loads((root / index).read_text())}
+    assert name in recorded
+    model, features = recorded[name]["model"], recorded[name]["features"]
+    config = config_lib.get_config(model, "converged_cpu")
+    config.data.root = str(Path(recorded[name]["workdir"]).parent / "corpus")
+    config.data.layout = "generic"
+    config.seeds = seeds
+    config_lib.apply_overrides(config, overrides)
+    config.data.features = features
+    assert recorded[name]["seeds"] == seeds
+    assert name.endswith("-" + _hash(json.loads(config.to_json(sort_keys=True))))

@@ -1,0 +1,34 @@
+"""``sampled``: ``follow`` plus the ``sampling`` group of the sampled model
+(:mod:`gesture_jax.sampling`): a flow in MotionE's code space replaces the speech stage; its speech
+encoder takes ``speech``'s sizes and windows. Proposed model only.
+
+Results: ``experiments/results/sampled_demo/sampled_demo.md``.
+"""
+
+import ml_collections
+
+from gesture_jax.variants import follow as parent
+
+MODELS = ("proposed",)  # the DAE's code space is the flow's
+
+
+def with_sampling(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """``c`` (a proposed-model config) plus the ``sampling`` group, in place."""
+    s = c.sampling = ml_collections.ConfigDict()
+    s.method = "flow"  # rectified flow (conditional flow matching) in MotionE's code space
+    s.chunk = 4  # frames sampled jointly per flow sample (0.2 s at 20 fps)
+    s.previous = 4  # generated frames before a chunk that condition it
+    s.cond = 32  # per-frame speech encoding width (the SpeechE-like encoder's output)
+    s.hidden = 256  # velocity MLP width
+    s.blocks = 3  # residual blocks of the velocity MLP
+    s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
+    s.steps = 4  # Euler steps per chunk when sampling (1 = the conditional mean)
+    s.epochs = c.speech.epochs  # like the speech stage it replaces; with a patience, the cap
+    s.patience = c.speech.patience  # 0 = off
+    s.batch_size = c.speech.batch_size  # chunks per optimiser step
+    s.learning_rate = 1e-3
+    return c
+
+
+def get_config(model: str):
+    return with_sampling(parent.get_config(model))
