@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import soundfile
 
-from gesture_jax import bvh, kinematics, motion, synthetic
+from gesture_jax import bvh, kinematics, motion, synthetic, synthetic_speech
 from gesture_jax.errors import ConfigError
 
 CORPUS = dict(utterances=6, seed=0, min_seconds=6.0, max_seconds=8.0)
@@ -298,7 +298,7 @@ def test_wide_corpus_has_many_voices_and_levels_in_the_same_formats(wide_corpus,
         # the voice is the utterance's first draws
         rng = np.random.default_rng(np.random.SeedSequence(WIDE["seed"], spawn_key=(0, i)))
         rng.uniform(WIDE["min_seconds"], WIDE["max_seconds"])  # write_corpus's duration draw
-        assert peaks[-1] == pytest.approx(synthetic._voice(rng).peak_db, abs=0.05)
+        assert peaks[-1] == pytest.approx(synthetic_speech.draw_voice(rng).peak_db, abs=0.05)
     lo, hi = synthetic.WIDE_PEAK_DB
     assert all(lo - 0.05 <= p <= hi + 0.01 for p in peaks) and np.ptp(peaks) > 8.0
     assert max(f0s) > 1.5 * min(f0s)  # speakers from low to high voices
@@ -340,9 +340,9 @@ def _voice(**changes):
 
 
 def test_fillers_pauses_and_rate_in_the_plan():
-    plain = synthetic._plan(np.random.default_rng(1), 20.0, _voice())
-    hesitant = synthetic._plan(np.random.default_rng(1), 20.0, _voice(filler_rate=1.0))
-    fast = synthetic._plan(np.random.default_rng(1), 20.0, _voice(rate_scale=1.3))
+    plain = synthetic_speech.draw_plan(np.random.default_rng(1), 20.0, _voice())
+    hesitant = synthetic_speech.draw_plan(np.random.default_rng(1), 20.0, _voice(filler_rate=1.0))
+    fast = synthetic_speech.draw_plan(np.random.default_rng(1), 20.0, _voice(rate_scale=1.3))
     schwa = np.all(np.isclose(hesitant.formants, [500.0, 1500.0, 2500.0]), axis=1)
     assert not np.all(np.isclose(plain.formants, [500.0, 1500.0, 2500.0]), axis=1).any()
     # a filler opens every phrase longer than 1 s: weak, unstressed, unaccented, voiced
@@ -358,10 +358,14 @@ def test_fillers_pauses_and_rate_in_the_plan():
 
 def test_channel_noise_band_and_level():
     rng = np.random.default_rng(2)
-    plan = synthetic._plan(rng, 6.0, _voice())
-    clean = synthetic._audio(np.random.default_rng(3), plan, 6 * 16000, 16000, _voice())
+    plan = synthetic_speech.draw_plan(rng, 6.0, _voice())
+    clean = synthetic_speech.render_audio(
+        np.random.default_rng(3), plan, 6 * 16000, 16000, _voice()
+    )
     assert 20 * np.log10(np.abs(clean).max()) == pytest.approx(-6.0, abs=1e-3)
-    noisy = synthetic._audio(np.random.default_rng(3), plan, 6 * 16000, 16000, _voice(snr_db=10.0))
+    noisy = synthetic_speech.render_audio(
+        np.random.default_rng(3), plan, 6 * 16000, 16000, _voice(snr_db=10.0)
+    )
     # the same draws up to the noise: fit the clean speech's scale, what is left is the noise
     k = float(np.dot(noisy, clean) / np.dot(clean, clean))
     inside = np.zeros(len(clean), bool)
@@ -369,7 +373,7 @@ def test_channel_noise_band_and_level():
         inside[s:e] = True
     snr = 10 * np.log10(np.mean((k * clean[inside]) ** 2) / np.mean((noisy - k * clean) ** 2))
     assert snr == pytest.approx(10.0, abs=0.5)
-    phone = synthetic._audio(
+    phone = synthetic_speech.render_audio(
         np.random.default_rng(3), plan, 6 * 16000, 16000, _voice(band="telephone")
     )
     power = lambda x, f: np.abs(np.fft.rfft(x)) ** 2
