@@ -1,36 +1,34 @@
-"""Datasets: layouts and splits, cached per-file features, and lazy 61-frame context windows.
+"""Datasets: the layouts (Takeuchi, Trinity/GENEA, generic pairs), their splits, and the whole
+dataset of a config, extracted and windowed.
 
-A training example is one motion frame and the speech features of the 61 frames centred on it
-(±``context``). Windows are never materialised: each file's features are stored once, padded with
-``context`` copies of the feature vector of silence on both sides, all files concatenated into one
-array, and :func:`gather_windows` slices windows by start index inside jit. Memory therefore stays
-O(frames × dims) however large the corpus.
+The per-file features and their cache are in :mod:`gesture_jax.data_features`, the context
+windows and padding in :mod:`gesture_jax.data_windows`; their public names are importable from
+here too.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
-import hashlib
 import json
-import multiprocessing
 import re
-import warnings
-import zipfile
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, motion
+from gesture_jax import audio, bvh
+from gesture_jax.data_features import CACHE_VERSION as CACHE_VERSION
+from gesture_jax.data_features import cache_key as cache_key
+from gesture_jax.data_features import extract as extract
+from gesture_jax.data_features import extract_all
+from gesture_jax.data_windows import WindowedSet, build_windowed_set, future_frames
+from gesture_jax.data_windows import gather_runs as gather_runs
+from gesture_jax.data_windows import gather_windows as gather_windows
+from gesture_jax.data_windows import pad_rows as pad_rows
+from gesture_jax.data_windows import pad_sequence as pad_sequence
+from gesture_jax.data_windows import window_width as window_width
 from gesture_jax.errors import DatasetError
-from gesture_jax.fileio import atomic_path
 
-CACHE_VERSION = 1
 SPLITS = ("train", "dev", "test")
-_ITEM_KEYS = frozenset({"speech", "motion", "silence", "mismatch_s", "joint_names", "parents"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,9 +48,6 @@ class Pair:
             if self.segment is None
             else f"{self.name}[{self.segment[0]:g}s:{self.segment[1]:g}s]"
         )
-
-
-# ----------------------------------------------------------------------------- layouts and splits
 
 
 def _resolve_inside(root: Path, relative: str, split_file: Path) -> Path:
@@ -222,301 +217,6 @@ def _cut_segment(item: dict[str, np.ndarray], pair: Pair, fps: float) -> dict[st
             f"the recording's {len(item['speech']) / fps:.2f} s",
         )
     return {**item, "speech": item["speech"][first:last], "motion": item["motion"][first:last]}
-
-
-# ----------------------------------------------------------------------------- per-file features
-
-
-def _feature_settings(data_config) -> dict:
-    settings = {
-        "features": data_config.features,
-        "faithful_mfcc": bool(data_config.faithful_mfcc),
-        "fps": float(audio.FPS),
-        "resample": data_config.resample,
-        "root_translation": bool(data_config.root_translation),
-        "version": CACHE_VERSION,
-    }
-    # left out at the default, so that caches made before the field existed stay valid
-    if (coefficients := int(data_config.mfcc_coefficients)) != audio.MFCC_COEFFICIENTS:
-        settings["mfcc_coefficients"] = coefficients
-    if data_config.level_relative:
-        settings["level_relative"] = True
-    return settings
-
-
-def cache_key(pair: Pair, settings: dict, noise_seed: int | None) -> str:
-    """Hash of both files' bytes and every setting that changes the features: a stale cache can't
-    match."""
-    h = hashlib.sha256()
-    for path in (pair.audio, pair.motion):
-        h.update(path.read_bytes())
-    h.update(json.dumps({**settings, "noise_seed": noise_seed}, sort_keys=True).encode())
-    return h.hexdigest()[:32]
-
-
-def extract(pair: Pair, settings: dict, noise_seed: int | None = None) -> dict[str, np.ndarray]:
-    """Speech features, motion features (pos+vel) and the silence vector of one recording.
-
-    Both streams are cut to the shorter length; a difference above ``max_length_mismatch_s`` warns
-    and one where the shorter stream is under half of the longer is refused.
-    """
-    signal, sr = audio.read_audio(pair.audio)
-    if noise_seed is not None:
-        signal = audio.add_white_noise(signal, np.random.default_rng(noise_seed))
-    kind = settings["features"]
-    mfcc = (
-        settings["faithful_mfcc"],
-        settings.get("mfcc_coefficients", audio.MFCC_COEFFICIENTS),
-        settings.get("level_relative", False),
-    )
-    speech = audio.features(signal, sr, kind, *mfcc)
-    silence = audio.silence(kind, sr, *mfcc)
-    clip = bvh.read(pair.motion)
-    moves = motion.clip_features(
-        clip,
-        fps=settings["fps"],
-        root_translation=settings["root_translation"],
-        method=settings["resample"],
-    )
-    n_speech, n_motion = len(speech), len(moves)
-    shorter, longer = min(n_speech, n_motion), max(n_speech, n_motion)
-    if shorter < 1:
-        raise DatasetError(
-            pair.audio if n_speech < 1 else pair.motion, "too short: no complete 50 ms frame"
-        )
-    if shorter < 0.5 * longer:
-        raise DatasetError(
-            pair.motion,
-            f"audio ({n_speech / settings['fps']:.2f} s) and motion "
-            f"({n_motion / settings['fps']:.2f} s) lengths differ too much",
-        )
-    return {
-        "speech": speech[:shorter].astype(np.float32),
-        "motion": moves[:shorter].astype(np.float32),
-        "silence": silence.astype(np.float32),
-        "mismatch_s": np.float64(abs(n_speech - n_motion) / settings["fps"]),
-        "joint_names": np.array(clip.joint_names),
-        "parents": clip.parents,
-    }
-
-
-def _extract_cached(args) -> dict[str, np.ndarray]:
-    pair, settings, noise_seed, cache_dir = args
-    if cache_dir is None:
-        return extract(pair, settings, noise_seed)
-    path = Path(cache_dir) / f"{cache_key(pair, settings, noise_seed)}.npz"
-    if path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as f:
-                item = {k: f[k] for k in f.files}
-            if set(item) == _ITEM_KEYS:
-                return item
-        except (
-            OSError,
-            ValueError,
-            EOFError,
-            KeyError,
-            zipfile.BadZipFile,
-        ):  # truncated, bad CRC, ...
-            pass
-        path.unlink(missing_ok=True)  # a damaged cache entry is recomputed, never trusted
-    item = extract(pair, settings, noise_seed)
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **item)
-    return item
-
-
-def extract_all(
-    jobs: list[tuple[Pair, int | None]], data_config, cache_dir: Path | None, desc: str = "features"
-) -> list[dict[str, np.ndarray]]:
-    """Extract (or load cached) features for many recordings, in worker processes if configured."""
-    settings = _feature_settings(data_config)
-    args = [
-        (pair, settings, seed, None if cache_dir is None else str(cache_dir)) for pair, seed in jobs
-    ]
-    if data_config.workers > 0 and len(args) > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(data_config.workers, mp_context=ctx) as pool:
-            items = list(
-                tqdm(
-                    pool.map(_extract_cached, args),
-                    total=len(args),
-                    desc=desc,
-                    leave=False,
-                    disable=None,
-                )
-            )
-    # disable=None: no progress bar when stderr is not a terminal (logs, the CLI's error line)
-    else:
-        items = [_extract_cached(a) for a in tqdm(args, desc=desc, leave=False, disable=None)]
-    for (pair, _), item in zip(jobs, items):
-        if float(item["mismatch_s"]) > data_config.max_length_mismatch_s:
-            warnings.warn(
-                f"{pair.motion}: audio and motion lengths differ by "
-                f"{float(item['mismatch_s']):.2f} s; "
-                "cut to the shorter",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-    return items
-
-
-# ----------------------------------------------------------------------------- windows
-
-
-@dataclasses.dataclass(frozen=True)
-class WindowedSet:
-    """Recordings of one split, ready for windowed training and per-file evaluation.
-
-    ``padded`` holds every file's features with ``context`` silence frames before and ``future``
-    after, concatenated; the window of motion frame i is
-    ``padded[starts[i] : starts[i] + context + 1 + future]``.
-    """
-
-    names: tuple[str, ...]
-    padded: np.ndarray  # (sum(T_f + 2*context), D) float32
-    starts: np.ndarray  # (N,) int32
-    motion: np.ndarray  # (N, J*6) float32, interleaved [x, y, z, vx, vy, vz] per joint
-    lengths: np.ndarray  # (F,) frames per file
-    context: int
-    future: int | None = None  # future frames per window; None: ``context`` (symmetric)
-
-    @property
-    def future_frames(self) -> int:
-        return self.context if self.future is None else self.future
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.starts.shape[0])
-
-    @property
-    def width(self) -> int:
-        return window_width(self.context, self.future)
-
-    def file_slices(self) -> list[slice]:
-        """Row ranges of each file in ``motion`` / ``starts``."""
-        ends = np.cumsum(self.lengths)
-        return [slice(int(e - n), int(e)) for e, n in zip(ends, self.lengths)]
-
-    def file_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """(N,) int32 indices of the first and of the last frame of each frame's file."""
-        ends = np.cumsum(self.lengths)
-        first = np.repeat(ends - self.lengths, self.lengths)
-        return first.astype(np.int32), np.repeat(ends - 1, self.lengths).astype(np.int32)
-
-    def file_features(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(speech features, silence vector) of every file, read back out of ``padded``."""
-        out, offset = [], 0
-        for n in self.lengths:
-            n = int(n)
-            first = offset + self.context
-            out.append((self.padded[first : first + n], self.padded[offset]))
-            offset += n + self.context + self.future_frames
-        return out
-
-
-def build_windowed_set(
-    names: list[str], items: list[dict[str, np.ndarray]], context: int, future: int | None = None
-) -> WindowedSet:
-    """Pad each file with its silence vector, concatenate, and record one window start per frame
-    (``context`` past and ``future`` future frames per window; ``future=None``: ``context``)."""
-    padded_parts, starts, offset = [], [], 0
-    after = context if future is None else future
-    for item in items:
-        speech = item["speech"]
-        padded_parts.append(pad_sequence(speech, item["silence"], context, future=future))
-        starts.append(offset + np.arange(len(speech), dtype=np.int64))
-        offset += len(speech) + context + after
-    dim = items[0]["speech"].shape[1]
-    motion_dim = items[0]["motion"].shape[1]
-    return WindowedSet(
-        names=tuple(names),
-        padded=np.concatenate(padded_parts) if padded_parts else np.zeros((0, dim), np.float32),
-        starts=np.concatenate(starts).astype(np.int32) if starts else np.zeros((0,), np.int32),
-        motion=np.concatenate([i["motion"] for i in items])
-        if items
-        else np.zeros((0, motion_dim), np.float32),
-        lengths=np.array([len(i["speech"]) for i in items], dtype=np.int64),
-        context=context,
-        future=future,
-    )
-
-
-def future_frames(data_config) -> int:
-    """Future frames per window of a data config: ``data.future_context``, or ``data.context``
-    where that is −1 (the paper's symmetric window, and every run recorded before the field)."""
-    future = int(data_config.get("future_context", -1))
-    return int(data_config.context) if future < 0 else future
-
-
-def window_width(context: int, future: int | None = None) -> int:
-    """Frames in one context window: ``context`` past + the current frame + ``future`` future
-    frames (``None``: ``context``, the paper's 30 + 1 + 30)."""
-    return context + 1 + (context if future is None else future)
-
-
-def pad_rows(rows: np.ndarray, fill: np.ndarray, before: int, after: int) -> np.ndarray:
-    """``rows`` (T, ...) with ``before`` / ``after`` copies of the row ``fill`` around them.
-
-    The one padding primitive: files are padded with their silence features (training,
-    evaluation, generation) and streams with the silence projections (streaming).
-    """
-    rows = np.asarray(rows)
-    fill = np.asarray(fill, rows.dtype)[None, ...]
-    return np.concatenate([np.repeat(fill, before, axis=0), rows, np.repeat(fill, after, axis=0)])
-
-
-def pad_sequence(
-    speech: np.ndarray,
-    silence: np.ndarray,
-    context: int,
-    tail: int = 0,
-    future: int | None = None,
-) -> np.ndarray:
-    """One file's features padded with ``context`` silence frames before and ``future + tail``
-    after (``future=None``: ``context``; ``tail`` extra frames round a sequence up to a fixed
-    compiled length)."""
-    after = context if future is None else future
-    return pad_rows(np.asarray(speech, np.float32), silence, context, after + tail)
-
-
-def gather_windows(padded: jax.Array, starts: jax.Array, width: int) -> jax.Array:
-    """``(B,)`` window starts → ``(B, width, D)`` windows, sliced inside jit (no materialised
-    copy)."""
-    offsets = jnp.arange(width, dtype=starts.dtype)
-    return padded[starts[:, None] + offsets[None, :]]
-
-
-def gather_runs(
-    padded: jax.Array,
-    starts: jax.Array,
-    file_first: jax.Array,
-    file_last: jax.Array,
-    centres: jax.Array,
-    run_length: int,
-    width: int,
-) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-    """Runs of ``run_length`` consecutive windows, one around each of the ``(R,)`` training frames
-    ``centres``, moved inside its file (``WindowedSet.file_bounds``), sliced inside jit.
-
-    Returns ``frames`` (R, L, D), each run's L = run_length + width − 1 distinct padded frames;
-    ``windows`` (R, run_length), the training frame of each window; and the masks of real frames
-    (R, L) and real windows (R, run_length). Only a file shorter than ``run_length`` has unreal
-    ones: its run's extra windows repeat its last frame and its extra frames its last padding
-    row. No row outside the run's file is read.
-    """
-    lo, hi = file_first[centres], file_last[centres]
-    first = jnp.clip(centres - (run_length - 1) // 2, lo, jnp.maximum(hi - run_length + 1, lo))
-    real = jnp.minimum(hi - first + 1, run_length)[:, None]  # windows of the run in its file
-    j = jnp.arange(run_length, dtype=centres.dtype)[None, :]
-    rows = jnp.arange(run_length + width - 1, dtype=centres.dtype)[None, :]
-    frame_rows = jnp.minimum(starts[first][:, None] + rows, (starts[hi] + width - 1)[:, None])
-    windows = jnp.minimum(first[:, None] + j, hi[:, None])
-    return padded[frame_rows], windows, rows < real + width - 1, j < real
-
-
-# ----------------------------------------------------------------------------- the whole dataset
 
 
 @dataclasses.dataclass(frozen=True)
