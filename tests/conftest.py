@@ -1,4 +1,6 @@
-"""Shared fixtures: the real recorded samples beside the project (skipped when absent).
+"""Shared fixtures: the real recorded samples beside the project (skipped when absent), the
+trained tiny systems, and the headless browser. The plain helpers are in helpers.py, faults.py and
+browser.py.
 
 README's test command runs the tests in one pytest-xdist worker per core (``-n auto --dist
 loadgroup``); the tests that start several training processes (``xdist_group("processes")``) run
@@ -10,24 +12,11 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-REAL_DATA = REPO.parent / "shared" / "data" / "real"
-EXPERIMENTS = REPO / "experiments"
+# the helper modules' assertions report their operands as a test's own do
+pytest.register_assert_rewrite("helpers", "faults", "browser")
 
-
-def load_experiment(name: str):
-    """The module of ``experiments/<name>.py``, imported as its script would be (the experiments
-    folder on ``sys.path`` for the helpers the scripts import, such as ``common``)."""
-    import importlib.util
-    import sys
-
-    if str(EXPERIMENTS) not in sys.path:
-        sys.path.insert(0, str(EXPERIMENTS))
-    spec = importlib.util.spec_from_file_location(f"_experiment_{name}", EXPERIMENTS / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
+from browser import DevTools  # noqa: E402
+from helpers import REAL_DATA, smoke_config, tiny_config  # noqa: E402
 
 # JAX's persistent compilation cache for the tests: the folder named by this variable, else a
 # temporary folder made (and removed) by the session that finds the variable unset, which sets it
@@ -83,21 +72,6 @@ def tiny_corpus(tmp_path_factory) -> Path:
     )
 
 
-def smoke_config(root: Path, model: str = "proposed", **overrides):
-    """The smoke config pointed at ``root`` with dotted-key overrides (values already typed)."""
-    from gesture_jax import config as config_lib
-
-    config = config_lib.get_config(model, "smoke")
-    config.data.root = str(root)
-    for key, value in overrides.items():
-        node = config
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node[p]
-        node[leaf] = value
-    return config
-
-
 @pytest.fixture(scope="session")
 def trained_proposed(tiny_corpus, tmp_path_factory):
     """The proposed model trained with the smoke config (2 seeds) on the tiny corpus."""
@@ -106,22 +80,6 @@ def trained_proposed(tiny_corpus, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("proposed")
     run = train.fit(smoke_config(tiny_corpus, seeds=2), workdir, progress=False)
     return workdir, run
-
-
-# The tiny system the reliability and CLI tests train: 1 seed, 2 + 3 epochs, a checkpoint each
-# epoch.
-TINY = {
-    "seeds": 1,
-    "checkpoint_every": 1,
-    "dae.epochs": 2,
-    "speech.epochs": 3,
-    "speech.hidden": 16,
-    "dae.code_size": 8,
-}
-
-
-def tiny_config(root, **extra):
-    return smoke_config(root, **{**TINY, **extra})
 
 
 @pytest.fixture
@@ -171,3 +129,11 @@ def rel_trained_two_seeds(rel_corpus, tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
         return workdir, train.fit(tiny_config(rel_corpus, seeds=2), workdir, progress=False)
+
+
+@pytest.fixture
+def browser(tmp_path):
+    """A headless Chromium (tests/browser.py), closed after the test."""
+    devtools = DevTools(tmp_path / "profile")
+    yield devtools
+    devtools.close()

@@ -16,35 +16,28 @@ import subprocess
 
 import numpy as np
 import pytest
-from test_reliability import (
+from faults import (
     BAD_AUDIO,
     BAD_BVH,
-    GESTURE_JAX,
-    REPO,
     break_bvh,
-    copy_corpus,
     damage_newest,
-    first_train_name,
     nan_codes,
     renamed_skeleton,
+    write_audio,
+)
+from helpers import (
+    GESTURE_JAX,
+    REPO,
+    assert_error_line,
+    copy_corpus,
+    first_train_name,
+    run_cli,
     subprocess_env,
     temp_files,
     tiny_flags,
-    write_audio,
 )
 
-from gesture_jax import cli
-
 pytestmark = pytest.mark.usefixtures("no_loss_plots")
-
-
-def run_cli(capfd, *argv) -> tuple[int, str, str]:
-    """``gesture-jax ARGV`` in this process: (exit status, stdout, stderr) at the descriptor
-    level."""
-    capfd.readouterr()
-    rc = cli.main([str(a) for a in argv])
-    out, err = capfd.readouterr()
-    return rc, out, err
 
 
 def run_subprocess(*argv, timeout: int = 300) -> tuple[int, str, str]:
@@ -57,18 +50,6 @@ def run_subprocess(*argv, timeout: int = 300) -> tuple[int, str, str]:
         cwd=REPO,
     )
     return proc.returncode, proc.stdout, proc.stderr
-
-
-def assert_error_line(rc: int, err: str, *fragments: str) -> str:
-    """Exit 2 and one ``error: `` line on stderr containing every fragment (the file, the
-    problem)."""
-    assert "Traceback" not in err, err
-    assert rc == 2, (rc, err)
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
-    return lines[0]
 
 
 def train_argv(workdir, root, **extra) -> list[str]:

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import load_experiment
+from helpers import load_experiment
 
 from gesture_jax import synthetic
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -22,8 +21,15 @@ from pathlib import Path
 
 import jax
 import pytest
-from conftest import tiny_config
-from test_reliability import GESTURE_JAX, REPO, assert_states_equal, subprocess_env, tiny_flags
+from helpers import (
+    GESTURE_JAX,
+    REPO,
+    assert_states_equal,
+    free_port,
+    subprocess_env,
+    tiny_config,
+    tiny_flags,
+)
 
 from gesture_jax import checkpoint, cli, run, train
 
@@ -53,18 +59,12 @@ for name, states in trained.states.items():
 """
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _start(command, logs: Path) -> list[subprocess.Popen]:
     """Processes 0 and 1 running ``command(coordinator, process id)``, output to ``logs``.{0,1}.
 
     They share this session's compilation cache (the second run compiles nothing).
     """
-    coordinator = f"127.0.0.1:{_free_port()}"
+    coordinator = f"127.0.0.1:{free_port()}"
     procs = []
     for i in range(2):
         with open(f"{logs}.{i}", "w") as out:
@@ -221,7 +221,7 @@ def test_bad_process_flags_are_one_error_line(capfd, tmp_path, flags, message):
 
 
 def test_an_unreachable_coordinator_is_one_error_line_after_the_timeout(tmp_path):
-    port = _free_port()  # nobody listens there
+    port = free_port()  # nobody listens there
     flags = ("--num-processes", "2", "--process-id", "1", "--coordinator-timeout", "2")
     start = time.monotonic()
     line = _error(_train(tmp_path, "--coordinator", f"127.0.0.1:{port}", *flags))
@@ -230,7 +230,7 @@ def test_an_unreachable_coordinator_is_one_error_line_after_the_timeout(tmp_path
 
 
 def test_processes_started_with_different_process_counts_both_stop(tmp_path):
-    coordinator = f"127.0.0.1:{_free_port()}"
+    coordinator = f"127.0.0.1:{free_port()}"
     procs = [
         _train(tmp_path, "--coordinator", coordinator, "--num-processes", n, "--process-id", i)
         for n, i in (("2", "0"), ("3", "1"))

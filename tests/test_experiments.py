@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import load_experiment
+from helpers import load_experiment
 
 TINY = [
     "--quick",

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import load_experiment, smoke_config
+from helpers import load_experiment, smoke_config
 
 from gesture_jax import data as data_lib
 from gesture_jax import metrics, motion

@@ -11,8 +11,7 @@ import json
 import numpy as np
 import pytest
 import soundfile
-from conftest import tiny_config
-from test_reliability import assert_states_equal
+from helpers import assert_states_equal, tiny_config
 
 from gesture_jax import evaluate, generate, streaming, train
 

@@ -8,7 +8,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import load_experiment
+from helpers import load_experiment
 
 TINY = [
     "--quick",

@@ -14,21 +14,13 @@ import time
 
 import matplotlib.image
 import numpy as np
-import pytest
 import soundfile
+from browser import PIXELS, DevTools, needs_chromium
 from test_serve import running
-from test_viewer import PIXELS, DevTools, needs_chromium
 
 from gesture_jax import audio, generate, serve, synthetic
 
 SR = 16000
-
-
-@pytest.fixture
-def browser(tmp_path):
-    devtools = DevTools(tmp_path / "profile")
-    yield devtools
-    devtools.close()
 
 
 def _wait(browser: DevTools, expression: str, seconds: float) -> None:

@@ -13,9 +13,15 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import tiny_config
-from test_distributed import _free_port
-from test_reliability import GESTURE_JAX, REPO, assert_states_equal, subprocess_env, tiny_flags
+from helpers import (
+    GESTURE_JAX,
+    REPO,
+    assert_states_equal,
+    free_port,
+    subprocess_env,
+    tiny_config,
+    tiny_flags,
+)
 
 from gesture_jax import run, train
 
@@ -26,7 +32,7 @@ pytestmark = [
 
 # the SIGTERM is sent once the DAE stage is done, seconds before the speech stage's first epoch
 # ends (it stops after epoch 1); a chunk of all its epochs: the stop comes at the next epoch, not
-# the next regular checkpoint. Otherwise the tiny system of test_reliability and
+# the next regular checkpoint. Otherwise the tiny system (helpers.TINY) of test_reliability and
 # test_distributed, whose compiled programs these runs reuse
 EPOCHS = EVERY = 3
 LONG = {"dae.epochs": 2, "speech.epochs": EPOCHS, "checkpoint_every": EVERY}
@@ -117,7 +123,7 @@ def test_sigterm_stops_two_processes_at_the_same_epoch_and_resumes_bitwise(
     work = tmp_path / "W"
 
     def start(workdir: Path) -> list[subprocess.Popen]:
-        coordinator = f"127.0.0.1:{_free_port()}"
+        coordinator = f"127.0.0.1:{free_port()}"
         return [
             _popen(
                 _train_command(workdir, rel_corpus, 2, "--coordinator", coordinator)
@@ -146,7 +152,7 @@ def test_sigterm_stops_two_processes_at_the_same_epoch_and_resumes_bitwise(
 def test_two_processes_with_unshared_work_directories_both_stop_within_seconds(
     rel_corpus, tmp_path
 ):
-    coordinator = f"127.0.0.1:{_free_port()}"
+    coordinator = f"127.0.0.1:{free_port()}"
     works = [tmp_path / f"W{i}" for i in range(2)]
     start = time.monotonic()
     procs = [

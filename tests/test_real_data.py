@@ -7,7 +7,7 @@ import json
 import shutil
 
 import numpy as np
-from conftest import smoke_config
+from helpers import smoke_config
 
 from gesture_jax import cli, evaluate
 from gesture_jax import data as data_lib

@@ -351,8 +351,8 @@ def test_generate_reports_refuses_and_takes_the_fix(rel_trained, tmp_path, capfd
     """``generate --skeleton``: an arm it cannot place is one error line (exit 2, nothing
     written) whose name-map entry then works; the report is printed and written beside the
     output; ``--up`` is taken."""
-    from test_cli import assert_error_line, run_cli
-    from test_reliability import write_audio
+    from faults import write_audio
+    from helpers import assert_error_line, run_cli
 
     workdir, _ = rel_trained
     argv = ["generate", "--workdir", workdir, "--audio", write_audio("clip_0_1s", tmp_path)]

@@ -10,8 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import smoke_config
-from test_train import _test_ape, _tree_max_diff
+from helpers import held_out_ape, smoke_config, tree_max_diff
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
@@ -77,10 +76,10 @@ def test_masked_short_run_equals_a_run_of_its_real_length(net):
     masks = {"frame_mask": frame_mask, "window_mask": window_mask}
     g_masked, (out_masked, stats_masked) = grad(variables["params"], frames, k, masks)
     np.testing.assert_allclose(out_masked, out_short, atol=1e-5)
-    assert _tree_max_diff(stats_masked, stats_short) <= 1e-5
+    assert tree_max_diff(stats_masked, stats_short) <= 1e-5
     # float32 sums over differently padded arrays: equal to rounding, relative to the gradient
     scale = max(float(jnp.abs(g).max()) for g in jax.tree_util.tree_leaves(g_short))
-    assert _tree_max_diff(g_masked, g_short) <= 1e-5 * max(1.0, scale)
+    assert tree_max_diff(g_masked, g_short) <= 1e-5 * max(1.0, scale)
 
 
 def _stage(tiny_corpus, **overrides):
@@ -112,7 +111,7 @@ def test_one_window_runs_train_like_iid_windows(tiny_corpus):
     # two differently batched programs round differently; Adam turns that into up to ~1e-4 after
     # two epochs (7.7e-5 measured with jax 0.10.2 on the 2-core machine; a logic error in the
     # runs path moves parameters by whole learning-rate steps, 1e-3)
-    assert _tree_max_diff(runs.params, windows.params) <= 3e-4
+    assert tree_max_diff(runs.params, windows.params) <= 3e-4
     for a, b in zip(
         jax.tree_util.tree_leaves(runs.batch_stats), jax.tree_util.tree_leaves(windows.batch_stats)
     ):
@@ -184,13 +183,11 @@ def test_runs_training_learns_and_restores(tiny_corpus, tmp_path):
     run = train.fit(config, tmp_path, progress=False)
     losses = np.asarray(run.states["speech"].train_loss)
     assert np.all(losses[:, -1] < 0.5 * losses[:, 0])
-    seed_apes, static = _test_ape(run, tiny_corpus)
+    seed_apes, static = held_out_ape(run)
     # the bound of test_baseline_learns (i.i.d. windows)
     assert np.all(seed_apes < 0.8 * static), (seed_apes, static)
     loaded = run_lib.load_trained(tmp_path)
-    assert (
-        _tree_max_diff(loaded.states["speech"].best_params, run.states["speech"].best_params) == 0
-    )
+    assert tree_max_diff(loaded.states["speech"].best_params, run.states["speech"].best_params) == 0
     speech = np.random.default_rng(6).normal(size=(40, run.feature_dim)).astype(np.float32)
     silence = np.zeros(run.feature_dim, np.float32)
     np.testing.assert_array_equal(

@@ -11,47 +11,13 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from conftest import smoke_config
+from helpers import held_out_ape, smoke_config, tree_max_diff
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
-from gesture_jax import generate, metrics, motion, stages, train
+from gesture_jax import generate, stages, train
 from gesture_jax import run as run_lib
 from gesture_jax.errors import WorkdirError
-
-
-def _tree_max_diff(a, b) -> float:
-    return max(
-        float(jnp.max(jnp.abs(x - y)))
-        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))
-    )
-
-
-def _test_ape(run, corpus_root):
-    """Held-out APE of every seed and of the static mean pose (training mean)."""
-    dataset = data_lib.load_dataset(run.config.data, None)
-    test, train_set = dataset.splits["test"], dataset.splits["train"]
-    predictor = generate.Predictor(run)
-    mean_pose = motion.positions_from_features(train_set.motion).mean(axis=0)
-    gts, preds = [], []
-    for sl, (start, n) in zip(test.file_slices(), _padded_ranges(test)):
-        speech = test.padded[start + test.context : start + test.context + n]
-        silence = test.padded[start]
-        preds.append(predictor.positions(speech, silence))
-        gts.append(motion.positions_from_features(test.motion[sl]))
-    seed_apes = [
-        np.mean([metrics.ape(g, p[s]) for g, p in zip(gts, preds)])
-        for s in range(predictor.num_seeds)
-    ]
-    static = np.mean([metrics.ape(g, np.broadcast_to(mean_pose, g.shape)) for g in gts])
-    return np.array(seed_apes), static
-
-
-def _padded_ranges(ws):
-    offset = 0
-    for n in ws.lengths:
-        yield offset, int(n)
-        offset += int(n) + 2 * ws.context
 
 
 def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpus):
@@ -59,7 +25,7 @@ def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpu
     for stage in ("dae", "speech"):
         losses = np.asarray(run.states[stage].train_loss)  # (seeds, epochs)
         assert np.all(losses[:, -1] < 0.5 * losses[:, 0]), (stage, losses[:, [0, -1]])
-    seed_apes, static = _test_ape(run, tiny_corpus)
+    seed_apes, static = held_out_ape(run)
     # measured on this corpus (one seed, same sizes): 0.72 × the static mean pose's APE
     assert np.all(seed_apes < 0.85 * static), (seed_apes, static)
     lines = (workdir / "metrics.jsonl").read_text().splitlines()
@@ -71,7 +37,7 @@ def test_baseline_learns(tiny_corpus, tmp_path, no_loss_plots):
     run = train.fit(smoke_config(tiny_corpus, "baseline", seeds=2), tmp_path, progress=False)
     losses = np.asarray(run.states["speech"].train_loss)
     assert np.all(losses[:, -1] < 0.5 * losses[:, 0])
-    seed_apes, static = _test_ape(run, tiny_corpus)
+    seed_apes, static = held_out_ape(run)
     # measured: 0.58 × the static mean pose's APE
     assert np.all(seed_apes < 0.8 * static), (seed_apes, static)
 
@@ -97,7 +63,7 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
     # seeds differ from one another ...
     p = states.params
     assert (
-        _tree_max_diff(
+        tree_max_diff(
             jax.tree_util.tree_map(lambda a: a[0], p), jax.tree_util.tree_map(lambda a: a[1], p)
         )
         > 1e-3
@@ -106,7 +72,7 @@ def test_seeds_compile_once_and_vmapped_equals_alone(tiny_corpus):
     init1, run1 = stages.make_runner(stage)
     alone = run1(init1(stages.seed_keys(config, [1]), d), d, jnp.asarray(3, jnp.int32))
     vmapped_seed1 = jax.tree_util.tree_map(lambda a: a[1:2], states)
-    assert _tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
+    assert tree_max_diff(vmapped_seed1.params, alone.params) <= 1e-5
     # running statistics of raw MFCC inputs reach magnitudes ~100: compare them relative to size
     for a, b in zip(
         jax.tree_util.tree_leaves(vmapped_seed1.batch_stats),
@@ -235,7 +201,7 @@ def test_motion_space_loss_trains_speech_through_the_frozen_decoder(
     """speech.loss_space = "motion": the speech stage's dev loss is the MSE of MotionD(SpeechE(x))
     against the normalized motion (recomputed here), the DAE is left as it was, and the run
     restores and generates like any other."""
-    from conftest import tiny_config
+    from helpers import tiny_config
 
     from gesture_jax import models
 
