@@ -6,7 +6,8 @@ every test file on its own speech and on another test file's, beside the static 
 loudness envelope and, on the synthetic corpus, the plan oracle), ``W/eval/metrics.md`` and the
 speed / acceleration histogram plots of the paper's Fig. 4 (``W/eval/histograms.png``).
 :func:`write_viewer` writes a browser page of one test file: its ground truth and the output of
-this run and of others beside it, with the speech.
+this run and of others beside it, with the speech. The tables and the plot are drawn by
+:mod:`gesture_jax.evaluate_tables` (its names are importable from here too).
 """
 
 from __future__ import annotations
@@ -23,21 +24,31 @@ from gesture_jax import audio, bvh, kinematics, metrics, motion, rigid, syntheti
 from gesture_jax import data as data_lib
 from gesture_jax import fgd as fgd_lib
 from gesture_jax.errors import DatasetError
-from gesture_jax.fileio import atomic_path, read_npy, write_json, write_text
+from gesture_jax.evaluate_tables import FOLLOW_LABELS as FOLLOW_LABELS
+from gesture_jax.evaluate_tables import KEYS as KEYS
+from gesture_jax.evaluate_tables import follows_table, markdown_table, plot_histograms
+from gesture_jax.fileio import read_npy, write_json, write_text
 from gesture_jax.generate import Generator, Predictor
+from gesture_jax.metrics_beats import audio_beats, beat_alignment, mean_joint_speed
+from gesture_jax.metrics_following import (
+    SPEECH_BANDS,
+    derangement,
+    fit_length,
+    joint_speed_series,
+    loudness_envelope,
+    pearson,
+    speech_following,
+)
+from gesture_jax.metrics_histograms import (
+    acceleration_histogram,
+    hellinger,
+    histogram_edges,
+    speed_histogram,
+)
 from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
 
-KEYS = ("ape", "mae", "acceleration", "jerk")
 GROUPS = ("all", "hands", "shoulders")
-FOLLOW_LABELS = {
-    "ape": "APE (cm)",
-    "r2_upper_body": "R² upper body",
-    "corr_slow": "hands r < 0.7 Hz (amp.)",
-    "corr_beat": "hands r 1–4 Hz (amp.)",
-    "hand_speed_corr": "hand-speed r",
-    "beat_alignment": "beat align.",
-}
 
 
 def _mean_std(rows: list[dict[str, float]]) -> tuple[dict, dict]:
@@ -52,7 +63,7 @@ def _group_histograms(
     pos_list, groups: dict[str, np.ndarray], kind: str, width: float
 ) -> dict[str, np.ndarray]:
     """Counts per bin summed over files and over each group's joints."""
-    fn = metrics.speed_histogram if kind == "speed" else metrics.acceleration_histogram
+    fn = speed_histogram if kind == "speed" else acceleration_histogram
     per_joint = sum(fn(p, width=width) for p in pos_list)
     return {g: per_joint[:, idx].sum(axis=1) for g, idx in groups.items() if len(idx)}
 
@@ -130,8 +141,8 @@ def evaluate(
     width = float(config.eval.histogram_width)
     all_groups = metrics.joint_groups(run.skeleton.joint_names)
     groups = {g: all_groups[g] for g in GROUPS}
-    hist = {"edges_cm_per_frame": metrics.histogram_edges(width).tolist()}
-    hellinger = {}
+    hist = {"edges_cm_per_frame": histogram_edges(width).tolist()}
+    distances = {}
     for kind in ("speed", "acceleration"):
         truth = _group_histograms(gts, groups, kind, width)
         generated = [_group_histograms([p[s] for p in preds], groups, kind, width) for s in seeds]
@@ -142,14 +153,14 @@ def evaluate(
             },
         }
         for g in truth:
-            values = [metrics.hellinger(truth[g], h[g]) for h in generated if h[g].sum() > 0]
+            values = [hellinger(truth[g], h[g]) for h in generated if h[g].sum() > 0]
             if values:
-                hellinger[f"{kind}_{g}"] = {
+                distances[f"{kind}_{g}"] = {
                     "mean": float(np.mean(values)),
                     "std": float(np.std(values)),
                 }
     report["histograms"] = hist
-    report["hellinger"] = hellinger
+    report["hellinger"] = distances
     if fgd:
         report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
     test_pairs = []
@@ -157,7 +168,7 @@ def evaluate(
         by_label = _test_pairs(config)
         test_pairs = [by_label[name] for name in test.names]
     signals = [_pair_audio(p) for p in test_pairs]
-    onsets = [metrics.audio_beats(sig, sr, preset="beat") for sig, sr in signals]
+    onsets = [audio_beats(sig, sr, preset="beat") for sig, sr in signals]
     if beats:
         report["beat_alignment"] = _beat_report(onsets, gts, preds, seeds, fps, groups)
     if follows and len(gts) >= 2:
@@ -276,10 +287,11 @@ def follows_speech_report(
     fps: float,
     oracles: Sequence[np.ndarray] | None = None,
 ) -> dict:
-    """Does the model follow the speech? :func:`metrics.speech_following` of every seed on each
-    test file's own speech (``preds``, (S, T, J, 3) per file) and on another test file's
-    (``metrics.derangement``; its features tiled or cut to the file's length and run through
-    ``predict(features, file_index)`` → (S, T, J, 3)), mean ± std over seeds; ``signals`` are
+    """Does the model follow the speech?
+    :func:`~gesture_jax.metrics_following.speech_following` of every seed on each test file's own
+    speech (``preds``, (S, T, J, 3) per file) and on another test file's (``derangement``; its
+    features tiled or cut to the file's length and run through ``predict(features,
+    file_index)`` → (S, T, J, 3)), mean ± std over seeds; ``signals`` are
     the files' (audio, rate), ``onsets`` their audio onsets in seconds (beat alignment).
 
     Reference rows, each on own and swapped speech: the static mean pose (ignores speech: both
@@ -288,24 +300,20 @@ def follows_speech_report(
     the other file's oracle, tiled or cut).
     """
     n = len(gts)
-    order = metrics.derangement(n)
-    score = lambda pos_list: metrics.speech_following(gts, pos_list, fps, groups, onsets)
-    swapped_preds = [
-        predict(metrics.fit_length(speech[j], len(gts[i])), i) for i, j in enumerate(order)
-    ]
+    order = derangement(n)
+    score = lambda pos_list: speech_following(gts, pos_list, fps, groups, onsets)
+    swapped_preds = [predict(fit_length(speech[j], len(gts[i])), i) for i, j in enumerate(order)]
     seeds = range(preds[0].shape[0])
     static = [np.broadcast_to(mean_pose, g.shape) for g in gts]
     hands = groups["hands"]
-    true_speed = [metrics.joint_speed_series(g, fps, hands) for g in gts]
-    loudness = [
-        metrics.loudness_envelope(sig, sr, len(g), fps) for (sig, sr), g in zip(signals, gts)
-    ]
+    true_speed = [joint_speed_series(g, fps, hands) for g in gts]
+    loudness = [loudness_envelope(sig, sr, len(g), fps) for (sig, sr), g in zip(signals, gts)]
     speed_corr = lambda envelopes: float(
-        np.mean([metrics.pearson(e, v) for e, v in zip(envelopes, true_speed)])
+        np.mean([pearson(e, v) for e, v in zip(envelopes, true_speed)])
     )
     report = {
         "swapped_with": order.tolist(),
-        "bands_hz": {k: list(v) for k, v in metrics.SPEECH_BANDS.items()},
+        "bands_hz": {k: list(v) for k, v in SPEECH_BANDS.items()},
         "own": _seed_rows([score([p[s] for p in preds]) for s in seeds]),
         "swapped": _seed_rows([score([p[s] for p in swapped_preds]) for s in seeds]),
         "static_mean_pose": {"own": score(static), "swapped": score(static)},
@@ -313,7 +321,7 @@ def follows_speech_report(
             "own": {"hand_speed_corr": speed_corr(loudness)},
             "swapped": {
                 "hand_speed_corr": speed_corr(
-                    [metrics.fit_length(loudness[j], len(gts[i])) for i, j in enumerate(order)]
+                    [fit_length(loudness[j], len(gts[i])) for i, j in enumerate(order)]
                 )
             },
         },
@@ -321,9 +329,7 @@ def follows_speech_report(
     if oracles is not None:
         report["plan_oracle"] = {
             "own": score(oracles),
-            "swapped": score(
-                [metrics.fit_length(oracles[j], len(gts[i])) for i, j in enumerate(order)]
-            ),
+            "swapped": score([fit_length(oracles[j], len(gts[i])) for i, j in enumerate(order)]),
         }
     return report
 
@@ -331,13 +337,11 @@ def follows_speech_report(
 def _beat_report(onsets, gts, preds, seeds, fps, groups) -> dict:
     """BEAT-convention beat alignment of generated and ground-truth motion with the test audio's
     ``onsets`` (seconds)."""
-    mean_speed = metrics.mean_joint_speed(gts, fps)
+    mean_speed = mean_joint_speed(gts, fps)
     score = lambda pos_list: float(
         np.mean(
             [
-                metrics.beat_alignment(
-                    p, o, fps, preset="beat", mask=groups["all"], mean_speed=mean_speed
-                )
+                beat_alignment(p, o, fps, preset="beat", mask=groups["all"], mean_speed=mean_speed)
                 for p, o in zip(pos_list, onsets)
             ]
         )
@@ -407,100 +411,3 @@ def write_viewer(
     if out is None:
         out = work.eval / f"view_{re.sub(r'[^A-Za-z0-9._-]+', '_', label)}.html"
     return viewer.write_page(out, tracks, (signal, sr), pair.audio)
-
-
-def markdown_table(reports: list[dict]) -> str:
-    """The paper's Table 1 layout: one row per report, then static mean pose and ground truth."""
-    head = (
-        "| model | features | seeds | APE (cm) | MAE (cm) "
-        "| acceleration (cm/frame²) | jerk (cm/frame³) |"
-    )
-    lines = [head, "|---|---|---|---|---|---|---|"]
-    for r in reports:
-        cells = [f"{r['mean'][k]:.2f} ± {r['std'][k]:.2f}" for k in KEYS]
-        lines.append(
-            f"| {r['model']} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |"
-        )
-        if "rigid" in r:
-            cells = [f"{r['rigid']['mean'][k]:.2f} ± {r['rigid']['std'][k]:.2f}" for k in KEYS]
-            lines.append(
-                f"| {r['model']}, rigid (.bvh) | {r['features']} | {len(r['seeds'])} | "
-                + " | ".join(cells)
-                + " |"
-            )
-    first = reports[0]
-    s, g = first["static_mean_pose"], first["ground_truth"]
-    lines.append(f"| static mean pose | – | – | {s['ape']:.2f} | {s['mae']:.2f} | 0 | 0 |")
-    lines.append(f"| ground truth | – | – | 0 | 0 | {g['acceleration']:.2f} | {g['jerk']:.2f} |")
-    return "\n".join(lines)
-
-
-def _follow_cells(row: dict, spread: dict | None = None) -> list[str]:
-    """Table cells of one follows-the-speech row (± seed std where ``spread`` is given; the
-    band amplitude ratio beside each band correlation; – where the row lacks a measure)."""
-    cells = []
-    for key in FOLLOW_LABELS:
-        if key not in row:
-            cells.append("–")
-            continue
-        text = f"{row[key]:.2f}" + (f" ± {spread[key]:.2f}" if spread else "")
-        band = key.removeprefix("corr_")
-        if band != key:
-            text += f" ({row[f'amplitude_{band}']:.2f}×)"
-        cells.append(text)
-    return cells
-
-
-def follows_table(reports: list[dict], labels: Sequence[str] | None = None) -> str:
-    """The follows-the-speech table: each report (named by ``labels``, default its model) on its
-    own and on another file's speech, then the reference rows (static mean pose, loudness
-    envelope, plan oracle) of the first report."""
-    head = "| model | speech | " + " | ".join(FOLLOW_LABELS.values()) + " |"
-    lines = [head, "|---|---|" + "---|" * len(FOLLOW_LABELS)]
-    for r, label in zip(reports, labels or [r["model"] for r in reports], strict=True):
-        f = r["follows_speech"]
-        for which in ("own", "swapped"):
-            cells = _follow_cells(f[which]["mean"], f[which]["std"])
-            lines.append(
-                f"| {label} ({len(r['seeds'])} seeds) | {which} | " + " | ".join(cells) + " |"
-            )
-    first = reports[0]["follows_speech"]
-    for key, label in (
-        ("static_mean_pose", "static mean pose"),
-        ("loudness", "loudness envelope"),
-        ("plan_oracle", "plan oracle"),
-    ):
-        for which in ("own", "swapped"):
-            if key in first:
-                lines.append(
-                    f"| {label} | {which} | " + " | ".join(_follow_cells(first[key][which])) + " |"
-                )
-    return "\n".join(lines)
-
-
-def plot_histograms(path: Path, report: dict) -> None:
-    """Speed histograms (relative frequency, cm/s) per joint group: generated vs ground truth."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fps = 20.0
-    edges = np.asarray(report["histograms"]["edges_cm_per_frame"]) * fps
-    centres = (edges[:-1] + edges[1:]) / 2
-    truth = report["histograms"]["speed"]["ground_truth"]
-    generated = report["histograms"]["speed"]["generated_mean"]
-    fig, axes = plt.subplots(1, len(truth), figsize=(4.5 * len(truth), 3.2), squeeze=False)
-    for ax, group in zip(axes[0], truth):
-        for label, counts, style in (
-            ("ground truth", truth[group], "k-"),
-            (f"{report['model']} ({report['features']})", generated[group], "C0--"),
-        ):
-            counts = np.asarray(counts, dtype=float)
-            ax.plot(centres, 100 * counts / max(counts.sum(), 1), style, label=label)
-        ax.set(title=f"speed: {group}", xlabel="speed (cm/s)", ylabel="relative frequency (%)")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
