@@ -57,7 +57,7 @@ def _cmd_train(args) -> None:
 def _cmd_evaluate(args) -> None:
     if args.compare and args.view is None:
         raise UsageError("evaluate", "--compare adds runs to the viewer page: it needs --view")
-    from gesture_jax import evaluate
+    from gesture_jax import evaluate, evaluate_tables
 
     if args.view is not None:  # first: a wrong test file name fails before the long evaluation
         page = evaluate.write_viewer(
@@ -71,9 +71,9 @@ def _cmd_evaluate(args) -> None:
         rigid_output=args.rigid,
         follows=args.follows,
     )
-    print(evaluate.markdown_table([report]))
+    print(evaluate_tables.markdown_table([report]))
     if "follows_speech" in report:
-        print("\n" + evaluate.follows_table([report]))
+        print("\n" + evaluate_tables.follows_table([report]))
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
 
 
@@ -99,9 +99,10 @@ def _cmd_generate(args) -> None:
     )
     for p in paths:
         if p.name.endswith(".retarget.json"):
-            from gesture_jax import retarget
+            from gesture_jax import retarget_report
 
-            print("\n".join(retarget.format_report(json.loads(p.read_text(encoding="utf-8")))))
+            report = json.loads(p.read_text(encoding="utf-8"))
+            print("\n".join(retarget_report.format_report(report)))
         print(f"wrote {p}")
 
 
@@ -119,10 +120,10 @@ def _cmd_serve(args) -> None:
     token = None if args.token_file is None else serve.read_token(args.token_file)
     target = names = None
     if args.skeleton is not None:
-        from gesture_jax import bvh, retarget
+        from gesture_jax import bvh, retarget_names
 
         target = bvh.read(args.skeleton)
-        names = None if args.name_map is None else retarget.read_name_map(args.name_map)
+        names = None if args.name_map is None else retarget_names.read_name_map(args.name_map)
     else:
         for flag, value in (("--name-map", args.name_map), ("--up", args.up)):
             if value is not None:
@@ -138,10 +139,10 @@ def _cmd_serve(args) -> None:
         limits=serve.Limits(max_connections=args.max_connections),
     )
     if server.matching is not None:
-        from gesture_jax import retarget
+        from gesture_jax import retarget_report
 
         report = server.matching.report(server.skeleton)
-        print("\n".join(retarget.format_report(report)), flush=True)
+        print("\n".join(retarget_report.format_report(report)), flush=True)
     server.warmup()
     serve.serve_until_interrupted(server, args.host, args.port)
 

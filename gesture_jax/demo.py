@@ -15,7 +15,7 @@ from concurrent.futures import as_completed
 from pathlib import Path
 
 from gesture_jax import config as config_lib
-from gesture_jax import evaluate, generate, synthetic, train
+from gesture_jax import evaluate, evaluate_tables, generate, synthetic, train
 from gesture_jax.fileio import write_text
 from gesture_jax.step_pool import StepPool
 
@@ -88,7 +88,8 @@ def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = 
                 )
         reports = [evaluations[m].result() for m in MODELS]
         outputs = generation.result()
-    table = evaluate.markdown_table(reports) + "\n\n" + evaluate.follows_table(reports)
+    tables = [evaluate_tables.markdown_table(reports), evaluate_tables.follows_table(reports)]
+    table = "\n\n".join(tables)
     write_text(root / "results.md", table + "\n")
     print("\n" + table + "\n")
     print(f"[demo] finished in {time.time() - started:.0f} s")

@@ -23,6 +23,7 @@ from gesture_jax import audio, bvh, kinematics, models, motion, poses, retarget,
 from gesture_jax import data as data_lib
 from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.fileio import atomic_path, read_npy, write_json, write_npy
+from gesture_jax.retarget_names import read_name_map
 from gesture_jax.run import TrainedRun, load_trained
 from gesture_jax.workdir import Workdir
 
@@ -391,7 +392,7 @@ def generate_files(
     retarget_onto, matching = (lambda clip: clip), None
     if skeleton is not None:
         out = bvh.read(skeleton)
-        names = None if name_map is None else retarget.read_name_map(name_map)
+        names = None if name_map is None else read_name_map(name_map)
         matching = retarget.match(  # refuses a skeleton or name map it cannot use, now
             run.skeleton, out, names, up=up, target_path=skeleton, map_path=name_map
         )
