@@ -41,9 +41,9 @@ import soundfile
 
 from gesture_jax.config import MFCC_COEFFICIENTS  # data.mfcc_coefficients keeps c0 … c(K-1)
 from gesture_jax.errors import AudioError
+from gesture_jax.framerate import FPS
 from gesture_jax.numba_cache import librosa
 
-FPS = 20
 FEATURE_DIMS = {
     "mfcc": 26,
     "pros": 4,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gesture_jax import audio, bvh
+from gesture_jax import bvh
 from gesture_jax.data_features import CACHE_VERSION as CACHE_VERSION
 from gesture_jax.data_features import cache_key as cache_key
 from gesture_jax.data_features import extract as extract
@@ -27,6 +27,7 @@ from gesture_jax.data_windows import pad_rows as pad_rows
 from gesture_jax.data_windows import pad_sequence as pad_sequence
 from gesture_jax.data_windows import window_width as window_width
 from gesture_jax.errors import DatasetError
+from gesture_jax.framerate import FPS
 
 SPLITS = ("train", "dev", "test")
 
@@ -249,7 +250,7 @@ def load_dataset(data_config, cache_dir: Path | None) -> Dataset:
             sets[name] = None
             continue
         items = [
-            _cut_segment(item, pair, audio.FPS)
+            _cut_segment(item, pair, FPS)
             for (pair, _), item in zip(
                 jobs, extract_all(jobs, data_config, cache_dir, desc=f"{name} features")
             )

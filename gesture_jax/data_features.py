@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 from gesture_jax import audio, bvh, motion
 from gesture_jax.errors import DatasetError
 from gesture_jax.fileio import atomic_path
+from gesture_jax.framerate import FPS
 
 if TYPE_CHECKING:
     from gesture_jax.data import Pair
@@ -34,7 +35,7 @@ def feature_settings(data_config) -> dict:
     settings = {
         "features": data_config.features,
         "faithful_mfcc": bool(data_config.faithful_mfcc),
-        "fps": float(audio.FPS),
+        "fps": float(FPS),
         "resample": data_config.resample,
         "root_translation": bool(data_config.root_translation),
         "version": CACHE_VERSION,

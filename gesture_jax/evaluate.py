@@ -28,6 +28,7 @@ from gesture_jax.evaluate_tables import FOLLOW_LABELS as FOLLOW_LABELS
 from gesture_jax.evaluate_tables import KEYS as KEYS
 from gesture_jax.evaluate_tables import follows_table, markdown_table, plot_histograms
 from gesture_jax.fileio import read_npy, write_json, write_text
+from gesture_jax.framerate import FPS
 from gesture_jax.generate import Generator, Predictor
 from gesture_jax.metrics_beats import audio_beats, beat_alignment, mean_joint_speed
 from gesture_jax.metrics_following import (
@@ -102,7 +103,7 @@ def evaluate(
     test, train_set = dataset.splits["test"], dataset.splits["train"]
     if test is None:
         raise DatasetError(config.data.root, "the test split is empty; nothing to evaluate")
-    fps = float(audio.FPS)
+    fps = float(FPS)
     predictor = Predictor(
         run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames)
     )
@@ -262,7 +263,7 @@ def _oracles(
     for path, n in zip(paths, lengths):
         feats = motion.clip_features(
             bvh.read(path),
-            fps=float(audio.FPS),
+            fps=float(FPS),
             root_translation=bool(config.data.root_translation),
             method=config.data.resample,
         )
@@ -404,7 +405,7 @@ def write_viewer(
                 f"{other.config.model} ({other.config.data.features}, seed 0): {path}",
                 Generator(other)(signal, sr),
                 skeleton.parents,
-                float(audio.FPS),
+                float(FPS),
                 skeleton.joint_names,
             )
         )

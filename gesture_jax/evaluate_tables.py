@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from gesture_jax.fileio import atomic_path
+from gesture_jax.framerate import FPS
 
 KEYS = ("ape", "mae", "acceleration", "jerk")
 
@@ -101,8 +102,7 @@ def plot_histograms(path: Path, report: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fps = 20.0
-    edges = np.asarray(report["histograms"]["edges_cm_per_frame"]) * fps
+    edges = np.asarray(report["histograms"]["edges_cm_per_frame"]) * float(FPS)
     centres = (edges[:-1] + edges[1:]) / 2
     truth = report["histograms"]["speed"]["ground_truth"]
     generated = report["histograms"]["speed"]["generated_mean"]

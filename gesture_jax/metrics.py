@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from gesture_jax.errors import DatasetError
+from gesture_jax.framerate import FPS
 from gesture_jax.metrics_beats import BEAT_PRESETS as BEAT_PRESETS
 from gesture_jax.metrics_beats import audio_beats as audio_beats
 from gesture_jax.metrics_beats import beat_alignment as beat_alignment
@@ -122,7 +123,7 @@ def _motion_row(pos, fps) -> dict[str, float]:
 
 
 def evaluate_motion(
-    pos_list: Sequence[np.ndarray], fps: float = 20, names: Sequence[str] | None = None
+    pos_list: Sequence[np.ndarray], fps: float = FPS, names: Sequence[str] | None = None
 ) -> dict[str, float]:
     """Acceleration and jerk of sequences (e.g. the ground-truth row), files weighted equally:
     keys acceleration, jerk (per frame) and acceleration_fps, jerk_fps (per second)."""
@@ -139,7 +140,7 @@ def evaluate_motion(
 def evaluate_files(
     gt_list: Sequence[np.ndarray],
     pred_list: Sequence[np.ndarray],
-    fps: float = 20,
+    fps: float = FPS,
     names: Sequence[str] | None = None,
 ) -> dict[str, float]:
     """Metrics of predictions against ground truth, each pair cut to its shorter length and files

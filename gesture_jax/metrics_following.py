@@ -13,6 +13,7 @@ import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
 from gesture_jax.errors import DatasetError
+from gesture_jax.framerate import FPS
 from gesture_jax.metrics_beats import beat_alignment
 from gesture_jax.metrics_core import (
     align,
@@ -123,7 +124,7 @@ def joint_speed_series(pos, fps: float, mask=None) -> np.ndarray:
     return joint_speed(pos, fps)[:, joint_index(mask, pos.shape[1])].mean(axis=1)
 
 
-def loudness_envelope(signal, sr: float, frames: int, fps: float = 20.0) -> np.ndarray:
+def loudness_envelope(signal, sr: float, frames: int, fps: float = float(FPS)) -> np.ndarray:
     """(frames,) RMS of the mono ``signal`` in consecutive 1/fps windows (zero past its end): the
     parameter-free reference for how hand speed follows speech."""
     y = np.asarray(signal, dtype=np.float64).reshape(-1)

@@ -12,6 +12,7 @@ import numpy as np
 
 from gesture_jax import kinematics
 from gesture_jax.bvh import Clip
+from gesture_jax.framerate import FPS
 
 NORM_EPS = 1e-8  # added to max|Y| so constant-zero dimensions do not divide by zero
 _DELETION_RATES = (20.0, 24.0, 100.0)
@@ -29,7 +30,7 @@ def _is_rate(fps: float, rate: float) -> bool:
 
 
 def resample(
-    x: np.ndarray, fps_in: float, fps_out: float = 20.0, method: str = "uniform"
+    x: np.ndarray, fps_in: float, fps_out: float = float(FPS), method: str = "uniform"
 ) -> np.ndarray:
     """Resample frames (axis 0 of ``x``, e.g. (T, J, 3) or (T, D)) from ``fps_in`` to ``fps_out``.
 
@@ -150,7 +151,7 @@ class NormStats:
 
 
 def clip_features(
-    clip: Clip, fps: float = 20.0, root_translation: bool = False, method: str = "uniform"
+    clip: Clip, fps: float = float(FPS), root_translation: bool = False, method: str = "uniform"
 ) -> np.ndarray:
     """BVH clip → (T, J*6) float32 features at ``fps``: FK → resample → positions + velocities."""
     pos = kinematics.positions(clip, root_translation=root_translation)

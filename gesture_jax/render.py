@@ -28,6 +28,7 @@ from matplotlib.transforms import Bbox  # noqa: E402
 
 from gesture_jax import audio  # noqa: E402
 from gesture_jax.fileio import atomic_path  # noqa: E402
+from gesture_jax.framerate import FPS  # noqa: E402
 
 _VIEWS = (("front", 0, "x (cm)"), ("side", 2, "z (cm)"))  # horizontal coordinate of each view
 _MARGIN = 0.08  # fraction of the clip's extent added around it
@@ -216,7 +217,7 @@ def plot_positions(
     frame: int,
     out_path: str | os.PathLike,
     *,
-    fps: float = 20.0,
+    fps: float = float(FPS),
     title: str | None = None,
     size: tuple[int, int] = (640, 360),
 ) -> Path:

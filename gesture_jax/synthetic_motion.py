@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from gesture_jax import bvh
+from gesture_jax.framerate import FPS
 from gesture_jax.synthetic_speech import Plan, sines
 
 HIP_HEIGHT = 95.0  # cm above the ground: the root OFFSET and (about) its Yposition channel
@@ -92,7 +93,7 @@ def skeleton() -> bvh.Clip:
     joints = corpus_joints()
     values = np.zeros((1, sum(len(j.channels) for j in joints)))
     values[0, 1] = HIP_HEIGHT
-    return bvh.Clip(joints=joints, frame_time=1.0 / 20.0, values=values)
+    return bvh.Clip(joints=joints, frame_time=1.0 / FPS, values=values)
 
 
 def _bumps(t: np.ndarray, centres: np.ndarray, heights: np.ndarray, width: float) -> np.ndarray:
