@@ -4,8 +4,7 @@ What it contains
 ----------------
 ``write_corpus(out_dir)`` writes ``uttNNN.wav`` (mono 16-bit PCM, 16 kHz) + ``uttNNN.bvh`` pairs
 and ``split.json`` (``{"train": [...], "dev": [...], "test": [...]}``, names without extension);
-by default 100 utterances of 6-14 s (about 16 min, 90 MB, 80/10/10 split), written in about
-8 s of CPU time.
+by default 100 utterances of 6-14 s (about 16 min, 90 MB, 80/10/10 split).
 The BVH files alternate between 24 and 60 fps so that resampling to 20 fps is always exercised;
 each pair has exactly the same duration (a whole number of audio samples and of motion frames).
 This module draws whole utterances, writes the corpus and draws its re-draws; the plan and the
@@ -52,7 +51,7 @@ the model's 1.5 s future context. What is not audible - gesticulation paths, han
 offsets, noise - is irreducible error, as in real data, so a model can beat the static mean pose
 without reaching zero error. Hand speed correlates with the loudness envelope once the motion
 is shifted by the lead, far more than for shuffled audio/motion pairs (tests/test_synthetic.py
-checks it; experiments/FINDINGS.md, "Measured by hand", has the measured correlations).
+checks it; docs/synthetic-corpus.md).
 """
 
 from __future__ import annotations
