@@ -39,14 +39,16 @@ def fresh_run(kind: str, hidden: int, code_size: int, dae_states=None) -> Traine
     motion_dim = 6 * kinematics.positions(skeleton).shape[1]
     feature_dim = audio.FEATURE_DIMS[kind]
     keys = stages.seed_keys(config)
+
+    def fresh(stage):  # init on zeros shaped like what it reads (only their shapes matter)
+        example = stage.example(1, feature_dim, motion_dim)
+        zeros = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), example)
+        return stages.make_runner(stage)[0](keys, zeros)
+
     if dae_states is None:
-        dae_init, _ = stages.make_runner(stages.dae_stage(config, 1, 1))
-        dae_states = dae_init(keys, stages.dae_data_like(motion_dim))
-    speech_init, _ = stages.make_runner(
-        stages.speech_stage(config, code_size, 1, 1, per_seed_targets=True)
-    )
-    speech_data = stages.speech_data_like(CONTEXT, feature_dim, code_size, seeds=1)
-    states = {"dae": dae_states, "speech": speech_init(keys, speech_data)}
+        dae_states = fresh(stages.dae_stage(config, 1, 1))
+    speech = stages.speech_stage(config, code_size, 1, 1, per_seed_targets=True)
+    states = {"dae": dae_states, "speech": fresh(speech)}
     norm = motion.NormStats(mean=np.zeros(motion_dim), max_abs=np.ones(motion_dim))
     return TrainedRun(config, states, norm, skeleton, feature_dim, motion_dim)
 

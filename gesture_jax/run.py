@@ -9,11 +9,9 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import jax
 import ml_collections
 
-from gesture_jax import bvh, motion, sampling, stages
-from gesture_jax import data as data_lib
+from gesture_jax import bvh, motion, stages, system
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.errors import WorkdirError
 from gesture_jax.workdir import Workdir
@@ -25,9 +23,7 @@ class TrainedRun:
 
     config: ml_collections.ConfigDict
     states: dict[str, stages.StageState]
-    norm: (
-        motion.NormStats | None
-    )  # motion normalization (proposed; baseline with normalize_targets)
+    norm: motion.NormStats | None  # motion normalization (proposed; baseline normalize_targets)
     skeleton: bvh.Clip
     feature_dim: int
     motion_dim: int
@@ -41,7 +37,10 @@ class TrainedRun:
 
 
 def load_trained(workdir: str | Path) -> TrainedRun:
-    """Rebuild a trained run from its work directory (config, artifacts, latest checkpoints)."""
+    """Rebuild a trained run from its work directory (config, artifacts, latest checkpoints).
+
+    Each stage's restore target is the abstract state of the stage training built
+    (:func:`gesture_jax.system.build_stage`), from the dimensions in ``dataset.json``."""
     work = Workdir(workdir)
     config = work.load_config()
     meta = work.read_json(work.dataset)
@@ -50,33 +49,10 @@ def load_trained(workdir: str | Path) -> TrainedRun:
     norm = motion.NormStats.from_dict(work.read_json(work.normalization)) if uses_norm else None
     keys = stages.seed_keys(config)
     feature_dim, motion_dim = meta["feature_dim"], meta["motion_dim"]
-    proposed = config.model == "proposed"
-    out_dim = config.dae.code_size if proposed else motion_dim
-    shapes = {
-        "speech": (
-            stages.speech_stage(config, out_dim, 1, 1, proposed),
-            stages.speech_data_like(
-                config.data.context,
-                feature_dim,
-                out_dim,
-                len(keys) if proposed else None,
-                data_lib.future_frames(config.data),
-                len(keys) if stages.decodes_outputs(config) else None,
-            ),
-        )
-    }
-    if sampling.is_sampled(config):  # the flow stage in place of the speech stage
-        like_flow = sampling.flow_data_like(config, feature_dim, len(keys))
-        shapes = {"flow": (sampling.flow_stage(config, 1, 1), like_flow)}
-    if proposed:
-        shapes = {
-            "dae": (stages.dae_stage(config, 1, 1), stages.dae_data_like(motion_dim)),
-            **shapes,
-        }
     states = {}
-    for name, (stage, like_data) in shapes.items():
-        init, _ = stages.make_runner(stage)
-        like = jax.eval_shape(init, keys, like_data)
+    for name in system.stage_names(config):
+        stage = system.build_stage(config, name, motion_dim)
+        like = stages.restore_target(stage, keys, feature_dim, motion_dim)
         restored = StageCheckpoints(work.checkpoints(name)).restore_latest(like)
         if restored is None or (
             stages.stop_reason(stage, restored[1].epoch, restored[1].best_epoch) is None

@@ -261,21 +261,6 @@ def flow_data(
     return out
 
 
-def flow_data_like(config, feature_dim: int, seeds: int) -> dict:
-    """A flow data dict of the right structure and dtypes (one file of one chunk), for restores."""
-    chunk, code = int(config.sampling.chunk), int(config.dae.code_size)
-    item = {
-        "speech": np.zeros((chunk + 1, feature_dim), np.float32),
-        "silence": np.zeros((feature_dim,), np.float32),
-        "motion": np.zeros((chunk + 1, 1), np.float32),
-    }
-    split = data_lib.build_windowed_set(
-        ["shape"], [item], config.data.context, data_lib.future_frames(config.data)
-    )
-    codes = np.zeros((seeds, chunk + 1, code), np.float32)
-    return flow_data(split, codes, split, codes, chunk)
-
-
 DATA_AXES = {
     "code_mean": 0,
     "code_std": 0,
@@ -411,4 +396,15 @@ def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) 
         data_axes=DATA_AXES,
         batch_size=batch,
         patience=int(s.patience),
+        example=lambda seeds, feature_dim, motion_dim: {
+            "padded": stages.shape(chunk + width, feature_dim),
+            **{
+                k: stages.shape(1, dtype=jnp.int32)
+                for k in ("starts", "chunk_starts", "file_first")
+            },
+            "codes": stages.shape(seeds, chunk + 1, model.code_dim),
+            "code_mean": stages.shape(seeds, model.code_dim),
+            "code_std": stages.shape(seeds, model.code_dim),
+            "offset_std": stages.shape(seeds, chunk, model.code_dim),
+        },
     )

@@ -1,9 +1,10 @@
 """Training: ``fit(config, workdir)`` — the chunked host loop, checkpoints, logging; only that.
 
-The stages and the runner that trains all seeds in one compiled call are in
-:mod:`gesture_jax.stages`; a finished run is read back by :mod:`gesture_jax.run`. Each call of the
-runner trains ``config.checkpoint_every`` epochs; the host saves a checkpoint after it, rewrites
-the loss log and checks the losses are finite, so an interrupted run resumes bitwise-identically.
+A config's stages are built by :mod:`gesture_jax.system` (which restoring them in
+:mod:`gesture_jax.run` shares); :mod:`gesture_jax.runner` trains all seeds of a stage in one
+compiled call. Each call trains ``config.checkpoint_every`` epochs; the host saves a checkpoint
+after it, rewrites the loss log and checks the losses are finite, so an interrupted run resumes
+bitwise-identically.
 """
 
 from __future__ import annotations
@@ -19,7 +20,17 @@ import ml_collections
 import numpy as np
 from tqdm.auto import tqdm
 
-from gesture_jax import audio, bvh, distributed, motion, preemption, sampling, sharding, stages
+from gesture_jax import (
+    audio,
+    bvh,
+    distributed,
+    motion,
+    preemption,
+    sampling,
+    sharding,
+    stages,
+    system,
+)
 from gesture_jax import data as data_lib
 from gesture_jax.checkpoint import StageCheckpoints
 from gesture_jax.config import validate
@@ -277,7 +288,7 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
     stop_after_epochs = stop_after_epochs or {}
     states: dict[str, StageState] = {}  # finished stages, readable on this host
 
-    def run(stage: Stage, data: dict) -> StageState:
+    def fit_stage(stage: Stage, data: dict) -> StageState:
         """Train one stage in ``work``; the loss plot is drawn when its last epoch is done."""
         name = stage.name
 
@@ -300,40 +311,38 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
         states[name] = distributed.gather(trained)  # ``trained`` itself in one process
         return trained
 
+    names = system.stage_names(config)
+    stage_of = lambda name, n, nd: system.build_stage(config, name, dataset.motion_dim, n, nd)
+    trained_run = lambda: TrainedRun(
+        config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
+    )
+    n_dev = 0 if dev is None else dev.num_frames
     norm = None
-    if config.model == "proposed":
+    if "dae" in names:
         norm = motion.NormStats.fit(train.motion)
         if primary:
             write_json(work.normalization, norm.to_dict())
         train_norm = norm.normalize(train.motion).astype(np.float32)
         dev_norm = norm.normalize(dev.motion).astype(np.float32) if dev is not None else None
-        stage = stages.dae_stage(config, train.num_frames, 0 if dev is None else dev.num_frames)
-        dae = run(stage, stages.dae_data(train_norm, dev_norm, norm, config.dae))
+        dae_data = stages.dae_data(train_norm, dev_norm, norm, config.dae)
+        dae = fit_stage(stage_of("dae", train.num_frames, n_dev), dae_data)
         if int(np.asarray(states["dae"].epoch)[0]) < config.dae.epochs:
-            return TrainedRun(
-                config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
-            )
+            return trained_run()
         # several processes: ``dae`` is split over them, so each computes its own seeds' codes
         dae_vars = {"params": dae.best_params if config.speech.use_best_dae else dae.params}
-        out_dim = config.dae.code_size
-        if sampling.is_sampled(config):  # the flow stage replaces the speech stage
+        if "flow" in names:  # the flow stage replaces the speech stage
             codes = stages.dae_codes(config, dae_vars, train_norm)
             dev_codes = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
             flow = sampling.flow_data(train, codes, dev, dev_codes, config.sampling.chunk)
-            stage = sampling.flow_stage(
-                config, flow["chunk_starts"].shape[0], flow["dev_chunk_starts"].shape[0]
-            )
-            run(stage, flow)
-            return TrainedRun(
-                config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
-            )
+            counts = (flow["chunk_starts"].shape[0], flow["dev_chunk_starts"].shape[0])
+            fit_stage(stage_of("flow", *counts), flow)
+            return trained_run()
         if stages.decodes_outputs(config):  # SpeechE trained through the frozen MotionD
-            targets, dev_targets, per_seed = train_norm, dev_norm, False
-            decoder = dae_vars["params"]
+            targets, dev_targets, decoder = train_norm, dev_norm, dae_vars["params"]
         else:
             targets = stages.dae_codes(config, dae_vars, train_norm)
             dev_targets = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
-            per_seed, decoder = True, None
+            decoder = None
     else:
         if config.speech.normalize_targets:
             norm = motion.NormStats.fit(train.motion)
@@ -344,14 +353,10 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
         )
         targets = scale(train.motion)
         dev_targets = scale(dev.motion) if dev is not None else None
-        out_dim, per_seed, decoder = dataset.motion_dim, False, None
-    stage = stages.speech_stage(
-        config, out_dim, train.num_frames, 0 if dev is None else dev.num_frames, per_seed
-    )
-    run(stage, stages.speech_data(train, targets, dev, dev_targets, decoder))
-    return TrainedRun(
-        config, states, norm, dataset.skeleton, dataset.feature_dim, dataset.motion_dim
-    )
+        decoder = None
+    speech_data = stages.speech_data(train, targets, dev, dev_targets, decoder)
+    fit_stage(stage_of("speech", train.num_frames, n_dev), speech_data)
+    return trained_run()
 
 
 def _save_artifacts(work: Workdir, config, dataset: data_lib.Dataset) -> None:
