@@ -26,8 +26,6 @@ if TYPE_CHECKING:
     from gesture_jax.data import Pair
 
 CACHE_VERSION = 1
-
-
 _ITEM_KEYS = frozenset({"speech", "motion", "silence", "mismatch_s", "joint_names", "parents"})
 
 

@@ -14,8 +14,6 @@ from gesture_jax.fileio import atomic_path
 from gesture_jax.framerate import FPS
 
 KEYS = ("ape", "mae", "acceleration", "jerk")
-
-
 FOLLOW_LABELS = {
     "ape": "APE (cm)",
     "r2_upper_body": "R² upper body",

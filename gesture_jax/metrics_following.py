@@ -31,8 +31,6 @@ SPEECH_BANDS: dict[str, tuple[float | None, float | None]] = {
     "slow": (None, 0.7),
     "beat": (1.0, 4.0),
 }
-
-
 FOLLOW_KEYS = (
     "ape",
     "r2_upper_body",

@@ -20,8 +20,6 @@ from gesture_jax.errors import BvhError
 from gesture_jax.retarget_names import name_parts, name_roles
 
 ARM_ROLES = ("collar", "upper arm", "forearm", "hand")
-
-
 LEG_ROLES = ("hip", "upper leg", "lower leg", "foot")
 
 
@@ -140,11 +138,7 @@ def _hinge(ratio: float, low: float, high: float, width: float = 0.3) -> float:
 
 
 MAX_COST = 12.0  # a lower/upper bone ratio ~2× off the human one (3.5 σ of the prior)
-
-
 _ARM_PRIOR = dict(ratio=0.85, before=(0.25, 1.5), after=(0.05, 1.0))
-
-
 _LEG_PRIOR = dict(ratio=0.95, before=(1e-3, 0.6), after=(0.1, 1.0))
 
 

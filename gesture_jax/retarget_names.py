@@ -20,20 +20,10 @@ _PREFIX = re.compile(
     r"^(mixamorig\d*|bip\d*|def|character\d*|j_bip|j_sec|j_adj)(?=[\s_\-.:]|[A-Z]|$)[\s_\-.:]*",
     re.I,
 )
-
-
 _TOKEN = re.compile(r"[A-Z]+(?![a-z])|[A-Z]?[a-z]+|\d+")
-
-
 _SIDES = {"l": "left", "left": "left", "r": "right", "right": "right"}
-
-
 _FILLER = {"joint", "jnt", "bone", "bn", "c"}
-
-
 _FINGERS = {"thumb", "index", "middle", "ring", "pinky", "little", "pinkie"}
-
-
 _SYNONYMS = {
     "upperarm": "arm",
     "uparm": "arm",
@@ -57,8 +47,6 @@ _SYNONYMS = {
     "little": "pinky",
     "pinkie": "pinky",
 }
-
-
 # What a joint's name says it is along a limb (a hint; "shoulder" is the collar in Mixamo and
 # Unity, the upper arm in SMPL and Collar/Shoulder/Elbow/Wrist rigs).
 _ROLE_WORDS = {

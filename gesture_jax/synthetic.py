@@ -78,8 +78,6 @@ from gesture_jax.synthetic_speech import Voice as Voice
 from gesture_jax.synthetic_speech import draw_plan, draw_voice, render_audio
 
 MIN_SECONDS = 2.0  # shortest utterance: leading pause + one 1 s phrase + trailing pause
-
-
 ORACLE_DIR = "oracle"  # corpus subfolder of the plan oracles (utterance_with_oracle)
 
 

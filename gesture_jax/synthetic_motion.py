@@ -12,11 +12,7 @@ from gesture_jax.framerate import FPS
 from gesture_jax.synthetic_speech import Plan, sines
 
 HIP_HEIGHT = 95.0  # cm above the ground: the root OFFSET and (about) its Yposition channel
-
-
 ROOT_CHANNELS = ("Xposition", "Yposition", "Zposition", "Zrotation", "Xrotation", "Yrotation")
-
-
 JOINT_CHANNELS = ("Zrotation", "Xrotation", "Yrotation")
 
 
@@ -28,8 +24,6 @@ _FINGERS = (
     ("Ring", ((9.0, 0.0, -1.7), (4.0, 0.0, 0.0), (2.8, 0.0, 0.0), (2.0, 0.0, 0.0))),
     ("Pinky", ((8.3, 0.0, -3.6), (3.2, 0.0, 0.0), (2.2, 0.0, 0.0), (1.8, 0.0, 0.0))),
 )
-
-
 _SIDES = (("Left", 1.0), ("Right", -1.0))  # mirror sign of X offsets and of Z/Y rotations
 
 

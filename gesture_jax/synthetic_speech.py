@@ -24,21 +24,13 @@ _VOWELS = np.array(
     ],
     dtype=np.float64,
 )
-
-
 _BANDWIDTHS = np.array([60.0, 90.0, 150.0])
-
-
 _SCHWA = np.array([500.0, 1500.0, 2500.0])  # the filler's vowel ("uh", "um")
 
 
 # Channels of the wide corpus: background-noise SNRs (dB; inf = clean), microphone bands (Hz).
 WIDE_SNRS_DB = (math.inf, 30.0, 20.0, 10.0)
-
-
 WIDE_BANDS = {"full": None, "telephone": (300.0, 3400.0), "laptop": (150.0, 7000.0)}
-
-
 WIDE_PEAK_DB = (-30.0, 0.0)  # microphone level: peak drawn uniformly in dB
 
 
