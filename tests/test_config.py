@@ -1,5 +1,6 @@
-"""The built-in config variants: the paper's CPU schedules keep its architecture, every variant is
-the config the old one-function get_config built, and recorded runs keep their hashes."""
+"""The built-in config variants and the stages built from them: the paper's CPU schedules keep its
+architecture, every variant is the config the old one-function get_config built, recorded runs
+keep their hashes, and each system's restore targets are the states training initialises."""
 
 from __future__ import annotations
 
@@ -7,9 +8,13 @@ import hashlib
 import json
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 from gesture_jax import config as config_lib
+from gesture_jax import data as data_lib
+from gesture_jax import motion, sampling, stages, system
 from gesture_jax.errors import ConfigError
 
 
@@ -184,3 +189,55 @@ def test_recorded_runs_keep_their_folder_names(index, name, seeds, overrides):
     config.data.features = features
     assert recorded[name]["seeds"] == seeds
     assert name.endswith("-" + _hash(json.loads(config.to_json(sort_keys=True))))
+
+
+# ----------------------------------------------------------------------------- the stages
+
+
+@pytest.mark.parametrize(
+    "name", ["proposed:smoke", "proposed:follow", "baseline:smoke", "proposed:sampled"]
+)
+def test_restore_targets_are_the_states_training_initialises(name):
+    """For each shape of system (per-seed codes, decoded motion, the baseline, the flow), what
+    load_trained restores into has the tree, shapes and dtypes of the states fit initialises
+    from the real data, at any number of training examples."""
+    model, variant = name.split(":")
+    config = config_lib.get_config(model, variant)
+    config.seeds = 2
+    feature_dim, motion_dim, frames = 5, 12, 40
+    rng = np.random.default_rng(0)
+    items = [
+        {
+            "speech": rng.standard_normal((frames, feature_dim)).astype(np.float32),
+            "silence": np.zeros(feature_dim, np.float32),
+            "motion": rng.standard_normal((frames, motion_dim)).astype(np.float32),
+        }
+        for _ in range(2)
+    ]
+    split = data_lib.build_windowed_set(
+        ["a", "b"], items, config.data.context, data_lib.future_frames(config.data)
+    )
+    keys = stages.seed_keys(config)
+    codes = rng.standard_normal((2, split.num_frames, config.dae.code_size)).astype(np.float32)
+    norm = motion.NormStats.fit(split.motion)
+    dae_data = stages.dae_data(split.motion, split.motion, norm, config.dae)
+    shapes = lambda tree: jax.tree_util.tree_map(lambda a: (a.shape, a.dtype), tree)
+    for stage_name in system.stage_names(config):
+        if stage_name == "dae":
+            data = dae_data
+        elif stage_name == "flow":
+            data = sampling.flow_data(split, codes, split, codes, config.sampling.chunk)
+        elif system.per_seed_targets(config):
+            data = stages.speech_data(split, codes, split, codes)
+        else:
+            dae_init, _ = stages.make_runner(system.build_stage(config, "dae", motion_dim))
+            decoder = dae_init(keys, dae_data).params if stages.decodes_outputs(config) else None
+            data = stages.speech_data(split, split.motion, split, split.motion, decoder)
+        stage = system.build_stage(config, stage_name, motion_dim, split.num_frames, 7)
+        init, _ = stages.make_runner(stage)
+        trained = jax.eval_shape(init, keys, data)
+        target = stages.restore_target(
+            system.build_stage(config, stage_name, motion_dim), keys, feature_dim, motion_dim
+        )
+        assert jax.tree_util.tree_structure(target) == jax.tree_util.tree_structure(trained)
+        assert shapes(target) == shapes(trained), stage_name
