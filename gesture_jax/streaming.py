@@ -40,13 +40,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gesture_jax import audio, models, motion
+from gesture_jax import audio, models, motion, roundoff
 from gesture_jax import data as data_lib
 from gesture_jax.generate import Generator
 from gesture_jax.run import TrainedRun
 
 FPS = audio.FPS
 MIN_BATCH, MAX_BATCH = 8, 512  # frames or windows per network call (memory bound for big chunks)
+BOUND_BUCKET = 128  # windows: offline_difference_bound pads to a multiple (one compiled program)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -250,6 +251,84 @@ def _bucket(n: int) -> int:
 def _fill_to(x: np.ndarray, rows: int) -> np.ndarray:
     """``x`` padded to ``rows`` rows with copies of its last row (a compiled bucket size)."""
     return data_lib.pad_rows(x, x[-1], 0, max(0, rows - len(x)))
+
+
+@dataclasses.dataclass(frozen=True)
+class _SpeechWindow:
+    """One context window (W, D) → its network output: the function whose rounding is bounded."""
+
+    speech: models.SpeechEncoder
+
+    def __call__(self, variables, window):
+        return self.speech.apply(variables, window[None], train=False)[0]
+
+
+@dataclasses.dataclass(frozen=True)
+class _Decode:
+    """MotionD on one code."""
+
+    dae: models.MotionAutoencoder
+
+    def __call__(self, variables, code):
+        return self.dae.apply(variables, code, train=False, method=models.MotionAutoencoder.decode)
+
+
+def offline_difference_bound(
+    gen: Generator, signal: np.ndarray, sr: int, input_bound: np.ndarray | None = None
+) -> np.ndarray:
+    """Bound (T, J, 3) cm on ``|streamed − offline|`` positions of ``gen`` for ``signal``, on
+    any CPU: twice the first-order float32 rounding bound of the network on each
+    context window (:func:`gesture_jax.roundoff.rounding_bound`), since both are float32
+    evaluations of the same operations on the same features (the features are bit for bit the
+    same, ``IncrementalFeatures.exact``; padding rows and batching do not change the arithmetic
+    of a window, only its order). ``input_bound`` (T, D): features known only that closely (two
+    different feature computations), its first-order effect added.
+
+    SpeechE's windows, then MotionD, then the de-normalization are bounded in turn, each stage's
+    bound the next one's input bound (first-order bounds compose).
+    """
+    pred = gen.predictor
+    if pred.sampled:
+        raise ValueError("offline_difference_bound: a sampled run (only deterministic ones)")
+    first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
+    features, silence = gen.features(signal, sr)
+    width = data_lib.window_width(pred.context, pred.future)
+    padded = data_lib.pad_sequence(features, silence, pred.context, future=pred.future)
+    windows = np.lib.stride_tricks.sliding_window_view(padded, width, axis=0).swapaxes(1, 2)
+    count = len(windows)
+    rows = -(-count // BOUND_BUCKET) * BOUND_BUCKET  # few compiled programs
+    windows = _fill_to(windows, rows)
+    window_bound = None
+    if input_bound is not None:
+        zero = np.zeros_like(silence)
+        bound_rows = data_lib.pad_sequence(input_bound, zero, pred.context, future=pred.future)
+        window_bound = np.lib.stride_tricks.sliding_window_view(bound_rows, width, axis=0)
+        window_bound = _fill_to(window_bound.swapaxes(1, 2), rows)
+    out, bound = roundoff.rounding_bound(
+        _SpeechWindow(pred.speech),
+        first(pred.speech_vars),
+        jnp.asarray(windows, jnp.float32),
+        input_bounds=[None, window_bound],
+        in_axes=[None, 0],
+    )
+    if pred.dae is not None:
+        out, bound = roundoff.rounding_bound(
+            _Decode(pred.dae),
+            first(pred.dae_vars),
+            out,
+            input_bounds=[None, bound],
+            in_axes=[None, 0],
+        )
+    out, bound = np.asarray(out, np.float64)[:count], np.asarray(bound, np.float64)[:count]
+    if gen.run.norm is not None:  # y·s + m in float64, rounded once to float32
+        scale = gen.run.norm.max_abs + motion.NORM_EPS
+        value = np.abs(out * scale + gen.run.norm.mean)
+        bound = (
+            scale * bound
+            + roundoff.UNIT_ROUNDOFF * value
+            + 2.0**-52 * (np.abs(out * scale) + value)
+        )
+    return roundoff.compare_bound(motion.positions_from_features(bound))
 
 
 class StreamingGenerator:

@@ -185,3 +185,12 @@ def assert_error_line(rc: int, err: str, *fragments: str) -> str:
     for fragment in fragments:
         assert fragment in lines[0], (fragment, lines[0])
     return lines[0]
+
+
+def assert_within(got: np.ndarray, expected: np.ndarray, bound: np.ndarray) -> None:
+    """Elementwise ``|got − expected| ≤ bound`` (a derived bound, e.g. float32 rounding), with
+    the worst excess and where it is when it fails."""
+    assert got.shape == expected.shape == np.shape(bound)
+    excess = np.abs(np.asarray(got, np.float64) - expected) - bound
+    worst = np.unravel_index(np.argmax(excess), excess.shape)
+    assert excess[worst] <= 0, f"|difference| exceeds its bound by {excess[worst]:.3g} at {worst}"
