@@ -23,10 +23,12 @@ import urllib.request
 import numpy as np
 import pytest
 import soundfile
+from helpers import assert_within
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from gesture_jax import (
+    audio,
     bvh,
     cli,
     client,
@@ -36,6 +38,7 @@ from gesture_jax import (
     rigid,
     rigid_bound,
     serve,
+    streaming,
     synthetic,
     viewer,
 )
@@ -43,11 +46,9 @@ from gesture_jax import (
 SR = 16000
 TOKEN = "s3cret-token-0123456789"
 # Streamed positions differ from offline ones by float32 rounding of differently batched network
-# calls (the network's bound, as in test_streaming: at most a few float32 spacings at 2 m). BVH
-# output is compared in forward kinematics (cm), within rigid.difference_bound: the fit's own
-# gain (rigid.sensitivity, measured on the fit of these very positions) times that input bound
-# plus the fit's float32 rounding.
-POS_ATOL = 1e-4
+# calls: within streaming.offline_difference_bound, derived for any CPU. BVH output is compared in
+# forward kinematics (cm), within rigid_bound.difference_bound: the fit's gain times the largest
+# of those position bounds, plus the fit's own float32 rounding.
 
 
 @pytest.fixture(scope="module")
@@ -101,21 +102,25 @@ def url(server):
 
 @pytest.fixture(scope="module")
 def offline(trained_proposed, speech):
+    """Offline positions, their rigid fit, and the bound on streamed positions' difference."""
     run = trained_proposed[1]
-    raw = generate.Generator(run, 0)(speech, SR)
-    return raw, rigid.fit(run.skeleton, raw, 0.05)
+    gen = generate.Generator(run, 0)
+    raw = gen(speech, SR)
+    bound = streaming.offline_difference_bound(gen, speech, SR)
+    return raw, rigid.fit(run.skeleton, raw, 0.05), bound
 
 
-def fk_bound(skeleton, raw, onto=None) -> float:
-    """rigid_bound.difference_bound for a fit of inputs within POS_ATOL of ``raw`` (cm)."""
+def fk_bound(skeleton, raw, input_difference: float, onto=None) -> float:
+    """rigid_bound.difference_bound for a fit of inputs within ``input_difference`` cm of
+    ``raw``."""
     scale = float(np.abs(raw - raw[0, 0]).max())
     gain = rigid_bound.sensitivity(skeleton, raw, onto, probes=2)
-    return rigid_bound.difference_bound(skeleton, gain, POS_ATOL, scale)
+    return rigid_bound.difference_bound(skeleton, gain, input_difference, scale)
 
 
 @pytest.fixture(scope="module")
 def fk_atol(trained_proposed, offline) -> float:
-    return fk_bound(trained_proposed[1].skeleton, offline[0])
+    return fk_bound(trained_proposed[1].skeleton, offline[0], float(offline[2].max()))
 
 
 def assert_same_motion(values, clip, atol) -> None:
@@ -126,8 +131,8 @@ def assert_same_motion(values, clip, atol) -> None:
 
 
 def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
-    raw, clip = offline
-    np.testing.assert_allclose(received.positions, raw, rtol=0, atol=POS_ATOL)
+    raw, clip, bound = offline
+    assert_within(received.positions, raw, bound)
     if received.values is not None:
         assert_same_motion(received.values, clip, fk_atol)
 
@@ -149,7 +154,7 @@ def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed,
     assert ready["latency_s"]["bvh"] > stream_latency
 
 
-def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path, fk_atol):
+def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path):
     wav = tmp_path / "speech.wav"
     soundfile.write(wav, speech, SR, subtype="PCM_16")
     expected = generate.generate_files(trained_proposed[0], wav, tmp_path / "offline", video=False)
@@ -161,9 +166,11 @@ def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_pa
     assert rc == 0
     by_suffix = {p.name.split(".", 1)[1]: p for p in expected}
     live = lambda suffix: tmp_path / f"live.{suffix}"
-    np.testing.assert_allclose(
-        np.load(live("raw.npy")), np.load(by_suffix["raw.npy"]), rtol=0, atol=POS_ATOL
-    )
+    raw = np.load(by_suffix["raw.npy"])
+    pcm = audio.read_audio(wav)[0]  # both sides read the 16-bit file, not ``speech``
+    bound = streaming.offline_difference_bound(generate.Generator(trained_proposed[1], 0), pcm, SR)
+    assert_within(np.load(live("raw.npy")), raw, bound)
+    fk_atol = fk_bound(trained_proposed[1].skeleton, raw, float(bound.max()))
     a, b = bvh.read(live("bvh")), bvh.read(by_suffix["bvh"])
     assert a.joint_names == b.joint_names and a.frame_time == pytest.approx(b.frame_time)
     assert_same_motion(a.values, b, fk_atol)
@@ -194,8 +201,8 @@ def test_two_utterances_on_one_connection(url, speech, trained_proposed):
 
     ready, (a, b) = asyncio.run(go())
     assert ready["format"] == "float32"
-    np.testing.assert_allclose(a, gen(first, SR), atol=POS_ATOL)
-    np.testing.assert_allclose(b, gen(second, SR), atol=POS_ATOL)
+    assert_within(a, gen(first, SR), streaming.offline_difference_bound(gen, first, SR))
+    assert_within(b, gen(second, SR), streaming.offline_difference_bound(gen, second, SR))
 
 
 async def _close_of(ws) -> tuple[int, str]:
@@ -404,7 +411,8 @@ def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
     assert got.positions is None and got.ready["bvh"]["names"] == target.joint_names
     assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
     onto = lambda clip: retarget.retarget(clip, target)
-    assert_same_motion(got.values, expected, fk_bound(run.skeleton, offline[0], onto))
+    fk_atol = fk_bound(run.skeleton, offline[0], float(offline[2].max()), onto)
+    assert_same_motion(got.values, expected, fk_atol)
 
 
 def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_path):

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.signal
+from helpers import assert_within
 
 from gesture_jax import audio, generate, streaming, synthetic
 from gesture_jax.errors import AudioError
-from tests.helpers import assert_within
 
 SR = 16000
 
