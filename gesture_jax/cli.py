@@ -185,7 +185,7 @@ def _cmd_client(args) -> None:
 def _cmd_demo(args) -> None:
     from gesture_jax import demo
 
-    demo.run(args.workdir, utterances=args.utterances, seeds=args.seeds)
+    demo.end_to_end(args.workdir, utterances=args.utterances, seeds=args.seeds)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -19,7 +19,7 @@ from gesture_jax import evaluate, evaluate_tables, generate, synthetic, train
 from gesture_jax.fileio import write_text
 from gesture_jax.step_pool import StepPool
 
-DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (30 gave 1.6, too few for beats)
+DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (fewer leave too few beats)
 DEMO_SEEDS = 3
 MODELS = ("proposed", "baseline")
 DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
@@ -46,8 +46,10 @@ def evaluate_model(work: Path) -> dict:
     return evaluate.evaluate(work, fgd=False, rigid_output=False)
 
 
-def run(workdir: str | Path, utterances: int | None = None, seeds: int | None = None) -> dict:
-    """Run the whole demo in ``workdir`` (resumable: finished steps are reused); returns the
+def end_to_end(
+    workdir: str | Path, utterances: int | None = None, seeds: int | None = None
+) -> dict:
+    """The whole demo in ``workdir`` (resumable: finished steps are reused); returns the
     reports."""
     root = Path(workdir).absolute()
     utterances = DEMO_UTTERANCES if utterances is None else utterances

@@ -6,7 +6,7 @@ A *stage* (the DAE, the speech network, the flow) is a pair of pure functions of
 :func:`make_runner` turns a stage into one jitted call that runs ``num_epochs`` epochs for all
 seeds at once::
 
-    run = jax.jit(jax.vmap(run_epochs, in_axes=(0, data_axes, None)))
+    train_epochs = jax.jit(jax.vmap(train_seed, in_axes=(0, data_axes, None)))
 
 (on GPU/TPU; on CPU the same call runs the seeds one after another under ``lax.map``, see
 :func:`resolve_seed_group`; with several devices the seeds are split over them, or each batch
@@ -195,8 +195,8 @@ def resolve_seed_group(
 
 
 def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, batch_mesh=None):
-    """``(init, run)`` jitted over stacked seeds: ``init(keys, data)``, ``run(states, data,
-    num_epochs)``.
+    """``(init, train_epochs)`` jitted over stacked seeds: ``init(keys, data)`` and
+    ``train_epochs(states, data, num_epochs)``.
 
     ``seed_group`` (see :func:`resolve_seed_group`) picks how the stacked seeds run inside the one
     compiled call: all vmapped together (None / "all"), or ``lax.map`` over groups of that many
@@ -212,21 +212,21 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
     """
     shard_batch = sharding.batch_constraint(batch_mesh)
 
-    def run_epochs(state, d, num_epochs):
+    def train_seed(state, d, num_epochs):
         return jax.lax.fori_loop(0, num_epochs, lambda _, s: stage.epoch(s, d, shard_batch), state)
 
     group = resolve_seed_group(seed_group)
     per_seed = [k for k, axis in stage.data_axes.items() if axis == 0]
-    vmapped = jax.vmap(run_epochs, in_axes=(0, stage.data_axes, None))
+    vmapped = jax.vmap(train_seed, in_axes=(0, stage.data_axes, None))
 
-    def run_seeds(states, d, num_epochs):
+    def train_seeds(states, d, num_epochs):
         seeds = jax.tree_util.tree_leaves(states)[0].shape[0]
         if group is None or group >= seeds * (1 if mesh is None else mesh.devices.size):
             return vmapped(states, d, num_epochs)
         shared = {k: v for k, v in d.items() if k not in per_seed}
         xs = (states, {k: d[k] for k in per_seed})
         if group == 1:
-            return jax.lax.map(lambda x: run_epochs(x[0], {**shared, **x[1]}, num_epochs), xs)
+            return jax.lax.map(lambda x: train_seed(x[0], {**shared, **x[1]}, num_epochs), xs)
         chunks = -(-seeds // group)
         # pad with copies of the last seed to whole groups; the copies are dropped afterwards
         stacked = jax.tree_util.tree_map(
@@ -245,8 +245,8 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
 
         axis = mesh.axis_names[0]
         data_specs = {k: P(axis) if a == 0 else P() for k, a in stage.data_axes.items()}
-        run_seeds = jax.shard_map(
-            run_seeds,
+        train_seeds = jax.shard_map(
+            train_seeds,
             mesh=mesh,
             in_specs=(P(axis), data_specs, P()),
             out_specs=P(axis),
@@ -258,8 +258,8 @@ def make_runner(stage: Stage, seed_group: int | str | None = "auto", mesh=None, 
         return jax.vmap(init_one, in_axes=(0, {k: stage.data_axes[k] for k in d}))(keys, d)
 
     init = jax.jit(init_seeds)
-    run = jax.jit(run_seeds, donate_argnums=(0,))
-    return init, run
+    train_epochs = jax.jit(train_seeds, donate_argnums=(0,))
+    return init, train_epochs
 
 
 def shape(*dims: int, dtype=jnp.float32) -> jax.ShapeDtypeStruct:

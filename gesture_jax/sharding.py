@@ -4,15 +4,15 @@ when the seeds do not divide evenly (one seed, 5 seeds on 4 GPUs), every trainin
 With one device nothing here changes anything (:func:`seed_mesh` returns None). With several
 (GPUs, or CPU "devices" from ``XLA_FLAGS=--xla_force_host_platform_device_count=N``) the seeds
 are divided over the largest number of devices that divides the seed count; each device trains
-its own seeds with the same per-seed program as on one device (``train.make_runner(stage,
+its own seeds with the same per-seed program as on one device (``runner.make_runner(stage,
 mesh=mesh)`` wraps the runner in ``shard_map``), so results equal the one-device results::
 
     mesh = sharding.seed_mesh(len(keys))
-    init, run = train.make_runner(stage, mesh=mesh)
+    init, train_epochs = runner.make_runner(stage, mesh=mesh)
     states, data = sharding.shard_seeds(init(keys, data), data, stage.data_axes, mesh)
-    states = run(states, data, num_epochs)
+    states = train_epochs(states, data, num_epochs)
 
-Batch splitting (:func:`batch_mesh`, ``train.make_runner(stage, batch_mesh=...)``) replicates
+Batch splitting (:func:`batch_mesh`, ``runner.make_runner(stage, batch_mesh=...)``) replicates
 states and data and constrains each gathered batch to be split along its examples
 (:func:`batch_constraint`); XLA partitions the step and all-reduces BatchNorm statistics and
 gradients, so results equal one device's up to the order of float sums.

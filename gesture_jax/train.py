@@ -78,7 +78,7 @@ def train_stage(
     # one device: both None and nothing changes; several: split the seeds, else each batch
     mesh = sharding.seed_mesh(int(keys.shape[0]))
     batch_mesh = None if mesh is not None else sharding.batch_mesh(stage.batch_size)
-    init, run = stages.make_runner(stage, mesh=mesh, batch_mesh=batch_mesh)
+    init, train_epochs = stages.make_runner(stage, mesh=mesh, batch_mesh=batch_mesh)
 
     def place(tree, d: dict):
         if batch_mesh is not None:
@@ -118,7 +118,8 @@ def train_stage(
     while done < goal and stopped is None and not stop:
         first, started = done, time.monotonic()
         while done < min(goal, first - first % checkpoint_every + checkpoint_every) and not stop:
-            states = jax.block_until_ready(run(states, data, one))  # compiled once for any count
+            # the epoch count is traced: compiled once for any count
+            states = jax.block_until_ready(train_epochs(states, data, one))
             done += 1
             stop = preempted is not None and preempted.reached()
         n = done - first
