@@ -277,7 +277,7 @@ def main_wrapper(
 
 
 @dataclasses.dataclass
-class Run:
+class EvaluatedRun:
     """One trained and evaluated configuration."""
 
     name: str
@@ -309,7 +309,7 @@ TRAINING_COLUMNS = (
 )
 
 
-def training_columns(run: Run) -> dict:
+def training_columns(run: EvaluatedRun) -> dict:
     """:data:`TRAINING_COLUMNS` of a run from its ``W/training.json`` (the speech stage's epochs
     and steps per seed, each seed's best-dev epoch joined by ``;``, why it stopped, wall times);
     empty for a run trained before that record existed."""
@@ -415,7 +415,9 @@ class Experiment:
         config_lib.validate(config)
         return config
 
-    def run(self, model: str, features: str, code_size: int | None = None) -> Run:
+    def train_and_evaluate(
+        self, model: str, features: str, code_size: int | None = None
+    ) -> EvaluatedRun:
         """Train (or resume) and evaluate one configuration; a finished, evaluated run is reused."""
         from gesture_jax import evaluate, train
 
@@ -437,7 +439,7 @@ class Experiment:
             )
             if needed <= set(report):
                 log(self.tag, f"{name}: finished earlier, reusing {metrics_file}")
-                return Run(name, work, model, features, run_code_size, report, True)
+                return EvaluatedRun(name, work, model, features, run_code_size, report, True)
         started = time.time()
         log(self.tag, f"{name}: training {model} ({features}, {config.seeds} seeds) in {work}")
         train.fit(config, work, progress=self.progress)
@@ -448,7 +450,7 @@ class Experiment:
             f"{name}: done in {time.time() - started:.0f} s "
             f"(APE {report['mean']['ape']:.2f} ± {report['std']['ape']:.2f})",
         )
-        return Run(name, work, model, features, run_code_size, report, False)
+        return EvaluatedRun(name, work, model, features, run_code_size, report, False)
 
     def header(self) -> str:
         """A line saying what the numbers come from (mode, data, seeds, overrides)."""
@@ -525,7 +527,7 @@ def pyplot():
     return plt
 
 
-def write_runs_index(exp: Experiment, name: str, runs: Sequence[Run]) -> None:
+def write_runs_index(exp: Experiment, name: str, runs: Sequence[EvaluatedRun]) -> None:
     """``OUT/<name>_runs.json``: which work directory produced which row."""
     write_json(
         exp.results / f"{name}_runs.json",

@@ -54,7 +54,7 @@ def build_parser():
     return p
 
 
-def _row(run: common.Run, label: str) -> dict:
+def _row(run: common.EvaluatedRun, label: str) -> dict:
     rep = run.report
     row = {
         "row": label,
@@ -69,7 +69,7 @@ def _row(run: common.Run, label: str) -> dict:
     return row
 
 
-def rows(sweep: list[common.Run], baseline: common.Run | None) -> list[dict]:
+def rows(sweep: list[common.EvaluatedRun], baseline: common.EvaluatedRun | None) -> list[dict]:
     table = [_row(r, f"proposed, code {r.code_size}") for r in sweep]
     if baseline is not None:
         table.append(_row(baseline, f"baseline ({FEATURE_LABELS[baseline.features]})"))
@@ -183,8 +183,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     exp = common.Experiment("fig3", args, overrides)
     sizes = args.sizes or list(QUICK_SIZES if args.quick else FULL_SIZES)
     kind = args.features[0]
-    sweep = [exp.run("proposed", kind, code_size=d) for d in sizes]
-    baseline = exp.run("baseline", kind) if args.baseline else None
+    sweep = [exp.train_and_evaluate("proposed", kind, code_size=d) for d in sizes]
+    baseline = exp.train_and_evaluate("baseline", kind) if args.baseline else None
     table = rows(sweep, baseline)
     motion_dim = _motion_dim(sweep[0].workdir)
     text = markdown(table, exp.header(), motion_dim)

@@ -71,7 +71,7 @@ def build_parser():
     return p
 
 
-def label(run: common.Run) -> str:
+def label(run: common.EvaluatedRun) -> str:
     return (
         f"Baseline ({FEATURE_LABELS[run.features]})"
         if run.model == "baseline"
@@ -85,7 +85,7 @@ def relative(counts) -> np.ndarray:
     return 100.0 * counts / total if total > 0 else counts
 
 
-def curves(run: common.Run, quantity: str, fps: float) -> tuple[np.ndarray, dict, dict]:
+def curves(run: common.EvaluatedRun, quantity: str, fps: float) -> tuple[np.ndarray, dict, dict]:
     """(bin centres in cm/s or cm/s², ground-truth %, generated % averaged over seeds) per group."""
     hist = run.report["histograms"]
     order = 1 if quantity == "speed" else 2
@@ -96,7 +96,7 @@ def curves(run: common.Run, quantity: str, fps: float) -> tuple[np.ndarray, dict
     return centres, truth, generated
 
 
-def hellinger_rows(runs: list[common.Run]) -> list[dict]:
+def hellinger_rows(runs: list[common.EvaluatedRun]) -> list[dict]:
     out = []
     for r in runs:
         for q in QUANTITIES:
@@ -120,7 +120,7 @@ def hellinger_rows(runs: list[common.Run]) -> list[dict]:
     return out
 
 
-def markdown(runs: list[common.Run], table: list[dict], header: str) -> str:
+def markdown(runs: list[common.EvaluatedRun], table: list[dict], header: str) -> str:
     parts = [
         "# Fig. 4: motion statistics per speech feature vs ground truth",
         "",
@@ -156,7 +156,7 @@ def markdown(runs: list[common.Run], table: list[dict], header: str) -> str:
     return "\n".join(parts)
 
 
-def plot(path: Path, runs: list[common.Run], quantity: str, fps: float) -> None:
+def plot(path: Path, runs: list[common.EvaluatedRun], quantity: str, fps: float) -> None:
     plt = common.pyplot()
     fig, axes = plt.subplots(1, len(GROUPS), figsize=(5.0 * len(GROUPS), 3.9))
     unit = "cm/s" if quantity == "speed" else "cm/s²"
@@ -193,9 +193,9 @@ def plot(path: Path, runs: list[common.Run], quantity: str, fps: float) -> None:
 def main(argv: Sequence[str] | None = None) -> list[dict]:
     args, overrides = common.parse_args(build_parser(), argv)
     exp = common.Experiment("fig4", args, overrides)
-    runs = [exp.run("proposed", kind) for kind in args.features]
+    runs = [exp.train_and_evaluate("proposed", kind) for kind in args.features]
     if args.baseline:
-        runs.append(exp.run("baseline", "mfcc"))
+        runs.append(exp.train_and_evaluate("baseline", "mfcc"))
     fps = float(audio.FPS)
     table = hellinger_rows(runs)
     text = markdown(runs, table, exp.header())

@@ -329,7 +329,7 @@ class Curve:
         self.batch = int(base.speech.batch_size)
         self.steps = int(args.steps or (8 if self.quick else config_lib.PAPER_CPU_STEPS))
         self.rows: list[dict] = []
-        self.runs: list[common.Run] = []
+        self.runs: list[common.EvaluatedRun] = []
 
     def corpus(self) -> Path:
         if self.args.data is not None:
@@ -343,7 +343,7 @@ class Curve:
             synthetic.write_corpus(corpus, seed=0, **kw)
         return corpus
 
-    def run(
+    def add_point(
         self,
         group: str,
         label: str,
@@ -372,7 +372,7 @@ class Curve:
         }
         ns = argparse.Namespace(**{**vars(self.args), "data": str(root)})
         exp = common.Experiment("curve", ns, overrides, variant=variant)
-        r = exp.run(model, "mfcc", code_size)
+        r = exp.train_and_evaluate(model, "mfcc", code_size)
         diag = diagnose(r.workdir)
         ref = dev_reference(r.workdir)
         meta = json.loads((r.workdir / "dataset.json").read_text())
@@ -597,14 +597,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     small = min(sizes)
     one = {"seeds": str(args.diagnosis_seeds)}
     pair = lambda m, group="learning curve": [
-        curve.run(group, f"{model}, {m:g} min", model, root, splits[m])
+        curve.add_point(group, f"{model}, {m:g} min", model, root, splits[m])
         for model in ("proposed", "baseline")
     ]
     if "curve" in parts:
         for m in sorted(sizes)[:1]:
             pair(m)
     if "normalized" in parts:
-        curve.run(
+        curve.add_point(
             "baseline target",
             f"baseline, normalized target, {small:g} min",
             "baseline",
@@ -614,7 +614,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         )
     if "steps" in parts:
         for model in ("proposed", "baseline"):
-            curve.run(
+            curve.add_point(
                 "optimiser steps",
                 f"{model}, {small:g} min, {args.steps_factor} × steps",
                 model,
@@ -626,7 +626,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     if "real" in parts and args.real:
         real = real_root(Path(args.real).absolute(), curve.out)
         for model in ("proposed", "baseline"):
-            curve.run(
+            curve.add_point(
                 "real recording",
                 f"{model}, {Path(args.real).stem}",
                 model,
@@ -641,7 +641,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         for m in sorted(sizes)[2:]:
             pair(m)
     if "iva19" in parts and not args.quick:
-        curve.run(
+        curve.add_point(
             "iva19_code",
             f"proposed, iva19_code, {small:g} min",
             "proposed",
@@ -653,7 +653,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         )
     if "codes" in parts:
         for code in common.int_list(args.codes, "--codes"):
-            curve.run(
+            curve.add_point(
                 "code size",
                 f"proposed, code {code}, {small:g} min",
                 "proposed",

@@ -58,7 +58,7 @@ def read_losses(workdir: Path) -> dict[str, dict[str, np.ndarray]]:
     return out
 
 
-def per_seed_table(run: common.Run, losses: dict) -> tuple[list[str], list[dict]]:
+def per_seed_table(run: common.EvaluatedRun, losses: dict) -> tuple[list[str], list[dict]]:
     """Columns and one row per seed: evaluation metrics, FGD / beat alignment, best validation
     loss."""
     rep = run.report
@@ -105,7 +105,7 @@ def spread(columns: list[str], rows: list[dict]) -> list[dict]:
 
 
 def markdown(
-    run: common.Run, columns: list[str], rows: list[dict], stats: list[dict], header: str
+    run: common.EvaluatedRun, columns: list[str], rows: list[dict], stats: list[dict], header: str
 ) -> str:
     what = f"{run.model} ({FEATURE_LABELS[run.features]}" + (
         f", code {run.code_size})" if run.code_size else ")"
@@ -155,7 +155,7 @@ def markdown(
     )
 
 
-def plot(path: Path, run: common.Run, losses: dict, rows: list[dict]) -> None:
+def plot(path: Path, run: common.EvaluatedRun, losses: dict, rows: list[dict]) -> None:
     plt = common.pyplot()
     n = len(losses) + 1
     fig, axes = plt.subplots(1, n, figsize=(4.8 * n, 3.8))
@@ -195,7 +195,7 @@ def plot(path: Path, run: common.Run, losses: dict, rows: list[dict]) -> None:
 def main(argv: Sequence[str] | None = None) -> dict:
     args, overrides = common.parse_args(build_parser(), argv)
     exp = common.Experiment("seed_variance", args, overrides)
-    run = exp.run(
+    run = exp.train_and_evaluate(
         args.model, args.features, code_size=args.code_size if args.model == "proposed" else None
     )
     losses = read_losses(run.workdir)

@@ -46,13 +46,13 @@ def build_parser():
     return p
 
 
-def row_label(run: common.Run) -> str:
+def row_label(run: common.EvaluatedRun) -> str:
     """A run's row name: its feature kind (proposed) or "Baseline (kind)"."""
     kind = FEATURE_LABELS[run.features]
     return f"Baseline ({kind})" if run.model == "baseline" else kind
 
 
-def rows(runs: list[common.Run]) -> list[dict]:
+def rows(runs: list[common.EvaluatedRun]) -> list[dict]:
     """Table rows: each run, then the static mean pose and the ground truth (from the first run)."""
     out = []
     for r in runs:
@@ -101,7 +101,7 @@ def rows(runs: list[common.Run]) -> list[dict]:
     return out
 
 
-def follows_section(runs: list[common.Run]) -> str:
+def follows_section(runs: list[common.EvaluatedRun]) -> str:
     """The follows-the-speech table of the runs that have the report (``gesture-jax evaluate``'s:
     own vs another test file's speech), under a heading; "" when none has it."""
     from gesture_jax import evaluate
@@ -259,7 +259,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     plan += [("baseline", "mfcc")] if args.baseline else []
     runs = []
     for model, kind in plan:  # the tables are rewritten after every run: partial results on disk
-        runs.append(exp.run(model, kind))
+        runs.append(exp.train_and_evaluate(model, kind))
         table = rows(runs)
         text = markdown(table, f"`{command}`\n\n{exp.header()}", follows_section(runs))
         write_text(exp.results / "table1.md", text)

@@ -172,7 +172,7 @@ def test_fig4_curves_are_percentages_in_cm_per_s(table1_out, scripts):
     out, _, _ = table1_out
     fig4, common = scripts["fig4_histograms"], scripts["common"]
     work = next(out.glob("proposed-mfcc-d8-*"))
-    run = common.Run(
+    run = common.EvaluatedRun(
         "x",
         work,
         "proposed",
@@ -384,8 +384,8 @@ def test_table1_markdown_with_fgd_and_paper_reference(scripts):
         return rep
 
     runs = [
-        common.Run("a", Path("a"), "proposed", "spectro", 8, report(7.5, fgd=3.25), True),
-        common.Run("b", Path("b"), "baseline", "mfcc", None, report(8.5), True),
+        common.EvaluatedRun("a", Path("a"), "proposed", "spectro", 8, report(7.5, fgd=3.25), True),
+        common.EvaluatedRun("b", Path("b"), "baseline", "mfcc", None, report(8.5), True),
     ]
     rows = table1.rows(runs)
     md = table1.markdown(rows, "header")
