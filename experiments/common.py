@@ -35,12 +35,12 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
-from gesture_jax import cli
+from gesture_jax import cli, evaluate_tables
 from gesture_jax import config as config_lib
 from gesture_jax.errors import ConfigError
 from gesture_jax.fileio import atomic_path, write_json, write_text
 
-METRICS = ("ape", "mae", "acceleration", "jerk")
+METRICS = evaluate_tables.KEYS  # the paper's Table 1 measures
 METRIC_LABELS = {
     "ape": "APE (cm)",
     "mae": "MAE (cm)",
