@@ -451,21 +451,15 @@ def features(
     return np.concatenate([b[:t] for b in blocks], axis=1)
 
 
-def silence(
-    kind: str,
-    sr: int,
-    faithful_mfcc: bool = True,
-    mfcc_coefficients: int = MFCC_COEFFICIENTS,
-    level_relative: bool = False,
-) -> np.ndarray:
+def silence(kind: str, sr: int, *options, **named_options) -> np.ndarray:
     """(feature_dim(kind, mfcc_coefficients),) float32 feature vector of digital silence (pads
-    context windows).
+    context windows); ``options``: those of :func:`features` after ``kind`` (``faithful_mfcc``,
+    ``mfcc_coefficients``, ``level_relative``).
 
     Computed from one second of zeros: MFCC [ln(eps), 0, ...] (level-relative: [-LEVEL_FLOOR,
     0, ...]), spectrogram ln(1e-10), prosody 0.
     """
-    zeros = np.zeros(int(sr), np.float32)
-    return features(zeros, sr, kind, faithful_mfcc, mfcc_coefficients, level_relative)[0]
+    return features(np.zeros(int(sr), np.float32), sr, kind, *options, **named_options)[0]
 
 
 def add_white_noise(

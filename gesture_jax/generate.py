@@ -166,29 +166,17 @@ class Predictor:
         padded = data_lib.pad_sequence(
             speech, silence, self.context, tail=bucket - n, future=self.future
         )
+        variables = (self.dae if decode else None, self.speech_vars, self.dae_vars)
+        width = data_lib.window_width(self.context, self.future)
+        batch = min(self.batch_size, bucket)
         if self.sampled:
+            keys = sample_keys(self.sample_seed, samples or 1)
             out = _sample_padded(
-                self.flow,
-                self.dae if decode else None,
-                self.speech_vars,
-                self.dae_vars,
-                jnp.asarray(padded),
-                sample_keys(self.sample_seed, samples or 1),
-                data_lib.window_width(self.context, self.future),
-                min(self.batch_size, bucket),
-                self.steps,
+                self.flow, *variables, jnp.asarray(padded), keys, width, batch, self.steps
             )
             out = np.asarray(out)[:, :, :n]
             return out if samples is not None else out[:, 0]
-        out = _predict_padded(
-            self.speech,
-            self.dae if decode else None,
-            self.speech_vars,
-            self.dae_vars,
-            jnp.asarray(padded),
-            data_lib.window_width(self.context, self.future),
-            min(self.batch_size, bucket),
-        )
+        out = _predict_padded(self.speech, *variables, jnp.asarray(padded), width, batch)
         return np.asarray(out)[:, :n]
 
     def motion_features(
