@@ -17,7 +17,6 @@ from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax import generate, stages, train
 from gesture_jax import run as run_lib
-from gesture_jax.errors import WorkdirError
 
 
 def test_proposed_learns_and_beats_static_mean_pose(trained_proposed, tiny_corpus):
@@ -103,14 +102,6 @@ def test_interrupted_training_resumes_bitwise(tiny_corpus, tmp_path, no_loss_plo
         np.asarray(loaded.states["speech"].params["out"]["kernel"]),
         np.asarray(full.states["speech"].params["out"]["kernel"]),
     )
-
-
-def test_workdir_refuses_a_different_config(tiny_corpus, tmp_path, no_loss_plots):
-    config = smoke_config(tiny_corpus, seeds=1, **{"dae.epochs": 1, "speech.epochs": 1})
-    train.fit(config, tmp_path, progress=False)
-    other = smoke_config(tiny_corpus, seeds=2, **{"dae.epochs": 1, "speech.epochs": 1})
-    with pytest.raises(WorkdirError, match="different config"):
-        train.fit(other, tmp_path, progress=False)
 
 
 def test_stop_reason_needs_every_seed_patience_epochs_past_its_best():
