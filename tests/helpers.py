@@ -4,12 +4,15 @@ in conftest.py; inputs damaged in named ways in faults.py; the headless browser 
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import importlib.util
 import json
 import os
 import shutil
 import socket
 import sys
+import threading
 from pathlib import Path
 
 import jax
@@ -194,3 +197,31 @@ def assert_within(got: np.ndarray, expected: np.ndarray, bound: np.ndarray) -> N
     excess = np.abs(np.asarray(got, np.float64) - expected) - bound
     worst = np.unravel_index(np.argmax(excess), excess.shape)
     assert excess[worst] <= 0, f"|difference| exceeds its bound by {excess[worst]:.3g} at {worst}"
+
+
+@contextlib.contextmanager
+def running(server):
+    """A ``serve.GestureServer`` listening on a free loopback port in a thread; yields its
+    ws:// URL."""
+    started, holder = threading.Event(), {}
+
+    def main():
+        loop = asyncio.new_event_loop()
+        holder["loop"] = loop
+
+        async def go():
+            holder["ws"] = await server.serve("127.0.0.1", 0)
+            started.set()
+            await holder["ws"].wait_closed()
+
+        loop.run_until_complete(go())
+        loop.close()
+
+    thread = threading.Thread(target=main, daemon=True)
+    thread.start()
+    assert started.wait(120)
+    try:
+        yield f"ws://127.0.0.1:{server.port}"
+    finally:
+        holder["loop"].call_soon_threadsafe(holder["ws"].close)
+        thread.join(30)

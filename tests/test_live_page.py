@@ -16,9 +16,9 @@ import matplotlib.image
 import numpy as np
 import soundfile
 from browser import PIXELS, DevTools, needs_chromium
-from test_serve import running
+from helpers import assert_within, running
 
-from gesture_jax import audio, generate, serve, synthetic
+from gesture_jax import audio, generate, serve, streaming, synthetic
 
 SR = 16000
 
@@ -75,9 +75,10 @@ def test_page_streams_a_wav_and_draws_offline_frames(trained_proposed, tmp_path,
     origin = f"http://127.0.0.1:{other.server_port}"
     assert any(origin in r.getMessage() and "refused" in r.getMessage() for r in caplog.records)
     read, sr = audio.read_audio(wav)
-    expected = generate.Generator(trained_proposed[1], 0)(read, sr)
+    gen = generate.Generator(trained_proposed[1], 0)
+    expected = gen(read, sr)
     got = np.asarray(frames, np.float32).reshape(expected.shape)
-    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-4)
+    assert_within(got, expected, streaming.offline_difference_bound(gen, read, sr))
     assert dark > 200  # the bones were drawn on the canvas
     picture = matplotlib.image.imread(io.BytesIO(base64.b64decode(shot)), format="png")
     assert picture[..., :3].std() > 0.01  # the screenshot is not blank

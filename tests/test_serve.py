@@ -16,14 +16,13 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import urllib.error
 import urllib.request
 
 import numpy as np
 import pytest
 import soundfile
-from helpers import assert_within
+from helpers import assert_within, running
 from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
@@ -55,33 +54,6 @@ TOKEN = "s3cret-token-0123456789"
 def speech() -> np.ndarray:
     signal, _ = synthetic.utterance(np.random.default_rng(7), 4.0, sr=SR)
     return signal.astype(np.float32)
-
-
-@contextlib.contextmanager
-def running(server: serve.GestureServer):
-    """``server`` listening on a free loopback port in a thread; yields its ws:// URL."""
-    started, holder = threading.Event(), {}
-
-    def main():
-        loop = asyncio.new_event_loop()
-        holder["loop"] = loop
-
-        async def go():
-            holder["ws"] = await server.serve("127.0.0.1", 0)
-            started.set()
-            await holder["ws"].wait_closed()
-
-        loop.run_until_complete(go())
-        loop.close()
-
-    thread = threading.Thread(target=main, daemon=True)
-    thread.start()
-    assert started.wait(120)
-    try:
-        yield f"ws://127.0.0.1:{server.port}"
-    finally:
-        holder["loop"].call_soon_threadsafe(holder["ws"].close)
-        thread.join(30)
 
 
 @pytest.fixture(scope="module")
