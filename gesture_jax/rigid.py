@@ -253,18 +253,9 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
     continuous function of ``target`` (an input changed by rounding changes it by a bounded
     amount, see :mod:`gesture_jax.rigid_bound`).
     """
-    tables = _tables(structure)
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, root.dtype)
     count = weights.sum(1)
-
-    def step(pos, glob, tgt, s_vee, n, mu):
-        # halved gradient and Hessian of λ Σ_s ‖L exp([v]×) − L_s‖² at v = 0, with ω = G v
-        sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
-        sm_h = 2.0 * lam * n
-        h, g = _normal_equations(tables, structure, pos, pos - tgt, sm_h, sm_g)
-        damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
-        return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
 
     def body(k, state):
         local, root = state
@@ -277,7 +268,9 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
             :, 1, None, None
         ] * _vee_skew(lt @ nxt[:, free])
         delta = jax.lax.map(
-            lambda a: step(*a), (pos, glob, target, s_vee, count, mu), batch_size=_FRAMES_PER_SOLVE
+            lambda a: _step(structure, *a),
+            (pos, glob, target, s_vee, count, mu, jnp.broadcast_to(lam, (len(count), len(free)))),
+            batch_size=_FRAMES_PER_SOLVE,
         )
         omega = delta[:, :-3].reshape(-1, len(free), 3)
         size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
@@ -286,6 +279,69 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
         return local.at[:, free].set(local[:, free] @ _exp(v)), root + delta[:, -3:] * axes
 
     return jax.lax.fori_loop(0, iterations, body, (local, root))
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _step(structure, pos, glob, tgt, s_vee, n, mu, lam):
+    """One frame's damped Gauss–Newton step (P,) from its nodes' positions ``pos`` (N, 3),
+    global rotations ``glob``, targets ``tgt``, smoothness pull ``s_vee`` (A, 3), neighbour
+    count ``n``, damping ``mu`` and smoothness weights ``lam`` (A,)."""
+    sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[np.asarray(structure.free)], s_vee)
+    h, g = _normal_equations(_tables(structure), structure, pos, pos - tgt, 2.0 * lam * n, sm_g)
+    damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
+    return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
+
+
+@_step.defjvp
+def _step_jvp(structure, primals, tangents):
+    # With the damped system D x = g and step −x: dx = D⁻¹ (dg − dD · x), by the primal's D⁻¹
+    # (one product per tangent, batched over tangents as one matrix product) and the
+    # matrix-free product D x (O(N · A) per tangent, where forming dD would cost O(A²) and the
+    # factorisation's own rule O(A³)): rigid_bound differentiates the fit with many tangents
+    pos, glob, tgt, s_vee, n, mu, lam = primals
+    d_pos, d_glob, d_tgt, d_s_vee = tangents[:4]
+    free = np.asarray(structure.free)
+    sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
+    h, g = _normal_equations(_tables(structure), structure, pos, pos - tgt, 2.0 * lam * n, sm_g)
+    damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
+    factor = jax.scipy.linalg.cho_factor(damped)
+    x = jax.scipy.linalg.cho_solve(factor, g)
+    inverse = jax.scipy.linalg.cho_solve(factor, jnp.eye(len(g), dtype=g.dtype))
+    gradient = lambda p, t, gl, sv: _gradient(structure, p, t, gl, sv, lam)
+    dg = jax.jvp(gradient, (pos, tgt, glob, s_vee), (d_pos, d_tgt, d_glob, d_s_vee))[1]
+    d_dx = jax.jvp(lambda p: _damped_product(structure, p, x, 2.0 * lam * n, mu), (pos,), (d_pos,))
+    return -x, -inverse @ (dg - d_dx[1])
+
+
+def _gradient(structure, pos, tgt, glob, s_vee, lam):
+    """The right-hand side g of :func:`_normal_equations` (matrix-free): Jᵀ (pos − tgt) plus the
+    smoothness pull."""
+    member = _tables(structure)[0]
+    free = np.asarray(structure.free)
+    axes = jnp.asarray(structure.root_axes, pos.dtype)
+    residual, pos = pos - tgt, pos - pos[0]
+    sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
+    g_rot = member @ jnp.cross(pos, residual) - jnp.cross(pos[free], member @ residual) + sm_g
+    return jnp.concatenate([g_rot.reshape(-1), axes * residual.sum(0)])
+
+
+def _damped_product(structure, pos, x, smooth_h, mu):
+    """``(H + diag(mu · diag(H) + 1e-3)) x`` for the Gauss–Newton matrix H of
+    :func:`_normal_equations`, without forming H: the nodes' displacements u = J x, then Jᵀ u."""
+    member = _tables(structure)[0]
+    free = np.asarray(structure.free)
+    axes = jnp.asarray(structure.root_axes, pos.dtype)
+    pos = pos - pos[0]
+    pa, s0 = pos[free], jnp.asarray(member.sum(1), pos.dtype)
+    omega, shift = x[:-3].reshape(-1, 3), x[-3:] * axes
+    u = jnp.cross(member.T @ omega, pos) - member.T @ jnp.cross(omega, pa) + shift
+    h_rot = member @ jnp.cross(pos, u) - jnp.cross(pa, member @ u) + smooth_h[:, None] * omega
+    h_x = jnp.concatenate([h_rot.reshape(-1), axes * u.sum(0)])
+    # diagonal of H: Σ_{n below a} (|q|² − q_i²) with q = p_n − p_a, and the node count
+    sq = member @ pos**2 - 2.0 * pa * (member @ pos) + s0[:, None] * pa**2
+    diag_rot = sq.sum(1, keepdims=True) - sq + smooth_h[:, None]
+    diag = jnp.concatenate([diag_rot.reshape(-1), axes * pos.shape[0]])
+    return h_x + (mu * diag + 1e-3) * x
 
 
 def _damping(k):

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_stream, synthetic
 from gesture_jax.bvh import Clip, Joint
@@ -224,3 +225,148 @@ def test_fit_is_continuous_in_its_input(stretched_mixed):
     bound = rigid_bound.difference_bound(skeleton, gain, delta, scale)
     assert np.abs(_fk(skeleton, a) - _fk(skeleton, b)).max() <= bound
     assert bound < 0.05  # cm: the bound is tight enough to matter (a frame of motion is ~1 cm)
+
+
+def test_start_in_jax_equals_the_analytic_solve(utterance):
+    """rigid_bound._start (what the gain differentiates) is kinematics.solve_rotations: local
+    rotations as the fit starts from them, on every channel layout (a one-channel joint, a
+    6-channel joint below the root) and on the corpus skeleton; and one- and two-channel joints
+    keep what matrices_to_channels gives them."""
+    mixed = _mixed_skeleton()
+    cases = [
+        (mixed, _stretch(kinematics.positions(_random_motion(mixed, 12, 3)), mixed.parents, 1))
+    ]
+    cases.append((utterance, _stretch(kinematics.positions(utterance), utterance.parents, 2)))
+    for skeleton, target in cases:
+        with jax.enable_x64(True):
+            local, root = rigid_bound._start(skeleton, jnp.asarray(target))
+        init = kinematics.solve_rotations(skeleton, target)
+        for j, joint in enumerate(skeleton.joints):
+            cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
+            angles = init.values[:, skeleton.channel_starts[j] + np.array(cols, int)]
+            axes = "".join(joint.channels[k][0] for k in cols)
+            expected = kinematics.euler_matrices(axes, angles)
+            np.testing.assert_allclose(np.asarray(local[:, j]), expected, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(root), init.values[:, :3], rtol=0, atol=1e-9)
+    rotations = Rotation.random(20, random_state=1).as_matrix()
+    for axes in ("X", "Y", "Z", "XY", "YX", "XZ", "ZX", "YZ", "ZY"):
+        kept = kinematics.euler_matrices(axes, kinematics.matrices_to_channels(rotations, axes))
+        with jax.enable_x64(True):
+            got = np.asarray(rigid_bound._expressible(jnp.asarray(rotations), axes))
+        np.testing.assert_allclose(got, kept, rtol=0, atol=1e-12)
+
+
+def _fit64(skeleton, targets, origin):
+    """FK (K, T, N, 3) of the float64 fits (rigid_bound's exact-arithmetic stand-in) of K clips
+    (K, T, N, 3), solved together as independent windows."""
+    k, t = targets.shape[:2]
+    flat = targets.reshape(k * t, -1, 3)
+    weights = np.zeros((k * t, 2))
+    weights[1:, 0] = weights[:-1, 1] = 1.0
+    ends = np.arange(t, k * t, t)
+    weights[ends, 0] = weights[ends - 1, 1] = 0.0
+    structure = rigid._structure(skeleton)
+    with jax.enable_x64(True):
+        local, root = rigid_bound._start(skeleton, jnp.asarray(flat))
+        local, root = rigid._solve(
+            structure,
+            jnp.asarray(skeleton.offsets),
+            local,
+            root - origin,
+            jnp.asarray(flat - origin),
+            jnp.asarray(weights),
+            jnp.full((len(structure.free),), rigid.SMOOTHNESS, jnp.float64),
+            iterations=rigid.ITERATIONS,
+        )
+        fk = rigid_bound._forward(skeleton, local, root + origin)
+    return np.asarray(fk).reshape(targets.shape)
+
+
+@pytest.fixture(scope="module")
+def short_mixed():
+    """16 frames of non-rigid positions on the mixed skeleton (more than 2 · ITERATIONS + 1, so
+    the gain's tangents each perturb two frames at once), the fit's row sums, and the brute-force
+    Jacobians (outputs × inputs) by central differences of steps h and 2h of every input
+    coordinate on its own, with the unperturbed float64 fit's FK (one batch of float64 fits)."""
+    skeleton = _mixed_skeleton()
+    target = _stretch(
+        kinematics.positions(_random_motion(skeleton, 16, seed=4)), skeleton.parents, 5
+    )
+    target = target.astype(np.float32).astype(np.float64)
+    eye = np.eye(target.size).reshape(-1, *target.shape)
+    h = 1e-4
+    batch = [target + h * eye, target - h * eye, target + 2 * h * eye, target - 2 * h * eye]
+    moved = _fit64(skeleton, np.concatenate([*batch, target[None]]), target[0, 0])
+    base = moved[-1]
+    a, b, c, d = np.split(moved[:-1].reshape(4 * len(eye), -1), 4)
+    jac = {h: (a - b).T / (2 * h), 2 * h: (c - d).T / (4 * h)}
+    return skeleton, target, rigid_bound.row_sums(skeleton, target), jac, base
+
+
+def test_gain_is_the_norm_of_the_brute_force_jacobian(short_mixed):
+    """The row sums equal those of the Jacobian by central differences of every input coordinate
+    on its own (float64 fits), within the differences' own error: |D(h) − D(2h)| (three times
+    their h² term) plus float64 rounding (ε |FK| / h per entry). A bug in the colouring (frames
+    r, r + 13, … perturbed together) or in the analytic start's part would be O(1) off."""
+    skeleton, target, rows, jac, base = short_mixed
+    t, n = target.shape[:2]
+    (h, d_h), (_, d_2h) = sorted(jac.items())
+    rounding = np.finfo(np.float64).eps * np.abs(base).max() / h * d_h.shape[1]
+    tolerance = np.abs(d_h - d_2h).sum(1) + rounding
+    assert np.all(np.abs(rows.ravel() - np.abs(d_h).sum(1)) <= tolerance)
+    apart = np.abs(np.subtract.outer(np.arange(t), np.arange(t))) > rigid.ITERATIONS
+    coupling = np.abs(d_h).reshape(t, n * 3, t, n * 3).sum((1, 3))
+    assert np.all(coupling[apart] == 0.0)  # frames further apart than ITERATIONS: independent
+
+
+def test_gain_bounds_random_probes(short_mixed):
+    """Random ±d probes of the float32 fit (what the gain used to be sampled from) stay within
+    difference_bound of the gain: first order in d, with both fits' modelled rounding."""
+    skeleton, target, rows, _, _ = short_mixed
+    gain = float(rows.max())
+    scale = float(np.abs(target - target[0, 0]).max())
+    d = 1e-3
+    base = kinematics.positions(rigid.fit(skeleton, target))
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        probe = target + d * rng.choice([-1.0, 1.0], target.shape)
+        moved = kinematics.positions(rigid.fit(skeleton, probe))
+        assert np.abs(moved - base).max() <= rigid_bound.difference_bound(skeleton, gain, d, scale)
+
+
+def test_float32_fit_within_its_modelled_rounding(short_mixed):
+    """difference_bound's rounding model for one fit: the float32 fit is within G · ρ of the
+    float64 one (ρ: rigid_bound.rounding_shift)."""
+    skeleton, target, rows, _, exact = short_mixed
+    scale = float(np.abs(target - target[0, 0]).max())
+    fitted = kinematics.positions(rigid.fit(skeleton, target))
+    shift = rigid_bound.rounding_shift(skeleton, scale)
+    assert np.abs(fitted - exact).max() <= float(rows.max()) * shift
+
+
+def test_jacobian_through_onto_by_differences():
+    """With ``onto``, each frame's Jacobian of FK(onto(·)) is taken by central differences: for
+    the identity it equals the exact one within its estimated error plus float64 rounding
+    (ε |FK| / h per entry, for both steps)."""
+    skeleton = _mixed_skeleton()
+    clip = _random_motion(skeleton, 5, seed=2)
+    with jax.enable_x64(True):
+        local, root = rigid_bound._start(skeleton, jnp.asarray(kinematics.positions(clip)))
+    local, root = np.asarray(local), np.asarray(root)
+    h = rigid_bound.FD_STEP
+    exact, zero = rigid_bound._output_jacobian(skeleton, local, root, None, h)
+    by_differences, error = rigid_bound._output_jacobian(skeleton, local, root, lambda c: c, h)
+    assert not zero.any() and exact.shape == by_differences.shape
+    # the turns a joint's channels can express: all three, or (one channel) about its axis;
+    # the fit's tangents lie there, and the differences see only their expressible part
+    kept = [
+        3 * j + "XYZ".index(c[0])
+        for j, joint in enumerate(skeleton.joints)
+        for c in joint.channels
+        if c.endswith("rotation")
+    ]
+    kept += [3 * len(skeleton.joints) + a for a in range(3)]
+    rounding = 4 * np.finfo(np.float64).eps * np.abs(kinematics.positions(clip)).max() / h
+    difference = np.abs(by_differences - exact)[..., kept]
+    assert np.all(difference <= error[..., kept] + rounding)
+    assert np.abs(exact[..., kept]).max() > 10.0  # cm per radian: not a comparison of zeros
