@@ -35,6 +35,7 @@ from gesture_jax.rigid import (
     _solve,
     _structure,
     _vee_skew,
+    fit,
 )
 
 F32_UNIT_ROUNDOFF = 2.0**-24  # u: float32 rounds a real x to x (1 + e), |e| ≤ u
@@ -331,6 +332,31 @@ def sensitivity(
     three position channels (a shift of every input shifts the output by as much)."""
     return float(
         row_sums(skeleton, positions, onto, iterations=iterations, smoothness=smoothness).max()
+    )
+
+
+def probe_gain(
+    skeleton: Clip,
+    positions: np.ndarray,
+    onto: Callable[[Clip], Clip] | None = None,
+    *,
+    probes: int = 4,
+    step: float = 1e-3,
+    seed: int = 0,
+) -> float:
+    """A sample of the gain, not a bound: the largest ``max |ΔFK| / step`` of the float32 fit
+    over ``probes`` perturbations of every coordinate by ±``step`` (random signs, ``seed``).
+    Random signs average out: it underestimates :func:`sensitivity` (by 2× on the tests' clip).
+    For clips too large for :func:`sensitivity` (3 N (2 · iterations + 1) tangents through the
+    whole fit), where a measured, not derived, figure is acceptable."""
+    onto = onto or (lambda clip: clip)
+    p = np.asarray(positions, dtype=np.float64)
+    fk = lambda q: kinematics.positions(onto(fit(skeleton, q)))
+    base = fk(p)
+    rng = np.random.default_rng(seed)
+    return max(
+        float(np.abs(fk(p + step * rng.choice([-1.0, 1.0], p.shape)) - base).max()) / step
+        for _ in range(probes)
     )
 
 

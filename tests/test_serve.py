@@ -86,7 +86,7 @@ def fk_bound(skeleton, raw, input_difference: float, onto=None) -> float:
     """rigid_bound.difference_bound for a fit of inputs within ``input_difference`` cm of
     ``raw``."""
     scale = float(np.abs(raw - raw[0, 0]).max())
-    gain = rigid_bound.sensitivity(skeleton, raw, onto, probes=2)
+    gain = rigid_bound.probe_gain(skeleton, raw, onto, probes=2)
     return rigid_bound.difference_bound(skeleton, gain, input_difference, scale)
 
 
