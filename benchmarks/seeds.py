@@ -36,10 +36,10 @@ def seed_worker(spec: dict) -> dict:
         group = int(group) if group.isdigit() else group
         if kind == "memory":  # compile only: the runner's buffers at this size
             stage = stages.speech_stage(config, size["out_dim"], n, 1, per_seed_targets=True)
-            init, run = stages.make_runner(stage, seed_group=group)
+            init, train_epochs = stages.make_runner(stage, seed_group=group)
             states = jax.eval_shape(init, keys, data)
             mem = (
-                run.lower(states, data, jax.ShapeDtypeStruct((), "int32"))
+                train_epochs.lower(states, data, jax.ShapeDtypeStruct((), "int32"))
                 .compile()
                 .memory_analysis()
             )

@@ -144,12 +144,12 @@ class JaxSpeechTrainer:
         if key not in self._runners:
             stage = stages.speech_stage(config, size["out_dim"], self.n, 1, per_seed_targets=True)
             self._runners[key] = stages.make_runner(stage, seed_group=seed_group)
-        self.init, self.run = self._runners[key]
+        self.init, self.train_epochs = self._runners[key]
         self.keys = stages.seed_keys(config) if keys is None else keys
         self.states = self.init(self.keys, self.data)
         t0 = time.perf_counter()
         self.states = jax.block_until_ready(
-            self.run(self.states, self.data, jnp.asarray(0, jnp.int32))
+            self.train_epochs(self.states, self.data, jnp.asarray(0, jnp.int32))
         )
         self.compile_s = time.perf_counter() - t0  # zero epochs: compile (and a no-op run)
 
@@ -157,7 +157,7 @@ class JaxSpeechTrainer:
         """Run ``epochs`` epochs; returns their wall time in seconds."""
         t0 = time.perf_counter()
         self.states = jax.block_until_ready(
-            self.run(self.states, self.data, jnp.asarray(epochs, jnp.int32))
+            self.train_epochs(self.states, self.data, jnp.asarray(epochs, jnp.int32))
         )
         return time.perf_counter() - t0
 
