@@ -4,6 +4,7 @@ generator and the CLI."""
 
 from __future__ import annotations
 
+import shutil
 import types
 
 import jax
@@ -37,7 +38,9 @@ def tiny_sampled_config(root, **overrides):
 @pytest.fixture(scope="module")
 def sampled_run(rel_corpus, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("sampled")
-    trained = train.fit(tiny_sampled_config(rel_corpus), workdir, progress=False)
+    with pytest.MonkeyPatch.context() as mp:  # no loss.png (conftest's no_loss_plots)
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        trained = train.fit(tiny_sampled_config(rel_corpus), workdir, progress=False)
     return workdir, trained
 
 
@@ -149,7 +152,9 @@ def test_training_learns_beyond_a_speech_blind_flow(sampled_run, rel_corpus):
 
 
 @pytest.mark.slow
-def test_checkpoints_restore_and_an_interrupted_run_resumes_bitwise(sampled_run, tmp_path):
+def test_checkpoints_restore_and_an_interrupted_run_resumes_bitwise(
+    sampled_run, tmp_path, no_loss_plots
+):
     workdir, trained = sampled_run
     same = lambda a, b: jax.tree_util.tree_all(
         jax.tree_util.tree_map(lambda x, y: np.array_equal(np.asarray(x), np.asarray(y)), a, b)
@@ -157,10 +162,17 @@ def test_checkpoints_restore_and_an_interrupted_run_resumes_bitwise(sampled_run,
     restored = run.load_trained(workdir)
     assert same(restored.states["flow"], trained.states["flow"])
     config = trained.config
-    train.fit(config, tmp_path, progress=False, stop_after_epochs={"flow": 5})
+    # the run as if killed after the flow stage's first checkpoint (epoch 4 of 12): its finished
+    # DAE stage is not trained again; stopped once more after epoch 5, inside a checkpoint chunk
+    work = shutil.copytree(workdir, tmp_path / "W")
+    first = config.checkpoint_every
+    for later in (work / "checkpoints" / "flow").iterdir():
+        if int(later.name) > first:
+            shutil.rmtree(later)
+    train.fit(config, work, progress=False, stop_after_epochs={"flow": first + 1})
     with pytest.raises(Exception, match="no finished flow stage"):
-        run.load_trained(tmp_path)
-    resumed = train.fit(config, tmp_path, progress=False)
+        run.load_trained(work)
+    resumed = train.fit(config, work, progress=False)
     assert same(resumed.states["flow"], trained.states["flow"])
 
 
