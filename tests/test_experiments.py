@@ -55,9 +55,13 @@ def _checkpoint_mtimes(out: Path) -> dict[str, float]:
 
 @pytest.fixture(scope="module")
 def table1_out(tmp_path_factory, tiny_corpus, scripts):
+    from gesture_jax import train
+
     out = tmp_path_factory.mktemp("experiments")
     args = ["--data", str(tiny_corpus), "--out", str(out), "--features", "mfcc,pros", *TINY]
-    table = scripts["table1_features"].main(args)
+    with pytest.MonkeyPatch.context() as mp:  # no loss.png (conftest's no_loss_plots)
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        table = scripts["table1_features"].main(args)
     return out, args, table
 
 
@@ -210,7 +214,7 @@ def test_seed_variance_reuses_and_reports_spread(table1_out, scripts):
     assert (out / "seed_variance.png").stat().st_size > 5000
 
 
-def test_fig3_code_sizes_share_runs(table1_out, scripts):
+def test_fig3_code_sizes_share_runs(table1_out, scripts, no_loss_plots):
     out, args, _ = table1_out
     before = _checkpoint_mtimes(out)
     scripts["fig3_code_size"].main(["--data", args[1], "--out", str(out), "--sizes", "8,16", *TINY])
@@ -261,7 +265,7 @@ def test_run_names_are_stable_and_config_specific(tmp_path, tiny_corpus, scripts
 
 
 def test_converged_setting_trains_the_paper_size_model_and_tables_its_schedule(
-    tmp_path, tiny_corpus, scripts
+    tmp_path, tiny_corpus, scripts, no_loss_plots
 ):
     """``--setting converged_cpu`` at 2 epochs: the cap ends both runs; the table reports it.
 
