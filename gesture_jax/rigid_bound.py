@@ -13,6 +13,9 @@ analytic start (:func:`gesture_jax.kinematics.solve_rotations`, ported here to J
 (the start is per frame, each iteration couples neighbours), so one tangent perturbs coordinate
 j of every (2 · ``iterations`` + 1)-th frame at once and still gives each output frame the
 column of one input frame: 3 N (2 · iterations + 1) tangents give the whole banded Jacobian.
+Each costs about one fit of the clip (the step's derivative is matrix-free, its solve reuses
+the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, tens of CPU
+minutes for a 64-node skeleton on 80 frames (:func:`probe_gain` samples instead, no bound).
 """
 
 from __future__ import annotations
@@ -276,11 +279,12 @@ def row_sums(
     p = ``positions`` (T, N, 3): how far, to first order, each output node moves at most (cm)
     per cm that every input coordinate moves (see the module's description).
 
-    Without ``onto`` the derivatives are exact (forward-mode, float64). With ``onto`` (a map of
-    each frame of a fitted clip onto another skeleton, numpy) each frame's Jacobian of
-    ``FK(onto(·))`` with respect to the fit's rotations and root is taken by central
-    differences (``step``, float64), the fit's by forward mode, and the row sums are those of
-    their product plus ``|D(h) − D(2h)| · |∂fit/∂p|``, the differences' estimated error.
+    The fit's derivatives (with respect to every node's local rotation increment and the root)
+    are exact, forward mode in float64, and so is the output's without ``onto``. With ``onto``
+    (a map of each frame of a fitted clip onto another skeleton, numpy) each frame's Jacobian
+    of ``FK(onto(·))`` is taken by central differences (``step``, float64) and the row sums are
+    those of the product plus ``|D(h) − D(2h)| · |∂fit/∂p|``, the differences' estimated error
+    (Richardson: an estimate, not a bound, of their truncation and rounding).
     Neglected: terms of second order in the perturbation, and that the fit is only piecewise
     smooth (its trust region clamps a step whose turn exceeds ``rigid._MAX_TURN``; a
     perturbation that moves a step across that threshold meets the other piece's Jacobian).
