@@ -158,7 +158,7 @@ def test_a_model_that_ignores_speech_scores_the_same_on_swapped_speech():
     assert "plan_oracle" not in report  # no oracles given
 
 
-def test_the_follow_variant_follows_the_speech(tiny_corpus, tmp_path):
+def test_the_follow_variant_follows_the_speech(tiny_corpus, tmp_path, no_loss_plots):
     """The demo's ``follow`` baseline (one seed, the 30-file test corpus) moves its hands with
     its own speech, not with another file's: the beat band and the hand speed both correlate
     with the truth clearly better on the file's own speech."""

@@ -176,7 +176,7 @@ def test_runs_batch_is_runs_times_run_length(tiny_corpus):
     assert np.all(np.asarray(states.step) == tr.num_frames // 128)  # as many steps as windows
 
 
-def test_runs_training_learns_and_restores(tiny_corpus, tmp_path):
+def test_runs_training_learns_and_restores(tiny_corpus, tmp_path, no_loss_plots):
     config = smoke_config(
         tiny_corpus, "baseline", seeds=2, **{"speech.batching": "runs", "speech.run_length": 16}
     )
