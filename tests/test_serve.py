@@ -92,7 +92,9 @@ def fk_bound(skeleton, raw, input_difference: float, onto=None) -> float:
 
 @pytest.fixture(scope="module")
 def fk_atol(trained_proposed, offline) -> float:
-    return fk_bound(trained_proposed[1].skeleton, offline[0], float(offline[2].max()))
+    """The BVH stream fits the very positions it sends: against the offline fit of those, only
+    the two fits' own rounding differs (d = 0)."""
+    return fk_bound(trained_proposed[1].skeleton, offline[0], 0.0)
 
 
 def assert_same_motion(values, clip, atol) -> None:
@@ -105,8 +107,9 @@ def assert_same_motion(values, clip, atol) -> None:
 def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
     raw, clip, bound = offline
     assert_within(received.positions, raw, bound)
-    if received.values is not None:
-        assert_same_motion(received.values, clip, fk_atol)
+    if received.values is not None:  # the fit of the positions sent, streamed and offline
+        same_input = rigid.fit(clip, received.positions, clip.frame_time)
+        assert_same_motion(received.values, same_input, fk_atol)
 
 
 def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed, fk_atol):
@@ -138,15 +141,18 @@ def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_pa
     assert rc == 0
     by_suffix = {p.name.split(".", 1)[1]: p for p in expected}
     live = lambda suffix: tmp_path / f"live.{suffix}"
-    raw = np.load(by_suffix["raw.npy"])
+    raw, live_raw = np.load(by_suffix["raw.npy"]), np.load(live("raw.npy"))  # the --bvh run's
     pcm = audio.read_audio(wav)[0]  # both sides read the 16-bit file, not ``speech``
     bound = streaming.offline_difference_bound(generate.Generator(trained_proposed[1], 0), pcm, SR)
-    assert_within(np.load(live("raw.npy")), raw, bound)
-    fk_atol = fk_bound(trained_proposed[1].skeleton, raw, float(bound.max()))
+    assert_within(live_raw, raw, bound)
+    skeleton = trained_proposed[1].skeleton
     a, b = bvh.read(live("bvh")), bvh.read(by_suffix["bvh"])
     assert a.joint_names == b.joint_names and a.frame_time == pytest.approx(b.frame_time)
-    assert_same_motion(a.values, b, fk_atol)
-    np.testing.assert_allclose(np.load(live("npy")), np.load(by_suffix["npy"]), atol=fk_atol)
+    same_input = rigid.fit(skeleton, live_raw, b.frame_time)  # what the stream fitted
+    fk_atol = fk_bound(skeleton, live_raw, 0.0)
+    assert_same_motion(a.values, same_input, fk_atol)
+    fk = kinematics.positions(same_input)
+    np.testing.assert_allclose(np.load(live("npy")), fk, rtol=0, atol=fk_atol)
 
 
 def test_two_utterances_on_one_connection(url, speech, trained_proposed):
@@ -371,20 +377,26 @@ def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
     ``bvh_group`` 1 gives each BVH frame as soon as the fit's own look-ahead allows."""
     workdir, run = trained_proposed
     target = bvh.read(workdir / "skeleton.bvh")
-    expected = retarget.retarget(offline[1], target)
+    onto = lambda clip: retarget.retarget(clip, target)
     with running(serve.GestureServer(workdir, target=target)) as url:
         got = asyncio.run(
             client.stream(
-                url, speech, SR, outputs=("bvh",), skeleton="target", bvh_group=1, chunk_s=0.2
+                url,
+                speech,
+                SR,
+                outputs=("positions", "bvh"),
+                skeleton="target",
+                bvh_group=1,
+                chunk_s=0.2,
             )
         )
         with pytest.raises(client.ServerRefused, match="1003 bvh_group"):
             asyncio.run(client.stream(url, speech[:SR], SR, outputs=("bvh",), bvh_group=50))
-    assert got.positions is None and got.ready["bvh"]["names"] == target.joint_names
+    assert got.ready["bvh"]["names"] == target.joint_names
     assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
-    onto = lambda clip: retarget.retarget(clip, target)
-    fk_atol = fk_bound(run.skeleton, offline[0], float(offline[2].max()), onto)
-    assert_same_motion(got.values, expected, fk_atol)
+    assert_within(got.positions, offline[0], offline[2])
+    expected = onto(rigid.fit(run.skeleton, got.positions, 0.05))  # the positions it fitted
+    assert_same_motion(got.values, expected, fk_bound(run.skeleton, got.positions, 0.0, onto))
 
 
 def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_path):
