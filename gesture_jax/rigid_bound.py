@@ -323,20 +323,14 @@ def row_sums(
 
 
 def sensitivity(
-    skeleton: Clip,
-    positions: np.ndarray,
-    onto: Callable[[Clip], Clip] | None = None,
-    *,
-    iterations: int = ITERATIONS,
-    smoothness: float = SMOOTHNESS,
+    skeleton: Clip, positions: np.ndarray, onto: Callable[[Clip], Clip] | None = None, **options
 ) -> float:
     """The fit's gain G (cm per cm): the ∞-norm of the Jacobian of ``p ↦ FK(onto(fit(p)))`` at
-    ``positions``, the largest of :func:`row_sums`. An input change with ``max |δ| ≤ d`` moves
-    every output coordinate by at most ``G d`` to first order; G ≥ 1 where the root has all
-    three position channels (a shift of every input shifts the output by as much)."""
-    return float(
-        row_sums(skeleton, positions, onto, iterations=iterations, smoothness=smoothness).max()
-    )
+    ``positions``, the largest of :func:`row_sums` (``options``: its keywords). An input change
+    with ``max |δ| ≤ d`` moves every output coordinate by at most ``G d`` to first order; G ≥ 1
+    where the root has all three position channels (a shift of every input shifts the output by
+    as much)."""
+    return float(row_sums(skeleton, positions, onto, **options).max())
 
 
 def probe_gain(
