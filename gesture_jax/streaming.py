@@ -253,6 +253,11 @@ def _fill_to(x: np.ndarray, rows: int) -> np.ndarray:
     return data_lib.pad_rows(x, x[-1], 0, max(0, rows - len(x)))
 
 
+def _first_seed(tree):
+    """A seed-stacked variable tree's first seed (a Generator's predictor holds one seed)."""
+    return jax.tree_util.tree_map(lambda a: a[0], tree)
+
+
 @dataclasses.dataclass(frozen=True)
 class _SpeechWindow:
     """One context window (W, D) → its network output: the function whose rounding is bounded."""
@@ -290,31 +295,28 @@ def offline_difference_bound(
     pred = gen.predictor
     if pred.sampled:
         raise ValueError("offline_difference_bound: a sampled run (only deterministic ones)")
-    first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
     features, silence = gen.features(signal, sr)
+    count = len(features)
     width = data_lib.window_width(pred.context, pred.future)
-    padded = data_lib.pad_sequence(features, silence, pred.context, future=pred.future)
-    windows = np.lib.stride_tricks.sliding_window_view(padded, width, axis=0).swapaxes(1, 2)
-    count = len(windows)
     rows = -(-count // BOUND_BUCKET) * BOUND_BUCKET  # few compiled programs
-    windows = _fill_to(windows, rows)
-    window_bound = None
-    if input_bound is not None:
-        zero = np.zeros_like(silence)
-        bound_rows = data_lib.pad_sequence(input_bound, zero, pred.context, future=pred.future)
-        window_bound = np.lib.stride_tricks.sliding_window_view(bound_rows, width, axis=0)
-        window_bound = _fill_to(window_bound.swapaxes(1, 2), rows)
+    starts = jnp.minimum(jnp.arange(rows), count - 1)  # the last window repeated as padding
+
+    def windows(frames, fill):
+        padded = data_lib.pad_sequence(frames, fill, pred.context, future=pred.future)
+        return data_lib.gather_windows(jnp.asarray(padded), starts, width)
+
+    window_bound = None if input_bound is None else windows(input_bound, np.zeros_like(silence))
     out, bound = roundoff.rounding_bound(
         _SpeechWindow(pred.speech),
-        first(pred.speech_vars),
-        jnp.asarray(windows, jnp.float32),
+        _first_seed(pred.speech_vars),
+        windows(features, silence),
         input_bounds=[None, window_bound],
         in_axes=[None, 0],
     )
     if pred.dae is not None:
         out, bound = roundoff.rounding_bound(
             _Decode(pred.dae),
-            first(pred.dae_vars),
+            _first_seed(pred.dae_vars),
             out,
             input_bounds=[None, bound],
             in_axes=[None, 0],
@@ -351,7 +353,6 @@ class StreamingGenerator:
     ):
         gen = source if isinstance(source, Generator) else Generator(source, seed_index)
         pred = gen.predictor
-        first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
         self.generator = gen
         self.features = IncrementalFeatures(
             gen.kind,
@@ -364,8 +365,8 @@ class StreamingGenerator:
         self.context, self.future = pred.context, pred.future  # past / future frames per window
         self.window = data_lib.window_width(self.context, self.future)
         self._speech, self._dae, self._norm = pred.speech, pred.dae, gen.run.norm
-        self._speech_vars = first(pred.speech_vars)
-        self._dae_vars = first(pred.dae_vars) if pred.dae is not None else None
+        self._speech_vars = _first_seed(pred.speech_vars)
+        self._dae_vars = _first_seed(pred.dae_vars) if pred.dae is not None else None
         silence = gen.silence(self.features.sr)
         self._silence_proj = self._projections(silence[None])
         self.num_joints = gen.run.motion_dim // 6
