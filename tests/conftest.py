@@ -5,8 +5,8 @@ browser.py.
 README's test command runs the tests in one pytest-xdist worker per core (``-n auto --dist
 loadgroup``); the tests that start several training processes (``xdist_group("processes")``) run
 one at a time in one worker, so their time bounds meet at most one other test's load. The tests
-that use one of the trained systems below run in one worker too (pytest_collection_modifyitems),
-so it is trained once per session, not once per worker."""
+that use one of the expensive fixtures below (trained systems, exact gains) run in one worker too
+(pytest_collection_modifyitems), so each is built once per session, not once per worker."""
 
 from __future__ import annotations
 
@@ -51,17 +51,26 @@ def pytest_unconfigure(config):
         os.environ.pop(CACHE_VARIABLE, None)
 
 
-# Fixtures that train (tens of CPU seconds each): every test using one, directly or through another
-# fixture, joins the xdist group named after it, so one worker builds it. Without the group
-# ``--dist loadgroup`` hands such tests out one by one, and both workers build it.
-TRAINED = ("trained_proposed", "rel_trained", "sampled_run", "table1_out")
+# Fixtures that train or differentiate whole fits (tens of CPU seconds each): every test using
+# one, directly or through another fixture, joins the xdist group named after it, so one worker
+# builds it. Without the group ``--dist loadgroup`` hands such tests out one by one, and both
+# workers build it.
+EXPENSIVE = (
+    "trained_proposed",
+    "rel_trained",
+    "sampled_run",
+    "table1_out",
+    "short_mixed",  # tests/test_rigid.py: the gain and 2,305 float64 fits
+    "stretched_mixed",  # tests/test_rigid.py: the gain
+    "short_future",  # tests/test_future_context.py: a trained run
+)
 
 
 def pytest_collection_modifyitems(items):
-    """Group the tests of each trained fixture (a test in a group already keeps its group)."""
+    """Group the tests of each expensive fixture (a test in a group already keeps its group)."""
     for item in items:
         if item.get_closest_marker("xdist_group") is None:
-            shared = next((f for f in TRAINED if f in item.fixturenames), None)
+            shared = next((f for f in EXPENSIVE if f in item.fixturenames), None)
             if shared is not None:
                 item.add_marker(pytest.mark.xdist_group(shared))
 

@@ -1,6 +1,7 @@
 """Dependencies that will not rot (issue 20): only JAX's public API, importing changes no global
 JAX state, the fused threefry draws JAX's own bits, and batch environments are detected from
-their documented variables."""
+their documented variables. With :mod:`test_floor_subset` it is CI's quick subset, whose
+DeprecationWarnings are errors (``pytestmark``; imports in a ``-W error`` subprocess)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import pytest
 from gesture_jax import distributed, threefry
 
 REPO = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.filterwarnings("error::DeprecationWarning")
 
 
 def test_no_private_jax_modules_are_used():
@@ -56,11 +58,18 @@ print(json.dumps({"modules": names, "same_lowering": before["lowering"] == after
 """
 
 
-def test_importing_gesture_jax_changes_no_global_jax_state():
+def test_importing_gesture_jax_changes_no_global_jax_state(request):
     """Every module imported: a small jitted random program lowers to the same text and no
-    ``jax_*`` config value changes."""
+    ``jax_*`` config value changes. Importing raises no DeprecationWarning, as this module's
+    tests do not, unless pytest's warnings plugin is off (``-p no:warnings``: CI's floor
+    versions, whose old libraries call their newer dependencies' deprecated names)."""
+    strict = request.config.pluginmanager.has_plugin("warnings")
     proc = subprocess.run(
-        [sys.executable, "-c", _PURITY], capture_output=True, text=True, timeout=300, cwd=REPO
+        [sys.executable, *(["-W", "error::DeprecationWarning"] if strict else []), "-c", _PURITY],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout.splitlines()[-1])

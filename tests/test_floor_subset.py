@@ -2,7 +2,8 @@
 DeprecationWarnings as errors (issue 20): a tiny run trained, interrupted and resumed, then
 evaluated, generated from and streamed, through the library (the CLI would hide warnings).
 
-``pytest -k floor_subset`` selects it (with :mod:`test_dependencies`, CI's quick subset)."""
+``pytest -k floor_subset`` selects it (with :mod:`test_dependencies`, CI's quick subset). Its
+DeprecationWarnings are errors in every run (``pytestmark``)."""
 
 from __future__ import annotations
 
@@ -15,7 +16,10 @@ from helpers import assert_states_equal, tiny_config
 
 from gesture_jax import evaluate, generate, streaming, train
 
-pytestmark = pytest.mark.usefixtures("no_loss_plots")
+pytestmark = [
+    pytest.mark.usefixtures("no_loss_plots"),
+    pytest.mark.filterwarnings("error::DeprecationWarning"),
+]
 
 
 def test_floor_subset_train_resume_evaluate_generate_stream(rel_corpus, rel_trained, tmp_path):

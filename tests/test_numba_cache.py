@@ -58,19 +58,11 @@ def test_cache_dir_honours_numba_cache_dir_then_xdg(monkeypatch, tmp_path):
     assert numba_cache.cache_dir() == tmp_path / "xdg" / "gesture-jax" / "numba"
 
 
-def test_project_librosa_paths_write_no_cache_file_after_the_warm_up():
-    """Every kernel the project calls is compiled inside the lock: later calls write nothing."""
-    done = subprocess.run([sys.executable, "-c", PATHS], capture_output=True, text=True)
-    assert done.returncode == 0, done.stderr[-2000:]
-    report = json.loads(done.stdout.splitlines()[-1])
-    assert report["new_files"] == []
-    assert report["numba_cache_dir"] == report["cache"]
-
-
 @pytest.mark.slow
 def test_concurrent_first_calls_on_a_fresh_cache_leave_a_cache_that_loads(tmp_path):
     """Issue 30's failure: concurrent first compilations corrupted the cache for every later
-    process. Here three processes start at once on an empty cache, then one more loads it."""
+    process. Here three processes start at once on an empty cache, then one more loads it and
+    runs every librosa path of the project: compiled inside the lock, they write no cache file."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path), START_AT=str(time.time() + 2))
     first = [_first_use(env) for _ in range(3)]
     outcomes = [(p.wait(), p.stderr.read().decode()[-2000:]) for p in first]
@@ -78,5 +70,6 @@ def test_concurrent_first_calls_on_a_fresh_cache_leave_a_cache_that_loads(tmp_pa
     later = subprocess.run([sys.executable, "-c", PATHS], env=env, capture_output=True, text=True)
     assert [code for code, _ in outcomes] == [0, 0, 0], outcomes
     assert later.returncode == 0, later.stderr[-2000:]
-    assert json.loads(later.stdout.splitlines()[-1])["new_files"] == []
+    report = json.loads(later.stdout.splitlines()[-1])
+    assert report["new_files"] == [] and report["numba_cache_dir"] == report["cache"]
     assert any(tmp_path.rglob("*.nbi")), "the kernels were cached in NUMBA_CACHE_DIR"
