@@ -1,11 +1,19 @@
-"""README.md and docs/*.md: links resolve, the README stays short, and every figure quoted beside a
-link to a results file (experiments/results/...) appears in that file.
+"""README.md and docs/*.md: links resolve, the README stays short, and every figure they quote is
+in a file its text links: a results file (experiments/results/...) for what was measured, a source
+file for a parameter or an asserted bound.
 
-A figure is a decimal number (8.50, 0.79, -0.06) outside inline code, in a paragraph, list item or
-table row that links a results file: the unit that cites its source. Integers (seeds, steps,
-ports, line counts) and versions (0.10.2) are not figures. A .md/.csv/.txt file must hold the
-figure as written; a .json file must hold a number that rounds to it at its decimals (JSON keeps
-full precision). A link to a results folder cites every text file under it."""
+A figure is a decimal number (8.50, 0.79, -0.06) outside inline code. Integers (seeds, steps,
+ports, line counts) and versions (0.10.2, Python ≥ 3.11) are not figures. Each figure must be
+backed by a file linked from the unit it sits in (a paragraph, list item or table row); a table
+row also counts the links of its table's header rows and of the paragraph directly introducing
+the table (a table cites its source once, above its rows). A figure in a unit that links no
+backing file is reported too. Backing files:
+- results files under experiments/results/: a .md/.csv/.txt file must hold the figure as written;
+  a .json/.jsonl file must hold a number that rounds to it at its decimals (JSON keeps full
+  precision). A link to a results folder cites every text file under it.
+- source files of the repository (gesture_jax/config.py, tests/test_retarget.py, pyproject.toml):
+  any text file outside experiments/results/ but markdown (a page that copies a number is no home
+  for it), which must hold the figure as a number token (0.85 in ``ratio=0.85``)."""
 
 import json
 import math
@@ -17,7 +25,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS = ROOT / "experiments" / "results"
 README_MAX_LINES = 220
-TEXT_SUFFIXES = {".md", ".csv", ".txt", ".json"}
+TEXT_SUFFIXES = {".md", ".csv", ".txt", ".json", ".jsonl"}
 
 _LINK = re.compile(r"!?\[(?:[^\[\]]|\[[^\]]*\])*\]\(([^)\s]+)(?:\s+\"[^\"]*\")?\)")
 _CODE_SPAN = re.compile(r"`[^`]*`")
@@ -25,6 +33,8 @@ _CODE_SPAN = re.compile(r"`[^`]*`")
 # its spread when it has one (8.50 ± 0.45: the pair must be in the file as a pair)
 _NUMBER = r"(?<![\w.])-?\d+\.\d+(?![\w.]*\d)(?![eE][-+]?\d)"
 _FIGURE = re.compile(rf"{_NUMBER}(?: ± {_NUMBER})?")
+# "Python ≥ 3.11", "on Python 3.11": a version, not a figure
+_PYTHON_VERSION = re.compile(r"\bPython (?:[≥≤<>]=?|[=~!]=)?\s*\d+\.\d+")
 _JSON_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
@@ -33,16 +43,26 @@ def _docs() -> list[Path]:
 
 
 def _units(text: str) -> list[str]:
-    """Paragraphs, list items and table rows, fenced code blocks left out."""
+    """Paragraphs, list items and table rows (indented ones too), fenced code blocks left out."""
+    return [unit for unit in _blocks(text) if unit is not None]
+
+
+def _blocks(text: str) -> list[str | None]:
+    """The units of `text` in order, with None where a fenced code block sits."""
     units, current, fenced = [], [], False
     for line in text.splitlines():
         if line.lstrip().startswith("```"):
-            fenced = not fenced
+            if current:
+                units.append(" ".join(current))
+            current, fenced = [], not fenced
+            if fenced:
+                units.append(None)
             continue
         if fenced:
             continue
-        starts_unit = line.startswith("|") or re.match(r"\s*(?:[-*]|\d+\.)\s", line) is not None
-        if not line.strip() or starts_unit or (current and current[-1].startswith("|")):
+        row = line.lstrip().startswith("|")
+        starts_unit = row or re.match(r"\s*(?:[-*]|\d+\.)\s", line) is not None
+        if not line.strip() or starts_unit or (current and current[-1].lstrip().startswith("|")):
             if current:
                 units.append(" ".join(current))
             current = [line] if line.strip() else []
@@ -51,6 +71,28 @@ def _units(text: str) -> list[str]:
     if current:
         units.append(" ".join(current))
     return units
+
+
+def _citing(text: str) -> list[tuple[str, str]]:
+    """Each unit with the text whose links back its figures: the unit, and for a table row also
+    the table's header rows (up to its |---| row) and the paragraph directly above the table."""
+    out, context, in_header, previous = [], "", False, None
+    for unit in _blocks(text):
+        if unit is None:
+            previous = None
+            continue
+        if unit.lstrip().startswith("|"):
+            if previous is None or not previous.lstrip().startswith("|"):
+                intro = previous if previous and not previous.startswith("#") else ""
+                context, in_header = intro, True
+            if in_header:
+                context += " " + unit
+                in_header = re.fullmatch(r"\|[\s:|-]+\|", unit.strip()) is None
+            out.append((unit, f"{context} {unit}"))
+        else:
+            out.append((unit, unit))
+        previous = unit
+    return out
 
 
 def _targets(doc: Path, unit: str) -> dict[str, Path]:
@@ -64,6 +106,7 @@ def _targets(doc: Path, unit: str) -> dict[str, Path]:
 
 def _figures(unit: str) -> list[str]:
     prose = _CODE_SPAN.sub(" ", _LINK.sub(lambda m: " " + m.group(0).split("](")[0], unit))
+    prose = _PYTHON_VERSION.sub(" ", prose)
     return _FIGURE.findall(prose.replace("\u2212", "-"))
 
 
@@ -73,9 +116,21 @@ def _result_files(target: Path) -> list[Path]:
     return [target] if target.suffix in TEXT_SUFFIXES else []
 
 
+def _source_file(target: Path) -> bool:
+    """A text file of the repository outside the results and not a markdown page."""
+    inside = RESULTS.parent.parent in target.parents and RESULTS not in target.parents
+    if not (inside and target.is_file()) or target.suffix == ".md":
+        return False
+    try:
+        target.read_text(encoding="utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
 def _holds(path: Path, figure: str) -> bool:
     text = path.read_text(encoding="utf-8").replace("\u2212", "-")
-    if path.suffix != ".json":
+    if path.suffix not in {".json", ".jsonl"} or RESULTS not in path.parents:
         return re.search(rf"(?<![\w.]){re.escape(figure)}(?![\w]|\.\d)", text) is not None
     return all(_json_holds(text, part) for part in figure.split(" ± "))
 
@@ -93,18 +148,27 @@ def _json_holds(text: str, figure: str) -> bool:
 
 
 def unbacked_figures(doc: Path) -> list[str]:
-    """Each figure of `doc` quoted beside a results link that none of the linked files holds."""
+    """Each figure of `doc` that no file linked from its unit (or its table's header and
+    introducing paragraph) holds, including figures whose unit links no results or source file."""
     problems = []
-    for unit in _units(doc.read_text(encoding="utf-8")):
-        cited = [t for t in _targets(doc, unit).values() if RESULTS in t.parents or t == RESULTS]
-        files = [f for t in cited if t.exists() for f in _result_files(t)]
-        if not files:
+    for unit, citing in _citing(doc.read_text(encoding="utf-8")):
+        figures = _figures(unit)
+        if not figures:
             continue
-        for figure in _figures(unit):
+        targets = [t for t in _targets(doc, citing).values() if t.exists()]
+        files = [
+            f for t in targets if RESULTS in t.parents or t == RESULTS for f in _result_files(t)
+        ]
+        files += [t for t in targets if _source_file(t)]
+        names = ", ".join(sorted({_name(f) for f in files})) or "no results or source file"
+        for figure in figures:
             if not any(_holds(f, figure) for f in files):
-                names = ", ".join(str(f.relative_to(RESULTS.parent.parent)) for f in files)
                 problems.append(f"{doc.name}: {figure} is in none of {names}: {unit[:100]}")
     return problems
+
+
+def _name(path: Path) -> str:
+    return str(path.relative_to(RESULTS.parent.parent))
 
 
 def anchors(path: Path) -> set[str]:
@@ -148,7 +212,9 @@ def test_readme_is_short():
 
 def test_the_check_fails_on_an_altered_figure(tmp_path, monkeypatch):
     """The figure check itself: a figure in the cited file passes, the same one altered fails, a
-    JSON figure passes at its rounding and fails beyond it, and a version number is no figure."""
+    JSON figure passes at its rounding and fails beyond it, a version number is no figure, an
+    unlinked figure fails, a table row inherits its introducing paragraph's link, and a source
+    file backs a parameter it holds."""
     results = tmp_path / "experiments" / "results"
     results.mkdir(parents=True)
     (results / "t.md").write_text("| MFCC | 8.50 ± 0.45 | -0.06 |\n", encoding="utf-8")
@@ -165,7 +231,21 @@ def test_the_check_fails_on_an_altered_figure(tmp_path, monkeypatch):
     assert len(check(f"APE 8.51 ± 0.45 ({cite}).\n")) == 1
     assert len(check(f"APE 8.50 ± 0.06 ({cite}).\n")) == 1  # both figures are in the file
     assert len(check(f"| proposed | 8.50 | 9.99 `1.25` | {cite} |\n")) == 1
-    assert check(f"APE 8.51 `--x=8.51`, unlinked.\n\n{cite} 8.50\n") == []
+    assert check(f"APE `--x=8.51`, on Python ≥ 3.11.\n\n{cite} 8.50\n") == []
+    assert check(f"APE 8.50, unlinked.\n\n{cite} 8.50\n") == [
+        "README.md: 8.50 is in none of no results or source file: APE 8.50, unlinked."
+    ]
+    table = "| model | APE |\n|---|---|\n| proposed | 8.50 ± 0.45 |\n"
+    assert check(f"The runs ({cite}):\n\n{table}") == []  # rows inherit the intro's link
+    assert len(check(f"The runs ({cite}):\n\n{table}| other | 8.51 |\n")) == 1
+    assert len(check(f"The runs ({cite}):\n\n```\nx\n```\n\n{table}")) == 1  # not directly
+    assert len(check(f"The runs ({cite}).\n\nOther text.\n\n{table}")) == 1
+    (tmp_path / "config.py").write_text("RATIO = 0.85  # lower / upper\n", encoding="utf-8")
+    source = "[config.py](config.py)"
+    assert check(f"The lower bone is 0.85× the upper ({source}).\n") == []
+    assert len(check(f"The lower bone is 0.8× the upper ({source}).\n")) == 1
+    (tmp_path / "page.md").write_text("The lower bone is 0.85× the upper.\n", encoding="utf-8")
+    assert len(check("The lower bone is 0.85× the upper ([t](page.md)).\n")) == 1  # a page
     json_cite = "[t](experiments/results/t.json)"
     assert check(f"0.79 × ({json_cite})\n") == []
     assert len(check(f"0.80 × ({json_cite})\n")) == 1
