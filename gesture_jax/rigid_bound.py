@@ -21,6 +21,7 @@ minutes for a 64-node skeleton on 80 frames (:func:`probe_gain` samples instead,
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 
 import jax
 import jax.numpy as jnp
@@ -43,6 +44,18 @@ from gesture_jax.rigid import (
 
 F32_UNIT_ROUNDOFF = 2.0**-24  # u: float32 rounds a real x to x (1 + e), |e| ≤ u
 FD_STEP = 1e-5  # radians and cm: central differences of ``onto`` (float64), see row_sums
+
+
+try:  # JAX's float64 switch as a context manager
+    _ENABLE_X64 = jax.enable_x64
+except AttributeError:  # only under jax.experimental in the JAX 0.5 that pyproject.toml allows
+    from jax.experimental import enable_x64 as _ENABLE_X64
+
+
+def float64() -> AbstractContextManager:
+    """A context in which JAX computes in float64 (arrays made inside it default to it), on every
+    JAX version pyproject.toml allows: the fit's exact-arithmetic stand-in runs there."""
+    return _ENABLE_X64(True)
 
 
 def _swap(m: jax.Array) -> jax.Array:
@@ -211,7 +224,7 @@ def _output_jacobian(
     if onto is not None:
         return _onto_jacobian(skeleton, local, root, onto, h)
     t, n = local.shape[:2]
-    with jax.enable_x64(True):
+    with float64():
 
         def frame(eta, r, lt):  # I + [η]× is exp([η]×) to first order: all a Jacobian at 0 needs
             turned = lt @ (jnp.eye(3, dtype=lt.dtype) + _skew(eta.reshape(n, 3)))
@@ -294,7 +307,7 @@ def row_sums(
     structure = _structure(skeleton)
     span = min(t, 2 * int(iterations) + 1 if structure.free else 1)
     origin = _root_values(skeleton, kinematics.solve_rotations(skeleton, p[:1]).values)[0]
-    with jax.enable_x64(True):
+    with float64():
 
         def state(q):
             local, root = _fitted(skeleton, q, origin, iterations, smoothness)

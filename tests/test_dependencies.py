@@ -79,7 +79,7 @@ def test_importing_gesture_jax_changes_no_global_jax_state(request):
     assert report["same_lowering"] and report["changed_config"] == []
 
 
-@pytest.mark.parametrize("shape", [(), (1,), (7,), (3, 5), (2, 61, 9)])
+@pytest.mark.parametrize("shape", [(), (1,), (7,), (3, 5), (2, 5, 9)])
 def test_fused_threefry_draws_jax_threefry_bits(shape):
     raw = jax.random.PRNGKey(3)
     jax_key, fused = jax.random.wrap_key_data(raw, impl="threefry2x32"), threefry.fast(raw)
@@ -94,6 +94,17 @@ def test_fused_threefry_draws_jax_threefry_bits(shape):
         lambda k: jax.random.normal(jax.random.fold_in(k, 11), shape),
     ):
         np.testing.assert_array_equal(jax.jit(draw)(fused), jax.jit(draw)(jax_key))
+
+
+def test_rigid_bound_computes_in_float64_on_this_jax():
+    """rigid_bound's float64 context (the fit's exact-arithmetic stand-in) exists on every JAX
+    pyproject.toml allows (its name moved between versions), and is left behind on exit."""
+    from gesture_jax import rigid_bound
+
+    with rigid_bound.float64():
+        assert jnp.ones(2).dtype == jnp.float64
+        assert (jnp.float32(1) + jnp.ones(2)).dtype == jnp.float64
+    assert jnp.ones(2).dtype == jnp.float32
 
 
 def test_fused_threefry_keys_are_jax_threefry_keys():

@@ -238,7 +238,7 @@ def test_start_in_jax_equals_the_analytic_solve(utterance):
     ]
     cases.append((utterance, _stretch(kinematics.positions(utterance), utterance.parents, 2)))
     for skeleton, target in cases:
-        with jax.enable_x64(True):
+        with rigid_bound.float64():
             local, root = rigid_bound._start(skeleton, jnp.asarray(target))
         init = kinematics.solve_rotations(skeleton, target)
         for j, joint in enumerate(skeleton.joints):
@@ -251,7 +251,7 @@ def test_start_in_jax_equals_the_analytic_solve(utterance):
     rotations = Rotation.random(20, random_state=1).as_matrix()
     for axes in ("X", "Y", "Z", "XY", "YX", "XZ", "ZX", "YZ", "ZY"):
         kept = kinematics.euler_matrices(axes, kinematics.matrices_to_channels(rotations, axes))
-        with jax.enable_x64(True):
+        with rigid_bound.float64():
             got = np.asarray(rigid_bound._expressible(jnp.asarray(rotations), axes))
         np.testing.assert_allclose(got, kept, rtol=0, atol=1e-12)
 
@@ -266,7 +266,7 @@ def _fit64(skeleton, targets, origin):
     ends = np.arange(t, k * t, t)
     weights[ends, 0] = weights[ends - 1, 1] = 0.0
     structure = rigid._structure(skeleton)
-    with jax.enable_x64(True):
+    with rigid_bound.float64():
         local, root = rigid_bound._start(skeleton, jnp.asarray(flat))
         local, root = rigid._solve(
             structure,
@@ -350,7 +350,7 @@ def test_jacobian_through_onto_by_differences():
     (ε |FK| / h per entry, for both steps)."""
     skeleton = _mixed_skeleton()
     clip = _random_motion(skeleton, 5, seed=2)
-    with jax.enable_x64(True):
+    with rigid_bound.float64():
         local, root = rigid_bound._start(skeleton, jnp.asarray(kinematics.positions(clip)))
     local, root = np.asarray(local), np.asarray(root)
     h = rigid_bound.FD_STEP
