@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 import soundfile
-from helpers import assert_states_equal, tiny_config
+from helpers import assert_states_equal, assert_within, tiny_config
 
 from gesture_jax import evaluate, generate, streaming, train
 
@@ -46,4 +46,4 @@ def test_floor_subset_train_resume_evaluate_generate_stream(rel_corpus, rel_trai
     chunk = sr // 10
     parts = [stream.push(speech[i : i + chunk]) for i in range(0, len(speech), chunk)]
     streamed = np.concatenate([*parts, stream.flush()])
-    np.testing.assert_allclose(streamed, gen(speech, sr), rtol=5e-7, atol=1e-5)
+    assert_within(streamed, gen(speech, sr), streaming.offline_difference_bound(gen, speech, sr))

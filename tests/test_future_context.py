@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from helpers import tiny_config
+from helpers import assert_within, tiny_config
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
@@ -69,4 +69,4 @@ def test_streaming_waits_only_for_the_future_frames(short_future):
     early = stream.push(signal[FUTURE * 800 : 2 * SR])
     assert len(early) == 39 - FUTURE  # 39 final feature frames after 2 s
     got = np.concatenate([early, stream.push(signal[2 * SR :]), stream.flush()])
-    np.testing.assert_allclose(got, gen(signal, SR), rtol=5e-7, atol=1e-5)
+    assert_within(got, gen(signal, SR), streaming.offline_difference_bound(gen, signal, SR))
