@@ -228,12 +228,12 @@ def split_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
 
 
 def resolve(spec: str, overrides: dict[str, str]) -> ml_collections.ConfigDict:
-    """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides and lock it.
-
-    Values are checked by :func:`validate` where the config is used (``train.fit``).
-    """
+    """Load ``FILE.py:variant`` (or a built-in name), apply typed overrides, check the values
+    (:func:`validate`, again where the config is used: ``train.fit``) and lock it. Light: a bad
+    value is refused before anything imports JAX."""
     config = load_spec(spec)
     apply_overrides(config, overrides)
+    validate(config)
     config.lock()
     return config
 
