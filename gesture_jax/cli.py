@@ -57,6 +57,7 @@ def _cmd_train(args) -> None:
 def _cmd_evaluate(args) -> None:
     if args.compare and args.view is None:
         raise UsageError("evaluate", "--compare adds runs to the viewer page: it needs --view")
+    _require_trained(args.workdir)
     from gesture_jax import evaluate, evaluate_tables
 
     if args.view is not None:  # first: a wrong test file name fails before the long evaluation
@@ -77,7 +78,15 @@ def _cmd_evaluate(args) -> None:
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
 
 
+def _require_trained(workdir: Path) -> None:
+    """A work directory without a trained run is refused before the heavy imports (seconds)."""
+    from gesture_jax.workdir import Workdir
+
+    Workdir(workdir).load_config()
+
+
 def _cmd_generate(args) -> None:
+    _require_trained(args.workdir)
     from gesture_jax import generate
 
     paths = generate.generate_files(
@@ -118,6 +127,7 @@ def _cmd_serve(args) -> None:
 
     serve.check_host(args.host, args.token_file)  # before the slow loading of the run
     token = None if args.token_file is None else serve.read_token(args.token_file)
+    _require_trained(args.workdir)
     target = names = None
     if args.skeleton is not None:
         from gesture_jax import bvh, retarget_names
