@@ -198,8 +198,9 @@ def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return below[free].astype(np.float32), sub.astype(np.float32), strict.astype(np.float32)
 
 
-def _normal_equations(tables, structure, pos, residual, smooth_h, smooth_g):
-    """Gauss–Newton system (P, P), (P,) of one frame without damping, P = 3 · fitted joints + 3.
+def _normal_equations(tables, structure, pos, smooth_h):
+    """Gauss–Newton matrix (P, P) of one frame without damping, P = 3 · fitted joints + 3 (its
+    right-hand side: :func:`_gradient`).
 
     With q_n = p_n − p_b for the nodes n below joint b, the block of b's ancestor (or b itself) a
     is Σ_n ((q_n + α)·q_n) I − q_n (q_n + α)ᵀ, α = p_b − p_a: b's subtree moments Σ q_n and
@@ -233,9 +234,7 @@ def _normal_equations(tables, structure, pos, residual, smooth_h, smooth_g):
     upper = upper.reshape(3 * a, 3 * a)
     h_rot = upper + (upper * strict).T
     h_rt = (_skew(s1) * axes).reshape(3 * a, 3)
-    h = jnp.block([[h_rot, h_rt], [h_rt.T, jnp.diag(axes * pos.shape[0])]])
-    g_rot = member @ jnp.cross(pos, residual) - jnp.cross(pa, member @ residual) + smooth_g
-    return h, jnp.concatenate([g_rot.reshape(-1), axes * residual.sum(0)])
+    return jnp.block([[h_rot, h_rt], [h_rt.T, jnp.diag(axes * pos.shape[0])]])
 
 
 def _neighbours(local: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -286,9 +285,7 @@ def _step(structure, pos, glob, tgt, s_vee, n, mu, lam):
     """One frame's damped Gauss–Newton step (P,) from its nodes' positions ``pos`` (N, 3),
     global rotations ``glob``, targets ``tgt``, smoothness pull ``s_vee`` (A, 3), neighbour
     count ``n``, damping ``mu`` and smoothness weights ``lam`` (A,)."""
-    sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[np.asarray(structure.free)], s_vee)
-    h, g = _normal_equations(_tables(structure), structure, pos, pos - tgt, 2.0 * lam * n, sm_g)
-    damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
+    damped, g = _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam)
     return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
 
 
@@ -300,10 +297,7 @@ def _step_jvp(structure, primals, tangents):
     # factorisation's own rule O(A³)): rigid_bound differentiates the fit with many tangents
     pos, glob, tgt, s_vee, n, mu, lam = primals
     d_pos, d_glob, d_tgt, d_s_vee = tangents[:4]
-    free = np.asarray(structure.free)
-    sm_g = -2.0 * lam[:, None] * jnp.einsum("aij,aj->ai", glob[free], s_vee)
-    h, g = _normal_equations(_tables(structure), structure, pos, pos - tgt, 2.0 * lam * n, sm_g)
-    damped = h + jnp.diag(mu * jnp.diagonal(h) + 1e-3)
+    damped, g = _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam)
     factor = jax.scipy.linalg.cho_factor(damped)
     x = jax.scipy.linalg.cho_solve(factor, g)
     inverse = jax.scipy.linalg.cho_solve(factor, jnp.eye(len(g), dtype=g.dtype))
@@ -313,9 +307,18 @@ def _step_jvp(structure, primals, tangents):
     return -x, -inverse @ (dg - d_dx[1])
 
 
+def _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam):
+    """One frame's damped Gauss–Newton system: ``H + diag(mu · diag(H) + 1e-3)`` (P, P) and its
+    right-hand side g (P,) (:func:`_step`'s arguments)."""
+    h = _normal_equations(_tables(structure), structure, pos, 2.0 * lam * n)
+    g = _gradient(structure, pos, tgt, glob, s_vee, lam)
+    return h + jnp.diag(mu * jnp.diagonal(h) + 1e-3), g
+
+
 def _gradient(structure, pos, tgt, glob, s_vee, lam):
-    """The right-hand side g of :func:`_normal_equations` (matrix-free): Jᵀ (pos − tgt) plus the
-    smoothness pull."""
+    """The right-hand side g of the Gauss–Newton system (:func:`_normal_equations` its matrix):
+    Jᵀ (pos − tgt) plus the smoothness pull (the halved gradient of λ Σ_s ‖L exp([v]×) − L_s‖² at
+    v = 0, with ω = G v)."""
     member = _tables(structure)[0]
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, pos.dtype)
