@@ -159,6 +159,29 @@ def matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
     return np.unwrap(angles, period=360.0, axis=0)
 
 
+def alignment_children(template: Clip) -> list[tuple[list[int], int | None]]:
+    """Per joint, what :func:`solve_rotations` aligns it by: its children at a non-zero offset
+    (none: it keeps its parent's global rotation) and, unless they span a plane (two or more,
+    second singular value of their unit offsets above 0.05 × the first: the Kabsch rotation of
+    all of them, ``None``), the index among them of the longest, which it swings onto."""
+    offsets = template.offsets
+    children = [[] for _ in template.joints]
+    for j, joint in enumerate(template.joints):
+        if joint.parent >= 0:
+            children[joint.parent].append(j)
+    plan = []
+    for kids in children:
+        kids = [c for c in kids if np.linalg.norm(offsets[c]) > 1e-6]
+        if not kids:
+            plan.append((kids, None))
+            continue
+        rest = offsets[kids]
+        sv = np.linalg.svd(rest / np.linalg.norm(rest, axis=-1, keepdims=True), compute_uv=False)
+        spans = len(kids) >= 2 and sv[1] > 0.05 * sv[0]
+        plan.append((kids, None if spans else int(np.argmax(np.linalg.norm(rest, axis=-1)))))
+    return plan
+
+
 def solve_rotations(template: Clip, positions: np.ndarray, frame_time: float | None = None) -> Clip:
     """A clip on ``template``'s skeleton whose FK reproduces ``positions`` (T, J, 3) closely.
 
@@ -189,10 +212,7 @@ def solve_rotations(template: Clip, positions: np.ndarray, frame_time: float | N
     t = p.shape[0]
     starts = template.channel_starts
     offsets = template.offsets
-    children = [[] for _ in range(nj)]
-    for j, joint in enumerate(template.joints):
-        if joint.parent >= 0:
-            children[joint.parent].append(j)
+    plan = alignment_children(template)
     values = np.zeros((t, template.num_channels))
     glob = np.empty((t, nj, 3, 3))
     pos = np.empty((t, nj, 3))
@@ -210,18 +230,15 @@ def solve_rotations(template: Clip, positions: np.ndarray, frame_time: float | N
         if not rot_ch:
             glob[:, j] = pg
             continue
-        kids = [c for c in children[j] if np.linalg.norm(offsets[c]) > 1e-6]
+        kids, c = plan[j]
         if not kids:
             target_glob = pg
         else:
             rest = offsets[kids]
-            unit = rest / np.linalg.norm(rest, axis=-1, keepdims=True)
-            sv = np.linalg.svd(unit, compute_uv=False)
             target = p[:, kids] - pos[:, j][:, None, :]
-            if len(kids) >= 2 and sv[1] > 0.05 * sv[0]:
+            if c is None:
                 target_glob = kabsch(rest, target)
             else:
-                c = int(np.argmax(np.linalg.norm(rest, axis=-1)))
                 rest_dir = np.einsum("tij,j->ti", pg, rest[c])
                 target_glob = swing(rest_dir, target[:, c]) @ pg
         local = np.swapaxes(pg, -1, -2) @ target_glob

@@ -124,10 +124,7 @@ def _start(skeleton: Clip, p: jax.Array) -> tuple[jax.Array, jax.Array]:
     rotation channels) and the root's translation (T, 3)."""
     t, n = p.shape[0], len(skeleton.joints)
     offsets = skeleton.offsets
-    children = [[] for _ in range(n)]
-    for j, joint in enumerate(skeleton.joints):
-        if joint.parent >= 0:
-            children[joint.parent].append(j)
+    plan = kinematics.alignment_children(skeleton)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype), (t, 3, 3))
     glob, pos, local = [None] * n, [None] * n, [eye] * n
     for j, joint in enumerate(skeleton.joints):
@@ -143,16 +140,14 @@ def _start(skeleton: Clip, p: jax.Array) -> tuple[jax.Array, jax.Array]:
         if not axes:
             glob[j] = pg
             continue
-        kids = [c for c in children[j] if np.linalg.norm(offsets[c]) > 1e-6]
+        kids, c = plan[j]
         target_glob = pg
         if kids:
             rest = offsets[kids]
-            sv = np.linalg.svd(rest / np.linalg.norm(rest, axis=-1, keepdims=True), compute_uv=0)
             target = p[:, kids] - pos[j][:, None, :]
-            if len(kids) >= 2 and sv[1] > 0.05 * sv[0]:
+            if c is None:
                 target_glob = _polar(jnp.einsum("ci,tcj->tij", rest, target))
             else:
-                c = int(np.argmax(np.linalg.norm(rest, axis=-1)))
                 rest_dir = jnp.einsum("tij,j->ti", pg, rest[c])
                 target_glob = _swing(rest_dir, target[:, c]) @ pg
         local[j] = _swap(pg) @ target_glob
