@@ -447,11 +447,16 @@ def _refine(
     for k, c in enumerate(root_joint.channels):
         if c.endswith("position"):
             values[:, k] = new_root[:, "XYZ".index(c[0])]
-    for j in structure.free:
+    write_rotations(skeleton, values, new_local, structure.free)
+    return values
+
+
+def write_rotations(skeleton: Clip, values: np.ndarray, local: np.ndarray, joints) -> None:
+    """Write the local rotations (T, N, 3, 3) of ``joints`` into channel values (T, C), in place,
+    as each joint's rotation channels express them."""
+    for j in joints:
         joint = skeleton.joints[j]
         cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
         axes = "".join(joint.channels[k][0] for k in cols)
-        values[:, starts[j] + np.array(cols)] = kinematics.matrices_to_channels(
-            new_local[:, j], axes
-        )
-    return values
+        start = skeleton.channel_starts[j]
+        values[:, start + np.array(cols, int)] = kinematics.matrices_to_channels(local[:, j], axes)

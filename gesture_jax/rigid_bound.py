@@ -40,6 +40,7 @@ from gesture_jax.rigid import (
     _structure,
     _vee_skew,
     fit,
+    write_rotations,
 )
 
 F32_UNIT_ROUNDOFF = 2.0**-24  # u: float32 rounds a real x to x (1 + e), |e| ≤ u
@@ -193,11 +194,9 @@ def _values(skeleton: Clip, local: np.ndarray, root: np.ndarray) -> np.ndarray:
     """Channel values (T, C) of a fit's local rotations and root translation, as
     :func:`gesture_jax.rigid.fit` writes them (position channels below the root at the OFFSET)."""
     values = np.zeros((len(local), skeleton.num_channels))
+    write_rotations(skeleton, values, local, range(len(skeleton.joints)))
     for j, joint in enumerate(skeleton.joints):
         start = skeleton.channel_starts[j]
-        rot = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
-        axes = "".join(joint.channels[k][0] for k in rot)
-        values[:, start + np.array(rot, int)] = kinematics.matrices_to_channels(local[:, j], axes)
         for k, c in enumerate(joint.channels):
             if c.endswith("position"):
                 a = "XYZ".index(c[0])
