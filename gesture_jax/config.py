@@ -59,6 +59,7 @@ ADDED_FIELDS = {
     "data.future_context": -1,
     "data.mfcc_coefficients": MFCC_COEFFICIENTS,
     "data.level_relative": False,
+    "sampling.offsets": "std",
 }
 
 
@@ -376,6 +377,7 @@ def validate(config: ml_collections.ConfigDict) -> None:
     if "sampling" in config:
         s = config.sampling
         need(s.method == "flow", "sampling.method", "must be flow")
+        need(s.offsets in ("std", "pca"), "sampling.offsets", "must be std or pca")
         for key in ("chunk", "cond", "hidden", "blocks", "steps", "epochs", "batch_size"):
             need(s[key] >= 1, f"sampling.{key}", "must be at least 1")
         need(s.previous >= 1, "sampling.previous", "must be at least 1 (the anchor frame)")

@@ -51,6 +51,7 @@ from gesture_jax import models, stages
 Array = jax.Array
 TIME_FREQUENCIES = 16  # sinusoidal features of the flow time τ
 DEV_KEY = 7  # folded into a seed's stage key: the one noise draw of every epoch's dev loss
+OFFSET_STATISTICS = {"std": ("offset_std",), "pca": ("offset_basis", "offset_inverse")}
 
 
 def is_sampled(config) -> bool:
@@ -73,12 +74,18 @@ class FlowModel(nn.Module):
     hidden: int
     blocks: int
     encoder: models.SpeechEncoder
+    offsets: str = "std"  # the flow's space: offsets per (frame, dim) std, or "pca"-whitened
 
     def setup(self):
-        c = self.code_dim
+        c, n = self.code_dim, self.chunk * self.code_dim
         self.code_mean = self.variable("batch_stats", "code_mean", jnp.zeros, (c,))
         self.code_std = self.variable("batch_stats", "code_std", jnp.ones, (c,))
-        self.offset_std = self.variable("batch_stats", "offset_std", jnp.ones, (self.chunk, c))
+        if self.offsets == "pca":
+            eye = lambda shape: jnp.eye(shape[0])
+            self.offset_basis = self.variable("batch_stats", "offset_basis", eye, (n, n))
+            self.offset_inverse = self.variable("batch_stats", "offset_inverse", eye, (n, n))
+        else:
+            self.offset_std = self.variable("batch_stats", "offset_std", jnp.ones, (self.chunk, c))
         self.time_in = nn.Dense(self.hidden)
         self.input = nn.Dense(self.hidden)
         self.norms = [nn.LayerNorm() for _ in range(self.blocks)]
@@ -102,9 +109,16 @@ class FlowModel(nn.Module):
 
     def to_offsets(self, chunk: Array, anchor: Array) -> Array:
         """A chunk's codes (…, chunk, C) → the flow's space: offsets from the anchor (…, C)."""
-        return (chunk - anchor[..., None, :]) / self.offset_std.value
+        offsets = chunk - anchor[..., None, :]
+        if self.offsets == "pca":
+            flat = offsets.reshape(*offsets.shape[:-2], -1) @ self.offset_inverse.value.T
+            return flat.reshape(offsets.shape)
+        return offsets / self.offset_std.value
 
     def from_offsets(self, x: Array, anchor: Array) -> Array:
+        if self.offsets == "pca":
+            x = (x.reshape(*x.shape[:-2], -1) @ self.offset_basis.value.T).reshape(x.shape)
+            return anchor[..., None, :] + x
         return anchor[..., None, :] + x * self.offset_std.value
 
     def speech_runs(self, frames: Array, train: bool) -> Array:
@@ -143,6 +157,7 @@ def flow_model(config: ml_collections.ConfigDict) -> FlowModel:
         hidden=int(s.hidden),
         blocks=int(s.blocks),
         encoder=models.speech_model(config, int(s.cond)),
+        offsets=str(s.offsets),
     )
 
 
@@ -229,11 +244,13 @@ def flow_data(
     dev: data_lib.WindowedSet | None,
     dev_codes: Array | None,
     chunk: int,
+    offsets: str,
 ) -> dict:
     """Arrays the flow stage consumes: padded speech features, window starts, chunk starts and
     each frame's file start per split, and each seed's MotionE codes (S, N, C) with their
-    training mean and std (S, C) and the std (S, chunk, C) of a chunk's offsets from the frame
-    before it (chunks with one). Without a dev split the training split stands in."""
+    training mean and std (S, C) and the statistics of a chunk's offsets from the frame before it
+    (chunks with one; :func:`offset_statistics`). Without a dev split the training split stands
+    in."""
     codes = jnp.asarray(codes)
     if dev is None:
         dev, dev_codes = train, codes
@@ -241,11 +258,11 @@ def flow_data(
     starts = starts[starts > train.file_bounds()[0][starts]]  # those with a frame before them
     if starts.size == 0:
         raise ValueError(f"no training file has {chunk + 1} frames")
-    offsets = codes[:, starts[:, None] + np.arange(chunk)] - codes[:, starts - 1][:, :, None]
+    deltas = codes[:, starts[:, None] + np.arange(chunk)] - codes[:, starts - 1][:, :, None]
     out = {
         "code_mean": jnp.mean(codes, axis=1),
         "code_std": jnp.std(codes, axis=1) + 1e-6,
-        "offset_std": jnp.std(offsets, axis=1) + 1e-6,
+        **offset_statistics(deltas, offsets),
     }
     for prefix, split, c in (("", train, codes), ("dev_", dev, jnp.asarray(dev_codes))):
         starts = chunk_starts(split, chunk)
@@ -261,18 +278,45 @@ def flow_data(
     return out
 
 
-DATA_AXES = {
-    "code_mean": 0,
-    "code_std": 0,
-    "offset_std": 0,
-    "codes": 0,
-    "dev_codes": 0,
-    **{
-        p + k: None
-        for p in ("", "dev_")
-        for k in ("padded", "starts", "chunk_starts", "file_first")
-    },
-}
+def offset_statistics(deltas: Array, offsets: str) -> dict:
+    """(S, N, chunk, C) training chunks' offsets from their anchor → per seed what maps them to
+    the flow's space: ``"std"``, their std (S, chunk, C) per frame and dimension; ``"pca"``, a
+    whitening of the whole chunk, ``offset_basis`` = U √Λ and ``offset_inverse`` = √Λ⁻¹ Uᵀ
+    (S, chunk·C, chunk·C) from the eigendecomposition U Λ Uᵀ of their second moment.
+
+    Why whiten: a chunk's frames move together (its offsets are nearly a ramp), so per frame
+    they are strongly correlated and the per-frame std leaves the flow to learn that from
+    independent noise; where it falls short, the samples keep frame-to-frame noise (measured:
+    within a chunk the samples' jerk was 2 × the truth's, across chunk boundaries less). Whitened,
+    the starting noise already has the chunks' correlations, and a direction the data hardly
+    uses (a frame-to-frame wiggle) gets noise at its own small scale. Eigenvalues are floored at
+    1e-6 of the largest, so the inverse stays bounded."""
+    if offsets == "std":
+        return {"offset_std": jnp.std(deltas, axis=1) + 1e-6}
+    flat = deltas.reshape(*deltas.shape[:2], -1)
+    moment = jnp.einsum("sni,snj->sij", flat, flat) / flat.shape[1]
+    lam, u = jnp.linalg.eigh(moment)
+    root = jnp.sqrt(jnp.maximum(lam, 1e-6 * lam[:, -1:]))
+    return {
+        "offset_basis": u * root[:, None, :],
+        "offset_inverse": jnp.swapaxes(u, 1, 2) / root[:, :, None],
+    }
+
+
+def data_axes(offsets: str) -> dict:
+    """Which of :func:`flow_data`'s arrays are per seed (0) and which shared (None)."""
+    return {
+        "code_mean": 0,
+        "code_std": 0,
+        **{name: 0 for name in OFFSET_STATISTICS[offsets]},
+        "codes": 0,
+        "dev_codes": 0,
+        **{
+            p + k: None
+            for p in ("", "dev_")
+            for k in ("padded", "starts", "chunk_starts", "file_first")
+        },
+    }
 
 
 def _gather(d: dict, prefix: str, t: Array, chunk: int, previous: int, width: int):
@@ -333,6 +377,7 @@ def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) 
     chunk, previous = int(s.chunk), int(s.previous)
     tx = optax.adam(s.learning_rate, b1=0.9, b2=0.999, eps=1e-7)
     batch = min(int(s.batch_size), num_train)
+    offset_shape = {"std": (chunk, model.code_dim), "pca": (chunk * model.code_dim,) * 2}
 
     def loss_fn(params, batch_stats, d, t, key):
         noise_key, drop_key = jax.random.split(key)
@@ -366,7 +411,7 @@ def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) 
             train=False,
         )
         stats = dict(variables["batch_stats"])
-        for name in ("code_mean", "code_std", "offset_std"):
+        for name in ("code_mean", "code_std", *OFFSET_STATISTICS[model.offsets]):
             stats[name] = d[name]
         return stages.new_state(key, variables["params"], stats, tx, s.epochs)
 
@@ -393,7 +438,7 @@ def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) 
         int(s.epochs),
         init,
         epoch,
-        data_axes=DATA_AXES,
+        data_axes=data_axes(model.offsets),
         batch_size=batch,
         patience=int(s.patience),
         example=lambda seeds, feature_dim, motion_dim: {
@@ -405,6 +450,9 @@ def flow_stage(config: ml_collections.ConfigDict, num_train: int, num_dev: int) 
             "codes": stages.shape(seeds, chunk + 1, model.code_dim),
             "code_mean": stages.shape(seeds, model.code_dim),
             "code_std": stages.shape(seeds, model.code_dim),
-            "offset_std": stages.shape(seeds, chunk, model.code_dim),
+            **{
+                name: stages.shape(seeds, *offset_shape[model.offsets])
+                for name in OFFSET_STATISTICS[model.offsets]
+            },
         },
     )

@@ -334,7 +334,9 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
         if "flow" in names:  # the flow stage replaces the speech stage
             codes = stages.dae_codes(config, dae_vars, train_norm)
             dev_codes = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
-            flow = sampling.flow_data(train, codes, dev, dev_codes, config.sampling.chunk)
+            flow = sampling.flow_data(
+                train, codes, dev, dev_codes, config.sampling.chunk, config.sampling.offsets
+            )
             counts = (flow["chunk_starts"].shape[0], flow["dev_chunk_starts"].shape[0])
             fit_stage(stage_of("flow", *counts), flow)
             return trained_run()

@@ -226,7 +226,9 @@ def test_restore_targets_are_the_states_training_initialises(name):
         if stage_name == "dae":
             data = dae_data
         elif stage_name == "flow":
-            data = sampling.flow_data(split, codes, split, codes, config.sampling.chunk)
+            data = sampling.flow_data(
+                split, codes, split, codes, config.sampling.chunk, config.sampling.offsets
+            )
         elif system.per_seed_targets(config):
             data = stages.speech_data(split, codes, split, codes)
         else:

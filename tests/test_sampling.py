@@ -13,7 +13,7 @@ import numpy as np
 import optax
 import pytest
 
-from gesture_jax import cli, generate, models, run, sampling, stages, train
+from gesture_jax import cli, generate, models, rigid_bound, run, sampling, stages, train
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax.errors import ConfigError
@@ -97,6 +97,41 @@ def test_flow_learns_a_two_mode_conditional_distribution():
         assert spread[sign, 1] < spread[sign, 8] / 2  # one step: the mean, not a sample
 
 
+def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
+    """``offset_statistics(…, "pca")``: the training chunks' offsets in the flow's space have the
+    identity as second moment (whitened as a whole chunk, not per frame: their frames are
+    correlated), ``from_offsets`` undoes ``to_offsets``, and a direction the data never uses
+    keeps a bounded inverse (the eigenvalue floor)."""
+    rng = np.random.default_rng(3)
+    s, n, chunk, c = 2, 4000, 3, 2
+    ramp = rng.standard_normal((s, n, 1, c)) * np.arange(1, chunk + 1)[:, None]  # correlated
+    deltas = (ramp + 0.05 * rng.standard_normal((s, n, chunk, c))).astype(np.float32)
+    model = sampling.FlowModel(c, chunk, 1, 8, 1, models.SpeechEncoder(4, 4), offsets="pca")
+    with rigid_bound.float64():  # the algebra, not float32's rounding (cond ≈ 10⁴ here)
+        stats = sampling.offset_statistics(jnp.asarray(deltas, jnp.float64), "pca")
+        for seed in range(s):
+            unused = {"code_mean": jnp.zeros(c), "code_std": jnp.ones(c)}  # read elsewhere
+            variables = {"batch_stats": unused | {k: v[seed] for k, v in stats.items()}}
+            anchor = jnp.asarray(rng.standard_normal((n, c)))
+            chunks = jnp.asarray(deltas[seed], jnp.float64) + anchor[:, None]
+            x = model.apply(variables, chunks, anchor, method="to_offsets")
+            flat = np.asarray(x).reshape(n, -1)
+            np.testing.assert_allclose(flat.T @ flat / n, np.eye(chunk * c), atol=1e-9)
+            back = model.apply(variables, x, anchor, method="from_offsets")
+            np.testing.assert_allclose(back, chunks, rtol=1e-9, atol=1e-9)
+    # the per-frame std would leave them correlated: frames 1 and 3 of a ramp, r near 1
+    per_frame = deltas[0] / deltas[0].std(axis=0)
+    assert np.corrcoef(per_frame[:, 0, 0], per_frame[:, 2, 0])[0, 1] > 0.9
+    # a chunk dimension the data never moves: its inverse is floored at 1e-6 of the top variance
+    flat_deltas = deltas.copy()
+    flat_deltas[..., 1] = 0.0
+    inverse = sampling.offset_statistics(jnp.asarray(flat_deltas), "pca")["offset_inverse"]
+    for seed in range(s):
+        flat = flat_deltas[seed].reshape(n, -1)
+        top = np.linalg.eigvalsh(flat.T @ flat / n)[-1]
+        assert np.abs(np.asarray(inverse[seed])).max() <= (1 + 1e-3) / np.sqrt(1e-6 * top)
+
+
 def test_sampled_variants_are_their_parents_plus_a_sampling_group():
     for variant, parent in config_lib.SAMPLED_VARIANTS.items():
         c = config_lib.get_config("proposed", variant).to_dict()
@@ -124,7 +159,9 @@ def _flow_data(config, trained, seed: int):
         stages.dae_codes(config, dae, trained.norm.normalize(s.motion).astype(np.float32))
         for s in (tr, dev)
     ]
-    return sampling.flow_data(tr, codes[0], dev, codes[1], config.sampling.chunk)
+    return sampling.flow_data(
+        tr, codes[0], dev, codes[1], config.sampling.chunk, config.sampling.offsets
+    )
 
 
 def test_training_learns_beyond_a_speech_blind_flow(sampled_run, rel_corpus):
@@ -138,7 +175,10 @@ def test_training_learns_beyond_a_speech_blind_flow(sampled_run, rel_corpus):
     first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
     init, _ = stages.make_runner(sampling.flow_stage(config, 1, 1))
     untrained = first(init(stages.seed_keys(config, [0]), d))
-    d1 = {k: (v[0] if sampling.DATA_AXES[k] == 0 else v) for k, v in d.items()}
+    d1 = {
+        k: (v[0] if sampling.data_axes(config.sampling.offsets)[k] == 0 else v)
+        for k, v in d.items()
+    }
     zero = sampling.dev_loss(
         config, {"params": untrained.params, "batch_stats": untrained.batch_stats}, d1, key
     )

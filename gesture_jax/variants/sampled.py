@@ -21,6 +21,7 @@ def with_sampling(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     s.cond = 32  # per-frame speech encoding width (the SpeechE-like encoder's output)
     s.hidden = 256  # velocity MLP width
     s.blocks = 3  # residual blocks of the velocity MLP
+    s.offsets = "pca"  # the flow's space: a chunk's offsets whitened as a whole (sampling.py)
     s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
     s.steps = 4  # Euler steps per chunk when sampling (1 = the conditional mean)
     s.epochs = c.speech.epochs  # like the speech stage it replaces; with a patience, the cap
