@@ -194,29 +194,52 @@ def euler(velocity, x0: Array, steps: int) -> Array:
 
 def sample_codes(model: FlowModel, variables: dict, cond: Array, key: Array, steps: int) -> Array:
     """Sample codes for a sequence: per-frame speech encodings (T, E), T a multiple of the chunk,
-    one PRNG key → (T, C) MotionE codes, chunk after chunk.
+    one PRNG key → (T, C) MotionE codes, chunk after chunk (:func:`sample_chunk`).
 
     Chunk c starts from ``normal(fold_in(key, c))``; it is conditioned on the last
     ``previous`` frames sampled before it (none, flagged invalid, at the start)."""
-    L, P, C = model.chunk, model.previous, model.code_dim
+    L = model.chunk
     n = cond.shape[0] // L
 
     def chunk(carry, c):
-        prev, valid = carry
-        cond_c = jax.lax.dynamic_slice_in_dim(cond, c * L, L)[None]
-        x0 = jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond.dtype)
-        v = lambda x, tau: model.apply(
-            variables, x, tau, cond_c, prev[None], valid[None], method="velocity"
-        )
-        anchor = model.apply(variables, prev, valid, method="anchor")
-        x = model.apply(variables, euler(v, x0, steps)[0], anchor, method="from_offsets")
-        prev = jnp.concatenate([prev, x])[-P:]
-        valid = jnp.concatenate([valid, jnp.ones((L,), valid.dtype)])[-P:]
-        return (prev, valid), x
+        cond_c = jax.lax.dynamic_slice_in_dim(cond, c * L, L)
+        x, *carry = sample_chunk(model, variables, cond_c, *carry, key, c, steps)
+        return tuple(carry), x
 
-    init = (jnp.zeros((P, C), cond.dtype), jnp.zeros((P,), cond.dtype))
-    _, x = jax.lax.scan(chunk, init, jnp.arange(n))
-    return x.reshape(n * L, C)
+    _, x = jax.lax.scan(chunk, first_carry(model, cond.dtype), jnp.arange(n))
+    return x.reshape(n * L, model.code_dim)
+
+
+def first_carry(model: FlowModel, dtype) -> tuple[Array, Array]:
+    """The sampler's state before a sequence's first chunk: previous codes (P, C), all flagged
+    invalid (P,)."""
+    return jnp.zeros((model.previous, model.code_dim), dtype), jnp.zeros((model.previous,), dtype)
+
+
+def sample_chunk(
+    model: FlowModel,
+    variables: dict,
+    cond_c: Array,
+    prev: Array,
+    valid: Array,
+    key: Array,
+    c: Array,
+    steps: int,
+) -> tuple[Array, Array, Array]:
+    """Chunk ``c`` of a sequence (the sampler's one step, offline and streamed): its frames'
+    speech encodings (chunk, E), the previous codes (P, C) and their flags (P,) → its codes
+    (chunk, C) and the next chunk's previous codes and flags. Starts from
+    ``normal(fold_in(key, c))``."""
+    L, P, C = model.chunk, model.previous, model.code_dim
+    x0 = jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond_c.dtype)
+    v = lambda x, tau: model.apply(
+        variables, x, tau, cond_c[None], prev[None], valid[None], method="velocity"
+    )
+    anchor = model.apply(variables, prev, valid, method="anchor")
+    x = model.apply(variables, euler(v, x0, steps)[0], anchor, method="from_offsets")
+    prev = jnp.concatenate([prev, x])[-P:]
+    valid = jnp.concatenate([valid, jnp.ones((L,), valid.dtype)])[-P:]
+    return x, prev, valid
 
 
 def sequence_conditions(
