@@ -53,7 +53,7 @@ def _predict_padded(
     return jax.vmap(one_seed)(speech_vars, dae_vars)
 
 
-@functools.partial(jax.jit, static_argnames=("flow", "dae", "window", "batch_size", "steps"))
+@functools.partial(jax.jit, static_argnames=("flow", "dae", "window", "steps"))
 def _sample_padded(
     flow: sampling.FlowModel,
     dae: models.MotionAutoencoder | None,
@@ -62,7 +62,6 @@ def _sample_padded(
     padded: jax.Array,
     keys: jax.Array,
     window: int,
-    batch_size: int,
     steps: int,
 ) -> jax.Array:
     """(S, …) stacked variables, padded features, (K,) sample keys → (S, K, T, out) sampled
@@ -70,7 +69,7 @@ def _sample_padded(
     so sample k is the same program's output whatever K."""
 
     def one_seed(fv, dv):
-        cond = sampling.sequence_conditions(flow, fv, padded, window, batch_size)
+        cond = sampling.sequence_conditions(flow, fv, padded, window)
 
         def one_sample(key):
             codes = sampling.sample_codes(flow, fv, cond, key, steps)
@@ -172,7 +171,7 @@ class Predictor:
         if self.sampled:
             keys = sample_keys(self.sample_seed, samples or 1)
             out = _sample_padded(
-                self.flow, *variables, jnp.asarray(padded), keys, width, batch, self.steps
+                self.flow, *variables, jnp.asarray(padded), keys, width, self.steps
             )
             out = np.asarray(out)[:, :, :n]
             return out if samples is not None else out[:, 0]

@@ -242,12 +242,24 @@ def sample_chunk(
     return x, prev, valid
 
 
-def sequence_conditions(
-    model: FlowModel, variables: dict, padded: Array, window: int, batch_size: int
-) -> Array:
-    """Per-frame speech encodings of a padded sequence (T + window − 1, D) → (T, E)."""
+def sequence_conditions(model: FlowModel, variables: dict, padded: Array, window: int) -> Array:
+    """Per-frame speech encodings of a padded sequence (T + window − 1, D), T a multiple of the
+    chunk → (T, E), one chunk after another (:func:`chunk_conditions`)."""
+    L = model.chunk
+    n = (padded.shape[0] - window + 1) // L
+    rows = lambda c: jax.lax.dynamic_slice_in_dim(padded, c * L, L + window - 1)
+    out = jax.lax.map(lambda c: chunk_conditions(model, variables, rows(c), window), jnp.arange(n))
+    return out.reshape(n * L, -1)
+
+
+def chunk_conditions(model: FlowModel, variables: dict, frames: Array, window: int) -> Array:
+    """One chunk's speech encodings (chunk, E) from its windows' distinct padded frames
+    (chunk + window − 1, D). Offline and streamed encodings both come from this one call at this
+    one shape: a matrix product's row can round differently with the number of rows beside it
+    (measured on XLA's CPU backend), and a sampler conditioned on its own output would carry such
+    a difference on."""
     return models.encode_sequence(
-        model.encoder, encoder_variables(variables), padded, window=window, batch_size=batch_size
+        model.encoder, encoder_variables(variables), frames, window=window
     )
 
 
