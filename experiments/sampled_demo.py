@@ -1,18 +1,29 @@
-"""The sampled model on the demo corpus: quality vs Euler steps vs sampling speed, and diversity
-against the corpus's true re-draws.
+"""The sampled model on the demo corpus against the ``follow`` regressor and the corpus's true
+re-draws: motion quality, distribution, diversity and following the speech vs Euler steps, and
+sampling speed.
 
     python experiments/sampled_demo.py --workdir W --results experiments/results/sampled_demo \
-        [--seeds 2] [--epochs 40] [--samples 4] [--voices wide]
+        [--seeds 3] [--epochs N] [--samples 4] [--voices narrow]
 
-W holds (or gets: trained here, resuming) the ``proposed:sampled`` run (W/run) on the demo
-corpus (``gesture_jax.demo.DEMO_CORPUS`` with ``--voices``, written into W/corpus), with
-``--seeds`` seeds and ``--epochs`` flow epochs. For each step count (1, 2, 4, 8) every held-out
-file gets ``--samples`` samples per seed; reported per seed then mean ± std over seeds: APE,
-acceleration and jerk (cm per frame², per frame³; the truth's beside), the diversity ratio
-(``metrics.diversity_ratio``: upper body; hands in the 1-4 Hz band) against as many true
-re-draws of the same utterance (``synthetic.redraws``), and sampling speed × real time per
-sample (after compilation; all test files one after another; the samples of all seeds and K in
-one call). Reference rows: the truth, a true re-draw (the APE floor of a perfect sampler), the
+W holds (or gets: trained here, resuming) the ``proposed:sampled`` run (W/run, ``--epochs`` flow
+epochs, default the variant's, best by dev loss kept) and its peer, the demo's
+``proposed:follow`` regressor (W/follow), both with ``--seeds`` seeds on the demo corpus
+(``gesture_jax.demo.DEMO_CORPUS`` with ``--voices``, written into W/corpus), and the FGD feature
+extractor of the training motion (W/fgd). Every held-out file gets ``--samples`` samples per
+seed at each step count (1, 2, 4, 8), and as many true re-draws of the same utterance
+(``synthetic.redraws``: what a perfect sampler produces). Per sample, then mean over samples,
+then mean ± std over seeds:
+
+- APE, acceleration and jerk (cm per frame, frame², frame³), beside the truth's;
+- Hellinger distances of the speed and acceleration histograms (all joints, hands; the paper's
+  bins) and FGD (the evaluate command's extractor), each against the truth;
+- the diversity ratio (``metrics.diversity_ratio``: upper body; hands in the 1-4 Hz band);
+- following the speech: beat-band (1-4 Hz) r of the hands and hand-speed r with the truth, on
+  the file's own speech and on another file's (the swapped-speech control of ``evaluate``);
+- sampling speed × real time per sample (after compilation; all test files one after another;
+  the samples of all seeds and K in one call).
+
+Reference rows: the ``follow`` regressor, a true re-draw (swapped: another file's re-draw), the
 static mean pose. Writes RESULTS/sampled_demo.{md,json}.
 """
 
@@ -24,16 +35,72 @@ import sys
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
+from follows_ablation import real_take, speed_and_loudness  # experiments/ is sys.path[0]
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax import demo, generate, metrics, motion, synthetic, train
+from gesture_jax import fgd as fgd_lib
 from gesture_jax.fileio import write_json, write_text
+from gesture_jax.framerate import FPS
+from gesture_jax.metrics_following import derangement, fit_length
 from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
 
 STEPS = (1, 2, 4, 8)
+REAL_KEY = "real_speech_r"  # hand speed vs loudness on the ZEGGS take (../shared), per sample
+HISTOGRAM_GROUPS = ("all", "hands")
+FOLLOW = {"beat_r": "corr_beat", "hand_speed_r": "hand_speed_corr"}
+
+
+class Reference:
+    """What every motion is scored against: the held-out truths, their histograms, the FGD
+    extractor and the joint groups."""
+
+    def __init__(self, truths, groups, width: float, extractor):
+        self.truths, self.groups, self.width, self.extractor = truths, groups, width, extractor
+        self.hist = {
+            kind: metrics.group_histograms(truths, self.hist_groups, kind, width)
+            for kind in ("speed", "acceleration")
+        }
+
+    @property
+    def hist_groups(self):
+        return {g: self.groups[g] for g in HISTOGRAM_GROUPS}
+
+    def score(self, motions: list[np.ndarray], swapped: list[np.ndarray]) -> dict[str, float]:
+        """The measures of one motion per held-out file (and of the same model's motion on
+        another file's speech, ``swapped``)."""
+        row = {
+            "ape": float(np.mean([metrics.ape(t, m) for t, m in zip(self.truths, motions)])),
+            **_motion_summary(motions),
+        }
+        for kind, truth in self.hist.items():
+            own = metrics.group_histograms(motions, self.hist_groups, kind, self.width)
+            for g in truth:
+                row[f"hellinger_{kind}_{g}"] = metrics.hellinger(truth[g], own[g])
+        usable = [i for i, t in enumerate(self.truths) if len(t) >= self.extractor.n]
+        row["fgd"] = self.extractor.fgd(
+            [self.truths[i] for i in usable], [motions[i] for i in usable]
+        )
+        for suffix, pos in (("", motions), ("_swapped", swapped)):
+            f = metrics.speech_following(self.truths, pos, float(FPS), self.groups)
+            for key, name in FOLLOW.items():
+                row[key + suffix] = f[name]
+        return row
+
+
+def _real_speech_r(predictor, generator, take, samples: int | None) -> list[list[float]]:
+    """(S, K) Pearson r of the hands' speed with the loudness of the real ZEGGS speech: each
+    seed's samples (K = 1 for ``samples=None``, a deterministic run)."""
+    signal, sr, _, _ = take
+    hands = metrics.joint_groups(generator.run.skeleton.joint_names)["hands"]
+    pos = predictor.positions(*generator.features(signal, sr), samples=samples)
+    pos = pos if samples is not None else pos[:, None]
+    r = lambda p: metrics.pearson(*speed_and_loudness(p, hands, signal, sr))
+    return [[r(p) for p in seed] for seed in pos]
 
 
 def _motion_summary(positions: list[np.ndarray]) -> dict[str, float]:
@@ -43,35 +110,32 @@ def _motion_summary(positions: list[np.ndarray]) -> dict[str, float]:
     }
 
 
-def measure(workdir: Path, seeds: int, epochs: int, samples: int, voices: str) -> dict:
-    corpus = workdir / "corpus"
-    corpus_kw = {**demo.DEMO_CORPUS, "voices": voices}
-    if not (corpus / "split.json").is_file():
-        synthetic.write_corpus(corpus, utterances=demo.DEMO_UTTERANCES, **corpus_kw)
-    config = config_lib.get_config("proposed", "sampled")
-    config.data.root = str(corpus)
-    config.seeds, config.sampling.epochs = seeds, epochs
-    started = time.time()
-    train.fit(config, workdir / "run", progress=False)
-    train_wall = time.time() - started
-    run = load_trained(workdir / "run")
-    dataset = data_lib.load_dataset(config.data, Workdir(workdir / "run").cache)
-    test, train_split = dataset.splits["test"], dataset.splits["train"]
-    groups = metrics.joint_groups(run.skeleton.joint_names)
-    upper, hands = groups["upper_body"], groups["hands"]
-    files = list(zip(test.names, test.file_features()))
-    truths = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
-    redrawn = []
+def _mean_std(rows: list[dict]) -> dict:
+    return {
+        k: [float(np.mean([r[k] for r in rows])), float(np.std([r[k] for r in rows]))]
+        for k in rows[0]
+    }
+
+
+def _train(config, root: Path, workdir: Path, seeds: int):
+    config.data.root = str(root)
+    config.seeds = seeds
+    train.fit(config, workdir, progress=False)
+    return load_trained(workdir)
+
+
+def _redraws(corpus_kw, config, names, truths, count) -> list[np.ndarray]:
+    """(count, T, J, 3) true re-draws per held-out file; checks that the re-made utterance is the
+    corpus file."""
+    out = []
     redraw_kw = {k: corpus_kw[k] for k in ("min_seconds", "max_seconds", "voices")}
-    for (name, _), truth in zip(files, truths):
-        _, clip, _, clips = synthetic.redraws(
-            corpus_kw["seed"], int(name[3:]), samples, **redraw_kw
-        )
+    for name, truth in zip(names, truths):
+        _, clip, _, clips = synthetic.redraws(corpus_kw["seed"], int(name[3:]), count, **redraw_kw)
         pos = [
             motion.positions_from_features(
                 motion.clip_features(
                     c,
-                    fps=20.0,
+                    fps=float(FPS),
                     root_translation=config.data.root_translation,
                     method=config.data.resample,
                 )
@@ -83,9 +147,48 @@ def measure(workdir: Path, seeds: int, epochs: int, samples: int, voices: str) -
                 f"error: {name}: the re-made utterance differs from the corpus file by "
                 f"{np.abs(pos[0] - truth).max():.3g} cm"
             )
-        redrawn.append(np.stack(pos[1:]))
+        out.append(np.stack(pos[1:]))
+    return out
+
+
+def measure(workdir: Path, seeds: int, epochs: int | None, samples: int, voices: str) -> dict:
+    corpus = workdir / "corpus"
+    corpus_kw = {**demo.DEMO_CORPUS, "voices": voices}
+    if not (corpus / "split.json").is_file():
+        synthetic.write_corpus(corpus, utterances=demo.DEMO_UTTERANCES, **corpus_kw)
+    started = time.time()
+    sampled_config = config_lib.get_config("proposed", "sampled")
+    if epochs is not None:
+        sampled_config.sampling.epochs = epochs
+    epochs = int(sampled_config.sampling.epochs)
+    run = _train(sampled_config, corpus, workdir / "run", seeds)
+    train_wall = time.time() - started
+    peer = _train(config_lib.get_config("proposed", "follow"), corpus, workdir / "follow", seeds)
+    config = run.config
+    dataset = data_lib.load_dataset(config.data, Workdir(workdir / "run").cache)
+    test, train_split = dataset.splits["test"], dataset.splits["train"]
+    groups = metrics.joint_groups(run.skeleton.joint_names)
+    files = test.file_features()
+    truths = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
+    order = derangement(len(truths))
+    swap = lambda i: (fit_length(files[order[i]][0], len(truths[i])), files[i][1])
+    train_pos = [
+        motion.positions_from_features(train_split.motion[s]) for s in train_split.file_slices()
+    ]
+    try:
+        extractor = fgd_lib.FGDExtractor.load(workdir / "fgd")
+    except Exception:  # absent: trained once for this corpus
+        key = jax.random.PRNGKey(int(config.seed))
+        extractor = fgd_lib.train_extractor(train_pos, key, int(config.eval.fgd_steps))
+        extractor.save(workdir / "fgd")
+    ref = Reference(truths, groups, float(config.eval.histogram_width), extractor)
+    redrawn = _redraws(corpus_kw, config, test.names, truths, samples)
     frames = sum(len(t) for t in truths)
     mean_pose = motion.positions_from_features(train_split.motion).mean(axis=0)
+    static = [np.broadcast_to(mean_pose, t.shape) for t in truths]
+    follow = generate.Predictor(peer)
+    own = [follow.positions(*f) for f in files]
+    swapped = [follow.positions(*swap(i)) for i in range(len(files))]
     out = {
         "corpus": corpus_kw,
         "seeds": seeds,
@@ -95,45 +198,65 @@ def measure(workdir: Path, seeds: int, epochs: int, samples: int, voices: str) -
         "test_frames": frames,
         "train_wall_s": train_wall,
         "truth": _motion_summary(truths),
-        "redraw": {
-            "ape": float(
-                np.mean([metrics.ape(t, r) for t, rd in zip(truths, redrawn) for r in rd])
-            ),
-            **_motion_summary([rd[0] for rd in redrawn]),
-        },
-        "static_mean_pose_ape": float(
-            np.mean([metrics.ape(t, np.broadcast_to(mean_pose, t.shape)) for t in truths])
+        "static_mean_pose": ref.score(static, static),
+        "redraw": _mean_std(
+            [
+                ref.score(
+                    [r[k] for r in redrawn],
+                    [fit_length(redrawn[j][k], len(truths[i])) for i, j in enumerate(order)],
+                )
+                for k in range(samples)
+            ]
+        ),
+        "follow": _mean_std(
+            [ref.score([p[s] for p in own], [p[s] for p in swapped]) for s in range(seeds)]
         ),
         "rows": [],
     }
+    take = real_take()
+    if take is not None:
+        signal, sr, mocap, real_hands = take
+        out["real_speech_mocap_r"] = metrics.pearson(
+            *speed_and_loudness(mocap, real_hands, signal, sr)
+        )
+        r = _real_speech_r(follow, generate.Generator(peer), take, None)
+        out["follow"][REAL_KEY] = _mean_std([{REAL_KEY: v[0]} for v in r])[REAL_KEY]
+    upper, hands = groups["upper_body"], groups["hands"]
     for steps in STEPS:
         predictor = generate.Predictor(run, steps=steps)
-        predictor.positions(*files[0][1], samples=samples)  # compiled outside the timing
+        predictor.positions(*files[0], samples=samples)  # compiled outside the timing
         started = time.perf_counter()
-        drawn = [predictor.positions(*f, samples=samples) for _, f in files]  # (S, K, T, J, 3)
+        drawn = [predictor.positions(*f, samples=samples) for f in files]  # (S, K, T, J, 3)
         wall = time.perf_counter() - started
+        drawn_swapped = [predictor.positions(*swap(i), samples=samples) for i in range(len(files))]
         per_seed = []
         for s in range(seeds):
-            flat = [d[s, k] for d in drawn for k in range(samples)]
-            gts = [t for t in truths for _ in range(samples)]
-            row = _motion_summary(flat)
-            row["ape"] = float(np.mean([metrics.ape(t, q) for t, q in zip(gts, flat)]))
+            row = _mean_std(
+                [
+                    ref.score([d[s, k] for d in drawn], [d[s, k] for d in drawn_swapped])
+                    for k in range(samples)
+                ]
+            )
+            row = {k: v[0] for k, v in row.items()}  # the mean over samples
             row["diversity_upper"] = float(
                 np.mean([metrics.diversity_ratio(d[s], r, upper) for d, r in zip(drawn, redrawn)])
             )
             row["diversity_hands_1_4hz"] = float(
                 np.mean(
                     [
-                        metrics.diversity_ratio(d[s], r, hands, 20.0, (1.0, 4.0))
+                        metrics.diversity_ratio(d[s], r, hands, float(FPS), (1.0, 4.0))
                         for d, r in zip(drawn, redrawn)
                     ]
                 )
             )
             per_seed.append(row)
-        summary = {"steps": steps, "x_real_time": (frames / 20.0) / (wall / (seeds * samples))}
-        for key in per_seed[0]:
-            values = [r[key] for r in per_seed]
-            summary[key] = [float(np.mean(values)), float(np.std(values))]
+        if take is not None:
+            r = _real_speech_r(predictor, generate.Generator(run), take, samples)
+            for row, seed_r in zip(per_seed, r):
+                row[REAL_KEY] = float(np.mean(seed_r))
+                row[REAL_KEY + "_min"] = float(np.min(seed_r))
+        summary = {"steps": steps, "x_real_time": (frames / FPS) / (wall / (seeds * samples))}
+        summary |= _mean_std(per_seed)
         summary["per_seed"] = per_seed
         out["rows"].append(summary)
         print(json.dumps({k: v for k, v in summary.items() if k != "per_seed"}), flush=True)
@@ -142,32 +265,75 @@ def measure(workdir: Path, seeds: int, epochs: int, samples: int, voices: str) -
 
 def markdown(out: dict) -> str:
     pm = lambda v: f"{v[0]:.2f} ± {v[1]:.2f}"
+    one = lambda v: f"{v:.2f}"
+    cell = lambda row, key: pm(row[key]) if isinstance(row[key], list) else one(row[key])
+    quality = ("ape", "acceleration", "jerk") + tuple(
+        f"hellinger_{kind}_{g}" for kind in ("speed", "acceleration") for g in HISTOGRAM_GROUPS
+    )
+    following = ("beat_r", "beat_r_swapped", "hand_speed_r", "hand_speed_r_swapped")
+    t = out["truth"]
+    refs = [
+        ("the `follow` regressor", out["follow"]),
+        ("a true re-draw", out["redraw"]),
+        ("static mean pose", out["static_mean_pose"]),
+    ]
     lines = [
         f"Sampled model (`proposed:sampled`, {out['seeds']} seeds, {out['flow_epochs']} flow "
-        f"epochs) on the demo corpus's {out['test_files']} held-out files, {out['samples']} "
-        "samples per file and seed; mean ± std over seeds. Diversity: the samples' mean pairwise "
-        "distance over that of as many true re-draws (1 = the truth's variety, 0 = deterministic).",
+        f"epochs, best by dev loss) against the demo's `follow` regressor ({out['seeds']} seeds) "
+        f"on the demo corpus's {out['test_files']} held-out files, {out['samples']} samples per "
+        "file and seed; per sample, then mean over samples, then mean ± std over seeds. "
+        "Hellinger: speed / acceleration histograms against the truth's (all joints, hands). "
+        "Diversity: the samples' mean pairwise distance over that of as many true re-draws "
+        "(1 = the truth's variety, 0 = deterministic).",
         "",
-        "| steps | APE (cm) | acceleration | jerk | diversity, upper body | diversity, hands "
-        "1-4 Hz | × real time per sample |",
-        "|---|---|---|---|---|---|---|",
+        "| steps | APE (cm) | acceleration | jerk | H speed all | H speed hands | H accel all "
+        "| H accel hands | FGD | diversity, upper body | diversity, hands 1-4 Hz "
+        "| × real time per sample |",
+        "|---|" + "---|" * 11,
     ]
     for r in out["rows"]:
-        lines.append(
-            f"| {r['steps']} | {pm(r['ape'])} | {pm(r['acceleration'])} | {pm(r['jerk'])} | "
-            f"{pm(r['diversity_upper'])} | {pm(r['diversity_hands_1_4hz'])} | "
-            f"{r['x_real_time']:.0f} |"
-        )
-    t, rd = out["truth"], out["redraw"]
+        cells = [cell(r, k) for k in quality + ("fgd", "diversity_upper", "diversity_hands_1_4hz")]
+        lines.append(f"| {r['steps']} | " + " | ".join(cells) + f" | {r['x_real_time']:.0f} |")
+    for name, row in refs:
+        cells = [cell(row, k) for k in quality + ("fgd",)]
+        ones = "1 | 1" if "re-draw" in name else "0 | 0"  # diversity: by definition
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {ones} | - |")
+    lines.append(
+        f"| truth | - | {t['acceleration']:.2f} | {t['jerk']:.2f} | 0 | 0 | 0 | 0 | 0 | - | - | - |"
+    )
     lines += [
-        f"| truth | - | {t['acceleration']:.2f} | {t['jerk']:.2f} | - | - | - |",
-        f"| a true re-draw | {rd['ape']:.2f} | {rd['acceleration']:.2f} | {rd['jerk']:.2f} "
-        "| 1 | 1 | - |",
-        f"| static mean pose | {out['static_mean_pose_ape']:.2f} | 0 | 0 | 0 | 0 | - |",
         "",
-        f"train.fit in this call: {out['train_wall_s']:.0f} s wall (DAE + flow, "
-        f"{out['seeds']} seeds; only loading when W/run was trained before). Speed: all test "
-        "files one after another, after compilation, on the machine that ran it.",
+        "Following the speech (per sample; swapped: the same model on another held-out file's "
+        "speech, scored against this file's truth):",
+        "",
+        "| steps | beat-band r | swapped | hand-speed r | swapped |",
+        "|---|---|---|---|---|",
+    ]
+    for r in out["rows"]:
+        lines.append(f"| {r['steps']} | " + " | ".join(cell(r, k) for k in following) + " |")
+    for name, row in refs:
+        lines.append(f"| {name} | " + " | ".join(cell(row, k) for k in following) + " |")
+    if "real_speech_mocap_r" in out:
+        lines += [
+            "",
+            "On real speech (the ZEGGS take in ../shared/data/real): hand speed vs loudness r, "
+            "20 fps, lag 0; per sample, mean over samples (and the lowest sample), mean ± std "
+            "over seeds:",
+            "",
+            "| steps | r | lowest sample's r |",
+            "|---|---|---|",
+        ]
+        for r in out["rows"]:
+            lines.append(f"| {r['steps']} | {pm(r[REAL_KEY])} | {pm(r[REAL_KEY + '_min'])} |")
+        lines += [
+            f"| the `follow` regressor | {pm(out['follow'][REAL_KEY])} | - |",
+            f"| the take's motion capture | {out['real_speech_mocap_r']:.2f} | - |",
+        ]
+    lines += [
+        "",
+        f"train.fit of the sampled run in this call: {out['train_wall_s']:.0f} s wall (DAE + "
+        f"flow, {out['seeds']} seeds; only loading when W/run was trained before). Speed: all "
+        "test files one after another, after compilation, on the machine that ran it.",
     ]
     return "\n".join(lines) + "\n"
 
@@ -176,8 +342,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", required=True, type=Path)
     parser.add_argument("--results", required=True, type=Path)
-    parser.add_argument("--seeds", type=int, default=2)
-    parser.add_argument("--epochs", type=int, default=40)
+    parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--epochs", type=int, default=None, help="flow epochs (default the variant's)"
+    )
     parser.add_argument("--samples", type=int, default=4)
     parser.add_argument(
         "--voices",

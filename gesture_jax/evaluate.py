@@ -41,10 +41,9 @@ from gesture_jax.metrics_following import (
     speech_following,
 )
 from gesture_jax.metrics_histograms import (
-    acceleration_histogram,
+    group_histograms,
     hellinger,
     histogram_edges,
-    speed_histogram,
 )
 from gesture_jax.run import load_trained
 from gesture_jax.workdir import Workdir
@@ -58,15 +57,6 @@ def _mean_std(rows: list[dict[str, float]]) -> tuple[dict, dict]:
     mean = {k: float(np.mean([r[k] for r in rows])) for k in keys}
     std = {k: float(np.std([r[k] for r in rows], ddof=1)) if len(rows) > 1 else 0.0 for k in keys}
     return mean, std
-
-
-def _group_histograms(
-    pos_list, groups: dict[str, np.ndarray], kind: str, width: float
-) -> dict[str, np.ndarray]:
-    """Counts per bin summed over files and over each group's joints."""
-    fn = speed_histogram if kind == "speed" else acceleration_histogram
-    per_joint = sum(fn(p, width=width) for p in pos_list)
-    return {g: per_joint[:, idx].sum(axis=1) for g, idx in groups.items() if len(idx)}
 
 
 def _test_pairs(config) -> dict[str, data_lib.Pair]:
@@ -145,8 +135,8 @@ def evaluate(
     hist = {"edges_cm_per_frame": histogram_edges(width).tolist()}
     distances = {}
     for kind in ("speed", "acceleration"):
-        truth = _group_histograms(gts, groups, kind, width)
-        generated = [_group_histograms([p[s] for p in preds], groups, kind, width) for s in seeds]
+        truth = group_histograms(gts, groups, kind, width)
+        generated = [group_histograms([p[s] for p in preds], groups, kind, width) for s in seeds]
         hist[kind] = {
             "ground_truth": {g: v.tolist() for g, v in truth.items()},
             "generated_mean": {

@@ -54,6 +54,7 @@ from gesture_jax.metrics_following import pearson as pearson
 from gesture_jax.metrics_following import speech_following as speech_following
 from gesture_jax.metrics_following import within_file_r2 as within_file_r2
 from gesture_jax.metrics_histograms import acceleration_histogram as acceleration_histogram
+from gesture_jax.metrics_histograms import group_histograms as group_histograms
 from gesture_jax.metrics_histograms import hellinger as hellinger
 from gesture_jax.metrics_histograms import histogram_edges as histogram_edges
 from gesture_jax.metrics_histograms import speed_histogram as speed_histogram

@@ -74,3 +74,13 @@ def hellinger(p, q) -> float:
         raise ValueError("histogram is empty")
     overlap = np.sum(np.sqrt(p / p.sum() * q / q.sum()))
     return float(np.sqrt(max(1.0 - overlap, 0.0)))
+
+
+def group_histograms(
+    pos_list, groups: dict[str, np.ndarray], kind: str, width: float
+) -> dict[str, np.ndarray]:
+    """Speed (``kind="speed"``) or acceleration histograms of a list of (T, J, 3) sequences:
+    counts per bin summed over the files and over each group's joints (empty groups left out)."""
+    fn = speed_histogram if kind == "speed" else acceleration_histogram
+    per_joint = sum(fn(p, width=width) for p in pos_list)
+    return {g: per_joint[:, idx].sum(axis=1) for g, idx in groups.items() if len(idx)}

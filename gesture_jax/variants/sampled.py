@@ -23,8 +23,8 @@ def with_sampling(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     s.blocks = 3  # residual blocks of the velocity MLP
     s.offsets = "pca"  # the flow's space: a chunk's offsets whitened as a whole (sampling.py)
     s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
-    s.steps = 4  # Euler steps per chunk when sampling (1 = the conditional mean)
-    s.epochs = c.speech.epochs  # like the speech stage it replaces; with a patience, the cap
+    s.steps = 2  # Euler steps per chunk (1 = the conditional mean); chosen by sampled_demo
+    s.epochs = 150  # the dev loss still falls at the speech stage's 80 (sampled_demo)
     s.patience = c.speech.patience  # 0 = off
     s.batch_size = c.speech.batch_size  # chunks per optimiser step
     s.learning_rate = 1e-3
