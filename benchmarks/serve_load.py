@@ -14,7 +14,9 @@ doubling from 1) until the server no longer keeps up (bounded by ``--max-n`` and
 ``--max-seconds``). Without
 ``--workdir`` the demo-sized model (``smoke`` config on the demo corpus) is trained first into
 a temporary folder. The machine's load average is recorded before and after each level: on a
-shared machine the figures move with it.
+shared machine the figures move with it. A sampled run (``proposed:sampled``) streams a
+different sample per client (client i asks for sample seed i); its look-ahead (``latency_s``)
+includes the wait for the rest of a chunk, and, as for any run, is not in the latencies.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import load_avg, machine
-from gesture_jax import client, demo, synthetic, train
+from gesture_jax import client, demo, sampling, synthetic, train
 from gesture_jax import config as config_lib
+from gesture_jax.workdir import Workdir
 
 SR = 16000
 
@@ -60,15 +63,25 @@ def _start_server(workdir: Path, port: int) -> subprocess.Popen:
     raise RuntimeError(f"gesture-jax serve exited with {proc.wait()}")
 
 
-async def _level(url: str, n: int, output: str, seconds: float, chunk_ms: float) -> dict:
+async def _level(
+    url: str, n: int, output: str, seconds: float, chunk_ms: float, sampled: bool = False
+) -> dict:
     rng = np.random.default_rng(n)
     signals = [synthetic.utterance(rng, seconds, sr=SR)[0][: int(seconds * SR)] for _ in range(n)]
     outputs = ("positions",) if output == "positions" else ("bvh",)
     start = time.perf_counter()
     results = await asyncio.gather(
         *(
-            client.stream(url, s, SR, outputs=outputs, chunk_s=chunk_ms / 1000, realtime=True)
-            for s in signals
+            client.stream(
+                url,
+                s,
+                SR,
+                outputs=outputs,
+                chunk_s=chunk_ms / 1000,
+                realtime=True,
+                sample_seed=i if sampled else None,
+            )
+            for i, s in enumerate(signals)
         ),
         return_exceptions=True,
     )
@@ -82,6 +95,7 @@ async def _level(url: str, n: int, output: str, seconds: float, chunk_ms: float)
     p99 = float(np.percentile(ms, 99))
     return {
         "n": n,
+        "lookahead_s": results[0].ready["latency_s"][output],
         "frames": int(len(ms)),
         "p50_ms": round(float(np.median(ms)), 2),
         "p99_ms": round(p99, 2),
@@ -93,12 +107,14 @@ async def _level(url: str, n: int, output: str, seconds: float, chunk_ms: float)
 def run(args) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(args.workdir) if args.workdir else _train_demo_model(Path(tmp))
+        sampled = sampling.is_sampled(Workdir(workdir).load_config())
         proc = _start_server(workdir, args.port)
         url = f"ws://127.0.0.1:{args.port}"
         started = time.time()
         out = {
             "benchmark": "serve_load",
             "workdir": str(workdir),
+            "sampled": sampled,
             "machine": machine(),
             "note": "a shared machine (other engineers' jobs running): see load_avg per level",
             "chunk_ms": args.chunk_ms,
@@ -118,7 +134,7 @@ def run(args) -> dict:
                     if n > args.max_n or time.time() - started > args.max_seconds:
                         break
                     before = load_avg()
-                    row = asyncio.run(_level(url, n, output, args.seconds, args.chunk_ms))
+                    row = asyncio.run(_level(url, n, output, args.seconds, args.chunk_ms, sampled))
                     row["load_avg_before"], row["load_avg_after"] = before, load_avg()
                     row["keeps_up"] = row["end_lag_s"] is not None and row["end_lag_s"] < 1.0
                     row["realtime"] = row["keeps_up"] and row["p99_ms"] < budget

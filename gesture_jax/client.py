@@ -67,17 +67,20 @@ async def stream(
     token: str | None = None,
     sample_format: str = "float32",
     bvh_group: int | None = None,
+    sample_seed: int | None = None,
 ) -> Received:
     """Stream mono ``signal`` (float in [-1, 1]) as one utterance; returns what came back.
 
     ``float32`` sends the samples exactly (the output then equals offline generation of the
     same signal); ``pcm16`` rounds them to 16 bits as a WAV file would. ``bvh_group`` asks for
-    BVH frames in smaller groups (lower latency, more server CPU). ``ServerRefused`` if the
-    server refuses or closes the connection.
+    BVH frames in smaller groups (lower latency, more server CPU); ``sample_seed``, a sampled
+    run's sample seed (the server's default: 0). ``ServerRefused`` if the server refuses or
+    closes the connection.
     """
+    options = {"bvh_group": bvh_group, "sample_seed": sample_seed}
     try:
         return await _stream(
-            url, signal, sr, outputs, skeleton, chunk_s, realtime, token, sample_format, bvh_group
+            url, signal, sr, outputs, skeleton, chunk_s, realtime, token, sample_format, options
         )
     except InvalidStatus as exc:
         body = exc.response.body.decode(errors="replace").strip()
@@ -89,7 +92,7 @@ async def stream(
 
 
 async def _stream(
-    url, signal, sr, outputs, skeleton, chunk_s, realtime, token, sample_format, bvh_group
+    url, signal, sr, outputs, skeleton, chunk_s, realtime, token, sample_format, options
 ):
     headers = {"Authorization": f"Bearer {token}"} if token else None
     chunk = max(1, int(round(chunk_s * sr)))
@@ -106,8 +109,7 @@ async def _stream(
             "outputs": list(outputs),
             "skeleton": skeleton,
         }
-        if bvh_group is not None:
-            hello["bvh_group"] = int(bvh_group)
+        hello |= {k: int(v) for k, v in options.items() if v is not None}
         await ws.send(json.dumps(hello))
         ready = json.loads(await ws.recv())
         if ready.get("type") != "ready":

@@ -1,11 +1,13 @@
 """``gesture-jax serve``: real-time gestures over WebSocket, one :class:`StreamingGenerator` per
 connection (the protocol: docs/protocol.md; running it: docs/serving.md).
 
-A client sends a JSON hello (sample rate, sample format, outputs), gets a JSON ``ready`` (fps,
-skeletons, latency), then streams binary audio chunks of any size; every pose frame goes back as
-one binary message as soon as its future context has arrived, stamped with its utterance, its
-frame index and the index of the client message that completed it. A JSON ``end`` flushes the
-utterance (``end`` comes back with its frame count) and the next chunk starts a new one.
+A client sends a JSON hello (sample rate, sample format, outputs; a sampled run's sample seed),
+gets a JSON ``ready`` (fps, skeletons, latency), then streams binary audio chunks of any size;
+every pose frame goes back as one binary message as soon as its future context has arrived (a
+sampled run: its chunk's), stamped with its utterance, its frame index and the index of the
+client message that completed it. A JSON ``end`` flushes the utterance (``end`` comes back with
+its frame count) and the next chunk starts a new one. Each connection of a sampled run streams
+its own sample: offline sampling with its seed (streaming.py).
 
 Outputs: ``positions`` are the network's (J, 3) global positions in cm (``generate``'s
 ``.raw.npy`` frames); ``bvh`` are the channel values of ``generate``'s ``.bvh`` (the rigid fit,
@@ -66,6 +68,7 @@ from gesture_jax.serve_protocol import (
     KINDS,
     MAX_RIGID_GROUP,
     MAX_SAMPLE_RATE,
+    MAX_SAMPLE_SEED,
     POLICY,
     PROTOCOL,
     RIGID_GROUP,
@@ -87,6 +90,7 @@ __all__ = [  # the public names, wherever they live
     "LOOPBACK_NAMES",
     "MAX_RIGID_GROUP",
     "MAX_SAMPLE_RATE",
+    "MAX_SAMPLE_SEED",
     "PAGE",
     "POLICY",
     "PROTOCOL",

@@ -23,6 +23,8 @@ MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` rea
 # "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames per window, one window per
 # second of speech; the windows of all connections are solved together (serve_fits.FitBatcher)
 RIGID_GROUP = MAX_RIGID_GROUP = 20
+# A hello's "sample_seed" (sampled runs): PRNGKey keeps 32 bits of a seed (2**32 is seed 0 again)
+MAX_SAMPLE_SEED = 2**32 - 1
 
 # Close codes (RFC 6455 §7.4.1); 1009 (message too big) comes from websockets itself.
 UNSUPPORTED, INVALID, POLICY, TRY_AGAIN_LATER = 1003, 1007, 1008, 1013
@@ -72,14 +74,16 @@ class Hello:
     outputs: list[str]
     skeleton: str  # "training" or "target"
     group: int  # BVH frames per fit window (rigid_stream.StreamingFit ``group``)
+    sample_seed: int | None = None  # a sampled run's sample seed (None: 0)
 
     @property
     def dtype(self) -> np.dtype:
         return FORMATS[self.format]
 
 
-def parse_hello(message: str | bytes, can_target: bool) -> Hello:
-    """The client's first message checked; ``can_target``: the server has a target skeleton."""
+def parse_hello(message: str | bytes, can_target: bool, sampled: bool = False) -> Hello:
+    """The client's first message checked; ``can_target``: the server has a target skeleton;
+    ``sampled``: its run is a sampled model (a hello's ``sample_seed`` applies)."""
     if isinstance(message, bytes):
         raise Refused(POLICY, "binary message before the hello")
     spec = _json_of_type(
@@ -101,7 +105,14 @@ def parse_hello(message: str | bytes, can_target: bool) -> Hello:
     group = spec.get("bvh_group", RIGID_GROUP)
     if not isinstance(group, int) or isinstance(group, bool) or not 1 <= group <= MAX_RIGID_GROUP:
         raise Refused(UNSUPPORTED, f"bvh_group must be 1 to {MAX_RIGID_GROUP}, got {group!r}")
-    return Hello(sr, fmt, [o for o in KINDS if o in outputs], skeleton, group)
+    seed = spec.get("sample_seed")
+    if seed is not None and not sampled:
+        raise Refused(UNSUPPORTED, "sample_seed: this run is deterministic (not a sampled model)")
+    if seed is not None and (
+        not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed <= MAX_SAMPLE_SEED
+    ):
+        raise Refused(UNSUPPORTED, f"sample_seed must be 0 to {MAX_SAMPLE_SEED}, got {seed!r}")
+    return Hello(sr, fmt, [o for o in KINDS if o in outputs], skeleton, group, seed)
 
 
 def parse_message(message: str | bytes, dtype: np.dtype) -> np.ndarray | None:

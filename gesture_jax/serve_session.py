@@ -39,9 +39,12 @@ class Session:
 
     def __init__(self, server: GestureServer, connection: ServerConnection, message):
         self.server, self.connection = server, connection
-        self.hello = hello = parse_hello(message, can_target=server.onto is not None)
+        sampled = server.generator.predictor.sampled
+        self.hello = hello = parse_hello(message, server.onto is not None, sampled)
         try:
-            self.stream = StreamingGenerator(server.generator, hello.sample_rate)
+            self.stream = StreamingGenerator(
+                server.generator, hello.sample_rate, sample_seed=hello.sample_seed
+            )
         except AudioError as exc:
             raise Refused(
                 UNSUPPORTED, f"sample rate {hello.sample_rate} unsupported ({exc.problem})"
@@ -68,6 +71,8 @@ class Session:
             "latency_s": {k: round(v, 4) for k, v in latency.items() if k in self.outputs},
             "positions": skeleton_json(server.skeleton),
         }
+        if sampled:  # this connection's own sample (docs/protocol.md)
+            self.ready["sample_seed"] = self.stream.sample_seed
         if self.fit is not None:
             self.ready["bvh"] = skeleton_json(self.fit.output_skeleton)
 

@@ -26,6 +26,14 @@ by default ``data.context``), so the output lags the input by future / 20 s (1.5
 paper's 30 frames) plus the features' own
 look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at 16 kHz, ``prosody_margin_s`` for
 prosody (``latency_s``).
+
+A sampled run (:mod:`gesture_jax.sampling`) streams sample 0 of its sample seed: as soon as the
+feature frames of a chunk's ``sampling.chunk`` windows exist, the chunk's speech encodings
+(:func:`gesture_jax.sampling.chunk_conditions`) and its codes
+(:func:`gesture_jax.sampling.sample_chunk`), then MotionD: the calls offline sampling makes for
+that chunk, at the same shapes, so the stream is offline sampling bit for bit (docs/protocol.md
+says where that rests on XLA). Its frames lag by ``chunk − 1`` frames more: a chunk's first
+frame waits for its last one.
 """
 
 from __future__ import annotations
@@ -40,9 +48,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gesture_jax import audio, models, motion, roundoff
+from gesture_jax import audio, models, motion, roundoff, sampling
 from gesture_jax import data as data_lib
-from gesture_jax.generate import Generator
+from gesture_jax.generate import Generator, sample_keys
 from gesture_jax.run import TrainedRun
 
 FPS = audio.FPS
@@ -242,6 +250,16 @@ def outputs_from_projections(
     return out
 
 
+chunk_encodings = jax.jit(sampling.chunk_conditions, static_argnames=("model", "window"))
+sample_chunk = jax.jit(sampling.sample_chunk, static_argnames=("model", "steps"))
+
+
+@functools.partial(jax.jit, static_argnames=("dae",))
+def decode_codes(dae: models.MotionAutoencoder, variables, codes: jax.Array) -> jax.Array:
+    """(N, C) MotionE codes → (N, out) MotionD outputs."""
+    return dae.apply(variables, codes, train=False, method=models.MotionAutoencoder.decode)
+
+
 def _bucket(n: int) -> int:
     """Power of two ≥ n, clipped to MIN_BATCH … MAX_BATCH: the array sizes given to jit, so that
     few programs get compiled while a 10 ms push still runs one small batch."""
@@ -341,6 +359,11 @@ class StreamingGenerator:
     result for any chunking (within float rounding, and up to the prosody difference for kinds
     with prosody). ``flush`` ends the utterance, padding with silence as offline generation does,
     and resets the stream. ``push_log`` records ``(samples, frames, seconds)`` per push.
+
+    A sampled run streams sample 0 of ``sample_seed`` with ``steps`` Euler steps (None: the
+    generator's, see :class:`gesture_jax.generate.Predictor`); every utterance is the offline
+    ``Generator(run, sample_seed=…, steps=…)(signal, sr)`` bit for bit (see the module notes). A
+    deterministic run refuses both.
     """
 
     def __init__(
@@ -350,10 +373,19 @@ class StreamingGenerator:
         seed_index: int = 0,
         *,
         prosody_margin_s: float = 0.25,
+        sample_seed: int | None = None,
+        steps: int | None = None,
     ):
-        gen = source if isinstance(source, Generator) else Generator(source, seed_index)
+        if not isinstance(source, Generator):
+            gen = Generator(source, seed_index, sample_seed=sample_seed, steps=steps)
+        elif not source.predictor.sampled and (sample_seed is not None or steps is not None):
+            raise ValueError("sample_seed / steps: this run is deterministic (not a sampled model)")
+        else:
+            gen = source
+        if steps is not None and steps < 1:
+            raise ValueError(f"steps must be at least 1, got {steps}")
         pred = gen.predictor
-        self.generator = gen
+        self.generator, self.sampled = gen, pred.sampled
         self.features = IncrementalFeatures(
             gen.kind,
             sr,
@@ -368,7 +400,15 @@ class StreamingGenerator:
         self._speech_vars = _first_seed(pred.speech_vars)
         self._dae_vars = _first_seed(pred.dae_vars) if pred.dae is not None else None
         silence = gen.silence(self.features.sr)
-        self._silence_proj = self._projections(silence[None])
+        self.chunk = 1  # pose frames computed together
+        if self.sampled:  # the flow's chunks from feature rows padded with silence
+            self._flow, self._flow_vars, self._silence = pred.flow, self._speech_vars, silence
+            self.sample_seed = pred.sample_seed if sample_seed is None else int(sample_seed)
+            self.steps = pred.steps if steps is None else int(steps)
+            self._key = sample_keys(self.sample_seed, 1)[0]
+            self.chunk = self._flow.chunk
+        else:
+            self._silence_proj = self._projections(silence[None])
         self.num_joints = gen.run.motion_dim // 6
         self.push_log: list[tuple[int, int, float]] = []
         self.reset()
@@ -376,19 +416,24 @@ class StreamingGenerator:
     def reset(self) -> None:
         """Start a new utterance (the per-push log is kept)."""
         self.features.reset()
-        # projections of the padded sequence from padded frame num_frames on (padded frame p is
-        # feature frame p − context; window t covers padded frames t … t + context + future)
-        self._proj = data_lib.pad_rows(
-            self._silence_proj[:0], self._silence_proj[0], self.context, 0
-        )
+        # the padded sequence from padded frame num_frames on (padded frame p is feature frame
+        # p − context; window t covers padded frames t … t + context + future): its projections,
+        # or a sampled run's feature rows and the sampler's state (num_frames: a chunk's start)
+        if self.sampled:
+            self._rows = data_lib.pad_rows(self._silence[None][:0], self._silence, self.context, 0)
+            self._carry = sampling.first_carry(self._flow, jnp.float32)
+        else:
+            self._proj = data_lib.pad_rows(
+                self._silence_proj[:0], self._silence_proj[0], self.context, 0
+            )
         self.num_frames = 0  # pose frames returned so far
 
     @property
     def latency_s(self) -> float:
         """Seconds from the end of a 50 ms block's audio until its pose frame is returned (worst
-        case,
-        compute time excluded)."""
-        return self.future / FPS + self.features.lookahead_s
+        case: a sampled run's chunk's first frame, which waits for its last one; compute time
+        excluded)."""
+        return (self.future + self.chunk - 1) / FPS + self.features.lookahead_s
 
     def _projections(self, frames: np.ndarray) -> np.ndarray:
         """(N, D) feature frames → (N, 3H) projections, in batches of at most MAX_BATCH frames."""
@@ -423,8 +468,16 @@ class StreamingGenerator:
     def warmup(self, max_frames: int = 32) -> None:
         """Compile the programs for pushes yielding up to ``max_frames`` frames (20 per second of
         audio), so that the first pushes do not pay for compilation."""
+        if self.sampled:
+            rows = np.zeros((self.chunk + self.window - 1, self.features.dim), np.float32)
+            cond = chunk_encodings(self._flow, self._flow_vars, rows, self.window)
+            carry = sampling.first_carry(self._flow, jnp.float32)
+            sample_chunk(self._flow, self._flow_vars, cond, *carry, self._key, 0, self.steps)
         for b in range(_bucket(1).bit_length() - 1, _bucket(max_frames).bit_length()):
             size = 1 << b
+            if self.sampled:
+                self._decode(np.zeros((size, self._flow.code_dim), np.float32))
+                continue
             self._projections(np.zeros((size, self.features.dim), np.float32))
             rows = size + self.window - 1
             silence = data_lib.pad_rows(self._silence_proj[:0], self._silence_proj[0], rows, 0)
@@ -436,11 +489,44 @@ class StreamingGenerator:
         if n <= 0:
             return np.zeros((0, self.num_joints, 3), np.float32)
         out = self._run_windows(self._proj, n)
-        if self._norm is not None:
-            out = self._norm.denormalize(out)
         self._proj = self._proj[n:]
         self.num_frames = until
+        return self._positions(out)
+
+    def _positions(self, out: np.ndarray) -> np.ndarray:
+        """(k, out) MotionD (or baseline) outputs → (k, J, 3) float32 positions."""
+        if self._norm is not None:
+            out = self._norm.denormalize(out)
         return motion.positions_from_features(out.astype(np.float32))
+
+    def _decode(self, codes: np.ndarray) -> np.ndarray:
+        """(N, C) sampled codes → (N, out) MotionD outputs, in batches of at most MAX_BATCH."""
+        out = []
+        for a in range(0, len(codes), MAX_BATCH):
+            batch = codes[a : a + MAX_BATCH]
+            y = decode_codes(
+                self._dae, self._dae_vars, jnp.asarray(_fill_to(batch, _bucket(len(batch))))
+            )
+            out.append(np.asarray(y)[: len(batch)])
+        return np.concatenate(out)
+
+    def _sampled_poses(self, last: int | None = None) -> np.ndarray:
+        """A sampled run: the pose frames of every chunk whose windows the rows held complete
+        (``last``: none from frame ``last`` on)."""
+        span, codes = self.chunk + self.window - 1, []
+        while len(self._rows) >= span:
+            c = np.int32(self.num_frames // self.chunk + len(codes))
+            cond = chunk_encodings(self._flow, self._flow_vars, self._rows[:span], self.window)
+            x, *self._carry = sample_chunk(
+                self._flow, self._flow_vars, cond, *self._carry, self._key, c, self.steps
+            )
+            codes.append(np.asarray(x))
+            self._rows = self._rows[self.chunk :]
+        if not codes:
+            return np.zeros((0, self.num_joints, 3), np.float32)
+        codes = np.concatenate(codes)[: None if last is None else last - self.num_frames]
+        self.num_frames += len(codes)
+        return self._positions(self._decode(codes))
 
     def _append(self, feats: np.ndarray) -> None:
         if len(feats):
@@ -450,18 +536,30 @@ class StreamingGenerator:
         """Feed audio samples (any count, at ``sr``) → (k, J, 3) float32 pose frames now final."""
         start = time.perf_counter()
         size = int(np.asarray(chunk).size)
-        self._append(self.features.push(chunk))
-        out = self._poses(max(self.num_frames, self.features.num_frames - self.future))
+        feats = self.features.push(chunk)
+        if self.sampled:
+            self._rows = np.concatenate([self._rows, feats])
+            out = self._sampled_poses()
+        else:
+            self._append(feats)
+            out = self._poses(max(self.num_frames, self.features.num_frames - self.future))
         self.push_log.append((size, len(out), time.perf_counter() - start))
         return out
 
     def flush(self) -> np.ndarray:
         """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then
         reset."""
-        self._append(self.features.flush())
-        total = self.num_frames + len(self._proj) - self.context  # feature frames of the utterance
-        self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.future)
-        out = self._poses(total)
+        if self.sampled:  # the last chunk's frames after the utterance are sampled on silence
+            self._rows = np.concatenate([self._rows, self.features.flush()])
+            total = self.num_frames + len(self._rows) - self.context  # the utterance's frames
+            more = -(-total // self.chunk) * self.chunk - total + self.future
+            self._rows = data_lib.pad_rows(self._rows, self._silence, 0, more)
+            out = self._sampled_poses(last=total)
+        else:
+            self._append(self.features.flush())
+            total = self.num_frames + len(self._proj) - self.context  # the utterance's frames
+            self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.future)
+            out = self._poses(total)
         self.reset()
         return out
 

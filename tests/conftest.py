@@ -157,6 +157,20 @@ def rel_trained_two_seeds(rel_corpus, tmp_path_factory):
         return workdir, train.fit(tiny_config(rel_corpus, seeds=2), workdir, progress=False)
 
 
+@pytest.fixture(scope="session")
+def sampled_run(rel_corpus, tmp_path_factory):
+    """The sampled model (helpers.tiny_sampled_config) trained on the tiny corpus: (workdir,
+    TrainedRun); tests/test_sampling.py, test_streaming.py and test_serve.py share it."""
+    from helpers import tiny_sampled_config
+
+    from gesture_jax import train
+
+    workdir = tmp_path_factory.mktemp("sampled")
+    with pytest.MonkeyPatch.context() as mp:  # no loss.png (no_loss_plots)
+        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
+        return workdir, train.fit(tiny_sampled_config(rel_corpus), workdir, progress=False)
+
+
 @pytest.fixture
 def browser(tmp_path):
     """A headless Chromium (tests/browser.py), closed after the test."""

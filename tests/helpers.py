@@ -60,6 +60,24 @@ def tiny_config(root, **extra):
     return smoke_config(root, **{**TINY, **extra})
 
 
+def tiny_sampled_config(root, **overrides):
+    """The sampled variant at test sizes: 2 seeds, 8-wide encoder, 8-dim codes."""
+    from gesture_jax import config as config_lib
+
+    c = config_lib.get_config("proposed", "sampled")
+    c.data.root = str(root)
+    c.seeds = 2
+    c.checkpoint_every = 4
+    c.dae.code_size, c.dae.epochs, c.dae.batch_size = 8, 3, 32
+    c.speech.hidden = 8
+    c.sampling.cond, c.sampling.hidden, c.sampling.blocks = 8, 32, 1
+    c.sampling.epochs, c.sampling.batch_size = 12, 8
+    for key, value in overrides.items():
+        group, leaf = key.split(".")
+        c[group][leaf] = value
+    return c
+
+
 def tiny_flags(**extra) -> list[str]:
     """The tiny config as ``gesture-jax train`` flags (after ``--config proposed:smoke``)."""
     return [f"--config.{k}={v}" for k, v in {**TINY, **extra}.items()]

@@ -19,31 +19,6 @@ from gesture_jax import data as data_lib
 from gesture_jax.errors import ConfigError
 
 
-def tiny_sampled_config(root, **overrides):
-    """The sampled variant at test sizes: 2 seeds, 8-wide encoder, 8-dim codes."""
-    c = config_lib.get_config("proposed", "sampled")
-    c.data.root = str(root)
-    c.seeds = 2
-    c.checkpoint_every = 4
-    c.dae.code_size, c.dae.epochs, c.dae.batch_size = 8, 3, 32
-    c.speech.hidden = 8
-    c.sampling.cond, c.sampling.hidden, c.sampling.blocks = 8, 32, 1
-    c.sampling.epochs, c.sampling.batch_size = 12, 8
-    for key, value in overrides.items():
-        group, leaf = key.split(".")
-        c[group][leaf] = value
-    return c
-
-
-@pytest.fixture(scope="module")
-def sampled_run(rel_corpus, tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("sampled")
-    with pytest.MonkeyPatch.context() as mp:  # no loss.png (conftest's no_loss_plots)
-        mp.setattr(train, "plot_losses", lambda *args, **kwargs: None)
-        trained = train.fit(tiny_sampled_config(rel_corpus), workdir, progress=False)
-    return workdir, trained
-
-
 def test_flow_learns_a_two_mode_conditional_distribution():
     """Two speech conditions → chunks about +1.5 or −1.5 (std 0.3): 8-step samples land on their
     own condition's mean with about its spread; one step gives the conditional mean."""

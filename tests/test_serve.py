@@ -41,6 +41,7 @@ from gesture_jax import (
     synthetic,
     viewer,
 )
+from gesture_jax import data as data_lib
 
 SR = 16000
 TOKEN = "s3cret-token-0123456789"
@@ -275,6 +276,9 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
             "unsupported format": await _fault(
                 url, json.dumps({"type": "hello", "sample_rate": SR, "format": "mulaw"})
             ),
+            "sample seed": await _fault(  # a deterministic run
+                url, json.dumps({"type": "hello", "sample_rate": SR, "sample_seed": 0})
+            ),
             "malformed later": await _fault(url, HELLO, "[1, 2"),
             "oversize": await _fault(url, HELLO, bytes(1 << 17)),
             "odd bytes": await _fault(url, HELLO, b"\x00" * 6),
@@ -291,6 +295,7 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
         "unsupported rate": 1003,
         "unsupported format": 1003,
         "huge rate": 1003,
+        "sample seed": 1003,
         "malformed later": 1007,
         "oversize": 1009,
         "odd bytes": 1007,
@@ -299,6 +304,7 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
         "too many": 1013,
     }
     assert codes["slow reader"][0] in (1006, 1008) and "try again" in codes["too many"][1]
+    assert codes["sample seed"][1] == "sample_seed: this run is deterministic (not a sampled model)"
     assert left == 1  # the aborted connection's session is gone
     assert_equal_offline(good, offline, fk_atol)  # the well-behaved client, connected all along
     lines = [r.getMessage() for r in caplog.records if r.name == "gesture_jax.serve"]
@@ -310,6 +316,37 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
     # the server gave up on the slow reader: its queue stayed bounded
     assert sum(" closed: 1008 slow reader: 128 frame messages unread" in m for m in closed) == 1
     assert server.active == {}
+
+
+def test_each_connection_streams_its_own_sample(sampled_run, speech):
+    """A sampled run: two connections at once, one asking for sample seed 5, one for none (0);
+    each gets its seed back in ``ready`` and offline sampling with it, bit for bit."""
+    workdir, run = sampled_run
+    server = serve.GestureServer(workdir, limits=serve.Limits(max_connections=4))
+    hello = {"type": "hello", "sample_rate": SR}
+
+    async def go(url):
+        streams = asyncio.gather(
+            client.stream(url, speech, SR, chunk_s=0.137, sample_seed=5),
+            client.stream(url, speech, SR, chunk_s=0.05),
+        )
+        bad = [
+            await _fault(url, json.dumps(hello | {"sample_seed": seed}))
+            for seed in (-1, 2**32, True, "5")
+        ]
+        return await streams, bad
+
+    with running(server) as url:
+        (five, default), bad = asyncio.run(go(url))
+    assert (five.ready["sample_seed"], default.ready["sample_seed"]) == (5, 0)
+    np.testing.assert_array_equal(
+        five.positions, generate.Generator(run, 0, sample_seed=5)(speech, SR)
+    )
+    np.testing.assert_array_equal(default.positions, generate.Generator(run, 0)(speech, SR))
+    future, chunk = data_lib.future_frames(run.config.data), run.config.sampling.chunk
+    assert five.ready["latency_s"]["positions"] == pytest.approx((future + chunk - 1) / 20 + 0.01)
+    assert [code for code, _ in bad] == [1003] * 4
+    assert all("sample_seed must be 0 to 4294967295" in reason for _, reason in bad)
 
 
 def test_security(trained_proposed, tmp_path, capsys, caplog, speech):

@@ -197,3 +197,68 @@ def test_gestures_are_the_same_at_every_gain_offline_and_streamed(
         bound = streaming.offline_difference_bound(gen, y, SR, input_bound=moved)
         assert_within(streamed, offline, bound)
         assert_within(offline, expected, bound)
+
+
+# ----------------------------------------------------------------------------- sampled runs
+
+
+@pytest.fixture(scope="module")
+def sampled_offline(sampled_run, speech):
+    """Offline samples of the tiny sampled run (seed index 1): sample seeds 0 and 3, and seed 3
+    with one Euler step."""
+    run = sampled_run[1]
+    return {
+        (s, steps): generate.Generator(run, 1, sample_seed=s, steps=steps)(speech, SR)
+        for s, steps in ((0, None), (3, None), (3, 1))
+    }
+
+
+@pytest.mark.parametrize(
+    "seed, steps, chunk, source",
+    [
+        (0, None, 160, "generator"),  # 10 ms pushes
+        (0, None, 5557, "run"),  # odd-sized pushes, the seed given to the stream
+        (3, None, 800, "override"),  # a seed-0 generator, the stream's own seed
+        (3, None, 10**7, "run"),  # everything at once
+        (3, 1, 1234, "override"),
+    ],
+)
+def test_streamed_samples_are_offline_samples_bit_for_bit(
+    sampled_run, sampled_offline, speech, seed, steps, chunk, source
+):
+    """Every push returns whole chunks, as soon as their last frame's window is complete; all
+    of them and flush are the offline sample exactly (the same calls at the same shapes)."""
+    run = sampled_run[1]
+    if source == "generator":
+        gen = generate.Generator(run, 1, sample_seed=seed, steps=steps)
+        stream = streaming.StreamingGenerator(gen, SR)
+    elif source == "run":
+        stream = streaming.StreamingGenerator(run, SR, 1, sample_seed=seed, steps=steps)
+    else:
+        gen = generate.Generator(run, 1)
+        stream = streaming.StreamingGenerator(gen, SR, sample_seed=seed, steps=steps)
+    parts = _stream(stream, speech, chunk)
+    np.testing.assert_array_equal(np.concatenate(parts), sampled_offline[seed, steps])
+    chunk_frames, future = run.config.sampling.chunk, stream.future
+    pushed = np.minimum(np.arange(1, len(parts)) * chunk, len(speech))
+    final = np.maximum(pushed - 160, 0) // 800  # feature frames (the MFCCs' 10 ms look-ahead)
+    done = np.cumsum([len(p) for p in parts[:-1]])
+    np.testing.assert_array_equal(
+        done, np.maximum(final - future, 0) // chunk_frames * chunk_frames
+    )
+    assert stream.latency_s == pytest.approx((future + chunk_frames - 1) / 20 + 0.01)
+
+
+def test_sample_seeds_give_different_streams(sampled_offline):
+    a, b = sampled_offline[0, None], sampled_offline[3, None]
+    moved = np.abs(a - b).max(axis=(1, 2))  # cm per frame; the same seed: the same (above)
+    assert np.mean(moved > 0) > 0.9 and np.abs(a - b).mean() > 0.1
+
+
+def test_deterministic_runs_refuse_sample_seeds(offline, trained_proposed):
+    """(Not in one test with the sampled run's: each trained fixture has its own xdist group.)"""
+    for kwargs in ({"sample_seed": 0}, {"steps": 2}):
+        with pytest.raises(ValueError, match="deterministic"):
+            streaming.StreamingGenerator(offline[0], SR, **kwargs)
+        with pytest.raises(ValueError, match="deterministic"):
+            streaming.StreamingGenerator(trained_proposed[1], SR, **kwargs)
