@@ -3,16 +3,16 @@ re-draws: motion quality, distribution, diversity and following the speech vs Eu
 sampling speed.
 
     python experiments/sampled_demo.py --workdir W --results experiments/results/sampled_demo \
-        [--seeds 3] [--epochs N] [--samples 4] [--voices narrow]
+        [--seeds 3] [--epochs N] [--samples 4] [--voices narrow] [--set sampling.KEY=VALUE ...]
 
 W holds (or gets: trained here, resuming) the ``proposed:sampled`` run (W/run, ``--epochs`` flow
-epochs, default the variant's, best by dev loss kept) and its peer, the demo's
-``proposed:follow`` regressor (W/follow), both with ``--seeds`` seeds on the demo corpus
-(``gesture_jax.demo.DEMO_CORPUS`` with ``--voices``, written into W/corpus), and the FGD feature
-extractor of the training motion (W/fgd). Every held-out file gets ``--samples`` samples per
+epochs, default the variant's, best by dev loss kept; ``--set`` changes its config's fields) and its
+peer, the demo's ``proposed:follow`` regressor (W/follow), both with ``--seeds`` seeds on the demo
+corpus (``gesture_jax.demo.DEMO_CORPUS`` with ``--voices``, written into W/corpus), and the FGD
+feature extractor of the training motion (W/fgd). Every held-out file gets ``--samples`` samples per
 seed at each step count (1, 2, 4, 8), and as many true re-draws of the same utterance
-(``synthetic.redraws``: what a perfect sampler produces). Per sample, then mean over samples,
-then mean ± std over seeds:
+(``synthetic.redraws``: what a perfect sampler produces). Per sample, then mean over samples, then
+mean ± std over seeds:
 
 - APE, acceleration and jerk (cm per frame, frame², frame³), beside the truth's;
 - Hellinger distances of the speed and acceleration histograms (all joints, hands; the paper's
@@ -151,7 +151,9 @@ def _redraws(corpus_kw, config, names, truths, count) -> list[np.ndarray]:
     return out
 
 
-def measure(workdir: Path, seeds: int, epochs: int | None, samples: int, voices: str) -> dict:
+def measure(
+    workdir: Path, seeds: int, epochs: int | None, samples: int, voices: str, changes: dict
+) -> dict:
     corpus = workdir / "corpus"
     corpus_kw = {**demo.DEMO_CORPUS, "voices": voices}
     if not (corpus / "split.json").is_file():
@@ -160,6 +162,9 @@ def measure(workdir: Path, seeds: int, epochs: int | None, samples: int, voices:
     sampled_config = config_lib.get_config("proposed", "sampled")
     if epochs is not None:
         sampled_config.sampling.epochs = epochs
+    for key, value in changes.items():
+        group, leaf = key.split(".")
+        sampled_config[group][leaf] = value
     epochs = int(sampled_config.sampling.epochs)
     run = _train(sampled_config, corpus, workdir / "run", seeds)
     train_wall = time.time() - started
@@ -191,6 +196,7 @@ def measure(workdir: Path, seeds: int, epochs: int | None, samples: int, voices:
     swapped = [follow.positions(*swap(i)) for i in range(len(files))]
     out = {
         "corpus": corpus_kw,
+        "changes": changes,
         "seeds": seeds,
         "flow_epochs": epochs,
         "samples": samples,
@@ -263,6 +269,10 @@ def measure(workdir: Path, seeds: int, epochs: int | None, samples: int, voices:
     return out
 
 
+def _changes(out: dict) -> str:
+    return "".join(f", {k} = {json.dumps(v)}" for k, v in out.get("changes", {}).items())
+
+
 def markdown(out: dict) -> str:
     pm = lambda v: f"{v[0]:.2f} ± {v[1]:.2f}"
     one = lambda v: f"{v:.2f}"
@@ -278,8 +288,9 @@ def markdown(out: dict) -> str:
         ("static mean pose", out["static_mean_pose"]),
     ]
     lines = [
-        f"Sampled model (`proposed:sampled`, {out['seeds']} seeds, {out['flow_epochs']} flow "
-        f"epochs, best by dev loss) against the demo's `follow` regressor ({out['seeds']} seeds) "
+        f"Sampled model (`proposed:sampled`{_changes(out)}, {out['seeds']} seeds, "
+        f"{out['flow_epochs']} flow epochs, best by dev loss) against the demo's `follow` "
+        f"regressor ({out['seeds']} seeds) "
         f"on the demo corpus's {out['test_files']} held-out files, {out['samples']} samples per "
         "file and seed; per sample, then mean over samples, then mean ± std over seeds. "
         "Hellinger: speed / acceleration histograms against the truth's (all joints, hands). "
@@ -352,8 +363,18 @@ def main(argv: list[str] | None = None) -> int:
         default=demo.DEMO_CORPUS.get("voices", "narrow"),
         help="the corpus's synthetic.write_corpus voices (default: the demo's)",
     )
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="GROUP.KEY=VALUE",
+        help="change a field of the sampled config (VALUE as JSON), e.g. sampling.chunk=8",
+    )
     args = parser.parse_args(argv)
-    out = measure(args.workdir.absolute(), args.seeds, args.epochs, args.samples, args.voices)
+    changes = {k: json.loads(v) for k, _, v in (c.partition("=") for c in args.set)}
+    out = measure(
+        args.workdir.absolute(), args.seeds, args.epochs, args.samples, args.voices, changes
+    )
     write_json(args.results / "sampled_demo.json", out)
     write_text(args.results / "sampled_demo.md", markdown(out))
     print(markdown(out))
