@@ -468,11 +468,11 @@ class StreamingGenerator:
     def warmup(self, max_frames: int = 32) -> None:
         """Compile the programs for pushes yielding up to ``max_frames`` frames (20 per second of
         audio), so that the first pushes do not pay for compilation."""
-        if self.sampled:
-            rows = np.zeros((self.chunk + self.window - 1, self.features.dim), np.float32)
-            cond = chunk_encodings(self._flow, self._flow_vars, rows, self.window)
-            carry = sampling.first_carry(self._flow, jnp.float32)
-            sample_chunk(self._flow, self._flow_vars, cond, *carry, self._key, 0, self.steps)
+        if self.sampled:  # two chunks: the first carry and a sampled one (compiled apart)
+            saved = self._rows, self._carry, self.num_frames
+            self._rows = np.zeros((2 * self.chunk + self.window - 1, self.features.dim), np.float32)
+            self._sampled_poses()
+            self._rows, self._carry, self.num_frames = saved
         for b in range(_bucket(1).bit_length() - 1, _bucket(max_frames).bit_length()):
             size = 1 << b
             if self.sampled:

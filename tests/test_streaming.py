@@ -227,7 +227,8 @@ def test_streamed_samples_are_offline_samples_bit_for_bit(
     sampled_run, sampled_offline, speech, seed, steps, chunk, source
 ):
     """Every push returns whole chunks, as soon as their last frame's window is complete; all
-    of them and flush are the offline sample exactly (the same calls at the same shapes)."""
+    of them and flush are the offline sample exactly (the same calls at the same shapes), on
+    programs that warmup compiled."""
     run = sampled_run[1]
     if source == "generator":
         gen = generate.Generator(run, 1, sample_seed=seed, steps=steps)
@@ -237,8 +238,13 @@ def test_streamed_samples_are_offline_samples_bit_for_bit(
     else:
         gen = generate.Generator(run, 1)
         stream = streaming.StreamingGenerator(gen, SR, sample_seed=seed, steps=steps)
+    programs = (streaming.chunk_encodings, streaming.sample_chunk, streaming.decode_codes)
+    stream.warmup(max_frames=8)
+    compiled = [f._cache_size() for f in programs]
     parts = _stream(stream, speech, chunk)
     np.testing.assert_array_equal(np.concatenate(parts), sampled_offline[seed, steps])
+    if chunk <= 5557:  # pushes of at most 8 frames ran on the programs warmup compiled
+        assert [f._cache_size() for f in programs] == compiled
     chunk_frames, future = run.config.sampling.chunk, stream.future
     pushed = np.minimum(np.arange(1, len(parts)) * chunk, len(speech))
     final = np.maximum(pushed - 160, 0) // 800  # feature frames (the MFCCs' 10 ms look-ahead)
