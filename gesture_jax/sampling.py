@@ -317,25 +317,43 @@ def offset_statistics(deltas: Array, offsets: str) -> dict:
     """(S, N, chunk, C) training chunks' offsets from their anchor → per seed what maps them to
     the flow's space: ``"std"``, their std (S, chunk, C) per frame and dimension; ``"pca"``, a
     whitening of the whole chunk, ``offset_basis`` = U √Λ and ``offset_inverse`` = √Λ⁻¹ Uᵀ
-    (S, chunk·C, chunk·C) from the eigendecomposition U Λ Uᵀ of their second moment.
+    (S, chunk·C, chunk·C) from the eigendecomposition U Λ Uᵀ of their second moment, shrunk
+    towards a multiple of the identity (:func:`shrunk_moment`).
 
     Why whiten: a chunk's frames move together (its offsets are nearly a ramp), so per frame
     they are strongly correlated and the per-frame std leaves the flow to learn that from
     independent noise; where it falls short, the samples keep frame-to-frame noise (measured:
     within a chunk the samples' jerk was 2 × the truth's, across chunk boundaries less). Whitened,
     the starting noise already has the chunks' correlations, and a direction the data hardly
-    uses (a frame-to-frame wiggle) gets noise at its own small scale. Eigenvalues are floored at
-    1e-6 of the largest, so the inverse stays bounded."""
+    uses (a frame-to-frame wiggle) gets noise at its own small scale. Why shrink: from few
+    chunks the smallest eigenvalues come out far too small, and the inverse then blows held-out
+    chunks up along them (two training files of the test corpus: 2.2 × the training second
+    moment on the dev split); eigenvalues are also floored at 1e-6 of the largest."""
     if offsets == "std":
         return {"offset_std": jnp.std(deltas, axis=1) + 1e-6}
-    flat = deltas.reshape(*deltas.shape[:2], -1)
-    moment = jnp.einsum("sni,snj->sij", flat, flat) / flat.shape[1]
-    lam, u = jnp.linalg.eigh(moment)
+    lam, u = jnp.linalg.eigh(shrunk_moment(deltas.reshape(*deltas.shape[:2], -1)))
     root = jnp.sqrt(jnp.maximum(lam, 1e-6 * lam[:, -1:]))
     return {
         "offset_basis": u * root[:, None, :],
         "offset_inverse": jnp.swapaxes(u, 1, 2) / root[:, :, None],
     }
+
+
+def shrunk_moment(x: Array) -> Array:
+    """(S, N, p) samples → (S, p, p) their second moment M shrunk towards μI, μ = tr M / p, by
+    the Ledoit–Wolf intensity (J. Multivariate Anal. 88, 2004): α = min(b², d²) / d², with
+    d² = ‖M − μI‖²_F and b² = Σₙ ‖xₙxₙᵀ − M‖²_F / N², the estimate's own sampling error. Many
+    samples leave M nearly as it is; few pull its spectrum towards its mean."""
+    n, p = x.shape[1], x.shape[2]
+    moment = jnp.einsum("sni,snj->sij", x, x) / n
+    mu = jnp.trace(moment, axis1=1, axis2=2) / p
+    eye = jnp.eye(p, dtype=x.dtype)
+    d2 = jnp.sum(jnp.square(moment - mu[:, None, None] * eye), axis=(1, 2))
+    frob2 = jnp.sum(jnp.square(moment), axis=(1, 2))
+    b2 = (jnp.sum(jnp.sum(jnp.square(x), axis=2) ** 2, axis=1) - n * frob2) / n**2
+    alpha = jnp.where(d2 > 0, jnp.minimum(b2, d2) / jnp.where(d2 > 0, d2, 1.0), 1.0)
+    a = alpha[:, None, None]
+    return (1.0 - a) * moment + a * mu[:, None, None] * eye
 
 
 def data_axes(offsets: str) -> dict:
