@@ -178,6 +178,7 @@ def _cmd_client(args) -> None:
                 chunk_s=args.chunk_ms / 1000,
                 realtime=args.realtime,
                 token=token,
+                sample_seed=args.sample_seed,
             )
         )
     except (OSError, client.ServerRefused) as exc:
@@ -381,6 +382,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--realtime", action="store_true", help="send at the speech's own pace")
     p.add_argument("--chunk-ms", type=float, default=100.0, help="audio per message (100 ms)")
     p.add_argument("--token-file", default=None)
+    p.add_argument(
+        "--sample-seed",
+        type=int,
+        default=None,
+        help="a sampled run: the sample seed of this stream (default the server's, 0)",
+    )
     p.set_defaults(func=_cmd_client)
 
     p = sub.add_parser("demo", help="synth → train proposed + baseline → evaluate → generate")

@@ -318,10 +318,13 @@ def test_faults_close_with_a_code_and_one_log_line(url, server, speech, offline,
     assert server.active == {}
 
 
-def test_each_connection_streams_its_own_sample(sampled_run, speech):
+def test_each_connection_streams_its_own_sample(sampled_run, speech, tmp_path):
     """A sampled run: two connections at once, one asking for sample seed 5, one for none (0);
-    each gets its seed back in ``ready`` and offline sampling with it, bit for bit."""
+    each gets its seed back in ``ready`` and offline sampling with it, bit for bit; so does
+    ``gesture-jax client --sample-seed``."""
     workdir, run = sampled_run
+    wav = tmp_path / "speech.wav"
+    soundfile.write(wav, speech, SR, subtype="FLOAT")
     server = serve.GestureServer(workdir, limits=serve.Limits(max_connections=4))
     hello = {"type": "hello", "sample_rate": SR}
 
@@ -338,6 +341,12 @@ def test_each_connection_streams_its_own_sample(sampled_run, speech):
 
     with running(server) as url:
         (five, default), bad = asyncio.run(go(url))
+        argv = ["client", "--url", url, "--audio", str(wav), "--out", str(tmp_path / "live")]
+        assert cli.main([*argv, "--sample-seed", "7"]) == 0
+    pcm = audio.read_audio(wav)[0]
+    np.testing.assert_array_equal(
+        np.load(tmp_path / "live.raw.npy"), generate.Generator(run, 0, sample_seed=7)(pcm, SR)
+    )
     assert (five.ready["sample_seed"], default.ready["sample_seed"]) == (5, 0)
     np.testing.assert_array_equal(
         five.positions, generate.Generator(run, 0, sample_seed=5)(speech, SR)
