@@ -9,6 +9,7 @@ bitwise-identically.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from collections.abc import Callable
@@ -261,11 +262,11 @@ def fit(
     On SIGTERM (every process, with several) the epoch in progress ends, a checkpoint is saved
     and :class:`Preempted` is raised (see :mod:`gesture_jax.preemption`).
     """
-    with preemption.Watch() as preempted:
-        return _fit(config, workdir, progress, stop_after_epochs, preempted)
+    with preemption.Watch() as preempted, contextlib.ExitStack() as held:
+        return _fit(config, workdir, progress, stop_after_epochs, preempted, held)
 
 
-def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
+def _fit(config, workdir, progress, stop_after_epochs, preempted, held) -> TrainedRun:
     validate(config)
     if not distributed.agree(config.to_json(sort_keys=True)):
         raise ConfigError(
@@ -275,6 +276,8 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted) -> TrainedRun:
     work = Workdir(workdir)
     work.root.mkdir(parents=True, exist_ok=True)
     distributed.check_shared(work.root)
+    if primary:  # the processes of one run share the directory; another run may not
+        held.enter_context(work.held_for_training())
     recorded = work.check_config(config)  # refuse a different run's workdir before any work ...
     if primary:
         remove_stale_temporaries(work.root, skip=("checkpoints",))  # a killed run's half-writes

@@ -16,7 +16,11 @@ W/eval/                metrics.json, metrics.md, histograms
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import ml_collections
@@ -45,6 +49,27 @@ class Workdir:
 
     def checkpoints(self, stage: str) -> Path:
         return self.root / "checkpoints" / stage
+
+    @contextlib.contextmanager
+    def held_for_training(self) -> Iterator[None]:
+        """Hold the work directory for one trainer: an exclusive ``flock`` on the directory itself
+        (no lock file, so a refused run leaves nothing behind; the kernel drops it when the process
+        dies). A second trainer is refused with one line: two on one directory would delete each
+        other's temporaries and overwrite each other's checkpoints (measured: both died in orbax
+        tracebacks)."""
+        fd = os.open(self.root, os.O_RDONLY)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise WorkdirError(
+                    self.root,
+                    "another process is training in this work directory; wait for it to "
+                    "finish, or use another --workdir",
+                ) from None
+            yield
+        finally:
+            os.close(fd)
 
     def has_checkpoints(self) -> bool:
         """Whether any stage has a committed checkpoint (``checkpoints/<stage>/<epoch>``)."""

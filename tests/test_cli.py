@@ -37,6 +37,8 @@ from helpers import (
     tiny_flags,
 )
 
+from gesture_jax.workdir import Workdir
+
 pytestmark = pytest.mark.usefixtures("no_loss_plots")
 
 
@@ -406,6 +408,25 @@ def test_train_on_a_workdir_made_by_another_config(rel_trained, rel_corpus, capf
         rc, err, f"error: {reference_dir}: holds a run with a different config (differs in seeds)"
     )
     assert (reference_dir / "config.json").read_text() == before
+
+
+def test_train_beside_another_trainer_of_the_same_workdir(rel_corpus, tmp_path, capfd):
+    """A work directory held by a trainer (``Workdir.held_for_training``, as a running ``train``
+    holds it) refuses a second one with one line, before it writes anything; released, it is
+    free again."""
+    work = tmp_path / "W"
+    work.mkdir()
+    with Workdir(work).held_for_training():
+        rc, _, err = run_cli(capfd, *train_argv(work, rel_corpus))
+    assert_error_line(
+        rc,
+        err,
+        f"error: {work}: another process is training in this work directory; wait for it to "
+        "finish, or use another --workdir",
+    )
+    assert_no_run_files(work)
+    with Workdir(work).held_for_training():
+        pass
 
 
 def test_output_to_an_unwritable_place(rel_trained, tmp_path, capfd):
