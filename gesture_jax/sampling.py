@@ -47,10 +47,15 @@ from flax import linen as nn
 
 from gesture_jax import data as data_lib
 from gesture_jax import models, stages
+from gesture_jax.errors import ConfigError
 
 Array = jax.Array
 TIME_FREQUENCIES = 16  # sinusoidal features of the flow time τ
 DEV_KEY = 7  # folded into a seed's stage key: the one noise draw of every epoch's dev loss
+# Training chunks per whitened dimension that "pca" needs: with N chunks in p dimensions the
+# smallest eigenvalues of a white bulk come out low by up to (1 − √(p/N))² (Marchenko–Pastur),
+# so at N = 10 p the whitened noise along them is at most 1 / (1 − √0.1) ≈ 1.46 × its size
+WHITENING_CHUNKS_PER_DIM = 10
 OFFSET_STATISTICS = {"std": ("offset_std",), "pca": ("offset_basis", "offset_inverse")}
 
 
@@ -317,43 +322,37 @@ def offset_statistics(deltas: Array, offsets: str) -> dict:
     """(S, N, chunk, C) training chunks' offsets from their anchor → per seed what maps them to
     the flow's space: ``"std"``, their std (S, chunk, C) per frame and dimension; ``"pca"``, a
     whitening of the whole chunk, ``offset_basis`` = U √Λ and ``offset_inverse`` = √Λ⁻¹ Uᵀ
-    (S, chunk·C, chunk·C) from the eigendecomposition U Λ Uᵀ of their second moment, shrunk
-    towards a multiple of the identity (:func:`shrunk_moment`).
+    (S, chunk·C, chunk·C) from the eigendecomposition U Λ Uᵀ of their second moment.
 
     Why whiten: a chunk's frames move together (its offsets are nearly a ramp), so per frame
     they are strongly correlated and the per-frame std leaves the flow to learn that from
     independent noise; where it falls short, the samples keep frame-to-frame noise (measured:
     within a chunk the samples' jerk was 2 × the truth's, across chunk boundaries less). Whitened,
     the starting noise already has the chunks' correlations, and a direction the data hardly
-    uses (a frame-to-frame wiggle) gets noise at its own small scale. Why shrink: from few
-    chunks the smallest eigenvalues come out far too small, and the inverse then blows held-out
-    chunks up along them (two training files of the test corpus: 2.2 × the training second
-    moment on the dev split); eigenvalues are also floored at 1e-6 of the largest."""
+    uses (a frame-to-frame wiggle) gets noise at its own small scale. Eigenvalues are floored at
+    1e-6 of the largest, so the inverse stays bounded. Too few chunks are refused
+    (:data:`WHITENING_CHUNKS_PER_DIM`): from the test corpus's two training files the smallest
+    eigenvalues came out so low that the dev chunks had 2.2 × the training second moment.
+    Shrinking the estimate instead (Ledoit–Wolf, towards its mean eigenvalue) was measured and
+    dropped: on the demo corpus it raised the 2-step samples' jerk from 1.82 to 1.96 and their
+    FGD from 116 to 426, noise along the directions it had lifted."""
     if offsets == "std":
         return {"offset_std": jnp.std(deltas, axis=1) + 1e-6}
-    lam, u = jnp.linalg.eigh(shrunk_moment(deltas.reshape(*deltas.shape[:2], -1)))
+    flat = deltas.reshape(*deltas.shape[:2], -1)
+    if flat.shape[1] < WHITENING_CHUNKS_PER_DIM * flat.shape[2]:
+        raise ConfigError(
+            "config.sampling.offsets",
+            f"pca needs at least {WHITENING_CHUNKS_PER_DIM} training chunks per whitened dimension "
+            f"({WHITENING_CHUNKS_PER_DIM * flat.shape[2]} for chunk × code size {flat.shape[2]}), "
+            f"the training split has {flat.shape[1]}: use sampling.offsets=std or more speech",
+        )
+    moment = jnp.einsum("sni,snj->sij", flat, flat) / flat.shape[1]
+    lam, u = jnp.linalg.eigh(moment)
     root = jnp.sqrt(jnp.maximum(lam, 1e-6 * lam[:, -1:]))
     return {
         "offset_basis": u * root[:, None, :],
         "offset_inverse": jnp.swapaxes(u, 1, 2) / root[:, :, None],
     }
-
-
-def shrunk_moment(x: Array) -> Array:
-    """(S, N, p) samples → (S, p, p) their second moment M shrunk towards μI, μ = tr M / p, by
-    the Ledoit–Wolf intensity (J. Multivariate Anal. 88, 2004): α = min(b², d²) / d², with
-    d² = ‖M − μI‖²_F and b² = Σₙ ‖xₙxₙᵀ − M‖²_F / N², the estimate's own sampling error. Many
-    samples leave M nearly as it is; few pull its spectrum towards its mean."""
-    n, p = x.shape[1], x.shape[2]
-    moment = jnp.einsum("sni,snj->sij", x, x) / n
-    mu = jnp.trace(moment, axis1=1, axis2=2) / p
-    eye = jnp.eye(p, dtype=x.dtype)
-    d2 = jnp.sum(jnp.square(moment - mu[:, None, None] * eye), axis=(1, 2))
-    frob2 = jnp.sum(jnp.square(moment), axis=(1, 2))
-    b2 = (jnp.sum(jnp.sum(jnp.square(x), axis=2) ** 2, axis=1) - n * frob2) / n**2
-    alpha = jnp.where(d2 > 0, jnp.minimum(b2, d2) / jnp.where(d2 > 0, d2, 1.0), 1.0)
-    a = alpha[:, None, None]
-    return (1.0 - a) * moment + a * mu[:, None, None] * eye
 
 
 def data_axes(offsets: str) -> dict:

@@ -72,6 +72,7 @@ def tiny_sampled_config(root, **overrides):
     c.speech.hidden = 8
     c.sampling.cond, c.sampling.hidden, c.sampling.blocks = 8, 32, 1
     c.sampling.epochs, c.sampling.batch_size = 12, 8
+    c.sampling.offsets = "std"  # two training files are too few chunks to whiten (refused)
     for key, value in overrides.items():
         group, leaf = key.split(".")
         c[group][leaf] = value

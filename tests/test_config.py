@@ -116,12 +116,23 @@ def _hash(resolved: dict) -> str:
     return hashlib.sha1(json.dumps(comparable, sort_keys=True).encode()).hexdigest()[:8]
 
 
+# Deliberate changes to the sampled variants since the frozen record, each measured on the demo
+# corpus (experiments/results/sampled_demo): whitened chunk offsets, 2 Euler steps, 150 epochs.
+SAMPLED_CHANGES = {"offsets": "pca", "steps": 2, "epochs": 150}
+CHANGED = {"proposed:sampled": SAMPLED_CHANGES, "proposed:sampled_paper": SAMPLED_CHANGES}
+
+
 @pytest.mark.parametrize("name", sorted(FROZEN))
 def test_every_variant_is_the_config_the_old_code_built(name):
+    """Every variant is the config the old code built, bit for bit (the paper's among them), but
+    for the listed deliberate changes of the sampled variants."""
     model, variant = name.split(":")
     text = config_lib.get_config(model, variant).to_json(sort_keys=True)
-    assert json.loads(text) == FROZEN[name]["config"]
-    assert _hash(json.loads(text)) == FROZEN[name]["hash"]  # also catches 1 turned into 1.0
+    expected = json.loads(json.dumps(FROZEN[name]["config"]))
+    expected.get("sampling", {}).update(CHANGED.get(name, {}))
+    assert json.loads(text) == expected
+    if name not in CHANGED:
+        assert _hash(json.loads(text)) == FROZEN[name]["hash"]  # also catches 1 turned into 1.0
 
 
 def test_the_variants_are_the_files_and_every_old_one_is_there():
@@ -204,7 +215,8 @@ def test_restore_targets_are_the_states_training_initialises(name):
     model, variant = name.split(":")
     config = config_lib.get_config(model, variant)
     config.seeds = 2
-    feature_dim, motion_dim, frames = 5, 12, 40
+    feature_dim, motion_dim = 5, 12
+    frames = 1000 if "sampling" in config else 40  # whitening chunk offsets needs 10 per dim
     rng = np.random.default_rng(0)
     items = [
         {

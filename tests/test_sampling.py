@@ -72,45 +72,28 @@ def test_flow_learns_a_two_mode_conditional_distribution():
         assert spread[sign, 1] < spread[sign, 8] / 2  # one step: the mean, not a sample
 
 
-def test_pca_offsets_whiten_the_shrunk_moment_and_invert_exactly():
-    """``offset_statistics(…, "pca")``: the chunks' offsets in the flow's space have the identity
-    as second moment under the Ledoit–Wolf-shrunk estimate (equal to scikit-learn's
-    ``ledoit_wolf``), whitened as a whole chunk, not per frame (their frames are correlated);
-    ``from_offsets`` undoes ``to_offsets``; few chunks shrink more than many; a direction the
-    data never uses keeps a bounded inverse."""
-    from sklearn.covariance import ledoit_wolf
-
+def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
+    """``offset_statistics(…, "pca")``: the training chunks' offsets in the flow's space have the
+    identity as second moment (whitened as a whole chunk, not per frame: their frames are
+    correlated), ``from_offsets`` undoes ``to_offsets``, and a direction the data never uses
+    keeps a bounded inverse (the eigenvalue floor)."""
     rng = np.random.default_rng(3)
     s, n, chunk, c = 2, 4000, 3, 2
     ramp = rng.standard_normal((s, n, 1, c)) * np.arange(1, chunk + 1)[:, None]  # correlated
     deltas = (ramp + 0.05 * rng.standard_normal((s, n, chunk, c))).astype(np.float32)
     model = sampling.FlowModel(c, chunk, 1, 8, 1, models.SpeechEncoder(4, 4), offsets="pca")
     with rigid_bound.float64():  # the algebra, not float32's rounding (cond ≈ 10⁴ here)
-        x64 = jnp.asarray(deltas, jnp.float64)
-        stats = sampling.offset_statistics(x64, "pca")
-        shrunk = np.asarray(sampling.shrunk_moment(x64.reshape(s, n, -1)))
+        stats = sampling.offset_statistics(jnp.asarray(deltas, jnp.float64), "pca")
         for seed in range(s):
-            flat = deltas[seed].reshape(n, -1).astype(np.float64)
-            np.testing.assert_allclose(
-                shrunk[seed], ledoit_wolf(flat, assume_centered=True)[0], rtol=1e-9, atol=1e-12
-            )
-            basis, inverse = (np.asarray(stats[k][seed]) for k in sampling.OFFSET_STATISTICS["pca"])
-            np.testing.assert_allclose(basis @ basis.T, shrunk[seed], rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(inverse @ basis, np.eye(chunk * c), atol=1e-9)
             unused = {"code_mean": jnp.zeros(c), "code_std": jnp.ones(c)}  # read elsewhere
             variables = {"batch_stats": unused | {k: v[seed] for k, v in stats.items()}}
             anchor = jnp.asarray(rng.standard_normal((n, c)))
-            chunks = x64[seed] + anchor[:, None]
+            chunks = jnp.asarray(deltas[seed], jnp.float64) + anchor[:, None]
             x = model.apply(variables, chunks, anchor, method="to_offsets")
-            np.testing.assert_allclose(
-                np.asarray(x).reshape(n, -1), flat @ inverse.T, rtol=1e-9, atol=1e-9
-            )
+            flat = np.asarray(x).reshape(n, -1)
+            np.testing.assert_allclose(flat.T @ flat / n, np.eye(chunk * c), atol=1e-9)
             back = model.apply(variables, x, anchor, method="from_offsets")
             np.testing.assert_allclose(back, chunks, rtol=1e-9, atol=1e-9)
-        # 30 of the chunks: the estimate is shrunk further towards its mean eigenvalue
-        few = np.asarray(sampling.shrunk_moment(x64[:, :30].reshape(s, 30, -1)))
-        spread = lambda m: np.ptp(np.log(np.linalg.eigvalsh(m)))
-        assert all(spread(few[k]) < spread(shrunk[k]) for k in range(s))
     # the per-frame std would leave them correlated: frames 1 and 3 of a ramp, r near 1
     per_frame = deltas[0] / deltas[0].std(axis=0)
     assert np.corrcoef(per_frame[:, 0, 0], per_frame[:, 2, 0])[0, 1] > 0.9
@@ -122,6 +105,10 @@ def test_pca_offsets_whiten_the_shrunk_moment_and_invert_exactly():
         flat = flat_deltas[seed].reshape(n, -1)
         top = np.linalg.eigvalsh(flat.T @ flat / n)[-1]
         assert np.abs(np.asarray(inverse[seed])).max() <= (1 + 1e-3) / np.sqrt(1e-6 * top)
+    # fewer than 10 chunks per whitened dimension: refused, naming the field and the fix
+    with pytest.raises(ConfigError, match=r"sampling.offsets.*at least 10 .*60.*has 59"):
+        sampling.offset_statistics(jnp.asarray(deltas[:, :59]), "pca")
+    sampling.offset_statistics(jnp.asarray(deltas[:, :60]), "pca")
 
 
 def test_sampled_variants_are_their_parents_plus_a_sampling_group():
