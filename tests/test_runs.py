@@ -219,13 +219,20 @@ def test_configs_recorded_before_runs_batching_still_match(tmp_path):
     old = json.loads(config.to_json(sort_keys=True))
     for key in config_lib.ADDED_FIELDS:
         group, leaf = key.split(".")
-        del old[group][leaf]
+        if group in old:  # "sampling" is only in the sampled variants' configs
+            del old[group][leaf]
     work = Workdir(tmp_path)
     (tmp_path / "config.json").write_text(json.dumps(old))
     assert work.check_config(config) is True
     loaded = work.load_config()
     assert loaded.speech.batching == "windows" and loaded.speech.run_length == 64
     assert config_lib.comparable(json.loads(config.to_json())) == old
+    # a sampled run recorded before sampling.offsets existed loads with the per-frame std
+    sampled = json.loads(config_lib.get_config("proposed", "sampled").to_json(sort_keys=True))
+    del sampled["sampling"]["offsets"]
+    (tmp_path / "sampled").mkdir()
+    (tmp_path / "sampled" / "config.json").write_text(json.dumps(sampled))
+    assert Workdir(tmp_path / "sampled").load_config().sampling.offsets == "std"
     (tmp_path / "checkpoints" / "speech" / "1").mkdir(parents=True)
     config.speech.batching = "runs"
     with pytest.raises(WorkdirError, match="speech.batching"):
