@@ -237,13 +237,11 @@ def measure(
         drawn_swapped = [predictor.positions(*swap(i), samples=samples) for i in range(len(files))]
         per_seed = []
         for s in range(seeds):
-            row = _mean_std(
-                [
-                    ref.score([d[s, k] for d in drawn], [d[s, k] for d in drawn_swapped])
-                    for k in range(samples)
-                ]
-            )
-            row = {k: v[0] for k, v in row.items()}  # the mean over samples
+            scores = [
+                ref.score([d[s, k] for d in drawn], [d[s, k] for d in drawn_swapped])
+                for k in range(samples)
+            ]
+            row = {k: float(np.mean([r[k] for r in scores])) for k in scores[0]}  # over samples
             row["diversity_upper"] = float(
                 np.mean([metrics.diversity_ratio(d[s], r, upper) for d, r in zip(drawn, redrawn)])
             )

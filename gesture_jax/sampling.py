@@ -8,12 +8,13 @@ on the paper's representation learning: it generates MotionE codes that the froz
 decodes, so the DAE is the latent space.
 
 What it generates is a chunk's codes *relative to the last frame before it* (the anchor; at a
-file's start, where there is none, the training codes' mean), divided by the training set's std
-of those offsets per chunk position and code dimension: the noise then lives at the scale of the
+file's start, where there is none, the training codes' mean), scaled by the training set's
+statistics of those offsets (``sampling.offsets``: whitened as a whole chunk, or per chunk
+position and code dimension; :func:`offset_statistics`): the noise then lives at the scale of the
 motion's change over a chunk, not of the whole pose, so a sample is smooth where the motion is
 and an untrained direction cannot throw the pose across the code space (measured: the absolute
 codes at the same training budget sampled nearly independent frames, 60 × the truth's jerk).
-The statistics (codes' mean and std, offsets' std) travel with the checkpoint.
+The statistics (codes' mean and std, the offsets') travel with the checkpoint.
 
 The model (:class:`FlowModel`) generates ``sampling.chunk`` frames at a time, conditioned on
 
@@ -69,8 +70,9 @@ class FlowModel(nn.Module):
 
     Variables: ``params`` (the speech encoder as ``encoder``, the velocity MLP) and
     ``batch_stats`` (the encoder's BatchNorm statistics, and ``code_mean`` / ``code_std`` (C,):
-    the training codes' per-dimension statistics, ``offset_std`` (chunk, C): their offsets' from
-    the anchor; set once by :func:`flow_stage`'s init).
+    the training codes' per-dimension statistics, and those of their offsets from the anchor:
+    ``offset_std`` (chunk, C), or with ``offsets="pca"`` ``offset_basis`` and ``offset_inverse``
+    (chunk·C, chunk·C); set once by :func:`flow_stage`'s init).
     """
 
     code_dim: int

@@ -271,6 +271,16 @@ def _fill_to(x: np.ndarray, rows: int) -> np.ndarray:
     return data_lib.pad_rows(x, x[-1], 0, max(0, rows - len(x)))
 
 
+def _in_buckets(fn: Callable[[jax.Array], jax.Array], rows: np.ndarray) -> np.ndarray:
+    """``fn`` row by row over (N, …) ``rows``: batches of at most MAX_BATCH, each filled to its
+    :func:`_bucket` size (few compiled shapes), the filler rows dropped from the result."""
+    out = []
+    for a in range(0, len(rows), MAX_BATCH):
+        batch = rows[a : a + MAX_BATCH]
+        out.append(np.asarray(fn(jnp.asarray(_fill_to(batch, _bucket(len(batch))))))[: len(batch)])
+    return np.concatenate(out)
+
+
 def _first_seed(tree):
     """A seed-stacked variable tree's first seed (a Generator's predictor holds one seed)."""
     return jax.tree_util.tree_map(lambda a: a[0], tree)
@@ -437,14 +447,7 @@ class StreamingGenerator:
 
     def _projections(self, frames: np.ndarray) -> np.ndarray:
         """(N, D) feature frames → (N, 3H) projections, in batches of at most MAX_BATCH frames."""
-        out = []
-        for a in range(0, len(frames), MAX_BATCH):
-            batch = frames[a : a + MAX_BATCH]
-            proj = project_frames(
-                self._speech, self._speech_vars, jnp.asarray(_fill_to(batch, _bucket(len(batch))))
-            )
-            out.append(np.asarray(proj)[: len(batch)])
-        return np.concatenate(out)
+        return _in_buckets(lambda x: project_frames(self._speech, self._speech_vars, x), frames)
 
     def _run_windows(self, proj: np.ndarray, count: int) -> np.ndarray:
         """Network outputs (count, out) of the windows starting at rows 0 … count − 1 of ``proj``,
@@ -501,14 +504,7 @@ class StreamingGenerator:
 
     def _decode(self, codes: np.ndarray) -> np.ndarray:
         """(N, C) sampled codes → (N, out) MotionD outputs, in batches of at most MAX_BATCH."""
-        out = []
-        for a in range(0, len(codes), MAX_BATCH):
-            batch = codes[a : a + MAX_BATCH]
-            y = decode_codes(
-                self._dae, self._dae_vars, jnp.asarray(_fill_to(batch, _bucket(len(batch))))
-            )
-            out.append(np.asarray(y)[: len(batch)])
-        return np.concatenate(out)
+        return _in_buckets(lambda x: decode_codes(self._dae, self._dae_vars, x), codes)
 
     def _sampled_poses(self, last: int | None = None) -> np.ndarray:
         """A sampled run: the pose frames of every chunk whose windows the rows held complete
