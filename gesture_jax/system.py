@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import ml_collections
 
-from gesture_jax import sampling, stages
+from gesture_jax import flow_training, sampling, stages
 
 
 def stage_names(config: ml_collections.ConfigDict) -> tuple[str, ...]:
@@ -39,6 +39,6 @@ def build_stage(
     if name == "dae":
         return stages.dae_stage(config, num_train, num_dev)
     if name == "flow":
-        return sampling.flow_stage(config, num_train, num_dev)
+        return flow_training.flow_stage(config, num_train, num_dev)
     out_dim = config.dae.code_size if config.model == "proposed" else motion_dim
     return stages.speech_stage(config, out_dim, num_train, num_dev, per_seed_targets(config))

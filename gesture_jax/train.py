@@ -25,9 +25,9 @@ from gesture_jax import (
     audio,
     bvh,
     distributed,
+    flow_training,
     motion,
     preemption,
-    sampling,
     sharding,
     stages,
     system,
@@ -337,7 +337,7 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted, held) -> Train
         if "flow" in names:  # the flow stage replaces the speech stage
             codes = stages.dae_codes(config, dae_vars, train_norm)
             dev_codes = stages.dae_codes(config, dae_vars, dev_norm) if dev is not None else None
-            flow = sampling.flow_data(
+            flow = flow_training.flow_data(
                 train, codes, dev, dev_codes, config.sampling.chunk, config.sampling.offsets
             )
             counts = (flow["chunk_starts"].shape[0], flow["dev_chunk_starts"].shape[0])

@@ -14,7 +14,7 @@ import pytest
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
-from gesture_jax import motion, sampling, stages, system
+from gesture_jax import flow_training, motion, stages, system
 from gesture_jax.errors import ConfigError
 
 
@@ -238,7 +238,7 @@ def test_restore_targets_are_the_states_training_initialises(name):
         if stage_name == "dae":
             data = dae_data
         elif stage_name == "flow":
-            data = sampling.flow_data(
+            data = flow_training.flow_data(
                 split, codes, split, codes, config.sampling.chunk, config.sampling.offsets
             )
         elif system.per_seed_targets(config):

@@ -13,7 +13,17 @@ import numpy as np
 import optax
 import pytest
 
-from gesture_jax import cli, generate, models, rigid_bound, run, sampling, stages, train
+from gesture_jax import (
+    cli,
+    flow_training,
+    generate,
+    models,
+    rigid_bound,
+    run,
+    sampling,
+    stages,
+    train,
+)
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
 from gesture_jax.errors import ConfigError
@@ -46,7 +56,7 @@ def test_flow_learns_a_two_mode_conditional_distribution():
         def loss(p):
             xt = (1 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
             v = model.apply(p, xt, tau, cond, prev, valid, method="velocity")
-            return jnp.mean(sampling.flow_loss(x1, v, x0))
+            return jnp.mean(flow_training.flow_loss(x1, v, x0))
 
         grads = jax.grad(loss)(params)
         updates, opt = tx.update(grads, opt, params)
@@ -83,7 +93,7 @@ def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
     deltas = (ramp + 0.05 * rng.standard_normal((s, n, chunk, c))).astype(np.float32)
     model = sampling.FlowModel(c, chunk, 1, 8, 1, models.SpeechEncoder(4, 4), offsets="pca")
     with rigid_bound.float64():  # the algebra, not float32's rounding (cond ≈ 10⁴ here)
-        stats = sampling.offset_statistics(jnp.asarray(deltas, jnp.float64), "pca")
+        stats = flow_training.offset_statistics(jnp.asarray(deltas, jnp.float64), "pca")
         for seed in range(s):
             unused = {"code_mean": jnp.zeros(c), "code_std": jnp.ones(c)}  # read elsewhere
             variables = {"batch_stats": unused | {k: v[seed] for k, v in stats.items()}}
@@ -100,15 +110,15 @@ def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
     # a chunk dimension the data never moves: its inverse is floored at 1e-6 of the top variance
     flat_deltas = deltas.copy()
     flat_deltas[..., 1] = 0.0
-    inverse = sampling.offset_statistics(jnp.asarray(flat_deltas), "pca")["offset_inverse"]
+    inverse = flow_training.offset_statistics(jnp.asarray(flat_deltas), "pca")["offset_inverse"]
     for seed in range(s):
         flat = flat_deltas[seed].reshape(n, -1)
         top = np.linalg.eigvalsh(flat.T @ flat / n)[-1]
         assert np.abs(np.asarray(inverse[seed])).max() <= (1 + 1e-3) / np.sqrt(1e-6 * top)
     # fewer than 10 chunks per whitened dimension: refused, naming the field and the fix
     with pytest.raises(ConfigError, match=r"sampling.offsets.*at least 10 .*60.*has 59"):
-        sampling.offset_statistics(jnp.asarray(deltas[:, :59]), "pca")
-    sampling.offset_statistics(jnp.asarray(deltas[:, :60]), "pca")
+        flow_training.offset_statistics(jnp.asarray(deltas[:, :59]), "pca")
+    flow_training.offset_statistics(jnp.asarray(deltas[:, :60]), "pca")
 
 
 def test_sampled_variants_are_their_parents_plus_a_sampling_group():
@@ -138,7 +148,7 @@ def _flow_data(config, trained, seed: int):
         stages.dae_codes(config, dae, trained.norm.normalize(s.motion).astype(np.float32))
         for s in (tr, dev)
     ]
-    return sampling.flow_data(
+    return flow_training.flow_data(
         tr, codes[0], dev, codes[1], config.sampling.chunk, config.sampling.offsets
     )
 
@@ -152,16 +162,16 @@ def test_training_learns_beyond_a_speech_blind_flow(sampled_run, rel_corpus):
     d = _flow_data(config, trained, 0)
     key = jax.random.PRNGKey(5)
     first = lambda tree: jax.tree_util.tree_map(lambda a: a[0], tree)
-    init, _ = stages.make_runner(sampling.flow_stage(config, 1, 1))
+    init, _ = stages.make_runner(flow_training.flow_stage(config, 1, 1))
     untrained = first(init(stages.seed_keys(config, [0]), d))
     d1 = {
-        k: (v[0] if sampling.data_axes(config.sampling.offsets)[k] == 0 else v)
+        k: (v[0] if flow_training.data_axes(config.sampling.offsets)[k] == 0 else v)
         for k, v in d.items()
     }
-    zero = sampling.dev_loss(
+    zero = flow_training.dev_loss(
         config, {"params": untrained.params, "batch_stats": untrained.batch_stats}, d1, key
     )
-    learned = sampling.dev_loss(config, first(trained.variables("flow")), d1, key)
+    learned = flow_training.dev_loss(config, first(trained.variables("flow")), d1, key)
     tau = (np.arange(10000) + 0.5) / 10000
     blind = np.mean(2 - (2 * tau - 1) ** 2 / ((1 - tau) ** 2 + tau**2)) / 2  # ≈ 0.78
     assert float(learned) < blind * float(zero), (float(learned), float(zero))

@@ -8,7 +8,7 @@ import pytest
 import scipy.signal
 from helpers import assert_within
 
-from gesture_jax import audio, generate, streaming, synthetic
+from gesture_jax import audio, generate, incremental_features, streaming, synthetic
 from gesture_jax.errors import AudioError
 
 SR = 16000
@@ -33,7 +33,7 @@ def test_incremental_mfcc_and_spectrogram_are_exact(speech, sr, chunk_s):
         signal = np.clip(scipy.signal.resample_poly(signal, sr // 50, SR // 50), -1, 1).astype(
             np.float32
         )
-    inc = streaming.IncrementalFeatures("mfcc_spectro", sr)
+    inc = incremental_features.IncrementalFeatures("mfcc_spectro", sr)
     parts = _stream(inc, signal, max(1, int(chunk_s * sr)))
     np.testing.assert_array_equal(np.concatenate(parts), audio.features(signal, sr, "mfcc_spectro"))
     assert inc.num_samples == 0 and inc.num_frames == 0  # flush reset the stream
@@ -41,7 +41,7 @@ def test_incremental_mfcc_and_spectrogram_are_exact(speech, sr, chunk_s):
 
 def test_incremental_features_keep_the_runs_mfcc_coefficients(speech):
     signal = speech[: int(2.1 * SR)]
-    inc = streaming.IncrementalFeatures("mfcc_spectro", SR, mfcc_coefficients=8)
+    inc = incremental_features.IncrementalFeatures("mfcc_spectro", SR, mfcc_coefficients=8)
     got = np.concatenate(_stream(inc, signal, SR // 10))
     assert got.shape[1] == inc.dim == 8 + 64
     np.testing.assert_array_equal(
@@ -50,9 +50,9 @@ def test_incremental_features_keep_the_runs_mfcc_coefficients(speech):
 
 
 def test_features_become_final_only_with_their_samples(speech):
-    assert streaming.IncrementalFeatures("mfcc_spectro", SR).exact
-    assert not streaming.IncrementalFeatures("mfcc_pros", SR).exact
-    inc = streaming.IncrementalFeatures("mfcc", SR)
+    assert incremental_features.IncrementalFeatures("mfcc_spectro", SR).exact
+    assert not incremental_features.IncrementalFeatures("mfcc_pros", SR).exact
+    inc = incremental_features.IncrementalFeatures("mfcc", SR)
     assert len(inc.push(speech[:799])) == 0  # not even one 50 ms block yet
     got = len(inc.push(speech[799:SR]))
     assert got == 19  # frame 19 waits for the 20 ms window of its last 10 ms frame
@@ -61,7 +61,7 @@ def test_features_become_final_only_with_their_samples(speech):
 
 
 def _prosody_difference(signal: np.ndarray, chunk: int) -> np.ndarray:
-    inc = streaming.IncrementalFeatures("pros", SR)
+    inc = incremental_features.IncrementalFeatures("pros", SR)
     return np.abs(np.concatenate(_stream(inc, signal, chunk)) - audio.features(signal, SR, "pros"))
 
 
@@ -151,14 +151,16 @@ GAINS_DB = (-30.0, -20.0, -10.0, 0.0)
 
 @pytest.mark.parametrize("chunk_s", [0.01, 0.37, 10.0])
 def test_incremental_level_relative_mfccs_are_exact(speech, chunk_s):
-    inc = streaming.IncrementalFeatures("mfcc", SR, mfcc_coefficients=4, level_relative=True)
+    inc = incremental_features.IncrementalFeatures(
+        "mfcc", SR, mfcc_coefficients=4, level_relative=True
+    )
     parts = _stream(inc, speech, max(1, int(chunk_s * SR)))
     expected = audio.features(speech, SR, "mfcc", mfcc_coefficients=4, level_relative=True)
     np.testing.assert_array_equal(np.concatenate(parts), expected)  # the level carried over
     again = np.concatenate(_stream(inc, speech, SR // 2))  # flush reset the level too
     np.testing.assert_array_equal(again, expected)
     with pytest.raises(ValueError, match="MFCCs only"):
-        streaming.IncrementalFeatures("mfcc_spectro", SR, level_relative=True)
+        incremental_features.IncrementalFeatures("mfcc_spectro", SR, level_relative=True)
 
 
 @pytest.fixture(scope="module")

@@ -21,7 +21,7 @@ def with_sampling(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     s.cond = 32  # per-frame speech encoding width (the SpeechE-like encoder's output)
     s.hidden = 256  # velocity MLP width
     s.blocks = 3  # residual blocks of the velocity MLP
-    s.offsets = "pca"  # the flow's space: a chunk's offsets whitened as a whole (sampling.py)
+    s.offsets = "pca"  # the flow's space: a chunk's offsets whitened as a whole (flow_training.py)
     s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
     s.steps = 2  # Euler steps per chunk (1 = the conditional mean); chosen by sampled_demo
     s.epochs = 150  # the dev loss still falls at the speech stage's 80 (sampled_demo)
