@@ -11,6 +11,7 @@ W/metrics.jsonl        one JSON line per stage and epoch with per-seed losses
 W/training.json        per stage: epochs and steps done, best epochs, why it stopped, wall time
 W/loss.png             loss curves
 W/eval/                metrics.json, metrics.md, histograms
+W/cache/               extracted features, one .npz per recording (or $GESTURE_JAX_FEATURE_CACHE)
 ```
 """
 
@@ -29,6 +30,11 @@ from gesture_jax.config import comparable, with_added_fields
 from gesture_jax.errors import WorkdirError
 from gesture_jax.fileio import write_json
 
+# A folder of extracted features that work directories share instead of each keeping its own
+# W/cache (runs on one corpus extract it once). Sharing is safe: an entry's name hashes both
+# files' bytes and every setting that changes it, and entries are written atomically.
+FEATURE_CACHE_VARIABLE = "GESTURE_JAX_FEATURE_CACHE"
+
 
 class Workdir:
     """Paths inside one work directory (created on demand)."""
@@ -44,7 +50,9 @@ class Workdir:
     metrics_log = property(lambda self: self.root / "metrics.jsonl")
     training = property(lambda self: self.root / "training.json")
     loss_plot = property(lambda self: self.root / "loss.png")
-    cache = property(lambda self: self.root / "cache")
+    cache = property(
+        lambda self: Path(os.environ.get(FEATURE_CACHE_VARIABLE) or self.root / "cache").absolute()
+    )
     eval = property(lambda self: self.root / "eval")
 
     def checkpoints(self, stage: str) -> Path:

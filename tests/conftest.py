@@ -20,35 +20,43 @@ pytest.register_assert_rewrite("helpers", "faults", "browser")
 from browser import DevTools  # noqa: E402
 from helpers import REAL_DATA, smoke_config, tiny_config  # noqa: E402
 
-# JAX's persistent compilation cache for the tests: the folder named by this variable, else a
-# temporary folder made (and removed) by the session that finds the variable unset, which sets it
-# for its pytest-xdist workers and subprocesses: they all share one cache.
+# Caches the session shares (its pytest-xdist workers and subprocesses too): JAX's persistent
+# compilation cache, and the extracted features of the work directories (gesture_jax.workdir:
+# the runs of one corpus extract it once). Each is the folder its variable names, else a
+# temporary folder made (and removed) by the session that finds the variable unset and sets it.
 CACHE_VARIABLE = "GESTURE_JAX_TEST_XLA_CACHE"
-_OWN_CACHE = pytest.StashKey[str]()
+_OWN_CACHES = pytest.StashKey[list]()
 
 
-def pytest_configure(config):
-    """Share compiled programs between tests (and workers) that build identical programs."""
+def _session_folder(config, variable: str, prefix: str) -> str:
     import os
     import tempfile
 
+    if not os.environ.get(variable):
+        os.environ[variable] = tempfile.mkdtemp(prefix=prefix)
+        config.stash.setdefault(_OWN_CACHES, []).append(variable)
+    return os.environ[variable]
+
+
+def pytest_configure(config):
+    """Share compiled programs between tests (and workers) that build identical programs, and
+    extracted features between work directories on one corpus."""
     import jax
 
-    cache = os.environ.get(CACHE_VARIABLE)
-    if not cache:
-        cache = config.stash[_OWN_CACHE] = tempfile.mkdtemp(prefix="gesture-jax-xla-")
-        os.environ[CACHE_VARIABLE] = cache
+    from gesture_jax.workdir import FEATURE_CACHE_VARIABLE
+
+    cache = _session_folder(config, CACHE_VARIABLE, "gesture-jax-xla-")
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    _session_folder(config, FEATURE_CACHE_VARIABLE, "gesture-jax-features-")
 
 
 def pytest_unconfigure(config):
     import os
     import shutil
 
-    if own := config.stash.get(_OWN_CACHE, ""):
-        shutil.rmtree(own, ignore_errors=True)
-        os.environ.pop(CACHE_VARIABLE, None)
+    for variable in config.stash.get(_OWN_CACHES, []):
+        shutil.rmtree(os.environ.pop(variable), ignore_errors=True)
 
 
 # Fixtures that train or differentiate whole fits (tens of CPU seconds each): every test using

@@ -69,7 +69,7 @@ from gesture_jax.errors import (
     TrainingDivergedError,
     WorkdirError,
 )
-from gesture_jax.workdir import Workdir
+from gesture_jax.workdir import FEATURE_CACHE_VARIABLE, Workdir
 
 pytestmark = pytest.mark.usefixtures("no_loss_plots")
 
@@ -327,6 +327,24 @@ def test_a_damaged_feature_cache_entry_is_recomputed(rel_corpus, tmp_path):
             np.testing.assert_array_equal(again[key], fresh[key])
         with np.load(entry, allow_pickle=False) as f:  # rewritten whole
             np.testing.assert_array_equal(f["speech"], fresh["speech"])
+
+
+def test_work_directories_share_the_folder_the_feature_cache_variable_names(
+    rel_corpus, tmp_path, monkeypatch
+):
+    monkeypatch.delenv(FEATURE_CACHE_VARIABLE, raising=False)
+    assert Workdir(tmp_path / "a").cache == tmp_path / "a" / "cache"
+    shared = tmp_path / "shared"
+    monkeypatch.setenv(FEATURE_CACHE_VARIABLE, str(shared))
+    config = tiny_config(rel_corpus)
+    first = data_lib.load_dataset(config.data, Workdir(tmp_path / "a").cache)
+    entries = {p: p.stat().st_mtime_ns for p in shared.glob("*.npz")}
+    assert len(entries) == len(data_lib.discover(rel_corpus, "generic"))
+    second = data_lib.load_dataset(config.data, Workdir(tmp_path / "b").cache)
+    assert {p: p.stat().st_mtime_ns for p in shared.glob("*.npz")} == entries  # read, not written
+    assert not (tmp_path / "a" / "cache").exists() and not (tmp_path / "b" / "cache").exists()
+    for name in ("train", "test"):
+        np.testing.assert_array_equal(second.splits[name].padded, first.splits[name].padded)
 
 
 def test_fewer_mfcc_coefficients_are_their_own_cache_entry(rel_corpus, tmp_path):
