@@ -143,19 +143,21 @@ def swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
-    """Euler angles (T, len(axes)) in degrees, intrinsic order ``axes``, continuous over time.
+    """Euler angles (T, …, len(axes)) in degrees of rotation matrices (T, …, 3, 3), intrinsic
+    order ``axes``, continuous over time (the first axis).
 
     Joints with fewer than three rotation channels keep the leading angles of the order completed
     with the missing axes (the best such joints can express).
     """
     if not axes:
-        return np.zeros((local.shape[0], 0))
+        return np.zeros(local.shape[:-2] + (0,))
     if len(set(axes)) != len(axes):
         raise ValueError(f"rotation channels {axes} repeat an axis")
     order = axes + "".join(a for a in "XYZ" if a not in axes)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Gimbal lock")  # still a valid solution
-        angles = Rotation.from_matrix(local).as_euler(order, degrees=True)[:, : len(axes)]
+        angles = Rotation.from_matrix(np.reshape(local, (-1, 3, 3))).as_euler(order, degrees=True)
+    angles = angles.reshape(np.shape(local)[:-2] + (3,))[..., : len(axes)]
     return np.unwrap(angles, period=360.0, axis=0)
 
 

@@ -21,16 +21,16 @@ is taken, with a damping that follows a fixed schedule (``_damping``): without a
 accept/reject test the fit is a continuous function of its input, so positions that differ by
 float32 rounding (streamed and offline network outputs) give fits within
 :func:`gesture_jax.rigid_bound.difference_bound` of each other, in any padding or batch of
-windows. Joints with one or two rotation channels, and joints below which every node coincides
-with the joint, keep the analytic solve's angles; position channels below the root are held at
-the joint's OFFSET, so bone lengths never change. The fit of a growing clip is
-:mod:`gesture_jax.rigid_stream`.
+windows, or iterated frame by frame as a stream's frames arrive (each iteration is one function
+of a frame's and its neighbours' iterates, :func:`_iterate`). Joints with one or two rotation
+channels, and joints below which every node coincides with the joint, keep the analytic solve's
+angles; position channels below the root are held at the joint's OFFSET, so bone lengths never
+change. The fit of a growing clip is :mod:`gesture_jax.rigid_stream`.
 """
 
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
@@ -252,32 +252,41 @@ def _solve(structure, offsets, local, root, target, weights, lam, iterations):
     continuous function of ``target`` (an input changed by rounding changes it by a bounded
     amount, see :mod:`gesture_jax.rigid_bound`).
     """
-    free = np.asarray(structure.free)
-    axes = jnp.asarray(structure.root_axes, root.dtype)
-    count = weights.sum(1)
 
     def body(k, state):
         local, root = state
-        mu = jnp.full(count.shape, _damping(k), root.dtype)
         prev, nxt = _neighbours(local)
-        trans = jnp.broadcast_to(offsets, target.shape).at[:, 0].set(root)
-        pos, glob = _chain(structure, local, trans)
-        lt = jnp.swapaxes(local[:, free], -1, -2)
-        s_vee = weights[:, 0, None, None] * _vee_skew(lt @ prev[:, free]) + weights[
-            :, 1, None, None
-        ] * _vee_skew(lt @ nxt[:, free])
-        delta = jax.lax.map(
-            lambda a: _step(structure, *a),
-            (pos, glob, target, s_vee, count, mu, jnp.broadcast_to(lam, (len(count), len(free)))),
-            batch_size=_FRAMES_PER_SOLVE,
-        )
-        omega = delta[:, :-3].reshape(-1, len(free), 3)
-        size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
-        omega = omega * jnp.minimum(1.0, _MAX_TURN / jnp.maximum(size, 1e-12))
-        v = jnp.einsum("taji,taj->tai", glob[:, free], omega)  # Gᵀω: the increment in local axes
-        return local.at[:, free].set(local[:, free] @ _exp(v)), root + delta[:, -3:] * axes
+        return _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k)
 
     return jax.lax.fori_loop(0, iterations, body, (local, root))
+
+
+def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k):
+    """Iteration k of frames (F, …) whose neighbours' iterates are ``prev`` and ``nxt``
+    (F, N, 3, 3), weighted by ``weights`` (F, 2): the next (local, root). Each frame's step
+    depends on its own iterate, its neighbours' and k alone (block Jacobi), so frames may be
+    iterated in any batches: :func:`_solve` takes a clip's frames at once, the streaming fit
+    (:mod:`gesture_jax.rigid_stream`) a staircase of frames at different iterations."""
+    free = np.asarray(structure.free)
+    axes = jnp.asarray(structure.root_axes, root.dtype)
+    count = weights.sum(1)
+    mu = jnp.full(count.shape, _damping(k), root.dtype)
+    trans = jnp.broadcast_to(offsets, target.shape).at[:, 0].set(root)
+    pos, glob = _chain(structure, local, trans)
+    lt = jnp.swapaxes(local[:, free], -1, -2)
+    s_vee = weights[:, 0, None, None] * _vee_skew(lt @ prev[:, free]) + weights[
+        :, 1, None, None
+    ] * _vee_skew(lt @ nxt[:, free])
+    delta = jax.lax.map(
+        lambda a: _step(structure, *a),
+        (pos, glob, target, s_vee, count, mu, jnp.broadcast_to(lam, (len(count), len(free)))),
+        batch_size=_FRAMES_PER_SOLVE,
+    )
+    omega = delta[:, :-3].reshape(-1, len(free), 3)
+    size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
+    omega = omega * jnp.minimum(1.0, _MAX_TURN / jnp.maximum(size, 1e-12))
+    v = jnp.einsum("taji,taj->tai", glob[:, free], omega)  # Gᵀω: the increment in local axes
+    return local.at[:, free].set(local[:, free] @ _exp(v)), root + delta[:, -3:] * axes
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
@@ -369,10 +378,7 @@ def fit(
     structure = _structure(skeleton)
     if init.num_frames == 0 or not structure.free:
         return init
-    p = np.asarray(positions, dtype=np.float64)
-    values = _refine(
-        skeleton, structure, init.values, p, [len(p)], [None], iterations, smoothness, _BUCKET
-    )
+    values = _refine(skeleton, structure, init.values, positions, iterations, smoothness)
     return init.with_values(values)
 
 
@@ -387,76 +393,80 @@ def _root_values(skeleton: Clip, values: np.ndarray) -> np.ndarray:
     return root
 
 
+def _start_state(skeleton: Clip, init: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the fit starts from the analytic solve's channel values ``init`` (T, C): the
+    values it writes its result into (position channels below the root held at the OFFSET:
+    fixed bone lengths), every node's local rotation (T, N, 3, 3) and the root's translation
+    (T, 3)."""
+    starts = skeleton.channel_starts
+    values = init.copy()
+    local = np.broadcast_to(np.eye(3), (len(init), len(skeleton.joints), 3, 3)).copy()
+    for j, joint in enumerate(skeleton.joints):
+        cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
+        axes = "".join(joint.channels[k][0] for k in cols)
+        local[:, j] = kinematics.euler_matrices(axes, values[:, starts[j] + np.array(cols, int)])
+        if j > 0:
+            for k, c in enumerate(joint.channels):
+                if c.endswith("position"):
+                    values[:, starts[j] + k] = joint.offset["XYZ".index(c[0])]
+    return values, local, _root_values(skeleton, values)
+
+
+def _write_fit(skeleton: Clip, structure: _Structure, values, local, root) -> None:
+    """Write a fit's local rotations (T, N, 3, 3) of the fitted joints and root translation
+    (T, 3) into its start's channel values (T, C) (:func:`_start_state`), in place."""
+    for k, c in enumerate(skeleton.joints[0].channels):
+        if c.endswith("position"):
+            values[:, k] = root[:, "XYZ".index(c[0])]
+    write_rotations(skeleton, values, local, structure.free)
+
+
 def _refine(
     skeleton: Clip,
     structure: _Structure,
     init: np.ndarray,
     positions: np.ndarray,
-    lengths: list[int],
-    origins: list[np.ndarray | None],
     iterations: int,
     smoothness: float,
-    bucket: Callable[[int], int] | int,
 ) -> np.ndarray:
-    """Channel values (T, C) of the Levenberg–Marquardt fit, from the analytic solve's values
-    ``init`` (T, C), of consecutive windows of ``lengths`` frames (their sum is T), each fitted
-    on its own (its first and last frame taken as ends) in one compiled call, the frames padded
-    to ``bucket(T)`` (or a multiple of ``bucket``). Each window is centred on its origin (its
-    first frame's root where None) so float32 keeps sub-micrometre steps far from the origin.
-    Rotation channels come out continuous within each window, the first frame in (−180°, 180°],
-    as a whole-clip fit gives them.
+    """Channel values (T, C) of the Levenberg–Marquardt fit of a clip, from the analytic
+    solve's values ``init`` (T, C), in one compiled call (frames padded to a multiple of
+    ``_BUCKET``), centred on the first frame's root so float32 keeps sub-micrometre steps far
+    from the origin. Rotation channels come out continuous, the first frame in (−180°, 180°].
     """
     t = len(init)
-    starts = skeleton.channel_starts
-    values = init.copy()
-    local = np.broadcast_to(np.eye(3), (t, len(skeleton.joints), 3, 3)).copy()
-    for j, joint in enumerate(skeleton.joints):
-        cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
-        axes = "".join(joint.channels[k][0] for k in cols)
-        local[:, j] = kinematics.euler_matrices(axes, values[:, starts[j] + np.array(cols, int)])
-        if j > 0:  # position channels below the root: held at the OFFSET (fixed bone lengths)
-            for k, c in enumerate(joint.channels):
-                if c.endswith("position"):
-                    values[:, starts[j] + k] = joint.offset["XYZ".index(c[0])]
-    root = _root_values(skeleton, values)
-    bounds = np.cumsum([0, *lengths])
-    origin = np.concatenate(
-        [
-            np.broadcast_to(root[a] if o is None else o, (b - a, 3))
-            for a, b, o in zip(bounds[:-1], bounds[1:], origins)
-        ]
-    )
-    padded = bucket(t) if callable(bucket) else -(-t // bucket) * bucket
+    values, local, root = _start_state(skeleton, init)
+    origin = root[0]
+    padded = -(-t // _BUCKET) * _BUCKET
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
     weights = np.zeros((padded, 2), np.float32)
     weights[1:t, 0] = weights[: t - 1, 1] = 1.0
-    weights[bounds[1:-1], 0] = weights[bounds[1:-1] - 1, 1] = 0.0  # windows are independent
     new_local, new_root = _solve(
         structure,
         jnp.asarray(skeleton.offsets, jnp.float32),
         jnp.asarray(pad(local)),
         jnp.asarray(pad(root - origin)),
-        jnp.asarray(pad(positions - origin[:, None])),
+        jnp.asarray(pad(np.asarray(positions, np.float64) - origin)),
         jnp.asarray(weights),
         jnp.full((len(structure.free),), smoothness, jnp.float32),
         iterations=int(iterations),
     )
-    new_local = np.asarray(new_local, np.float64)[:t]
     new_root = np.asarray(new_root, np.float64)[:t] + origin
-    root_joint = skeleton.joints[0]
-    for k, c in enumerate(root_joint.channels):
-        if c.endswith("position"):
-            values[:, k] = new_root[:, "XYZ".index(c[0])]
-    write_rotations(skeleton, values, new_local, structure.free)
+    _write_fit(skeleton, structure, values, np.asarray(new_local, np.float64)[:t], new_root)
     return values
 
 
 def write_rotations(skeleton: Clip, values: np.ndarray, local: np.ndarray, joints) -> None:
     """Write the local rotations (T, N, 3, 3) of ``joints`` into channel values (T, C), in place,
-    as each joint's rotation channels express them."""
+    as each joint's rotation channels express them (joints of one channel order converted to
+    Euler angles together)."""
+    columns = {}
     for j in joints:
         joint = skeleton.joints[j]
         cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
         axes = "".join(joint.channels[k][0] for k in cols)
-        start = skeleton.channel_starts[j]
-        values[:, start + np.array(cols, int)] = kinematics.matrices_to_channels(local[:, j], axes)
+        columns.setdefault(axes, []).append((j, skeleton.channel_starts[j] + np.array(cols, int)))
+    for axes, group in columns.items():
+        angles = kinematics.matrices_to_channels(local[:, [j for j, _ in group]], axes)
+        for k, (_, cols) in enumerate(group):
+            values[:, cols] = angles[:, k]

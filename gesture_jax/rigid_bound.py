@@ -381,9 +381,10 @@ def difference_bound(
     iterations: int = ITERATIONS,
 ) -> float:
     """Bound (cm) on ``max |FK(fit(a)) − FK(fit(b))|`` for two float32 fits (any padding, any
-    batch, any CPU) of inputs a, b with ``max |a − b| ≤ input_difference`` (cm) and coordinates
-    within ``scale`` cm of the window's origin: ``G · (input_difference + 2 ρ)``, ρ =
-    :func:`rounding_shift`, G = ``gain`` (:func:`sensitivity` at a or b).
+    batch, whole-clip or streamed, any CPU) of inputs a, b with ``max |a − b| ≤
+    input_difference`` (cm) and coordinates within ``scale`` cm of the window's origin:
+    ``G · (input_difference + 2 ρ)``, ρ = :func:`rounding_shift`, G = ``gain``
+    (:func:`sensitivity` at a or b).
 
     First order in the perturbations (O(δ²) and O(u²) terms left out). An input change δ moves
     the exact fit's output by at most G δ. Each fit's float32 rounding is modelled as a change
@@ -392,7 +393,9 @@ def difference_bound(
     rotation product per level of the skeleton (each rounded, relative error ≤ u) less the
     target (one more rounding), so that its residuals are those of exact arithmetic for
     targets moved by at most ``c · u · scale``; and the output's own rounding, one more
-    ``c · u · scale`` (it needs no G, and G ≥ 1). Two fits each carry their own ρ. Not
+    ``c · u · scale`` (it needs no G, and G ≥ 1). Two fits each carry their own ρ. A streamed
+    fit (:mod:`gesture_jax.rigid_stream`'s staircase) takes the same per-frame steps from the
+    same float32 iterates, only batched differently, so the same model covers it. Not
     modelled: the rounding of the normal equations, of their Cholesky solve and of the
     rotation update, which perturb each step by a relative O(κ u) (κ: the damped system's
     condition number) rather than by an absolute amount: it shrinks with the step, and the

@@ -1,68 +1,132 @@
 """The rigid fit of a growing clip (:class:`StreamingFit`) and the batched solve of many streams'
-windows (:func:`solve_windows`), equal to :func:`gesture_jax.rigid.fit` of the whole clip.
+pushes (:func:`solve_windows`), equal to :func:`gesture_jax.rigid.fit` of the whole clip.
 
-Each Levenberg–Marquardt iteration of :mod:`gesture_jax.rigid` couples a frame only to its two
-neighbours, so frame t of the fit depends on frames t ± ``iterations`` alone: a window that
-starts that many frames before the first frame still to give reproduces the whole-clip fit there.
+A wavefront (staircase) of the fit's Levenberg–Marquardt iterations. Iteration k of frame s
+reads iterate k − 1 of frames s − 1, s, s + 1 alone (block Jacobi: the damping depends on k
+only, the neighbour weights on whether s ± 1 exist), so once frame L has arrived, frame L − k
+can take its k-th iteration. A stream keeps the frames not yet final, each with its current
+and previous iterate and its level (iterations taken); a push raises, for k = 1 … iterations
+in turn, every frame whose three inputs are at level k − 1 (the left neighbour, already at k,
+gives its previous iterate). Frames at the last level are final. A new frame costs one
+analytic start and ``iterations`` frame-iterations, as in the whole-clip fit, where solving a
+window from the analytic start again on each push cost 2 · iterations + group of each.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gesture_jax import kinematics
 from gesture_jax.bvh import Clip
-from gesture_jax.rigid import ITERATIONS, SMOOTHNESS, _refine, _root_values, _structure
+from gesture_jax.rigid import (
+    ITERATIONS,
+    SMOOTHNESS,
+    _iterate,
+    _start_state,
+    _structure,
+    _write_fit,
+)
 
-STREAM_BUCKET = 16  # frames: the fewest a batched streaming solve is padded to
-MAX_BATCH_FRAMES = 1024  # frames per batched streaming solve (more: several solves)
+LEAST_STEPS = 8  # frames per level: the fewest a batched staircase is padded to
+# frames of state per frame of a level, the least a batched staircase is padded to: a stream's
+# buffer holds iterations + 1 + k frames for k new, so pushes of 1 to 3 frames stay within 8 ·
+# the level's frames, and the level's padded size alone picks the compiled program
+SLOTS_PER_STEP = 8
 
 
-def stream_bucket(frames: int) -> int:
-    """Padded length of a batched streaming solve: a power of two from ``STREAM_BUCKET`` to
-    ``MAX_BATCH_FRAMES``, beyond that a multiple of it (few compiled programs)."""
-    if frames > MAX_BATCH_FRAMES:
-        return -(-frames // MAX_BATCH_FRAMES) * MAX_BATCH_FRAMES
-    return max(STREAM_BUCKET, 1 << (max(1, frames) - 1).bit_length())
+def bucket(n: int, least: int) -> int:
+    """A batched staircase's padded size for n: a power of two, at least ``least`` (few
+    compiled programs)."""
+    return max(least, 1 << (max(1, int(n)) - 1).bit_length())
 
 
 @dataclasses.dataclass
 class Window:
-    """Frames one :class:`StreamingFit` has ready to solve: clip frames ``start … until − 1``
-    (``positions``) of which ``first … until − 1`` are final once solved; ``end``: the clip ends
-    here. Made by :meth:`StreamingFit.prepare`, solved (with other streams' windows) by
+    """One push of a :class:`StreamingFit` to solve: its new ``positions`` (k, N, 3), whether
+    the clip ends after them, and the staircase's ``steps``: per level, the frames of the
+    stream's buffer (old frames, then the new) raised to it, their neighbours and weights.
+    Made by :meth:`StreamingFit.prepare`, solved (with other streams' pushes) by
     :func:`solve_windows`, given back with :meth:`StreamingFit.finish`."""
 
     fit: StreamingFit
-    start: int
-    first: int
-    until: int
     positions: np.ndarray
     end: bool
+    levels: np.ndarray  # every buffer frame's level after the push
+    steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+    final: slice  # the buffer frames that the push makes final
+
+
+@dataclasses.dataclass
+class Solved:
+    """A solved :class:`Window`: the stream's buffer after it (float32 state centred on
+    ``origin``; the analytic start's channel values ``values``) and the channel values of the
+    frames it made final (``final``, the fit skeleton's)."""
+
+    local: np.ndarray  # (F, N, 3, 3) current iterate
+    prev: np.ndarray  # (F, N, 3, 3) previous level's iterate
+    root: np.ndarray  # (F, 3)
+    target: np.ndarray  # (F, N, 3)
+    values: np.ndarray  # (F, C)
+    origin: np.ndarray | None
+    final: np.ndarray | None = None
+
+    def then(self, other: Solved) -> Solved:
+        """These frames followed by ``other``'s (its origin)."""
+        join = lambda name: np.concatenate([getattr(self, name), getattr(other, name)])
+        return Solved(*(join(f) for f in _STATE), other.origin)
+
+    def frames(self, part: slice) -> Solved:
+        """The buffer's frames ``part``."""
+        return Solved(*(getattr(self, f)[part] for f in _STATE), self.origin)
+
+
+_STATE = ("local", "prev", "root", "target", "values")
+
+
+def _plan(levels: np.ndarray, first: int, new: int, end: bool, iterations: int):
+    """The staircase of one push: the buffer's levels after it and, per level k = 1 …
+    ``iterations``, (frames, left neighbours, whether a left neighbour gives its previous
+    iterate, right neighbours, weights (·, 2)) in buffer indices. ``levels``: the old frames'
+    (non-increasing, adjacent ones at most one apart); ``first``: the clip index of the buffer's
+    first frame; ``new``: frames appended; ``end``: the clip ends after them."""
+    levels = np.concatenate([levels, np.zeros(new, int)])
+    n = len(levels)
+    index = np.arange(n)
+    steps = []
+    for k in range(1, iterations + 1):
+        right_ready = np.append(levels[1:] == k - 1, end)[:n]  # the last frame: at the end
+        raised = index[(levels == k - 1) & right_ready]
+        left = np.maximum(raised - 1, 0)
+        weights = np.stack([first + raised > 0, raised < n - 1], axis=1).astype(np.float32)
+        right = np.minimum(raised + 1, n - 1)
+        steps.append((raised, left, levels[left] == k, right, weights))
+        levels[raised] = k
+    return levels, steps
 
 
 class StreamingFit:
     """:func:`gesture_jax.rigid.fit` of a growing clip: ``push(positions)`` → channel values of
     the frames now final.
 
-    Each iteration of the solve couples a frame only to its two neighbours (their current
-    iterate), so after ``iterations`` iterations frame t depends on the positions of frames
-    t − iterations … t + iterations alone: frame t is final once frame t + iterations exists,
-    and solving a window that starts ``iterations`` frames before the first frame still to give
-    reproduces the whole-clip fit there. Concatenated ``push`` and ``flush`` outputs equal
-    ``onto(rigid.fit(skeleton, positions)).values`` for the whole clip, up to float32 rounding of
-    the differently padded solves (the fit is continuous in its input: within
-    :func:`gesture_jax.rigid_bound.difference_bound`).
-    ``onto`` maps a fitted clip onto the output skeleton
-    (:func:`gesture_jax.retarget.retarget` bound to a target, or nothing); Euler angles are made
-    continuous with the frames already given, as the whole-clip ``np.unwrap`` does.
+    Frame t is final once frame t + ``iterations`` exists (see the module's description).
+    Concatenated ``push`` and ``flush`` outputs equal ``onto(rigid.fit(skeleton,
+    positions)).values`` for the whole clip, up to float32 rounding of the differently batched
+    per-frame operations (the fit is continuous in its input: within
+    :func:`gesture_jax.rigid_bound.difference_bound`). ``onto`` maps a fitted clip onto the
+    output skeleton (:func:`gesture_jax.retarget.retarget` bound to a target, or nothing); Euler
+    angles are made continuous with the frames already given, as the whole-clip ``np.unwrap``
+    does.
 
-    ``group`` holds final frames back until that many are ready (fewer, larger solves, up to
-    ``group − 1`` frames more latency). ``prepare`` / ``finish`` split a push in two so that a
-    server solves the windows of all its streams in one call (:func:`solve_windows`).
+    ``group`` holds final frames back until that many are ready (up to ``group − 1`` frames more
+    latency; every push is solved as it comes, so it saves no computation). ``prepare`` /
+    ``finish`` split a push in two so that a server solves the pushes of all its streams in one
+    call (:func:`solve_windows`); a stream's push is finished before its next is prepared.
     """
 
     def __init__(
@@ -92,46 +156,48 @@ class StreamingFit:
 
     def reset(self) -> None:
         """Start a new clip."""
-        self._positions = np.zeros((0, len(self.skeleton.joints), 3))
-        self._base = 0  # clip frame index of self._positions[0]
-        self._origin = None
+        n, c = len(self.skeleton.joints), self.skeleton.num_channels
+        rotations = np.zeros((0, n, 3, 3), np.float32)
+        empty = (np.zeros((0, 3), np.float32), np.zeros((0, n, 3), np.float32), np.zeros((0, c)))
+        self._buffer = Solved(rotations, rotations, *empty, None)
+        self._levels = np.zeros(0, int)
+        self._base = 0  # clip index of the buffer's first frame
+        self._final = 0  # frames final so far (the buffer keeps the last as a left neighbour)
+        self._held = np.zeros((0, c))  # final frames' values not yet given (``group``)
         self._last = None  # the last values row given (continuity of the Euler angles)
         self.num_frames = 0  # frames given so far
 
     def prepare(self, positions: np.ndarray, end: bool = False) -> Window | None:
-        """Append (k, N, 3) positions; the window to solve now (None: no group is ready yet).
-        ``end``: the clip ends after them (the window holds every remaining frame)."""
+        """The push of (k, N, 3) positions to solve (None: nothing to do). ``end``: the clip
+        ends after them."""
         positions = np.asarray(positions, dtype=np.float64)
-        self._positions = np.concatenate([self._positions, positions])
-        total = self._base + len(self._positions)
-        until = total if end else total - self.lookahead
-        if not end and until - self.num_frames < self.group:
+        if not len(positions) and not end:
             return None
-        start = max(0, self.num_frames - self.lookahead)
-        window = self._positions[start - self._base :]
-        return Window(self, start, self.num_frames, max(until, self.num_frames), window, end)
+        iterations = self.iterations if self.structure.free else 0
+        levels, steps = _plan(self._levels, self._base, len(positions), end, iterations)
+        final = slice(self._final - self._base, int((levels == iterations).sum()))
+        return Window(self, positions, end, levels, steps, final)
 
-    def finish(self, window: Window, values: np.ndarray) -> np.ndarray:
-        """The (m, C) output channel values of the window's final frames, from its solved
-        values (the window's frames × the fit skeleton's channels); after an ``end`` window,
-        reset."""
-        keep = slice(window.first - window.start, window.until - window.start)
-        if window.until > window.first:
-            values = self.onto(self.skeleton.with_values(values[keep])).values
-            if self._last is not None:
-                rot = self._rotation
-                values[:, rot] = np.unwrap(
-                    np.concatenate([self._last[None, rot], values[:, rot]]), period=360.0, axis=0
-                )[1:]
-            self._last = values[-1].copy()
-        else:
-            values = np.zeros((0, self.output_skeleton.num_channels))
-        self.num_frames = window.until
+    def finish(self, window: Window, solved: Solved) -> np.ndarray:
+        """The (m, C) output channel values of the frames now final and released (``group``),
+        from the solved push; after an ``end`` push, every remaining frame, then reset."""
+        done = window.final.stop
+        self._held = np.concatenate([self._held, solved.final])
+        self._final = self._base + done
+        drop = max(0, done - 1)  # the last final frame stays: its next neighbour's left one
+        self._buffer, self._levels = solved.frames(slice(drop, None)), window.levels[drop:]
+        self._base += drop
+        values = np.zeros((0, self.output_skeleton.num_channels))
+        if len(self._held) and (len(self._held) >= self.group or window.end):
+            values = self.onto(self.skeleton.with_values(self._held)).values
+            rot = self._rotation
+            start = [] if self._last is None else [self._last[None, rot]]
+            turns = np.unwrap(np.concatenate([*start, values[:, rot]]), period=360.0, axis=0)
+            values[:, rot] = turns[len(start) :]
+            self._last, self._held = values[-1].copy(), self._held[:0]
+            self.num_frames += len(values)
         if window.end:
             self.reset()
-        else:
-            drop = max(0, window.until - self.lookahead) - self._base
-            self._positions, self._base = self._positions[drop:], self._base + drop
         return values
 
     def push(self, positions: np.ndarray) -> np.ndarray:
@@ -147,61 +213,168 @@ class StreamingFit:
         return self.finish(window, solve_windows([window])[0])
 
 
-def solve_windows(windows: list[Window]) -> list[np.ndarray]:
-    """Solved channel values (frames × the fit skeleton's channels) of every window, windows of
-    streams on one skeleton solved together: one analytic start and one compiled
-    Levenberg–Marquardt call per ``MAX_BATCH_FRAMES`` frames (a window never shares a frame with
-    another: each is fitted as its own clip)."""
-    out: list[np.ndarray | None] = [None] * len(windows)
+def solve_windows(windows: list[Window]) -> list[Solved]:
+    """Every push solved, pushes of streams on one skeleton together: one analytic start of
+    their new frames and one compiled staircase (all levels) per skeleton."""
+    out: list[Solved | None] = [None] * len(windows)
     groups: dict[tuple, list[int]] = {}
     for i, w in enumerate(windows):
         f = w.fit
         key = (id(f.skeleton), f.structure, f.iterations, f.smoothness)
         groups.setdefault(key, []).append(i)
     for members in groups.values():
-        batch: list[int] = []
-        for i in [*members, None]:
-            frames = sum(len(windows[b].positions) for b in batch)
-            if batch and (i is None or frames + len(windows[i].positions) > MAX_BATCH_FRAMES):
-                for b, values in zip(batch, _solve_batch([windows[b] for b in batch])):
-                    out[b] = values
-                batch = []
-            if i is not None:
-                batch.append(i)
+        for i, solved in zip(members, _solve_batch([windows[i] for i in members])):
+            out[i] = solved
     return out
 
 
-def _solve_batch(windows: list[Window]) -> list[np.ndarray]:
+def _solve_batch(windows: list[Window]) -> list[Solved]:
     fit = windows[0].fit
-    if not all(len(w.positions) for w in windows):  # nothing to solve in an empty one
-        full = [w for w in windows if len(w.positions)]
-        solved = iter(_solve_batch(full) if full else [])
-        empty = np.zeros((0, fit.skeleton.num_channels))
-        return [next(solved) if len(w.positions) else empty for w in windows]
-    lengths = [len(w.positions) for w in windows]
-    bounds = np.cumsum([0, *lengths])
-    positions = np.concatenate([w.positions for w in windows])
-    values = kinematics.solve_rotations(fit.skeleton, positions).values
-    if fit.structure.free and len(positions):
-        for w, a in zip(windows, bounds):  # a stream keeps its first frame's root as the origin
-            if w.fit._origin is None and len(w.positions):
-                w.fit._origin = _root_values(fit.skeleton, values[a : a + 1])[0]
-        origins = [w.fit._origin for w in windows]
-        values = _refine(
-            fit.skeleton,
-            fit.structure,
-            values,
-            positions,
-            lengths,
-            origins,
-            fit.iterations,
-            fit.smoothness,
-            stream_bucket,
+    skeleton, structure = fit.skeleton, fit.structure
+    bounds = np.cumsum([0, *(len(w.positions) for w in windows)])
+    n, c = len(skeleton.joints), skeleton.num_channels
+    t = bounds[-1]
+    start, local, root = np.zeros((t, c)), np.zeros((t, n, 3, 3)), np.zeros((t, 3))
+    if t:
+        positions = np.concatenate([w.positions for w in windows])
+        start = kinematics.solve_rotations(skeleton, positions).values
+        _own_turns(skeleton, start, bounds)
+        if structure.free:  # without fitted joints the fit is the analytic solve itself
+            start, local, root = _start_state(skeleton, start)
+    buffers = []
+    for w, a, b in zip(windows, bounds[:-1], bounds[1:]):
+        old = w.fit._buffer
+        origin = old.origin
+        if origin is None and b > a and structure.free:  # a stream's first frame's root
+            origin = root[a]
+        centre = np.zeros(3) if origin is None else origin
+        turns = local[a:b].astype(np.float32)
+        new = Solved(
+            turns,
+            turns,
+            (root[a:b] - centre).astype(np.float32),
+            (w.positions - centre).astype(np.float32),
+            start[a:b],
+            origin,
         )
-    # angles were unwrapped across the windows: undo whole turns, so that each window starts in
-    # (−180°, 180°] as a clip of its own does (finish makes later windows continuous again)
-    rotation = np.array([c.endswith("rotation") for j in fit.skeleton.joints for c in j.channels])
+        buffers.append(old.then(new))
+    widths = [sum(len(w.steps[k][0]) for w in windows) for k in range(len(windows[0].steps))]
+    if any(widths):
+        buffers = _climb(fit, windows, buffers, bucket(max(widths), LEAST_STEPS))
+    return _finals(fit, windows, buffers)
+
+
+def _finals(fit: StreamingFit, windows: list[Window], buffers: list[Solved]) -> list[Solved]:
+    """The buffers with the channel values of the frames each push made final, written for all
+    pushes at once (one conversion to Euler angles per joint)."""
+    parts = [s.frames(w.final) for w, s in zip(windows, buffers)]
+    values = np.concatenate([s.values for s in parts])
+    if fit.structure.free and len(values):
+        root = np.concatenate([s.root.astype(np.float64) + s.origin for s in parts])
+        local = np.concatenate([s.local for s in parts]).astype(np.float64)
+        _write_fit(fit.skeleton, fit.structure, values, local, root)
+    bounds = np.cumsum([0, *(len(s.values) for s in parts)])
+    _own_turns(fit.skeleton, values, bounds)
+    return [
+        dataclasses.replace(s, final=values[a:b])
+        for s, a, b in zip(buffers, bounds[:-1], bounds[1:])
+    ]
+
+
+def _own_turns(skeleton: Clip, values: np.ndarray, bounds: np.ndarray) -> None:
+    """Undo whole turns of the rotation channels (T, C), in place, so that each part
+    ``bounds[i] … bounds[i + 1] − 1`` starts in (−180°, 180°] as a clip of its own does (angles
+    were unwrapped across the parts; ``finish`` makes a stream's parts continuous again)."""
+    rotation = np.array([c.endswith("rotation") for j in skeleton.joints for c in j.channels])
     for a, b in zip(bounds[:-1], bounds[1:]):
         if b > a:
             values[a:b, rotation] -= 360.0 * np.round(values[a, rotation] / 360.0)
-    return np.split(values, bounds[1:-1])
+
+
+def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved], width: int):
+    """The buffers after the pushes' staircases, solved in one compiled call of ``width``
+    frames per level."""
+    offsets = np.cumsum([0, *(len(s.root) for s in buffers)])
+    slots = bucket(max(offsets[-1], SLOTS_PER_STEP * width), LEAST_STEPS)
+    levels = len(windows[0].steps)
+    plan = np.full((levels, 4, width), slots)  # padded entries: beyond the state (ignored)
+    weights = np.zeros((levels, width, 2), np.float32)
+    for k in range(levels):
+        steps = [w.steps[k] for w in windows]
+        entries = np.concatenate(
+            [
+                np.stack([r + o, left + o, lp, right + o])
+                for (r, left, lp, right, _), o in zip(steps, offsets)
+            ],
+            axis=1,
+        )
+        plan[k, :, : entries.shape[1]] = entries
+        weights[k, : entries.shape[1]] = np.concatenate([s[4] for s in steps])
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], slots - len(x), axis=0)])
+    fields = ("local", "prev", "root", "target")
+    state = [pad(np.concatenate([getattr(s, f) for s in buffers])) for f in fields]
+    local, prev, root = _run(fit.skeleton, fit.structure, fit.smoothness, state, plan, weights)
+    return [
+        Solved(local[a:b], prev[a:b], root[a:b], s.target, s.values, s.origin)
+        for s, a, b in zip(buffers, offsets[:-1], offsets[1:])
+    ]
+
+
+def _run(skeleton, structure, smoothness, state, plan, weights):
+    out = _staircase(
+        structure,
+        jnp.asarray(skeleton.offsets, jnp.float32),
+        *(jnp.asarray(x, jnp.float32) for x in state),
+        jnp.asarray(plan, jnp.int32),
+        jnp.asarray(weights, jnp.float32),
+        jnp.full((len(structure.free),), smoothness, jnp.float32),
+    )
+    return [np.asarray(x) for x in out]
+
+
+def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
+    """Compile the staircases of batched pushes of up to ``frames`` frames per level (the
+    programs a server's first connections would otherwise wait for: one per power of two)."""
+    structure = _structure(skeleton)
+    width = LEAST_STEPS
+    while structure.free:
+        slots = SLOTS_PER_STEP * width
+        n = len(skeleton.joints)
+        rotations = np.broadcast_to(np.eye(3), (slots, n, 3, 3))
+        state = [rotations, rotations, np.zeros((slots, 3)), np.zeros((slots, n, 3))]
+        plan = np.full((iterations, 4, width), slots)
+        weights = np.zeros((iterations, width, 2))
+        _run(skeleton, structure, SMOOTHNESS, state, plan, weights)
+        if width >= frames:
+            break
+        width *= 2
+
+
+@functools.partial(jax.jit, static_argnames="structure")
+def _staircase(structure, offsets, local, prev, root, target, plan, weights, lam):
+    """The levels of one batched push: for each k, the frames ``plan[k, 0]`` take iteration k
+    (:func:`gesture_jax.rigid._iterate`) with left neighbours ``plan[k, 1]`` (their previous
+    iterate where ``plan[k, 2]``) and right neighbours ``plan[k, 3]``; → (local, prev, root)."""
+
+    def level(k, state):
+        local, prev, root = state
+        raised, left, left_prev, right = plan[k, 0], plan[k, 1], plan[k, 2], plan[k, 3]
+        get = lambda x, i: x.at[i].get(mode="clip")  # padded entries: read anything
+        before = jnp.where(left_prev[:, None, None, None] > 0, get(prev, left), get(local, left))
+        turns = get(local, raised)
+        new_local, new_root = _iterate(
+            structure,
+            offsets,
+            turns,
+            get(root, raised),
+            before,
+            get(local, right),
+            get(target, raised),
+            weights[k],
+            lam,
+            k,
+        )
+        put = lambda x, v: x.at[raised].set(v, mode="drop")  # padded entries: dropped
+        return put(local, new_local), put(prev, turns), put(root, new_root)
+
+    return jax.lax.fori_loop(0, plan.shape[0], level, (local, prev, root))

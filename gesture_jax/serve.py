@@ -43,7 +43,6 @@ import socket
 from pathlib import Path
 from urllib.parse import parse_qs, urlsplit
 
-import numpy as np
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
@@ -160,16 +159,9 @@ class GestureServer:
 
     def warmup(self) -> None:
         """Compile the programs the first connections would otherwise wait for: the network's,
-        and the batched rigid solves of up to ``max_connections`` one-second windows."""
+        and the batched rigid fits of 100 ms pushes (2 frames) of up to ``max_connections``."""
         StreamingGenerator(self.generator, 16000).warmup()
-        fit = rigid_stream.StreamingFit(self.skeleton)
-        window = RIGID_GROUP + 2 * fit.lookahead
-        most = rigid_stream.stream_bucket(self.limits.max_connections * window)
-        frames = rigid_stream.STREAM_BUCKET
-        while frames <= min(most, rigid_stream.MAX_BATCH_FRAMES):
-            fit.push(np.zeros((frames, len(self.skeleton.joints), 3)))
-            fit.reset()
-            frames *= 2
+        rigid_stream.warmup(self.skeleton, 2 * self.limits.max_connections)
 
     # ------------------------------------------------------------------ handshake
 

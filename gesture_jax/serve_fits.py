@@ -29,7 +29,7 @@ class FitBatcher:
         self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
 
     async def solve(self, window: rigid_stream.Window) -> np.ndarray:
-        """The window's solved channel values (as ``solve_windows`` gives them)."""
+        """The solved window (as ``solve_windows`` gives it, for ``StreamingFit.finish``)."""
         future = asyncio.get_running_loop().create_future()
         self._waiting.append((window, future))
         if not self._running:

@@ -214,6 +214,37 @@ def test_windows_of_many_streams_solved_together(stretched_mixed):
         assert np.abs(_fk(skeleton, values) - _fk(skeleton, expected)).max() <= bound
 
 
+def test_staircase_of_streams_in_chunks_of_one_and_three(stretched_mixed):
+    """Streams pushing 1 and 3 frames per tick, and a clip shorter than ITERATIONS (its frames
+    final only at its end), solved together in one call per tick: each gives its own whole-clip
+    fit, the short one ending while the others go on."""
+    skeleton, target, gain, _ = stretched_mixed
+    short = target[20:24]
+    assert len(short) < rigid.ITERATIONS
+    clips = [(target, 1, 1), (target[::-1].copy(), 3, 2), (short, 1, 1)]
+    fits = [rigid_stream.StreamingFit(skeleton, group=g) for _, _, g in clips]
+    got = [[] for _ in fits]
+    for tick in range(len(target)):
+        work = []
+        for k, ((clip, chunk, _), f) in enumerate(zip(clips, fits)):
+            a = tick * chunk
+            if a < len(clip):
+                work.append((k, f.prepare(clip[a : a + chunk], end=a + chunk >= len(clip))))
+        for (k, w), solved in zip(work, rigid_stream.solve_windows([w for _, w in work])):
+            got[k].append(fits[k].finish(w, solved))
+    assert sum(len(p) for p in got[2][:-1]) == 0  # nothing final before the short clip's end
+    gains = [gain, gain, rigid_bound.sensitivity(skeleton, short)]
+    for (clip, _, _), parts, g in zip(clips, got, gains):
+        values = np.concatenate(parts)
+        expected = rigid.fit(skeleton, clip).values
+        assert values.shape == expected.shape
+        span = float(np.abs(clip - clip[0, 0]).max())  # from the clip's origin
+        bound = rigid_bound.difference_bound(skeleton, g, 0.0, span)
+        assert np.abs(_fk(skeleton, values) - _fk(skeleton, expected)).max() <= bound
+        assert np.abs(values - expected).max() < 180.0
+    assert all(f.num_frames == 0 for f in fits)  # every clip ended: each started a new one
+
+
 def test_fit_is_continuous_in_its_input(stretched_mixed):
     """Inputs one float32 rounding apart (as streamed and offline network outputs are) give fits
     within the derived bound: no accept/reject step turns 1e-5 cm into a jump."""
