@@ -31,6 +31,7 @@ change. The fit of a growing clip is :mod:`gesture_jax.rigid_stream`.
 from __future__ import annotations
 
 import functools
+import threading
 from typing import NamedTuple
 
 import jax
@@ -46,6 +47,9 @@ _BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse 
 _FRAMES_PER_SOLVE = 8  # frames whose normal equations are formed and solved together
 _MU_START, _MU_DECAY, _MU_MIN = 0.1, 3.0, 1e-2  # damping schedule (relative to JᵀJ's diagonal)
 _MAX_TURN = 0.3  # radians: the most one joint turns in one step
+# Held while a compiled fit runs: XLA's CPU runtime deadlocks when two executions of a loop
+# around a LAPACK call (the steps' Cholesky) run at once (two threads, each waiting forever)
+SOLVING = threading.Lock()
 
 
 class _Structure(NamedTuple):
@@ -441,16 +445,19 @@ def _refine(
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
     weights = np.zeros((padded, 2), np.float32)
     weights[1:t, 0] = weights[: t - 1, 1] = 1.0
-    new_local, new_root = _solve(
-        structure,
-        jnp.asarray(skeleton.offsets, jnp.float32),
-        jnp.asarray(pad(local)),
-        jnp.asarray(pad(root - origin)),
-        jnp.asarray(pad(np.asarray(positions, np.float64) - origin)),
-        jnp.asarray(weights),
-        jnp.full((len(structure.free),), smoothness, jnp.float32),
-        iterations=int(iterations),
-    )
+    with SOLVING:
+        new_local, new_root = jax.device_get(
+            _solve(
+                structure,
+                jnp.asarray(skeleton.offsets, jnp.float32),
+                jnp.asarray(pad(local)),
+                jnp.asarray(pad(root - origin)),
+                jnp.asarray(pad(np.asarray(positions, np.float64) - origin)),
+                jnp.asarray(weights),
+                jnp.full((len(structure.free),), smoothness, jnp.float32),
+                iterations=int(iterations),
+            )
+        )
     new_root = np.asarray(new_root, np.float64)[:t] + origin
     _write_fit(skeleton, structure, values, np.asarray(new_local, np.float64)[:t], new_root)
     return values

@@ -22,18 +22,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gesture_jax import kinematics
+from gesture_jax import kinematics, rigid_bound
 from gesture_jax.bvh import Clip
 from gesture_jax.rigid import (
     ITERATIONS,
     SMOOTHNESS,
+    SOLVING,
     _iterate,
-    _start_state,
     _structure,
     _write_fit,
 )
 
-LEAST_STEPS = 8  # frames per level: the fewest a batched staircase is padded to
+LEAST_STEPS = 2  # frames per level: the fewest a batched staircase is padded to
 # frames of state per frame of a level, the least a batched staircase is padded to: a stream's
 # buffer holds iterations + 1 + k frames for k new, so pushes of 1 to 3 frames stay within 8 ·
 # the level's frames, and the level's padded size alone picks the compiled program
@@ -237,10 +237,12 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
     start, local, root = np.zeros((t, c)), np.zeros((t, n, 3, 3)), np.zeros((t, 3))
     if t:
         positions = np.concatenate([w.positions for w in windows])
-        start = kinematics.solve_rotations(skeleton, positions).values
+        if structure.free:
+            local, root = _analytic_start(skeleton, positions)
+            start = rigid_bound._values(skeleton, local, root)
+        else:  # without fitted joints the fit is the analytic solve itself
+            start = kinematics.solve_rotations(skeleton, positions).values
         _own_turns(skeleton, start, bounds)
-        if structure.free:  # without fitted joints the fit is the analytic solve itself
-            start, local, root = _start_state(skeleton, start)
     buffers = []
     for w, a, b in zip(windows, bounds[:-1], bounds[1:]):
         old = w.fit._buffer
@@ -262,6 +264,25 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
     if any(widths):
         buffers = _climb(fit, windows, buffers, bucket(max(widths), LEAST_STEPS))
     return _finals(fit, windows, buffers)
+
+
+_STARTS: dict[int, tuple[Clip, Callable]] = {}  # id(skeleton) → (skeleton, its jitted start)
+
+
+def _analytic_start(skeleton: Clip, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`gesture_jax.kinematics.solve_rotations` of (T, N, 3) positions as the fit starts
+    from it, in JAX (:func:`gesture_jax.rigid_bound._start`, float64: tested equal to it within
+    1e-9): local rotations (T, N, 3, 3) and the root's translation (T, 3). One compiled call per
+    power of two of frames, where the numpy solve's per-joint steps cost ~40 ms per call
+    whatever the frames."""
+    if id(skeleton) not in _STARTS:
+        _STARTS[id(skeleton)] = skeleton, jax.jit(functools.partial(rigid_bound._start, skeleton))
+    start = _STARTS[id(skeleton)][1]
+    t = len(positions)
+    padded = np.concatenate([positions, np.repeat(positions[-1:], bucket(t, LEAST_STEPS) - t, 0)])
+    with rigid_bound.float64():
+        local, root = start(jnp.asarray(padded, jnp.float64))
+        return np.asarray(local)[:t], np.asarray(root)[:t]
 
 
 def _finals(fit: StreamingFit, windows: list[Window], buffers: list[Solved]) -> list[Solved]:
@@ -321,20 +342,22 @@ def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved], widt
 
 
 def _run(skeleton, structure, smoothness, state, plan, weights):
-    out = _staircase(
-        structure,
-        jnp.asarray(skeleton.offsets, jnp.float32),
-        *(jnp.asarray(x, jnp.float32) for x in state),
-        jnp.asarray(plan, jnp.int32),
-        jnp.asarray(weights, jnp.float32),
-        jnp.full((len(structure.free),), smoothness, jnp.float32),
-    )
-    return [np.asarray(x) for x in out]
+    with SOLVING:  # one compiled fit at a time (see rigid.SOLVING)
+        out = _staircase(
+            structure,
+            jnp.asarray(skeleton.offsets, jnp.float32),
+            *(jnp.asarray(x, jnp.float32) for x in state),
+            jnp.asarray(plan, jnp.int32),
+            jnp.asarray(weights, jnp.float32),
+            jnp.full((len(structure.free),), smoothness, jnp.float32),
+        )
+        return [np.asarray(x) for x in out]
 
 
 def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
-    """Compile the staircases of batched pushes of up to ``frames`` frames per level (the
-    programs a server's first connections would otherwise wait for: one per power of two)."""
+    """Compile the staircases and analytic starts of batched pushes of up to ``frames`` frames
+    per level (the programs a server's first connections would otherwise wait for: one of each
+    per power of two)."""
     structure = _structure(skeleton)
     width = LEAST_STEPS
     while structure.free:
@@ -345,6 +368,7 @@ def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
         plan = np.full((iterations, 4, width), slots)
         weights = np.zeros((iterations, width, 2))
         _run(skeleton, structure, SMOOTHNESS, state, plan, weights)
+        _analytic_start(skeleton, np.zeros((width, n, 3)))
         if width >= frames:
             break
         width *= 2

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import os
 
 import numpy as np
 
@@ -18,12 +17,13 @@ from gesture_jax import rigid_stream
 class FitBatcher:
     """The rigid fits of all connections together: windows submitted while a solve runs are
     solved together in the next (:func:`gesture_jax.rigid_stream.solve_windows`, in ``parts``
-    calls side by side, one per core)."""
+    calls)."""
 
     def __init__(self, pool: concurrent.futures.Executor, parts: int | None = None):
         self.pool = pool
-        # one compiled solve runs on one core: the waiting windows are split across the cores
-        self.parts = parts or os.cpu_count() or 1
+        # one part by default: compiled fits run one at a time (rigid.SOLVING), and one call
+        # batches every waiting stream
+        self.parts = parts or 1
         self._waiting: list[tuple[rigid_stream.Window, asyncio.Future]] = []
         self._running = False
         self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
