@@ -1,27 +1,26 @@
 """How far the rigid fit's output moves when its input does: its gain and the difference bound
 that streamed-vs-offline comparisons use.
 
-The gain G of :func:`gesture_jax.rigid.fit` at positions p is the ∞-norm of the Jacobian of
-``p ↦ FK(onto(fit(p)))`` (FK: every node's global position, cm per cm): ``max_k Σ_j |∂FK_k/∂p_j|``
-over output coordinates k and input coordinates j. For any change δ of the input with
-``max |δ| ≤ d`` the output moves by at most ``G d + O(d²)`` in every coordinate: the first-order
-worst case, attained by δ = d · sign(row k). :func:`row_sums` computes the row sums exactly, by
-forward-mode differentiation of the fit as exact arithmetic would compute it (in float64): the
-analytic start (:func:`gesture_jax.kinematics.solve_rotations`, ported here to JAX as
-:func:`_start`, tested equal to it) and the Levenberg–Marquardt iterations of
-:func:`gesture_jax.rigid._solve`. Frame t of the fit depends on frames t ± ``iterations`` alone
-(the start is per frame, each iteration couples neighbours), so one tangent perturbs coordinate
-j of every (2 · ``iterations`` + 1)-th frame at once and still gives each output frame the
-column of one input frame: 3 N (2 · iterations + 1) tangents give the whole banded Jacobian.
-Each costs about one fit of the clip (the step's derivative is matrix-free, its solve reuses
-the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, tens of CPU
+The gain G of :func:`gesture_jax.rigid.fit` at positions p is the ∞-norm of the Jacobian of ``p ↦
+FK(onto(fit(p)))`` (FK: every node's global position, cm per cm): ``max_k Σ_j |∂FK_k/∂p_j|`` over
+output coordinates k and input coordinates j. For any change δ of the input with ``max |δ| ≤ d`` the
+output moves by at most ``G d + O(d²)`` in every coordinate: the first-order worst case, attained by
+δ = d · sign(row k). :func:`row_sums` computes the row sums exactly, by forward-mode differentiation
+of the fit as exact arithmetic would compute it (in float64): the analytic start
+(:func:`gesture_jax.kinematics.solve_rotations`, in JAX as
+:func:`gesture_jax.rigid_start.analytic_start`, tested equal to it) and the Levenberg–Marquardt
+iterations of :func:`gesture_jax.rigid._solve`. Frame t of the fit depends on frames t ±
+``iterations`` alone (the start is per frame, each iteration couples neighbours), so one tangent
+perturbs coordinate j of every (2 · ``iterations`` + 1)-th frame at once and still gives each output
+frame the column of one input frame: 3 N (2 · iterations + 1) tangents give the whole banded
+Jacobian. Each costs about one fit of the clip (the step's derivative is matrix-free, its solve
+reuses the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, tens of CPU
 minutes for a 64-node skeleton on 80 frames (:func:`probe_gain` samples instead, no bound).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from contextlib import AbstractContextManager
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +31,6 @@ from gesture_jax.bvh import Clip
 from gesture_jax.rigid import (
     ITERATIONS,
     SMOOTHNESS,
-    _axis_matrix,
     _chain,
     _root_values,
     _skew,
@@ -40,122 +38,11 @@ from gesture_jax.rigid import (
     _structure,
     _vee_skew,
     fit,
-    write_rotations,
 )
+from gesture_jax.rigid_start import _swap, analytic_start, channel_values, float64
 
 F32_UNIT_ROUNDOFF = 2.0**-24  # u: float32 rounds a real x to x (1 + e), |e| ≤ u
 FD_STEP = 1e-5  # radians and cm: central differences of ``onto`` (float64), see row_sums
-
-
-try:  # JAX's float64 switch as a context manager
-    _ENABLE_X64 = jax.enable_x64
-except AttributeError:  # only under jax.experimental in the JAX 0.5 that pyproject.toml allows
-    from jax.experimental import enable_x64 as _ENABLE_X64
-
-
-def float64() -> AbstractContextManager:
-    """A context in which JAX computes in float64 (arrays made inside it default to it), on every
-    JAX version pyproject.toml allows: the fit's exact-arithmetic stand-in runs there."""
-    return _ENABLE_X64(True)
-
-
-def _swap(m: jax.Array) -> jax.Array:
-    return jnp.swapaxes(m, -1, -2)
-
-
-@jax.custom_jvp
-def _polar(h: jax.Array) -> jax.Array:
-    """The rotations R (..., 3, 3) of :func:`gesture_jax.kinematics.kabsch` from the cross-
-    covariances h = Σ_c rest_c target_cᵀ (..., 3, 3): hᵀ = R Σ, Σ symmetric."""
-    u, _, vt = jnp.linalg.svd(h)
-    d = jnp.sign(jnp.linalg.det(_swap(vt) @ _swap(u)))
-    fix = jnp.ones(h.shape[:-1], h.dtype).at[..., 2].set(jnp.where(d == 0, 1.0, d))
-    return (_swap(vt) * fix[..., None, :]) @ _swap(u)
-
-
-@_polar.defjvp
-def _polar_jvp(primals, tangents):
-    # hᵀ = R Σ gives Rᵀ dhᵀ − dh R = [ω]× Σ + Σ [ω]× = [(tr Σ · I − Σ) ω]× with dR = R [ω]×:
-    # a 3 × 3 solve, regular wherever the rotation is unique (unlike the SVD's own derivative,
-    # which divides by differences of singular values)
-    (h,), (dh,) = primals, tangents
-    r = _polar(h)
-    sigma = _swap(r) @ _swap(h)
-    sigma = 0.5 * (sigma + _swap(sigma))
-    lhs = jnp.trace(sigma, axis1=-2, axis2=-1)[..., None, None] * jnp.eye(3) - sigma
-    omega = jnp.linalg.solve(lhs, 2.0 * _vee_skew(_swap(r) @ _swap(dh))[..., None])[..., 0]
-    return r, r @ _skew(omega)
-
-
-def _swing(a: jax.Array, b: jax.Array) -> jax.Array:
-    """:func:`gesture_jax.kinematics.swing` in JAX."""
-    a = a / jnp.linalg.norm(a, axis=-1, keepdims=True)
-    nb = jnp.linalg.norm(b, axis=-1, keepdims=True)
-    b = jnp.where(nb > 1e-12, b / jnp.where(nb > 1e-12, nb, 1.0), a)
-    k = _skew(jnp.cross(a, b))
-    c = jnp.sum(a * b, axis=-1)
-    opposite = c < -1.0 + 1e-9
-    out = jnp.eye(3) + k + (k @ k) / jnp.where(opposite, 1.0, 1.0 + c)[..., None, None]
-    axis = jnp.cross(a, jnp.eye(3)[jnp.argmin(jnp.abs(a), axis=-1)])
-    axis = axis / jnp.linalg.norm(axis, axis=-1, keepdims=True)
-    half = 2.0 * axis[..., :, None] * axis[..., None, :] - jnp.eye(3)
-    return jnp.where(opposite[..., None, None], half, out)
-
-
-def _expressible(local: jax.Array, axes: str) -> jax.Array:
-    """What a joint with rotation channels ``axes`` (one or two) keeps of ``local``: the leading
-    intrinsic Euler angles of the order completed with the missing axes (as
-    :func:`gesture_jax.kinematics.matrices_to_channels`), multiplied back."""
-    order = axes + "".join(a for a in "XYZ" if a not in axes)
-    i, j, k = ("XYZ".index(a) for a in order)
-    e = 1.0 if (i, j, k) in ((0, 1, 2), (1, 2, 0), (2, 0, 1)) else -1.0
-    angles = [
-        jnp.arctan2(-e * local[..., j, k], local[..., k, k]),
-        jnp.arcsin(jnp.clip(e * local[..., i, k], -1.0, 1.0)),
-    ]
-    out = _axis_matrix(axes[0], angles[0])
-    for axis, angle in zip(axes[1:], angles[1:]):
-        out = out @ _axis_matrix(axis, angle)
-    return out
-
-
-def _start(skeleton: Clip, p: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """:func:`gesture_jax.kinematics.solve_rotations` in JAX, as the fit starts from it: every
-    node's local rotation (T, N, 3, 3) (what its channels express: the identity without
-    rotation channels) and the root's translation (T, 3)."""
-    t, n = p.shape[0], len(skeleton.joints)
-    offsets = skeleton.offsets
-    plan = kinematics.alignment_children(skeleton)
-    eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype), (t, 3, 3))
-    glob, pos, local = [None] * n, [None] * n, [eye] * n
-    for j, joint in enumerate(skeleton.joints):
-        par = joint.parent
-        pg = eye if par < 0 else glob[par]
-        trans = jnp.broadcast_to(jnp.asarray(offsets[j], p.dtype), (t, 3))
-        replaced = np.array([f"{a}position" in joint.channels for a in "XYZ"])
-        if replaced.any():
-            wanted = p[:, j] if par < 0 else jnp.einsum("tji,tj->ti", pg, p[:, j] - pos[par])
-            trans = jnp.where(replaced, wanted, trans)
-        pos[j] = trans if par < 0 else pos[par] + jnp.einsum("tij,tj->ti", pg, trans)
-        axes = "".join(c[0] for c in joint.channels if c.endswith("rotation"))
-        if not axes:
-            glob[j] = pg
-            continue
-        kids, c = plan[j]
-        target_glob = pg
-        if kids:
-            rest = offsets[kids]
-            target = p[:, kids] - pos[j][:, None, :]
-            if c is None:
-                target_glob = _polar(jnp.einsum("ci,tcj->tij", rest, target))
-            else:
-                rest_dir = jnp.einsum("tij,j->ti", pg, rest[c])
-                target_glob = _swing(rest_dir, target[:, c]) @ pg
-        local[j] = _swap(pg) @ target_glob
-        if len(axes) < 3:
-            local[j] = _expressible(local[j], axes)
-        glob[j] = pg @ local[j]
-    return jnp.stack(local, axis=1), pos[0]
 
 
 def _fitted(
@@ -165,7 +52,7 @@ def _fitted(
     of one clip p (T, N, 3), in p's precision, centred on ``origin`` (a constant: in exact
     arithmetic the fit does not depend on it)."""
     structure = _structure(skeleton)
-    local, root = _start(skeleton, p)
+    local, root = analytic_start(skeleton, p)
     if not structure.free:
         return local, root
     t = p.shape[0]
@@ -188,20 +75,6 @@ def _forward(skeleton: Clip, local: jax.Array, root: jax.Array) -> jax.Array:
     """Every node's global position (T, N, 3) for local rotations and the root's translation."""
     trans = jnp.broadcast_to(jnp.asarray(skeleton.offsets, root.dtype), local.shape[:-1])
     return _chain(_structure(skeleton), local, trans.at[:, 0].set(root))[0]
-
-
-def _values(skeleton: Clip, local: np.ndarray, root: np.ndarray) -> np.ndarray:
-    """Channel values (T, C) of a fit's local rotations and root translation, as
-    :func:`gesture_jax.rigid.fit` writes them (position channels below the root at the OFFSET)."""
-    values = np.zeros((len(local), skeleton.num_channels))
-    write_rotations(skeleton, values, local, range(len(skeleton.joints)))
-    for j, joint in enumerate(skeleton.joints):
-        start = skeleton.channel_starts[j]
-        for k, c in enumerate(joint.channels):
-            if c.endswith("position"):
-                a = "XYZ".index(c[0])
-                values[:, start + k] = root[:, a] if j == 0 else joint.offset[a]
-    return values
 
 
 def _output_jacobian(
@@ -252,7 +125,7 @@ def _onto_jacobian(
     turned = local[None] @ _exp64(shifts[:, None, :n])
     moved = root[None] + shifts[:, None, n]
     clip = skeleton.with_values(
-        _values(skeleton, turned.reshape(-1, n, 3, 3), moved.reshape(-1, 3))
+        channel_values(skeleton, turned.reshape(-1, n, 3, 3), moved.reshape(-1, 3))
     )
     fk = kinematics.positions(onto(clip)).reshape(len(shifts), t, -1)
     fk = fk[1:].reshape(3 * n + 3, 2, 2, t, -1)  # (coordinate, sign, size, T, K)

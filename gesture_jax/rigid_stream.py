@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gesture_jax import kinematics, rigid_bound
+from gesture_jax import kinematics, rigid_start
 from gesture_jax.bvh import Clip
 from gesture_jax.rigid import (
     ITERATIONS,
@@ -239,7 +239,7 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
         positions = np.concatenate([w.positions for w in windows])
         if structure.free:
             local, root = _analytic_start(skeleton, positions)
-            start = rigid_bound._values(skeleton, local, root)
+            start = rigid_start.channel_values(skeleton, local, root)
         else:  # without fitted joints the fit is the analytic solve itself
             start = kinematics.solve_rotations(skeleton, positions).values
         _own_turns(skeleton, start, bounds)
@@ -271,16 +271,19 @@ _STARTS: dict[int, tuple[Clip, Callable]] = {}  # id(skeleton) → (skeleton, it
 
 def _analytic_start(skeleton: Clip, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`gesture_jax.kinematics.solve_rotations` of (T, N, 3) positions as the fit starts
-    from it, in JAX (:func:`gesture_jax.rigid_bound._start`, float64: tested equal to it within
-    1e-9): local rotations (T, N, 3, 3) and the root's translation (T, 3). One compiled call per
-    power of two of frames, where the numpy solve's per-joint steps cost ~40 ms per call
-    whatever the frames."""
+    from it, in JAX (:func:`gesture_jax.rigid_start.analytic_start`, float64: tested equal to it
+    within 1e-9): local rotations (T, N, 3, 3) and the root's translation (T, 3). One compiled
+    call per power of two of frames, where the numpy solve's per-joint steps cost ~40 ms per
+    call whatever the frames."""
     if id(skeleton) not in _STARTS:
-        _STARTS[id(skeleton)] = skeleton, jax.jit(functools.partial(rigid_bound._start, skeleton))
+        _STARTS[id(skeleton)] = (
+            skeleton,
+            jax.jit(functools.partial(rigid_start.analytic_start, skeleton)),
+        )
     start = _STARTS[id(skeleton)][1]
     t = len(positions)
     padded = np.concatenate([positions, np.repeat(positions[-1:], bucket(t, LEAST_STEPS) - t, 0)])
-    with rigid_bound.float64():
+    with rigid_start.float64():
         local, root = start(jnp.asarray(padded, jnp.float64))
         return np.asarray(local)[:t], np.asarray(root)[:t]
 

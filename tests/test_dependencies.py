@@ -96,12 +96,12 @@ def test_fused_threefry_draws_jax_threefry_bits(shape):
         np.testing.assert_array_equal(jax.jit(draw)(fused), jax.jit(draw)(jax_key))
 
 
-def test_rigid_bound_computes_in_float64_on_this_jax():
-    """rigid_bound's float64 context (the fit's exact-arithmetic stand-in) exists on every JAX
+def test_rigid_start_computes_in_float64_on_this_jax():
+    """rigid_start's float64 context (the fit's exact-arithmetic stand-in) exists on every JAX
     pyproject.toml allows (its name moved between versions), and is left behind on exit."""
-    from gesture_jax import rigid_bound
+    from gesture_jax import rigid_start
 
-    with rigid_bound.float64():
+    with rigid_start.float64():
         assert jnp.ones(2).dtype == jnp.float64
         assert (jnp.float32(1) + jnp.ones(2)).dtype == jnp.float64
     assert jnp.ones(2).dtype == jnp.float32

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_stream, synthetic
+from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_start, rigid_stream, synthetic
 from gesture_jax.bvh import Clip, Joint
 
 
@@ -259,8 +259,8 @@ def test_fit_is_continuous_in_its_input(stretched_mixed):
 
 
 def test_start_in_jax_equals_the_analytic_solve(utterance):
-    """rigid_bound._start (what the gain differentiates) is kinematics.solve_rotations: local
-    rotations as the fit starts from them, on every channel layout (a one-channel joint, a
+    """rigid_start.analytic_start (what the gain differentiates) is kinematics.solve_rotations:
+    local rotations as the fit starts from them, on every channel layout (a one-channel joint, a
     6-channel joint below the root) and on the corpus skeleton; and one- and two-channel joints
     keep what matrices_to_channels gives them."""
     mixed = _mixed_skeleton()
@@ -269,8 +269,8 @@ def test_start_in_jax_equals_the_analytic_solve(utterance):
     ]
     cases.append((utterance, _stretch(kinematics.positions(utterance), utterance.parents, 2)))
     for skeleton, target in cases:
-        with rigid_bound.float64():
-            local, root = rigid_bound._start(skeleton, jnp.asarray(target))
+        with rigid_start.float64():
+            local, root = rigid_start.analytic_start(skeleton, jnp.asarray(target))
         init = kinematics.solve_rotations(skeleton, target)
         for j, joint in enumerate(skeleton.joints):
             cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
@@ -282,8 +282,8 @@ def test_start_in_jax_equals_the_analytic_solve(utterance):
     rotations = Rotation.random(20, random_state=1).as_matrix()
     for axes in ("X", "Y", "Z", "XY", "YX", "XZ", "ZX", "YZ", "ZY"):
         kept = kinematics.euler_matrices(axes, kinematics.matrices_to_channels(rotations, axes))
-        with rigid_bound.float64():
-            got = np.asarray(rigid_bound._expressible(jnp.asarray(rotations), axes))
+        with rigid_start.float64():
+            got = np.asarray(rigid_start._expressible(jnp.asarray(rotations), axes))
         np.testing.assert_allclose(got, kept, rtol=0, atol=1e-12)
 
 
@@ -297,8 +297,8 @@ def _fit64(skeleton, targets, origin):
     ends = np.arange(t, k * t, t)
     weights[ends, 0] = weights[ends - 1, 1] = 0.0
     structure = rigid._structure(skeleton)
-    with rigid_bound.float64():
-        local, root = rigid_bound._start(skeleton, jnp.asarray(flat))
+    with rigid_start.float64():
+        local, root = rigid_start.analytic_start(skeleton, jnp.asarray(flat))
         local, root = rigid._solve(
             structure,
             jnp.asarray(skeleton.offsets),
@@ -381,8 +381,8 @@ def test_jacobian_through_onto_by_differences():
     (ε |FK| / h per entry, for both steps)."""
     skeleton = _mixed_skeleton()
     clip = _random_motion(skeleton, 5, seed=2)
-    with rigid_bound.float64():
-        local, root = rigid_bound._start(skeleton, jnp.asarray(kinematics.positions(clip)))
+    with rigid_start.float64():
+        local, root = rigid_start.analytic_start(skeleton, jnp.asarray(kinematics.positions(clip)))
     local, root = np.asarray(local), np.asarray(root)
     h = rigid_bound.FD_STEP
     exact, zero = rigid_bound._output_jacobian(skeleton, local, root, None, h)

@@ -18,7 +18,7 @@ from gesture_jax import (
     flow_training,
     generate,
     models,
-    rigid_bound,
+    rigid_start,
     run,
     sampling,
     stages,
@@ -92,7 +92,7 @@ def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
     ramp = rng.standard_normal((s, n, 1, c)) * np.arange(1, chunk + 1)[:, None]  # correlated
     deltas = (ramp + 0.05 * rng.standard_normal((s, n, chunk, c))).astype(np.float32)
     model = sampling.FlowModel(c, chunk, 1, 8, 1, models.SpeechEncoder(4, 4), offsets="pca")
-    with rigid_bound.float64():  # the algebra, not float32's rounding (cond ≈ 10⁴ here)
+    with rigid_start.float64():  # the algebra, not float32's rounding (cond ≈ 10⁴ here)
         stats = flow_training.offset_statistics(jnp.asarray(deltas, jnp.float64), "pca")
         for seed in range(s):
             unused = {"code_mean": jnp.zeros(c), "code_std": jnp.ones(c)}  # read elsewhere
