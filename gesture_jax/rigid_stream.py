@@ -38,6 +38,9 @@ LEAST_STEPS = 2  # frames per level: the fewest a batched staircase is padded to
 # buffer holds iterations + 1 + k frames for k new, so pushes of 1 to 3 frames stay within 8 ·
 # the level's frames, and the level's padded size alone picks the compiled program
 SLOTS_PER_STEP = 8
+# frames the analytic start of a tick's new frames is padded to, at least: its float64 program
+# takes about 9 s to compile and little to run, so one size serves the pushes of 32 connections
+START_FRAMES = 64
 
 
 def bucket(n: int, least: int) -> int:
@@ -273,8 +276,8 @@ def _analytic_start(skeleton: Clip, positions: np.ndarray) -> tuple[np.ndarray, 
     """:func:`gesture_jax.kinematics.solve_rotations` of (T, N, 3) positions as the fit starts
     from it, in JAX (:func:`gesture_jax.rigid_start.analytic_start`, float64: tested equal to it
     within 1e-9): local rotations (T, N, 3, 3) and the root's translation (T, 3). One compiled
-    call per power of two of frames, where the numpy solve's per-joint steps cost ~40 ms per
-    call whatever the frames."""
+    call for up to ``START_FRAMES`` frames (then one per power of two), where the numpy solve's
+    per-joint steps cost ~40 ms per call whatever the frames."""
     if id(skeleton) not in _STARTS:
         _STARTS[id(skeleton)] = (
             skeleton,
@@ -282,7 +285,7 @@ def _analytic_start(skeleton: Clip, positions: np.ndarray) -> tuple[np.ndarray, 
         )
     start = _STARTS[id(skeleton)][1]
     t = len(positions)
-    padded = np.concatenate([positions, np.repeat(positions[-1:], bucket(t, LEAST_STEPS) - t, 0)])
+    padded = np.concatenate([positions, np.repeat(positions[-1:], bucket(t, START_FRAMES) - t, 0)])
     with rigid_start.float64():
         local, root = start(jnp.asarray(padded, jnp.float64))
         return np.asarray(local)[:t], np.asarray(root)[:t]

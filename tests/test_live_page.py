@@ -35,8 +35,8 @@ def test_page_streams_a_wav_and_draws_offline_frames(trained_proposed, tmp_path,
     signal, _ = synthetic.utterance(np.random.default_rng(11), 3.0, sr=SR)
     wav = tmp_path / "speech.wav"
     soundfile.write(wav, signal, SR, subtype="PCM_16")
-    server = serve.GestureServer(trained_proposed[0])
-    server.warmup()
+    server = serve.GestureServer(trained_proposed[0], limits=serve.Limits(max_connections=2))
+    server.warmup()  # the programs of 2 connections' pushes, not of 32
     with running(server) as url:
         page = "http" + url[2:] + "/"
         for domain in ("Page", "Runtime", "Log", "DOM"):
