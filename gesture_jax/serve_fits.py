@@ -16,14 +16,11 @@ from gesture_jax import rigid_stream
 
 class FitBatcher:
     """The rigid fits of all connections together: windows submitted while a solve runs are
-    solved together in the next (:func:`gesture_jax.rigid_stream.solve_windows`, in ``parts``
-    calls)."""
+    solved together in the next, one :func:`gesture_jax.rigid_stream.solve_windows` call
+    (compiled fits run one at a time, ``rigid.SOLVING``: splitting a batch would only queue)."""
 
-    def __init__(self, pool: concurrent.futures.Executor, parts: int | None = None):
+    def __init__(self, pool: concurrent.futures.Executor):
         self.pool = pool
-        # one part by default: compiled fits run one at a time (rigid.SOLVING), and one call
-        # batches every waiting stream
-        self.parts = parts or 1
         self._waiting: list[tuple[rigid_stream.Window, asyncio.Future]] = []
         self._running = False
         self.batch_sizes: list[int] = []  # windows per solve (the load benchmark reads it)
@@ -44,17 +41,10 @@ class FitBatcher:
                 batch, self._waiting = self._waiting, []
                 self.batch_sizes.append(len(batch))
                 windows = [w for w, _ in batch]
-                step = -(-len(windows) // self.parts)
                 try:
-                    parts = await asyncio.gather(
-                        *(
-                            loop.run_in_executor(
-                                self.pool, rigid_stream.solve_windows, windows[a : a + step]
-                            )
-                            for a in range(0, len(windows), step)
-                        )
+                    solved = await loop.run_in_executor(
+                        self.pool, rigid_stream.solve_windows, windows
                     )
-                    solved = [values for part in parts for values in part]
                 except Exception as exc:  # every waiting stream gets the failure
                     solved = [exc] * len(batch)
                 for (_, future), values in zip(batch, solved):

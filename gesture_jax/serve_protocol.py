@@ -20,8 +20,8 @@ KINDS = {"positions": 1, "bvh": 2}
 FORMATS = {"pcm16": np.dtype("<i2"), "float32": np.dtype("<f4")}
 MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` reads up to 96 kHz)
 # BVH frames a stream's fit holds back by default (rigid_stream.StreamingFit ``group``; a hello's
-# "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): 20 + 2 · 6 frames per window, one window per
-# second of speech; the windows of all connections are solved together (serve_fits.FitBatcher)
+# "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): every push is fitted as it comes, so the
+# group adds latency only; the pushes of all connections are solved together (serve_fits)
 RIGID_GROUP = MAX_RIGID_GROUP = 20
 # A hello's "sample_seed" (sampled runs): PRNGKey keeps 32 bits of a seed (2**32 is seed 0 again)
 MAX_SAMPLE_SEED = 2**32 - 1
