@@ -12,14 +12,14 @@ a rotation increment ω about the joint in the global frame, which moves every n
 joint ``a`` by ``ω × (p_n − p_a)``. The Gauss–Newton matrix ``JᵀJ`` of that parameterisation has
 closed-form 3 × 3 blocks built from the zeroth, first and second moments of the nodes of each
 joint's subtree, so it costs O(joints²) per frame rather than O(nodes · joints²) for a dense
-Jacobian; every frame's damped step is one Cholesky solve, batched over frames. The smoothness
-term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised with the
-neighbouring frames held at the current iterate (block Jacobi), which keeps the frames independent
-within an iteration. Each joint turns by at most ``_MAX_TURN`` per step (a trust region: short
-finger bones far from their targets ask for turns the linear model mispredicts), and every step
-is taken, with a damping that follows a fixed schedule (``_damping``): without a per-frame
-accept/reject test the fit is a continuous function of its input, so positions that differ by
-float32 rounding (streamed and offline network outputs) give fits within
+Jacobian; every frame's damped step is one Cholesky solve of its own (``_iterate``). The
+smoothness term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised
+with the neighbouring frames held at the current iterate (block Jacobi), which keeps the frames
+independent within an iteration. Each joint turns by at most ``_MAX_TURN`` per step (a trust
+region: short finger bones far from their targets ask for turns the linear model mispredicts),
+and every step is taken, with a damping that follows a fixed schedule (``_damping``): without a
+per-frame accept/reject test the fit is a continuous function of its input, so positions that
+differ by float32 rounding (streamed and offline network outputs) give fits within
 :func:`gesture_jax.rigid_bound.difference_bound` of each other, in any padding or batch of
 windows, or iterated frame by frame as a stream's frames arrive (each iteration is one function
 of a frame's and its neighbours' iterates, :func:`_iterate`). Joints with one or two rotation
@@ -31,7 +31,6 @@ change. The fit of a growing clip is :mod:`gesture_jax.rigid_stream`.
 from __future__ import annotations
 
 import functools
-import threading
 from typing import NamedTuple
 
 import jax
@@ -44,12 +43,8 @@ from gesture_jax.bvh import Clip
 ITERATIONS = 6  # Levenberg–Marquardt iterations
 SMOOTHNESS = 2.0  # λ, cm² per unit of squared Frobenius distance between neighbouring rotations
 _BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse compiled programs
-_FRAMES_PER_SOLVE = 8  # frames whose normal equations are formed and solved together
 _MU_START, _MU_DECAY, _MU_MIN = 0.1, 3.0, 1e-2  # damping schedule (relative to JᵀJ's diagonal)
 _MAX_TURN = 0.3  # radians: the most one joint turns in one step
-# Held while a compiled fit runs: XLA's CPU runtime deadlocks when two executions of a loop
-# around a LAPACK call (the steps' Cholesky) run at once (two threads, each waiting forever)
-SOLVING = threading.Lock()
 
 
 class _Structure(NamedTuple):
@@ -270,7 +265,13 @@ def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k
     (F, N, 3, 3), weighted by ``weights`` (F, 2): the next (local, root). Each frame's step
     depends on its own iterate, its neighbours' and k alone (block Jacobi), so frames may be
     iterated in any batches: :func:`_solve` takes a clip's frames at once, the streaming fit
-    (:mod:`gesture_jax.rigid_stream`) a staircase of frames at different iterations."""
+    (:mod:`gesture_jax.rigid_stream`) a staircase of frames at different iterations.
+
+    The frames' steps are mapped one at a time: jaxlib's LAPACK kernel splits a batch of these
+    matrices over XLA's intra-op thread pool and waits for the parts, so two batched solves at
+    once (two threads' fits) took every pool thread and waited forever; one matrix per call
+    never waits, so fits run concurrently, on every core (the analytic start's batched 3 × 3
+    SVDs are not split: test_rigid runs both in several threads at once)."""
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, root.dtype)
     count = weights.sum(1)
@@ -284,7 +285,6 @@ def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k
     delta = jax.lax.map(
         lambda a: _step(structure, *a),
         (pos, glob, target, s_vee, count, mu, jnp.broadcast_to(lam, (len(count), len(free)))),
-        batch_size=_FRAMES_PER_SOLVE,
     )
     omega = delta[:, :-3].reshape(-1, len(free), 3)
     size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
@@ -445,19 +445,18 @@ def _refine(
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - t, axis=0)]).astype(np.float32)
     weights = np.zeros((padded, 2), np.float32)
     weights[1:t, 0] = weights[: t - 1, 1] = 1.0
-    with SOLVING:
-        new_local, new_root = jax.device_get(
-            _solve(
-                structure,
-                jnp.asarray(skeleton.offsets, jnp.float32),
-                jnp.asarray(pad(local)),
-                jnp.asarray(pad(root - origin)),
-                jnp.asarray(pad(np.asarray(positions, np.float64) - origin)),
-                jnp.asarray(weights),
-                jnp.full((len(structure.free),), smoothness, jnp.float32),
-                iterations=int(iterations),
-            )
+    new_local, new_root = jax.device_get(
+        _solve(
+            structure,
+            jnp.asarray(skeleton.offsets, jnp.float32),
+            jnp.asarray(pad(local)),
+            jnp.asarray(pad(root - origin)),
+            jnp.asarray(pad(np.asarray(positions, np.float64) - origin)),
+            jnp.asarray(weights),
+            jnp.full((len(structure.free),), smoothness, jnp.float32),
+            iterations=int(iterations),
         )
+    )
     new_root = np.asarray(new_root, np.float64)[:t] + origin
     _write_fit(skeleton, structure, values, np.asarray(new_local, np.float64)[:t], new_root)
     return values

@@ -27,7 +27,6 @@ from gesture_jax.bvh import Clip
 from gesture_jax.rigid import (
     ITERATIONS,
     SMOOTHNESS,
-    SOLVING,
     _iterate,
     _structure,
     _write_fit,
@@ -348,16 +347,15 @@ def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved], widt
 
 
 def _run(skeleton, structure, smoothness, state, plan, weights):
-    with SOLVING:  # one compiled fit at a time (see rigid.SOLVING)
-        out = _staircase(
-            structure,
-            jnp.asarray(skeleton.offsets, jnp.float32),
-            *(jnp.asarray(x, jnp.float32) for x in state),
-            jnp.asarray(plan, jnp.int32),
-            jnp.asarray(weights, jnp.float32),
-            jnp.full((len(structure.free),), smoothness, jnp.float32),
-        )
-        return [np.asarray(x) for x in out]
+    out = _staircase(
+        structure,
+        jnp.asarray(skeleton.offsets, jnp.float32),
+        *(jnp.asarray(x, jnp.float32) for x in state),
+        jnp.asarray(plan, jnp.int32),
+        jnp.asarray(weights, jnp.float32),
+        jnp.full((len(structure.free),), smoothness, jnp.float32),
+    )
+    return [np.asarray(x) for x in out]
 
 
 def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:

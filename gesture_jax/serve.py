@@ -12,20 +12,21 @@ its own sample: offline sampling with its seed (streaming.py).
 Outputs: ``positions`` are the network's (J, 3) global positions in cm (``generate``'s
 ``.raw.npy`` frames); ``bvh`` are the channel values of ``generate``'s ``.bvh`` (the rigid fit,
 optionally retargeted onto the server's ``--skeleton``), computed incrementally by
-:class:`gesture_jax.rigid_stream.StreamingFit`, ``rigid.ITERATIONS`` frames later; the windows
-of all connections waiting for a fit are solved in one call
-(:class:`gesture_jax.serve_fits.FitBatcher`).
+:class:`gesture_jax.rigid_stream.StreamingFit`, ``rigid.ITERATIONS`` frames later. The work of
+all connections waiting is done together (:class:`gesture_jax.serve_batches.Batcher`): their
+audio pushes in one network call (:func:`gesture_jax.streaming.push_streams`; a sampled run's
+connections each alone), their BVH windows in one rigid fit per core.
 
-Built on ``websockets``: no dependencies of its own, the protocol's limits (message size, receive
-queue, write buffer) as arguments, and ``process_request`` to serve the live page and
+Built on ``websockets``: no dependencies of its own, the protocol's limits (message size,
+receive queue, write buffer) as arguments, and ``process_request`` to serve the live page and
 ``GET /healthz`` and to refuse a handshake (token, Host, Origin) before any audio is read. The
-network compute runs in a thread pool (JAX releases the GIL), so one connection's push never
-stalls another's I/O. Every refused handshake and every closed connection (with its close code)
-gives one log line; SIGTERM or Ctrl-C closes every connection with 1001 and exits 0.
+compute runs in a thread pool (JAX releases the GIL), so it never stalls a connection's I/O.
+Every refused handshake and every closed connection (with its close code) gives one log line;
+SIGTERM or Ctrl-C closes every connection with 1001 and exits 0.
 
 This module holds the server (handshake and connections); the wire format, limits and close codes
-are in serve_protocol.py, one connection's streams in serve_session.py, the batched fits in
-serve_fits.py, the operator's process (token, signals, log lines) in serve_process.py. Their
+are in serve_protocol.py, one connection's streams in serve_session.py, the batches in
+serve_batches.py, the operator's process (token, signals, log lines) in serve_process.py. Their
 public names are importable from here.
 """
 
@@ -46,11 +47,11 @@ from urllib.parse import parse_qs, urlsplit
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from gesture_jax import bvh, retarget, rigid_stream, viewer
-from gesture_jax.errors import ConfigError
+from gesture_jax import audio, bvh, retarget, rigid_stream, streaming, viewer
+from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.generate import Generator
 from gesture_jax.run import load_trained
-from gesture_jax.serve_fits import FitBatcher
+from gesture_jax.serve_batches import Batcher
 from gesture_jax.serve_process import (
     LOOPBACK_NAMES,
     check_host,
@@ -150,17 +151,19 @@ class GestureServer:
             )
             self.onto = self.matching.apply
         self.token, self.limits = token, limits
-        self.pool = concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 2)
+        cores = os.cpu_count() or 1  # a thread per core for the fits, one for the network
+        self.pool = concurrent.futures.ThreadPoolExecutor(workers or cores + 1)
         self.active: dict[int, Session] = {}
-        self.fits = FitBatcher(self.pool)
+        self.networks = Batcher(self.pool, _push_streams)
+        self.fits = Batcher(self.pool, rigid_stream.solve_windows, parts=cores)
         self._ids = itertools.count(1)
         self.host, self.port = "127.0.0.1", 0
         self.stopping = False  # set on SIGTERM: sessions read no further audio
 
     def warmup(self) -> None:
-        """Compile the programs the first connections would otherwise wait for: the network's,
-        and the batched rigid fits of 100 ms pushes (2 frames) of up to ``max_connections``."""
-        StreamingGenerator(self.generator, 16000).warmup()
+        """Compile the programs the first connections would otherwise wait for: the network's
+        and the rigid fits', for 100 ms pushes (2 frames) of up to ``max_connections``."""
+        StreamingGenerator(self.generator, 16000).warmup(streams=self.limits.max_connections)
         rigid_stream.warmup(self.skeleton, 2 * self.limits.max_connections)
 
     # ------------------------------------------------------------------ handshake
@@ -257,6 +260,23 @@ class GestureServer:
         )
         self.port = server.sockets[0].getsockname()[1]
         return server
+
+
+def _push_streams(items: list) -> list:
+    """The network's batch: ``(stream, samples or None)`` items → each stream's new poses, or
+    the ``AudioError`` of a chunk it refuses (that connection's alone: checked first)."""
+    results: list = [None] * len(items)
+    for i, (stream, chunk) in enumerate(items):
+        try:
+            if chunk is not None:
+                audio.check_signal(chunk, stream.features.sr, name="audio chunk")
+        except AudioError as exc:
+            results[i] = exc
+    good = [i for i, r in enumerate(results) if r is None]
+    poses = streaming.push_streams([items[i][0] for i in good], [items[i][1] for i in good])
+    for i, p in zip(good, poses):
+        results[i] = p
+    return results
 
 
 def _ending(connection: ServerConnection) -> tuple[int, str]:

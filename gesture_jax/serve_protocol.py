@@ -21,7 +21,7 @@ FORMATS = {"pcm16": np.dtype("<i2"), "float32": np.dtype("<f4")}
 MAX_SAMPLE_RATE = 96000  # a hello asking for more is refused (as `generate` reads up to 96 kHz)
 # BVH frames a stream's fit holds back by default (rigid_stream.StreamingFit ``group``; a hello's
 # "bvh_group", 1 … MAX_RIGID_GROUP, asks for fewer): every push is fitted as it comes, so the
-# group adds latency only; the pushes of all connections are solved together (serve_fits)
+# group adds latency only; the pushes of all connections are solved together (serve_batches)
 RIGID_GROUP = MAX_RIGID_GROUP = 20
 # A hello's "sample_seed" (sampled runs): PRNGKey keeps 32 bits of a seed (2**32 is seed 0 again)
 MAX_SAMPLE_SEED = 2**32 - 1

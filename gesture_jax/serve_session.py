@@ -1,7 +1,7 @@
 """One connection of ``gesture-jax serve`` after its handshake: the hello checked against the
-protocol (serve_protocol.py), its streams (positions, and the BVH fit whose windows go to the
-server's :class:`gesture_jax.serve_fits.FitBatcher`), the audio and ``end`` messages turned into
-frame messages, and the bounded outgoing queue that closes a slow reader with 1008.
+protocol (serve_protocol.py), its streams (positions, and the BVH fit; each push goes to the
+server's batches, serve_batches.py), the audio and ``end`` messages turned into frame messages,
+and the bounded outgoing queue that closes a slow reader with 1008.
 """
 
 from __future__ import annotations
@@ -85,24 +85,27 @@ class Session:
             out += frame_messages("bvh", self.utterance, vfirst, self.message, values)
         return out
 
-    def _poses(self, samples: np.ndarray | None) -> np.ndarray:
-        """Compute (in the pool): the pose frames of audio samples, or with None the rest of
-        the utterance."""
+    def _sampled_poses(self, samples: np.ndarray | None) -> np.ndarray:
+        """Compute (in the pool): a sampled stream's pose frames of audio samples, or with None
+        the rest of the utterance (each connection its own sample: not batched)."""
         return self.stream.flush() if samples is None else self.stream.push(samples)
 
     async def _push(self, samples: np.ndarray | None) -> list:
         """The messages for audio samples, or with None the rest of the utterance and its
-        ``end`` message; the BVH windows solved with those of the other connections."""
+        ``end`` message; the network and the BVH fit run with the other connections'."""
         loop = asyncio.get_running_loop()
         first, end = self.stream.num_frames, samples is None
-        poses = await loop.run_in_executor(self.server.pool, self._poses, samples)
+        if self.stream.sampled:
+            poses = await loop.run_in_executor(self.server.pool, self._sampled_poses, samples)
+        else:
+            poses = await self.server.networks.submit((self.stream, samples))
         values, vfirst = None, 0
         if self.fit is not None:
             vfirst = self.fit.num_frames
             window = self.fit.prepare(poses, end=end)
             values = np.zeros((0, self.fit.output_skeleton.num_channels))
             if window is not None:
-                solved = await self.server.fits.solve(window)
+                solved = await self.server.fits.submit(window)
                 values = await loop.run_in_executor(
                     self.server.pool, self.fit.finish, window, solved
                 )

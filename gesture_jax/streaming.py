@@ -6,11 +6,14 @@ close for prosody).
 
 The network side reuses per-frame sharing: each new feature frame goes through the per-frame
 layers (``SpeechEncoder.frame_projections``) once; only the GRU recurrence and the heads run per
-window. A pose frame is final once its ``future`` feature frames exist (``data.future_context``,
-by default ``data.context``), so the output lags the input by future / 20 s (1.5 s with the
-paper's 30 frames) plus the features' own
-look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at 16 kHz, ``prosody_margin_s`` for
-prosody (``latency_s``).
+window. :func:`push_streams` pushes many streams of one generator at once (a server's
+connections): one projection call for all their new feature frames and one call for all their
+new windows, where each stream alone costs two calls per push.
+
+A pose frame is final once its ``future`` feature frames exist (``data.future_context``, by
+default ``data.context``), so the output lags the input by future / 20 s (1.5 s with the paper's
+30 frames) plus the features' own look-ahead: 10 ms for MFCCs, 59 ms for the spectrogram at
+16 kHz, ``prosody_margin_s`` for prosody (``latency_s``).
 
 A sampled run (:mod:`gesture_jax.sampling`) streams sample 0 of its sample seed: as soon as the
 feature frames of a chunk's ``sampling.chunk`` windows exist, the chunk's speech encodings
@@ -265,52 +268,71 @@ class StreamingGenerator:
         """(N, D) feature frames → (N, 3H) projections, in batches of at most MAX_BATCH frames."""
         return _in_buckets(lambda x: project_frames(self._speech, self._speech_vars, x), frames)
 
-    def _run_windows(self, proj: np.ndarray, count: int) -> np.ndarray:
-        """Network outputs (count, out) of the windows starting at rows 0 … count − 1 of ``proj``,
-        in batches of at most MAX_BATCH windows (padded to a bucket)."""
-        out = []
-        for a in range(0, count, MAX_BATCH):
-            n = min(MAX_BATCH, count - a)
-            rows = _bucket(n) + self.window - 1  # one compiled program per bucket of window counts
+    def _segment_outputs(self, segments: list[tuple[np.ndarray, int]]) -> list[np.ndarray]:
+        """Network outputs (n, out) of each segment ``(proj, n)``: the windows starting at rows
+        0 … n − 1 of its ``proj``. Segments are cut into pieces of at most MAX_BATCH windows and
+        packed into calls of at most MAX_BATCH windows, each call's starts filled to a bucket
+        size b and its rows to b + w − 1 (one piece) or b · w (any pieces): two compiled
+        programs per bucket, whatever the number of streams."""
+        w, pieces = self.window, []
+        for i, (proj, n) in enumerate(segments):
+            pieces += [
+                (i, proj[a : a + w - 1 + min(MAX_BATCH, n - a)]) for a in range(0, n, MAX_BATCH)
+            ]
+        calls, count = [[]], 0
+        for piece in pieces:
+            n = len(piece[1]) - w + 1
+            if count + n > MAX_BATCH:
+                calls.append([])
+                count = 0
+            calls[-1].append(piece)
+            count += n
+        out: list[list[np.ndarray]] = [[] for _ in segments]
+        for call in filter(None, calls):
+            counts = [len(rows) - w + 1 for _, rows in call]
+            offsets = np.cumsum([0, *(len(rows) for _, rows in call)])[:-1]
+            starts = np.concatenate([o + np.arange(n) for o, n in zip(offsets, counts)])
+            b = _bucket(len(starts))
+            rows = b + (1 if len(call) == 1 else b) * (w - 1)  # b windows in ≤ b pieces
             y = outputs_from_projections(
                 self._speech,
                 self._dae,
                 self._speech_vars,
                 self._dae_vars,
-                jnp.asarray(_fill_to(proj[a : a + n + self.window - 1], rows)),
-                jnp.asarray(_fill_to(np.arange(n), _bucket(n))),
-                self.window,
+                jnp.asarray(_fill_to(np.concatenate([r for _, r in call]), rows)),
+                jnp.asarray(_fill_to(starts, b)),
+                w,
             )
-            out.append(np.asarray(y)[:n])
-        return np.concatenate(out)
+            y = np.asarray(y)
+            for (i, _), a, n in zip(call, np.cumsum([0, *counts]), counts):
+                out[i].append(y[a : a + n])
+        return [np.concatenate(o) for o in out]
 
-    def warmup(self, max_frames: int = 32) -> None:
+    def warmup(self, max_frames: int = 32, streams: int = 1) -> None:
         """Compile the programs for pushes yielding up to ``max_frames`` frames (20 per second of
-        audio), so that the first pushes do not pay for compilation."""
+        audio), alone or in a :func:`push_streams` call with up to ``streams`` − 1 other streams'
+        100 ms pushes (two frames each), so that the first pushes do not pay for compilation."""
+        sizes = lambda most: [
+            1 << b for b in range(MIN_BATCH.bit_length() - 1, _bucket(most).bit_length())
+        ]
         if self.sampled:  # two chunks: the first carry and a sampled one (compiled apart)
             saved = self._rows, self._carry, self.num_frames
             self._rows = np.zeros((2 * self.chunk + self.window - 1, self.features.dim), np.float32)
             self._sampled_poses()
             self._rows, self._carry, self.num_frames = saved
-        for b in range(_bucket(1).bit_length() - 1, _bucket(max_frames).bit_length()):
-            size = 1 << b
-            if self.sampled:
+            for size in sizes(max_frames):
                 self._decode(np.zeros((size, self._flow.code_dim), np.float32))
-                continue
+            return
+        together = max_frames + 2 * (streams - 1)
+        silence = data_lib.pad_rows(
+            self._silence_proj[:0], self._silence_proj[0], _bucket(together) + self.window - 1, 0
+        )
+        for size in sizes(together):
             self._projections(np.zeros((size, self.features.dim), np.float32))
-            rows = size + self.window - 1
-            silence = data_lib.pad_rows(self._silence_proj[:0], self._silence_proj[0], rows, 0)
-            self._run_windows(silence, size)
-
-    def _poses(self, until: int) -> np.ndarray:
-        """Pose frames ``num_frames … until − 1`` from the projections held."""
-        n = until - self.num_frames
-        if n <= 0:
-            return np.zeros((0, self.num_joints, 3), np.float32)
-        out = self._run_windows(self._proj, n)
-        self._proj = self._proj[n:]
-        self.num_frames = until
-        return self._positions(out)
+            if size <= _bucket(max_frames):
+                self._segment_outputs([(silence, size)])
+            if streams > 1:  # two pieces: the program of every call with several
+                self._segment_outputs([(silence, size // 2)] * 2)
 
     def _positions(self, out: np.ndarray) -> np.ndarray:
         """(k, out) MotionD (or baseline) outputs → (k, J, 3) float32 positions."""
@@ -340,38 +362,27 @@ class StreamingGenerator:
         self.num_frames += len(codes)
         return self._positions(self._decode(codes))
 
-    def _append(self, feats: np.ndarray) -> None:
-        if len(feats):
-            self._proj = np.concatenate([self._proj, self._projections(feats)])
-
     def push(self, chunk) -> np.ndarray:
         """Feed audio samples (any count, at ``sr``) → (k, J, 3) float32 pose frames now final."""
+        if not self.sampled:
+            return push_streams([self], [chunk])[0]
         start = time.perf_counter()
-        size = int(np.asarray(chunk).size)
-        feats = self.features.push(chunk)
-        if self.sampled:
-            self._rows = np.concatenate([self._rows, feats])
-            out = self._sampled_poses()
-        else:
-            self._append(feats)
-            out = self._poses(max(self.num_frames, self.features.num_frames - self.future))
-        self.push_log.append((size, len(out), time.perf_counter() - start))
+        self._rows = np.concatenate([self._rows, self.features.push(chunk)])
+        out = self._sampled_poses()
+        self.push_log.append((int(np.asarray(chunk).size), len(out), time.perf_counter() - start))
         return out
 
     def flush(self) -> np.ndarray:
         """End of the utterance: the remaining (k, J, 3) frames (silence after the end); then
         reset."""
-        if self.sampled:  # the last chunk's frames after the utterance are sampled on silence
-            self._rows = np.concatenate([self._rows, self.features.flush()])
-            total = self.num_frames + len(self._rows) - self.context  # the utterance's frames
-            more = -(-total // self.chunk) * self.chunk - total + self.future
-            self._rows = data_lib.pad_rows(self._rows, self._silence, 0, more)
-            out = self._sampled_poses(last=total)
-        else:
-            self._append(self.features.flush())
-            total = self.num_frames + len(self._proj) - self.context  # the utterance's frames
-            self._proj = data_lib.pad_rows(self._proj, self._silence_proj[0], 0, self.future)
-            out = self._poses(total)
+        if not self.sampled:
+            return push_streams([self], [None])[0]
+        # the last chunk's frames after the utterance are sampled on silence
+        self._rows = np.concatenate([self._rows, self.features.flush()])
+        total = self.num_frames + len(self._rows) - self.context  # the utterance's frames
+        more = -(-total // self.chunk) * self.chunk - total + self.future
+        self._rows = data_lib.pad_rows(self._rows, self._silence, 0, more)
+        out = self._sampled_poses(last=total)
         self.reset()
         return out
 
@@ -390,3 +401,51 @@ class StreamingGenerator:
             "real_time_factor": float(seconds.sum() / max(samples.sum() / self.features.sr, 1e-12)),
             "latency_s": self.latency_s,
         }
+
+
+def push_streams(streams: list[StreamingGenerator], chunks: list) -> list[np.ndarray]:
+    """Each stream's ``push(chunk)``, or ``flush()`` where its chunk is None, for deterministic
+    streams of one generator (a server's connections), their networks run together: one
+    projection call for all the new feature frames, one call (per MAX_BATCH windows) for all
+    the new windows. Each result is what the stream's own push or flush gives: a window's
+    arithmetic does not depend on the windows beside it, only its order may (the rounding that
+    :func:`offline_difference_bound` bounds). ``push_log`` gets the batch's time per push."""
+    if not streams:
+        return []
+    first = streams[0]
+    if any(s.sampled or s.generator is not first.generator for s in streams):
+        raise ValueError("push_streams: deterministic streams of one generator only")
+    if len({id(s) for s in streams}) < len(streams):
+        raise ValueError("push_streams: a stream given twice")
+    start = time.perf_counter()
+    feats = [
+        s.features.push(c) if c is not None else s.features.flush() for s, c in zip(streams, chunks)
+    ]
+    counts = [len(f) for f in feats]
+    if sum(counts):
+        proj = first._projections(np.concatenate(feats))
+        for s, a, n in zip(streams, np.cumsum([0, *counts]), counts):
+            s._proj = np.concatenate([s._proj, proj[a : a + n]])
+    due = []  # (stream index, frames now final)
+    for k, (s, c) in enumerate(zip(streams, chunks)):
+        if c is None:  # the utterance's frames, after padding with future silence
+            until = s.num_frames + len(s._proj) - s.context
+            s._proj = data_lib.pad_rows(s._proj, s._silence_proj[0], 0, s.future)
+        else:
+            until = s.features.num_frames - s.future
+        if until > s.num_frames:
+            due.append((k, until - s.num_frames))
+    results = [np.zeros((0, s.num_joints, 3), np.float32) for s in streams]
+    if due:
+        outputs = first._segment_outputs([(streams[k]._proj, n) for k, n in due])
+        poses = first._positions(np.concatenate(outputs))
+        for (k, n), a in zip(due, np.cumsum([0, *(n for _, n in due)])):
+            s = streams[k]
+            s._proj, s.num_frames, results[k] = s._proj[n:], s.num_frames + n, poses[a : a + n]
+    seconds = time.perf_counter() - start
+    for s, c, out in zip(streams, chunks, results):
+        if c is None:
+            s.reset()
+        else:
+            s.push_log.append((int(np.asarray(c).size), len(out), seconds))
+    return results

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import subprocess_env
 from scipy.spatial.transform import Rotation
 
 from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_start, rigid_stream, synthetic
@@ -243,6 +247,57 @@ def test_staircase_of_streams_in_chunks_of_one_and_three(stretched_mixed):
         assert np.abs(_fk(skeleton, values) - _fk(skeleton, expected)).max() <= bound
         assert np.abs(values - expected).max() < 180.0
     assert all(f.num_frames == 0 for f in fits)  # every clip ended: each started a new one
+
+
+_CONCURRENT_FITS = """
+import threading
+import numpy as np
+from gesture_jax import kinematics, rigid, rigid_stream, synthetic
+
+rng = np.random.default_rng(0)  # the 64-node skeleton: big enough for LAPACK to split batches
+clips = [synthetic.utterance(rng, 2.0, fps=20)[1] for _ in range(2)]
+skeleton = clips[0].with_values(clips[0].values[:1])
+motions = [kinematics.positions(c) + rng.normal(0.0, 0.3, (c.num_frames, 64, 3)) for c in clips]
+
+def streamed(m):  # 2 frames per push, each push solved (analytic start and staircase)
+    fit, out = rigid_stream.StreamingFit(skeleton), []
+    for a in range(0, len(m), 2):
+        window = fit.prepare(m[a : a + 2], end=a + 2 >= len(m))
+        out.append(fit.finish(window, rigid_stream.solve_windows([window])[0]))
+    return np.concatenate(out)
+
+jobs = [lambda: streamed(motions[0]), lambda: streamed(motions[1])]
+jobs.append(lambda: rigid.fit(skeleton, motions[1]).values)
+alone = [job() for job in jobs]
+together = [[] for _ in jobs]
+def run(k):
+    for _ in range(4):
+        together[k].append(jobs[k]())
+threads = [threading.Thread(target=run, args=(k,), daemon=True) for k in range(len(jobs))]
+for t in threads:
+    t.start()
+for t in threads:
+    t.join(60)
+assert not any(t.is_alive() for t in threads), "concurrent fits never finished"
+assert all(np.array_equal(v, a) for a, runs in zip(alone, together) for v in runs)
+print("ok")
+"""
+
+
+def test_fits_in_two_threads_at_once_finish_and_agree():
+    """Two streaming fits (analytic starts and staircases) and an offline fit, each in its own
+    thread, run at once without deadlocking XLA's thread pool (rigid._iterate) and give what
+    each gives alone, bit for bit. In a subprocess: a deadlock is a timeout there, not a hung
+    suite."""
+    proc = subprocess.run(
+        [sys.executable, "-c", _CONCURRENT_FITS],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=subprocess_env(),
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip().endswith("ok")
 
 
 def test_fit_is_continuous_in_its_input(stretched_mixed):

@@ -116,6 +116,38 @@ def test_streamed_poses_equal_offline(offline, speech, chunk, monkeypatch):
     assert stats["latency_s"] == pytest.approx(stream.context / 20 + 0.01)
 
 
+def test_streams_pushed_together_equal_offline(offline, speech):
+    """push_streams: three streams of one generator, 100 ms pushes, ending at different ticks
+    (each flushed by a None chunk, the others going on), their networks run together: each
+    stream gives its own offline poses, on the programs warmup compiled."""
+    gen = offline[0]
+    signals = [speech, speech[: int(2.0 * SR)][::-1].copy(), speech[SR : int(2.2 * SR)]]
+    streams = [streaming.StreamingGenerator(gen, SR) for _ in signals]
+    streams[0].warmup(max_frames=streams[0].future + 2, streams=len(streams))  # flush: future + 1
+    compiled = streaming.outputs_from_projections._cache_size()
+    got = [[] for _ in signals]
+    ends = [len(s) // 1600 + 1 for s in signals]  # the tick of each flush
+    for tick in range(max(ends) + 1):
+        live = [k for k, end in enumerate(ends) if tick <= end]
+        chunks = [
+            None if tick == ends[k] else signals[k][tick * 1600 : (tick + 1) * 1600] for k in live
+        ]
+        for k, out in zip(live, streaming.push_streams([streams[k] for k in live], chunks)):
+            got[k].append(out)
+    assert streaming.outputs_from_projections._cache_size() == compiled
+    for signal, parts, stream in zip(signals, got, streams):
+        expected = gen(signal, SR)
+        assert_within(
+            np.concatenate(parts), expected, streaming.offline_difference_bound(gen, signal, SR)
+        )
+        assert stream.num_frames == 0  # flushed: a new utterance
+    other = streaming.StreamingGenerator(generate.Generator(offline[0].run, 0), SR)
+    with pytest.raises(ValueError, match="one generator"):
+        streaming.push_streams([streams[0], other], [signals[0][:1600]] * 2)
+    with pytest.raises(ValueError, match="twice"):
+        streaming.push_streams([streams[0]] * 2, [signals[0][:1600]] * 2)
+
+
 def test_pose_frames_wait_for_their_future_context(offline, speech):
     gen, _, bound = offline
     stream = streaming.StreamingGenerator(gen, SR)
