@@ -466,13 +466,15 @@ def write_rotations(skeleton: Clip, values: np.ndarray, local: np.ndarray, joint
     """Write the local rotations (T, N, 3, 3) of ``joints`` into channel values (T, C), in place,
     as each joint's rotation channels express them (joints of one channel order converted to
     Euler angles together)."""
-    columns = {}
+    columns: dict[str, tuple[list, list]] = {}  # channel order → (joints, their columns)
+    starts = skeleton.channel_starts
     for j in joints:
         joint = skeleton.joints[j]
         cols = [k for k, c in enumerate(joint.channels) if c.endswith("rotation")]
         axes = "".join(joint.channels[k][0] for k in cols)
-        columns.setdefault(axes, []).append((j, skeleton.channel_starts[j] + np.array(cols, int)))
-    for axes, group in columns.items():
-        angles = kinematics.matrices_to_channels(local[:, [j for j, _ in group]], axes)
-        for k, (_, cols) in enumerate(group):
-            values[:, cols] = angles[:, k]
+        group = columns.setdefault(axes, ([], []))
+        group[0].append(j)
+        group[1].extend(starts[j] + k for k in cols)
+    for axes, (group, cols) in columns.items():
+        angles = kinematics.matrices_to_channels(local[:, group], axes)  # (T, joints, axes)
+        values[:, cols] = angles.reshape(len(values), -1)

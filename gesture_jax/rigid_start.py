@@ -132,8 +132,7 @@ def channel_values(skeleton: Clip, local: np.ndarray, root: np.ndarray) -> np.nd
     :func:`gesture_jax.rigid.fit` writes them (position channels below the root at the OFFSET)."""
     values = np.zeros((len(local), skeleton.num_channels))
     write_rotations(skeleton, values, local, range(len(skeleton.joints)))
-    for j, joint in enumerate(skeleton.joints):
-        start = skeleton.channel_starts[j]
+    for j, (joint, start) in enumerate(zip(skeleton.joints, skeleton.channel_starts)):
         for k, c in enumerate(joint.channels):
             if c.endswith("position"):
                 a = "XYZ".index(c[0])
