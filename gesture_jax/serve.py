@@ -255,6 +255,7 @@ class GestureServer:
             process_request=self.process_request,
             max_size=self.limits.max_message_bytes,
             max_queue=16,  # received messages buffered while a push computes; then TCP pushes back
+            compression=None,  # float32 frames barely deflate; compressing cost 6 % of the CPU
             close_timeout=2,  # a client that reads nothing gets no longer to take its close frame
             logger=logging.getLogger("gesture_jax.serve.websockets"),
         )
