@@ -6,7 +6,9 @@ The server runs as its own process (``gesture-jax serve`` on 127.0.0.1); the cli
 asyncio loop in this process, each streaming a different synthetic utterance in 100 ms chunks at
 real-time pace. Per N and output (``positions``, ``bvh``) it reports the time from sending an
 audio chunk to the arrival of each pose frame that chunk completed (the model's own look-ahead
-excluded: it is the chunk that completes a frame), p50/p99/max over all frames of all clients,
+excluded: it is the chunk that completes a frame), p50/p99/max over all frames of all clients
+(and p99 apart for the frames completed by audio chunks and those the ``end`` message flushes:
+every stream ends at once here, the worst case for the flush),
 whether the server keeps up (every stream's end message back within a second of its last chunk)
 and whether N stays real-time (keeps up, and p99 under the output's budget: ``--budget-ms`` for
 positions, 100 ms, ``--bvh-budget-ms`` for BVH, 150 ms). N runs through ``--levels`` (default:
@@ -90,6 +92,7 @@ async def _level(
     if failed:  # e.g. a keepalive timeout: the server fell too far behind
         return {"n": n, "failed_streams": len(failed), "error": str(failed[0]), "end_lag_s": None}
     ms = 1000 * np.concatenate([r.latency_s[output] for r in results])
+    by_end = np.concatenate([r.by_end[output] for r in results])  # the flush's frames
     # the end message comes back after the flush: its lag behind the stream's own duration
     end_lag = wall - seconds
     p99 = float(np.percentile(ms, 99))
@@ -100,6 +103,11 @@ async def _level(
         "p50_ms": round(float(np.median(ms)), 2),
         "p99_ms": round(p99, 2),
         "max_ms": round(float(ms.max()), 2),
+        "during_speech_p99_ms": round(float(np.percentile(ms[~by_end], 99)), 2),
+        "after_end_frames": int(by_end.sum()),
+        "after_end_p99_ms": round(float(np.percentile(ms[by_end], 99)), 2)
+        if by_end.any()
+        else None,
         "end_lag_s": round(end_lag, 3),
     }
 

@@ -35,13 +35,15 @@ class ServerRefused(Exception):
 class Received:
     """One utterance's output: ``positions`` (T, J, 3) and ``values`` (T, C) float32 (or None
     when not asked for), the server's ``ready`` message, and per frame the seconds from sending
-    the audio message that completed it to its arrival (``latency_s[kind]``)."""
+    the audio message that completed it to its arrival (``latency_s[kind]``) and whether that
+    message was the ``end`` (``by_end[kind]``: the frames a flush gives)."""
 
     ready: dict
     positions: np.ndarray | None
     values: np.ndarray | None
     latency_s: dict[str, np.ndarray]
     end: dict
+    by_end: dict[str, np.ndarray]
 
 
 def skeleton_clip(desc: dict, frame_time: float) -> Clip:
@@ -117,6 +119,7 @@ async def _stream(
         header = struct.Struct(ready["frame_header"]["struct"])
         kinds = {v: k for k, v in ready["frame_header"]["kinds"].items()}
         sent: dict[int, float] = {}
+        chunks = -(-len(data) // chunk)  # messages 1 … chunks carry audio, chunks + 1 is the end
 
         async def send_all():
             start = time.perf_counter()
@@ -131,6 +134,7 @@ async def _stream(
         sender = asyncio.create_task(send_all())
         frames: dict[str, list] = {k: [] for k in outputs}
         arrival: dict[str, list] = {k: [] for k in outputs}
+        by_end: dict[str, list] = {k: [] for k in outputs}
         try:
             async for message in ws:
                 if isinstance(message, str):
@@ -142,6 +146,7 @@ async def _stream(
                     raise RuntimeError(f"{name} frame {index} arrived out of order")
                 frames[name].append(np.frombuffer(message, "<f4", offset=header.size))
                 arrival[name].append(time.perf_counter() - sent[msg])
+                by_end[name].append(msg > chunks)
             else:
                 raise RuntimeError("the server closed the connection before the end")
         finally:
@@ -154,7 +159,8 @@ async def _stream(
         positions = np.stack(frames["positions"]).reshape(-1, joints, 3)
     if "bvh" in outputs:
         values = np.stack(frames["bvh"])
-    return Received(ready, positions, values, {k: np.asarray(v) for k, v in arrival.items()}, end)
+    arrays = lambda d, dtype: {k: np.asarray(v, dtype) for k, v in d.items()}
+    return Received(ready, positions, values, arrays(arrival, float), end, arrays(by_end, bool))
 
 
 def write_outputs(received: Received, out_prefix: str | os.PathLike) -> list[Path]:
