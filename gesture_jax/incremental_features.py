@@ -188,11 +188,16 @@ class IncrementalFeatures:
             frames, self._level = audio.relative_c0(frames, self._level)
         return frames
 
+    def check(self, chunk) -> np.ndarray:
+        """``chunk`` as float32 samples, or ``AudioError`` if ``push`` would refuse it (an empty
+        chunk is accepted: it adds nothing)."""
+        chunk = np.asarray(chunk)
+        return audio.check_signal(chunk, self.sr, name="audio chunk")[0] if chunk.size else chunk
+
     def push(self, chunk) -> np.ndarray:
         """Append ``chunk`` (1-D float samples in [-1, 1] at ``sr``) → newly final (k, D) frames."""
-        chunk = np.asarray(chunk)
+        chunk = self.check(chunk)
         if chunk.size:
-            chunk, _ = audio.check_signal(chunk, self.sr, name="audio chunk")
             self._buffer = np.concatenate([self._buffer, chunk])
             self.num_samples += len(chunk)
         return self._emit(self._final_count())

@@ -47,7 +47,7 @@ from urllib.parse import parse_qs, urlsplit
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from gesture_jax import audio, bvh, retarget, rigid_stream, streaming, viewer
+from gesture_jax import bvh, retarget, rigid_stream, streaming, viewer
 from gesture_jax.errors import AudioError, ConfigError
 from gesture_jax.generate import Generator
 from gesture_jax.run import load_trained
@@ -270,7 +270,7 @@ def _push_streams(items: list) -> list:
     for i, (stream, chunk) in enumerate(items):
         try:
             if chunk is not None:
-                audio.check_signal(chunk, stream.features.sr, name="audio chunk")
+                stream.features.check(chunk)
         except AudioError as exc:
             results[i] = exc
     good = [i for i, r in enumerate(results) if r is None]

@@ -409,7 +409,8 @@ def push_streams(streams: list[StreamingGenerator], chunks: list) -> list[np.nda
     projection call for all the new feature frames, one call (per MAX_BATCH windows) for all
     the new windows. Each result is what the stream's own push or flush gives: a window's
     arithmetic does not depend on the windows beside it, only its order may (the rounding that
-    :func:`offline_difference_bound` bounds). ``push_log`` gets the batch's time per push."""
+    :func:`offline_difference_bound` bounds). A refused chunk (``AudioError``) leaves every
+    stream as it was. ``push_log`` gets the batch's time per push."""
     if not streams:
         return []
     first = streams[0]
@@ -418,6 +419,9 @@ def push_streams(streams: list[StreamingGenerator], chunks: list) -> list[np.nda
     if len({id(s) for s in streams}) < len(streams):
         raise ValueError("push_streams: a stream given twice")
     start = time.perf_counter()
+    for s, c in zip(streams, chunks):  # every chunk checked before any stream moves on
+        if c is not None:
+            s.features.check(c)
     feats = [
         s.features.push(c) if c is not None else s.features.flush() for s, c in zip(streams, chunks)
     ]

@@ -146,6 +146,10 @@ def test_streams_pushed_together_equal_offline(offline, speech):
         streaming.push_streams([streams[0], other], [signals[0][:1600]] * 2)
     with pytest.raises(ValueError, match="twice"):
         streaming.push_streams([streams[0]] * 2, [signals[0][:1600]] * 2)
+    clipping = np.full(1600, 2.0, np.float32)
+    with pytest.raises(AudioError, match="audio chunk"):
+        streaming.push_streams(streams[:2], [signals[0][:1600], clipping])
+    assert streams[0].features.num_samples == 0  # refused as a whole: nothing was pushed
 
 
 def test_pose_frames_wait_for_their_future_context(offline, speech):
