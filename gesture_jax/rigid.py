@@ -11,8 +11,9 @@ Method. A frame's unknowns are the root translation and, per joint with three ro
 a rotation increment ω about the joint in the global frame, which moves every node ``n`` below
 joint ``a`` by ``ω × (p_n − p_a)``. The Gauss–Newton matrix ``JᵀJ`` of that parameterisation has
 closed-form 3 × 3 blocks built from the zeroth, first and second moments of the nodes of each
-joint's subtree, so it costs O(joints²) per frame rather than O(nodes · joints²) for a dense
-Jacobian; every frame's damped step is one Cholesky solve of its own (``_iterate``). The
+joint's subtree, non-zero only between a joint and its ancestors: it is formed, factored
+without fill and solved in that tree layout (:mod:`gesture_jax.rigid_tree`), every frame of a
+batch at once, in O(joints · depth²) per frame rather than O(joints³) for a dense solve. The
 smoothness term ``λ Σ ‖L_t − L_{t±1}‖²_F`` on each joint's local rotation matrix is linearised
 with the neighbouring frames held at the current iterate (block Jacobi), which keeps the frames
 independent within an iteration. Each joint turns by at most ``_MAX_TURN`` per step (a trust
@@ -37,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gesture_jax import kinematics
+from gesture_jax import kinematics, rigid_tree
 from gesture_jax.bvh import Clip
 
 ITERATIONS = 6  # Levenberg–Marquardt iterations
@@ -45,6 +46,7 @@ SMOOTHNESS = 2.0  # λ, cm² per unit of squared Frobenius distance between neig
 _BUCKET = 256  # frames: clip lengths are padded to a multiple of this to reuse compiled programs
 _MU_START, _MU_DECAY, _MU_MIN = 0.1, 3.0, 1e-2  # damping schedule (relative to JᵀJ's diagonal)
 _MAX_TURN = 0.3  # radians: the most one joint turns in one step
+_CHUNK = 32  # frames whose systems are solved together (their tree layout stays in cache)
 
 
 class _Structure(NamedTuple):
@@ -101,17 +103,24 @@ def _chain(
     """Global positions (T, N, 3) and rotations (T, N, 3, 3) from local rotations and translations.
 
     Positions are accumulated relative to the root and the root's translation is added last, so
-    float32 keeps its precision for skeletons far from the origin.
+    float32 keeps its precision for skeletons far from the origin. Each level's nodes are
+    computed from the level above (gathered from its own arrays) and the levels are put in node
+    order once at the end: no copy of the whole skeleton per level (a scatter per level was most
+    of the cost of differentiating the fit with many tangents, :mod:`gesture_jax.rigid_bound`).
     """
     parents = np.asarray(structure.parents)
-    glob = jnp.zeros_like(local).at[:, 0].set(local[:, 0])
-    rel = jnp.zeros_like(trans)
+    above = np.asarray(structure.levels[0])
+    glob, rel = [local[:, above]], [jnp.zeros_like(trans[:, above])]
     for level in structure.levels[1:]:
         idx = np.asarray(level)
-        par = parents[idx]
-        pg = glob[:, par]
-        glob = glob.at[:, idx].set(pg @ local[:, idx])
-        rel = rel.at[:, idx].set(rel[:, par] + jnp.einsum("tkij,tkj->tki", pg, trans[:, idx]))
+        par = np.searchsorted(above, parents[idx])  # each parent's place in the level above
+        pg = glob[-1][:, par]
+        glob.append(pg @ local[:, idx])
+        rel.append(rel[-1][:, par] + jnp.einsum("tkij,tkj->tki", pg, trans[:, idx]))
+        above = idx
+    order = np.argsort(np.concatenate(structure.levels))  # node i's place in the levels' order
+    glob = jnp.concatenate(glob, axis=1)[:, order]
+    rel = jnp.concatenate(rel, axis=1)[:, order]
     return rel + trans[:, :1], glob
 
 
@@ -180,10 +189,9 @@ def _vee_skew(m: jax.Array) -> jax.Array:
     )
 
 
-def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Subtree membership (A, N) of the fitted joints; ``below[a, b]`` (A, A): joint b is a or
-    lies below it; and the (3A, 3A) mask of the blocks strictly below the diagonal blocks'
-    ancestor side, which mirrors the upper triangle of JᵀJ into the lower."""
+def _members(structure: _Structure) -> np.ndarray:
+    """Subtree membership (A, N) of the fitted joints: ``[a, m]`` = node m is joint a or lies
+    below it."""
     n = len(structure.parents)
     below = np.eye(n, dtype=bool)  # below[a, m]: m is a or a descendant of a
     for m in range(n):
@@ -191,25 +199,23 @@ def _tables(structure: _Structure) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         while p >= 0:
             below[p, m] = True
             p = structure.parents[p]
-    free = np.asarray(structure.free)
-    sub = below[np.ix_(free, free)]
-    strict = np.kron(sub & ~np.eye(len(free), dtype=bool), np.ones((3, 3)))
-    return below[free].astype(np.float32), sub.astype(np.float32), strict.astype(np.float32)
+    return below[np.asarray(structure.free)].astype(np.float32)
 
 
-def _normal_equations(tables, structure, pos, smooth_h):
-    """Gauss–Newton matrix (P, P) of one frame without damping, P = 3 · fitted joints + 3 (its
-    right-hand side: :func:`_gradient`).
+def _tree_system(structure, pos, smooth_h, mu):
+    """One frame's damped Gauss–Newton matrix ``H + diag(mu · diag(H) + 1e-3)`` in the tree
+    layout of :mod:`gesture_jax.rigid_tree` (A + 2, K, 3, 3), P = 3 · fitted joints + 3
+    unknowns (its right-hand side: :func:`_gradient`).
 
-    With q_n = p_n − p_b for the nodes n below joint b, the block of b's ancestor (or b itself) a
-    is Σ_n ((q_n + α)·q_n) I − q_n (q_n + α)ᵀ, α = p_b − p_a: b's subtree moments Σ q_n and
-    Σ q_n q_nᵀ, from the nodes' moments by one product with the membership matrix (positions
-    centred on the root keep float32's cancellation error at ~1e-4 of a finger's block).
-    Unrelated joints move no node together (zero block); the translation blocks are the node
-    count and [Σ_{n below a} (p_n − p_a)]×. Every block is computed in place in the (3A, 3A)
-    layout by broadcasting, without gathers.
+    With q_n = p_n − p_b for the nodes n below joint b, the block of b with its ancestor (or b
+    itself) a is Σ_n ((q_n + α)·q_n) I − q_n (q_n + α)ᵀ, α = p_b − p_a: b's subtree moments Σ
+    q_n and Σ q_n q_nᵀ, from the nodes' moments by one product with the membership matrix
+    (positions centred on the root keep float32's cancellation error at ~1e-4 of a finger's
+    block). Unrelated joints move no node together (no block); the translation's blocks are the
+    node count and [Σ_{n below b} (p_n − p_b)]×.
     """
-    member, below, strict = tables
+    layout = rigid_tree.tree(structure.parents, structure.free)
+    member = _members(structure)
     free = np.asarray(structure.free)
     a = len(free)
     axes = jnp.asarray(structure.root_axes, pos.dtype)
@@ -219,21 +225,71 @@ def _normal_equations(tables, structure, pos, smooth_h):
     m1 = member @ pos
     m2 = (member @ (pos[:, :, None] * pos[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
     s1 = m1 - s0[:, None] * pa  # Σ_{n below b} (p_n − p_b)
-    outer = lambda x, y: x[:, :, None] * y[:, None, :]
+    outer = lambda x, y: x[..., :, None] * y[..., None, :]
     s2 = m2 - outer(pa, m1) - outer(m1, pa) + s0[:, None, None] * outer(pa, pa)
-    alpha = pa[None, :, :] - pa[:, None, :]  # (a, b, 3): p_b − p_a
-    scal = jnp.trace(s2, axis1=1, axis2=2)[None, :] + jnp.einsum("bi,abi->ab", s1, alpha)
-    scal = scal + jnp.diag(smooth_h)
+    anc = layout.ancestors[:a]  # (A, K): each joint's ancestor rows, the translation last
+    alpha = pa[:, None] - jnp.concatenate([pa, jnp.zeros((2, 3), pos.dtype)])[anc]  # p_b − p_a
+    scal = jnp.trace(s2, axis1=1, axis2=2)[:, None] + jnp.einsum("bi,bki->bk", s1, alpha)
+    scal = scal.at[:, 0].add(smooth_h)
     eye = jnp.eye(3, dtype=pos.dtype)
-    upper = (  # (a, i, b, j)
-        scal[:, None, :, None] * eye[None, :, None, :]
-        - jnp.transpose(s2, (1, 0, 2))[None]
-        - s1.T[None, :, :, None] * alpha[:, None, :, :]
-    ) * below[:, None, :, None]
-    upper = upper.reshape(3 * a, 3 * a)
-    h_rot = upper + (upper * strict).T
-    h_rt = (_skew(s1) * axes).reshape(3 * a, 3)
-    return jnp.block([[h_rot, h_rt], [h_rt.T, jnp.diag(axes * pos.shape[0])]])
+    rot = scal[..., None, None] * eye - s2[:, None] - outer(s1[:, None], alpha)
+    trans = jnp.swapaxes(_skew(s1) * axes, -1, -2)[:, None]  # H[translation, b]
+    joints = jnp.where((anc == a)[..., None, None], trans, rot) * layout.valid[:a, :, None, None]
+    rest = jnp.zeros((2,) + joints.shape[1:], pos.dtype)
+    rest = rest.at[0, 0].set(jnp.diag(axes * pos.shape[0])).at[1, 0].set(eye)
+    blocks = jnp.concatenate([joints, rest])
+    diag = blocks[:, 0] * eye
+    return blocks.at[:, 0].add(mu * diag + 1e-3 * eye)
+
+
+def _factored(structure, pos, glob, tgt, s_vee, n, mu, lam):
+    """Every frame's damped system factored (:func:`gesture_jax.rigid_tree.factor`) and its
+    right-hand side (F, A + 2, 3) (:func:`_steps`'s arguments)."""
+    layout = rigid_tree.tree(structure.parents, structure.free)
+    system = jax.vmap(lambda p, s, m: _tree_system(structure, p, s, m))
+    blocks = system(pos, 2.0 * lam * n[:, None], mu)
+    g = jax.vmap(lambda p, t, gl, sv, la: _gradient(structure, p, t, gl, sv, la))
+    return layout, rigid_tree.factor(layout, blocks), _rows(g(pos, tgt, glob, s_vee, lam))
+
+
+def _rows(x: jax.Array) -> jax.Array:
+    """Unknowns (F, P) as the tree layout's rows (F, A + 2, 3) (the spare row zero)."""
+    return jnp.pad(x.reshape(len(x), -1, 3), ((0, 0), (0, 1), (0, 0)))
+
+
+def _unrows(x: jax.Array) -> jax.Array:
+    """The inverse of :func:`_rows`."""
+    return x[:, :-1].reshape(len(x), -1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _steps(structure, pos, glob, tgt, s_vee, n, mu, lam):
+    """Every frame's damped Gauss–Newton step (F, P) from its nodes' positions ``pos`` (F, N,
+    3), global rotations ``glob``, targets ``tgt``, smoothness pull ``s_vee`` (F, A, 3),
+    neighbour count ``n`` (F,), damping ``mu`` (F,) and smoothness weights ``lam`` (F, A)."""
+    layout, fac, g = _factored(structure, pos, glob, tgt, s_vee, n, mu, lam)
+    return -_unrows(rigid_tree.solve(layout, fac, g))
+
+
+@_steps.defjvp
+def _steps_jvp(structure, primals, tangents):
+    # With the damped system D x = g and step −x: dx = D⁻¹ (dg − dD · x), by the primal's
+    # factor (under vmap over tangents, every tangent one more right-hand side) and the
+    # matrix-free product D x (O(N · A) per tangent, where forming dD would cost O(A · depth)
+    # and differentiating the factorisation more): rigid_bound differentiates with many tangents
+    pos, glob, tgt, s_vee, n, mu, lam = primals
+    d_pos, d_glob, d_tgt, d_s_vee = tangents[:4]
+    layout, fac, g = _factored(structure, pos, glob, tgt, s_vee, n, mu, lam)
+    x = _unrows(rigid_tree.solve(layout, fac, g))
+    gradient = jax.vmap(lambda p, t, gl, sv, la: _gradient(structure, p, t, gl, sv, la))
+    dg = jax.jvp(
+        lambda p, t, gl, sv: gradient(p, t, gl, sv, lam),
+        (pos, tgt, glob, s_vee),
+        (d_pos, d_tgt, d_glob, d_s_vee),
+    )[1]
+    product = jax.vmap(lambda p, v, s, m: _damped_product(structure, p, v, s, m))
+    d_dx = jax.jvp(lambda p: product(p, x, 2.0 * lam * n[:, None], mu), (pos,), (d_pos,))[1]
+    return -x, -_unrows(rigid_tree.solve(layout, fac, _rows(dg - d_dx)))
 
 
 def _neighbours(local: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -267,11 +323,10 @@ def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k
     iterated in any batches: :func:`_solve` takes a clip's frames at once, the streaming fit
     (:mod:`gesture_jax.rigid_stream`) a staircase of frames at different iterations.
 
-    The frames' steps are mapped one at a time: jaxlib's LAPACK kernel splits a batch of these
-    matrices over XLA's intra-op thread pool and waits for the parts, so two batched solves at
-    once (two threads' fits) took every pool thread and waited forever; one matrix per call
-    never waits, so fits run concurrently, on every core (the analytic start's batched 3 × 3
-    SVDs are not split: test_rigid runs both in several threads at once)."""
+    The frames' systems are solved together in the tree layout (:mod:`gesture_jax.rigid_tree`),
+    without LAPACK, so fits run concurrently, on every core (the analytic start's batched 3 × 3
+    SVDs are not split over XLA's pool either: test_rigid runs fits in several threads at
+    once)."""
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, root.dtype)
     count = weights.sum(1)
@@ -282,10 +337,18 @@ def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k
     s_vee = weights[:, 0, None, None] * _vee_skew(lt @ prev[:, free]) + weights[
         :, 1, None, None
     ] * _vee_skew(lt @ nxt[:, free])
-    delta = jax.lax.map(
-        lambda a: _step(structure, *a),
-        (pos, glob, target, s_vee, count, mu, jnp.broadcast_to(lam, (len(count), len(free)))),
-    )
+    lam = jnp.broadcast_to(lam, (len(count), len(free)))
+    args = (pos, glob, target, s_vee, count, mu, lam)
+    frames = len(count)
+    chunks = -(-frames // _CHUNK)
+    if chunks > 1:
+        pad = chunks * _CHUNK - frames
+        padded = [jnp.concatenate([x, jnp.broadcast_to(x[:1], (pad,) + x.shape[1:])]) for x in args]
+        split = [x.reshape((chunks, _CHUNK) + x.shape[1:]) for x in padded]
+        delta = jax.lax.map(lambda c: _steps(structure, *c), split)
+        delta = delta.reshape((chunks * _CHUNK,) + delta.shape[2:])[:frames]
+    else:
+        delta = _steps(structure, *args)
     omega = delta[:, :-3].reshape(-1, len(free), 3)
     size = jnp.linalg.norm(omega, axis=-1, keepdims=True)
     omega = omega * jnp.minimum(1.0, _MAX_TURN / jnp.maximum(size, 1e-12))
@@ -293,46 +356,11 @@ def _iterate(structure, offsets, local, root, prev, nxt, target, weights, lam, k
     return local.at[:, free].set(local[:, free] @ _exp(v)), root + delta[:, -3:] * axes
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def _step(structure, pos, glob, tgt, s_vee, n, mu, lam):
-    """One frame's damped Gauss–Newton step (P,) from its nodes' positions ``pos`` (N, 3),
-    global rotations ``glob``, targets ``tgt``, smoothness pull ``s_vee`` (A, 3), neighbour
-    count ``n``, damping ``mu`` and smoothness weights ``lam`` (A,)."""
-    damped, g = _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam)
-    return -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(damped), g)
-
-
-@_step.defjvp
-def _step_jvp(structure, primals, tangents):
-    # With the damped system D x = g and step −x: dx = D⁻¹ (dg − dD · x), by the primal's D⁻¹
-    # (one product per tangent, batched over tangents as one matrix product) and the
-    # matrix-free product D x (O(N · A) per tangent, where forming dD would cost O(A²) and the
-    # factorisation's own rule O(A³)): rigid_bound differentiates the fit with many tangents
-    pos, glob, tgt, s_vee, n, mu, lam = primals
-    d_pos, d_glob, d_tgt, d_s_vee = tangents[:4]
-    damped, g = _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam)
-    factor = jax.scipy.linalg.cho_factor(damped)
-    x = jax.scipy.linalg.cho_solve(factor, g)
-    inverse = jax.scipy.linalg.cho_solve(factor, jnp.eye(len(g), dtype=g.dtype))
-    gradient = lambda p, t, gl, sv: _gradient(structure, p, t, gl, sv, lam)
-    dg = jax.jvp(gradient, (pos, tgt, glob, s_vee), (d_pos, d_tgt, d_glob, d_s_vee))[1]
-    d_dx = jax.jvp(lambda p: _damped_product(structure, p, x, 2.0 * lam * n, mu), (pos,), (d_pos,))
-    return -x, -inverse @ (dg - d_dx[1])
-
-
-def _damped_system(structure, pos, glob, tgt, s_vee, n, mu, lam):
-    """One frame's damped Gauss–Newton system: ``H + diag(mu · diag(H) + 1e-3)`` (P, P) and its
-    right-hand side g (P,) (:func:`_step`'s arguments)."""
-    h = _normal_equations(_tables(structure), structure, pos, 2.0 * lam * n)
-    g = _gradient(structure, pos, tgt, glob, s_vee, lam)
-    return h + jnp.diag(mu * jnp.diagonal(h) + 1e-3), g
-
-
 def _gradient(structure, pos, tgt, glob, s_vee, lam):
-    """The right-hand side g of the Gauss–Newton system (:func:`_normal_equations` its matrix):
+    """The right-hand side g of the Gauss–Newton system (:func:`_tree_system` its matrix):
     Jᵀ (pos − tgt) plus the smoothness pull (the halved gradient of λ Σ_s ‖L exp([v]×) − L_s‖² at
     v = 0, with ω = G v)."""
-    member = _tables(structure)[0]
+    member = _members(structure)
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, pos.dtype)
     residual, pos = pos - tgt, pos - pos[0]
@@ -343,8 +371,8 @@ def _gradient(structure, pos, tgt, glob, s_vee, lam):
 
 def _damped_product(structure, pos, x, smooth_h, mu):
     """``(H + diag(mu · diag(H) + 1e-3)) x`` for the Gauss–Newton matrix H of
-    :func:`_normal_equations`, without forming H: the nodes' displacements u = J x, then Jᵀ u."""
-    member = _tables(structure)[0]
+    :func:`_tree_system`, without forming H: the nodes' displacements u = J x, then Jᵀ u."""
+    member = _members(structure)
     free = np.asarray(structure.free)
     axes = jnp.asarray(structure.root_axes, pos.dtype)
     pos = pos - pos[0]

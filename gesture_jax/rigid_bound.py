@@ -14,13 +14,14 @@ iterations of :func:`gesture_jax.rigid._solve`. Frame t of the fit depends on fr
 perturbs coordinate j of every (2 · ``iterations`` + 1)-th frame at once and still gives each output
 frame the column of one input frame: 3 N (2 · iterations + 1) tangents give the whole banded
 Jacobian. Each costs about one fit of the clip (the step's derivative is matrix-free, its solve
-reuses the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, tens of CPU
-minutes for a 64-node skeleton on 80 frames (:func:`probe_gain` samples instead, no bound).
+reuses the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, about two
+CPU minutes for the 64-node skeleton on 80 frames (tests/test_serve.py computes it once for the
+BVH outputs it checks).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +38,6 @@ from gesture_jax.rigid import (
     _solve,
     _structure,
     _vee_skew,
-    fit,
 )
 from gesture_jax.rigid_start import _swap, analytic_start, channel_values, float64
 
@@ -149,19 +149,20 @@ def _exp64(v: np.ndarray) -> np.ndarray:
 def row_sums(
     skeleton: Clip,
     positions: np.ndarray,
-    onto: Callable[[Clip], Clip] | None = None,
+    ontos: Sequence[Callable[[Clip], Clip] | None] = (None,),
     *,
     iterations: int = ITERATIONS,
     smoothness: float = SMOOTHNESS,
     step: float = FD_STEP,
-) -> np.ndarray:
-    """``Σ_j |∂FK_k/∂p_j|`` (T, M, 3) for every output coordinate k of ``FK(onto(fit(p)))`` at
-    p = ``positions`` (T, N, 3): how far, to first order, each output node moves at most (cm)
-    per cm that every input coordinate moves (see the module's description).
+) -> list[np.ndarray]:
+    """For each output map ``onto`` of ``ontos``, ``Σ_j |∂FK_k/∂p_j|`` (T, M, 3) for every output
+    coordinate k of ``FK(onto(fit(p)))`` at p = ``positions`` (T, N, 3): how far, to first order,
+    each output node moves at most (cm) per cm that every input coordinate moves (see the
+    module's description). The fit's tangents, most of the cost, are computed once for all maps.
 
     The fit's derivatives (with respect to every node's local rotation increment and the root)
-    are exact, forward mode in float64, and so is the output's without ``onto``. With ``onto``
-    (a map of each frame of a fitted clip onto another skeleton, numpy) each frame's Jacobian
+    are exact, forward mode in float64, and so is the output's for ``onto`` None (no map). For
+    a map of each frame of a fitted clip onto another skeleton (numpy) each frame's Jacobian
     of ``FK(onto(·))`` is taken by central differences (``step``, float64) and the row sums are
     those of the product plus ``|D(h) − D(2h)| · |∂fit/∂p|``, the differences' estimated error
     (Richardson: an estimate, not a bound, of their truncation and rounding).
@@ -189,53 +190,39 @@ def row_sums(
 
         tangents = jax.jit(tangents)
         q = jnp.asarray(p)
-        total = 0.0
+        totals = [0.0] * len(ontos)
         for r in range(span):  # the input frames r, r + span, …: no output frame sees two
             dq = np.zeros((3 * n, t, 3 * n))
             dq[np.arange(3 * n), r::span, np.arange(3 * n)] = 1.0
             out, d = jax.device_get(tangents(q, jnp.asarray(dq.reshape(3 * n, t, n, 3))))
             if r == 0:
                 local, root = out[:, : 9 * n].reshape(t, n, 3, 3), out[:, 9 * n :]
-                jac, err = _output_jacobian(skeleton, local, root, onto, step)
-            moved = np.abs(np.einsum("tkj,btj->btk", jac, d)).sum(0)
-            total = total + moved + np.einsum("tkj,btj->tk", err, np.abs(d))
-    return total.reshape(t, -1, 3)
+                jacobians = [_output_jacobian(skeleton, local, root, o, step) for o in ontos]
+            for k, (jac, err) in enumerate(jacobians):
+                moved = np.abs(np.einsum("tkj,btj->btk", jac, d)).sum(0)
+                totals[k] = totals[k] + moved + np.einsum("tkj,btj->tk", err, np.abs(d))
+    return [total.reshape(t, -1, 3) for total in totals]
+
+
+def gains(
+    skeleton: Clip,
+    positions: np.ndarray,
+    ontos: Sequence[Callable[[Clip], Clip] | None] = (None,),
+    **options,
+) -> list[float]:
+    """The fit's gain G (cm per cm) for each output map of ``ontos`` (None: the fitted clip
+    itself): the ∞-norm of the Jacobian of ``p ↦ FK(onto(fit(p)))`` at ``positions``, the
+    largest of :func:`row_sums` (``options``: its keywords). An input change with ``max |δ| ≤
+    d`` moves every output coordinate by at most ``G d`` to first order; G ≥ 1 where the root
+    has all three position channels (a shift of every input shifts the output by as much)."""
+    return [float(rows.max()) for rows in row_sums(skeleton, positions, ontos, **options)]
 
 
 def sensitivity(
     skeleton: Clip, positions: np.ndarray, onto: Callable[[Clip], Clip] | None = None, **options
 ) -> float:
-    """The fit's gain G (cm per cm): the ∞-norm of the Jacobian of ``p ↦ FK(onto(fit(p)))`` at
-    ``positions``, the largest of :func:`row_sums` (``options``: its keywords). An input change
-    with ``max |δ| ≤ d`` moves every output coordinate by at most ``G d`` to first order; G ≥ 1
-    where the root has all three position channels (a shift of every input shifts the output by
-    as much)."""
-    return float(row_sums(skeleton, positions, onto, **options).max())
-
-
-def probe_gain(
-    skeleton: Clip,
-    positions: np.ndarray,
-    onto: Callable[[Clip], Clip] | None = None,
-    *,
-    probes: int = 4,
-    step: float = 1e-3,
-    seed: int = 0,
-) -> float:
-    """A sample of the gain, not a bound: the largest ``max |ΔFK| / step`` of the float32 fit
-    over ``probes`` perturbations of every coordinate by ±``step`` (random signs, ``seed``).
-    Random signs average out: it underestimates :func:`sensitivity` (by 2× on the tests' clip).
-    For clips too large for :func:`sensitivity` (3 N (2 · iterations + 1) tangents through the
-    whole fit), where a measured, not derived, figure is acceptable."""
-    onto = onto or (lambda clip: clip)
-    p = np.asarray(positions, dtype=np.float64)
-    fk = lambda q: kinematics.positions(onto(fit(skeleton, q)))
-    base = fk(p)
-    rng = np.random.default_rng(seed)
-    return max(
-        float(np.abs(fk(p + step * rng.choice([-1.0, 1.0], p.shape)) - base).max()) / step
-        for _ in range(probes)
-    )
+    """The gain of :func:`gains` for one output map ``onto`` (None: the fitted clip)."""
+    return gains(skeleton, positions, (onto,), **options)[0]
 
 
 def rounding_shift(skeleton: Clip, scale: float, iterations: int = ITERATIONS) -> float:

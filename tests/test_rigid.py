@@ -386,7 +386,7 @@ def short_mixed():
     base = moved[-1]
     a, b, c, d = np.split(moved[:-1].reshape(4 * len(eye), -1), 4)
     jac = {h: (a - b).T / (2 * h), 2 * h: (c - d).T / (4 * h)}
-    return skeleton, target, rigid_bound.row_sums(skeleton, target), jac, base
+    return skeleton, target, rigid_bound.row_sums(skeleton, target)[0], jac, base
 
 
 def test_gain_is_the_norm_of_the_brute_force_jacobian(short_mixed):

@@ -83,26 +83,47 @@ def offline(trained_proposed, speech):
     return raw, rigid.fit(run.skeleton, raw, 0.05), bound
 
 
-def fk_bound(skeleton, raw, input_difference: float, onto=None) -> float:
-    """rigid_bound.difference_bound for a fit of inputs within ``input_difference`` cm of
-    ``raw``."""
-    scale = float(np.abs(raw - raw[0, 0]).max())
-    gain = rigid_bound.probe_gain(skeleton, raw, onto, probes=2)
-    return rigid_bound.difference_bound(skeleton, gain, input_difference, scale)
+@pytest.fixture(scope="module")
+def own_skeleton(trained_proposed) -> bvh.Clip:
+    """The run's skeleton as a file: the ``--skeleton`` target of the retargeting tests."""
+    return bvh.read(trained_proposed[0] / "skeleton.bvh")
 
 
 @pytest.fixture(scope="module")
-def fk_atol(trained_proposed, offline) -> float:
+def fit_rows(trained_proposed, offline, own_skeleton) -> dict[str, np.ndarray]:
+    """The fit's exact gain per output coordinate (rigid_bound.row_sums, (T, M, 3)) at the offline
+    positions, for the fitted clip and through retargeting onto ``own_skeleton``: one pass of
+    tangents for both (about two CPU minutes). Every BVH checked here fits positions within the
+    stream bound of these, or of the same speech read back from 16 bits: the gain there differs
+    at second order, which difference_bound leaves out."""
+    onto = lambda clip: retarget.retarget(clip, own_skeleton)
+    rows = rigid_bound.row_sums(trained_proposed[1].skeleton, offline[0], (None, onto))
+    return dict(zip(("fit", "retargeted"), rows))
+
+
+def fk_bound(skeleton, raw, rows: np.ndarray) -> np.ndarray:
+    """rigid_bound.difference_bound per output coordinate (T, M, 3) for two fits of the same
+    positions ``raw`` (d = 0: only the two fits' own rounding differs), at the fit's gain per
+    coordinate ``rows``."""
+    scale = float(np.abs(raw - raw[0, 0]).max())
+    return rigid_bound.difference_bound(skeleton, rows, 0.0, scale)
+
+
+@pytest.fixture(scope="module")
+def fk_atol(trained_proposed, offline, fit_rows) -> np.ndarray:
     """The BVH stream fits the very positions it sends: against the offline fit of those, only
-    the two fits' own rounding differs (d = 0)."""
-    return fk_bound(trained_proposed[1].skeleton, offline[0], 0.0)
+    the two fits' own rounding differs."""
+    return fk_bound(trained_proposed[1].skeleton, offline[0], fit_rows["fit"])
 
 
-def assert_same_motion(values, clip, atol) -> None:
-    """Channel values give the clip's forward kinematics within ``atol`` cm."""
+def assert_same_motion(values, clip, atol: np.ndarray) -> None:
+    """Channel values give the clip's forward kinematics within ``atol`` cm (per coordinate)."""
     assert values.shape == clip.values.shape
     fk = kinematics.positions(clip.with_values(np.asarray(values, np.float64)))
-    np.testing.assert_allclose(fk, kinematics.positions(clip), rtol=0, atol=atol)
+    excess = np.abs(fk - kinematics.positions(clip)) / atol
+    assert excess.max() <= 1.0, (
+        f"{excess.max():.3g} × the bound at {np.unravel_index(excess.argmax(), excess.shape)}"
+    )
 
 
 def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
@@ -116,7 +137,6 @@ def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
 def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed, fk_atol):
     got = asyncio.run(client.stream(url, speech, SR, outputs=("positions", "bvh"), chunk_s=0.137))
     assert_equal_offline(got, offline, fk_atol)
-    assert fk_atol < 0.5  # cm: tight enough to matter (hands move ~1 cm per frame)
     ready = got.ready
     assert ready["fps"] == 20 and ready["outputs"] == ["positions", "bvh"]
     assert ready["bvh"]["names"] == trained_proposed[1].skeleton.joint_names
@@ -124,13 +144,15 @@ def test_positions_and_bvh_equal_offline(url, speech, offline, trained_proposed,
     assert ready["positions"]["left"] == viewer.left_side(names)
     assert ready["positions"]["left"][names.index("LeftHand")]
     assert not ready["positions"]["left"][names.index("RightHand")]
+    hands = [names.index(h) for h in ("LeftHand", "RightHand")]
+    assert fk_atol[:, hands].max() < 0.1  # cm: tight enough to matter (hands move ~1 cm a frame)
     assert got.end == {"type": "end", "utterance": 0, "frames": len(offline[0])}
     stream_latency = ready["latency_s"]["positions"]
     assert stream_latency == pytest.approx(15 / 20 + 0.01)
     assert ready["latency_s"]["bvh"] > stream_latency
 
 
-def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_path):
+def test_client_files_equal_generate_files(url, speech, trained_proposed, fit_rows, tmp_path):
     wav = tmp_path / "speech.wav"
     soundfile.write(wav, speech, SR, subtype="PCM_16")
     expected = generate.generate_files(trained_proposed[0], wav, tmp_path / "offline", video=False)
@@ -150,10 +172,10 @@ def test_client_files_equal_generate_files(url, speech, trained_proposed, tmp_pa
     a, b = bvh.read(live("bvh")), bvh.read(by_suffix["bvh"])
     assert a.joint_names == b.joint_names and a.frame_time == pytest.approx(b.frame_time)
     same_input = rigid.fit(skeleton, live_raw, b.frame_time)  # what the stream fitted
-    fk_atol = fk_bound(skeleton, live_raw, 0.0)
+    fk_atol = fk_bound(skeleton, live_raw, fit_rows["fit"])
     assert_same_motion(a.values, same_input, fk_atol)
     fk = kinematics.positions(same_input)
-    np.testing.assert_allclose(np.load(live("npy")), fk, rtol=0, atol=fk_atol)
+    assert (np.abs(np.load(live("npy")) - fk) <= fk_atol).all()
 
 
 def test_two_utterances_on_one_connection(url, speech, trained_proposed):
@@ -418,13 +440,12 @@ def test_default_bind_is_loopback():
         serve.check_host("192.168.1.5", None)
 
 
-def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
+def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline, own_skeleton, fit_rows):
     """``--skeleton``: the BVH output on another skeleton, as ``generate --skeleton`` writes it;
     ``bvh_group`` 1 gives each BVH frame as soon as the fit's own look-ahead allows."""
     workdir, run = trained_proposed
-    target = bvh.read(workdir / "skeleton.bvh")
-    onto = lambda clip: retarget.retarget(clip, target)
-    with running(serve.GestureServer(workdir, target=target)) as url:
+    onto = lambda clip: retarget.retarget(clip, own_skeleton)
+    with running(serve.GestureServer(workdir, target=own_skeleton)) as url:
         got = asyncio.run(
             client.stream(
                 url,
@@ -438,11 +459,12 @@ def test_retargeted_bvh_in_small_groups(trained_proposed, speech, offline):
         )
         with pytest.raises(client.ServerRefused, match="1003 bvh_group"):
             asyncio.run(client.stream(url, speech[:SR], SR, outputs=("bvh",), bvh_group=50))
-    assert got.ready["bvh"]["names"] == target.joint_names
+    assert got.ready["bvh"]["names"] == own_skeleton.joint_names
     assert got.ready["latency_s"]["bvh"] == pytest.approx(15 / 20 + 0.01 + rigid.ITERATIONS / 20)
     assert_within(got.positions, offline[0], offline[2])
     expected = onto(rigid.fit(run.skeleton, got.positions, 0.05))  # the positions it fitted
-    assert_same_motion(got.values, expected, fk_bound(run.skeleton, got.positions, 0.0, onto))
+    fk_atol = fk_bound(run.skeleton, got.positions, fit_rows["retargeted"])
+    assert_same_motion(got.values, expected, fk_atol)
 
 
 def test_operator_process_logs_health_and_sigterm(trained_proposed, speech, tmp_path):
