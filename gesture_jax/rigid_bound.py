@@ -15,7 +15,7 @@ perturbs coordinate j of every (2 · ``iterations`` + 1)-th frame at once and st
 frame the column of one input frame: 3 N (2 · iterations + 1) tangents give the whole banded
 Jacobian. Each costs about one fit of the clip (the step's derivative is matrix-free, its solve
 reuses the primal's factor): seconds for the tests' 12-node skeleton on 16-57 frames, about two
-CPU minutes for the 64-node skeleton on 80 frames (tests/test_serve.py computes it once for the
+CPU minutes for the 64-node skeleton on 60-80 frames (tests/test_serve.py computes it once for the
 BVH outputs it checks).
 """
 

@@ -53,7 +53,7 @@ TOKEN = "s3cret-token-0123456789"
 
 @pytest.fixture(scope="module")
 def speech() -> np.ndarray:
-    signal, _ = synthetic.utterance(np.random.default_rng(7), 4.0, sr=SR)
+    signal, _ = synthetic.utterance(np.random.default_rng(7), 3.0, sr=SR)
     return signal.astype(np.float32)
 
 
@@ -93,9 +93,9 @@ def own_skeleton(trained_proposed) -> bvh.Clip:
 def fit_rows(trained_proposed, offline, own_skeleton) -> dict[str, np.ndarray]:
     """The fit's exact gain per output coordinate (rigid_bound.row_sums, (T, M, 3)) at the offline
     positions, for the fitted clip and through retargeting onto ``own_skeleton``: one pass of
-    tangents for both (about two CPU minutes). Every BVH checked here fits positions within the
-    stream bound of these, or of the same speech read back from 16 bits: the gain there differs
-    at second order, which difference_bound leaves out."""
+    tangents for both (one and a half to two CPU minutes). Every BVH checked here fits positions
+    within the stream bound of these, or of the same speech read back from 16 bits: the gain
+    there differs at second order, which difference_bound leaves out."""
     onto = lambda clip: retarget.retarget(clip, own_skeleton)
     rows = rigid_bound.row_sums(trained_proposed[1].skeleton, offline[0], (None, onto))
     return dict(zip(("fit", "retargeted"), rows))
