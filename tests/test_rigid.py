@@ -12,7 +12,16 @@ import pytest
 from helpers import subprocess_env
 from scipy.spatial.transform import Rotation
 
-from gesture_jax import bvh, kinematics, rigid, rigid_bound, rigid_start, rigid_stream, synthetic
+from gesture_jax import (
+    bvh,
+    kinematics,
+    rigid,
+    rigid_bound,
+    rigid_start,
+    rigid_stream,
+    rigid_tree,
+    synthetic,
+)
 from gesture_jax.bvh import Clip, Joint
 
 
@@ -456,3 +465,34 @@ def test_jacobian_through_onto_by_differences():
     difference = np.abs(by_differences - exact)[..., kept]
     assert np.all(difference <= error[..., kept] + rounding)
     assert np.abs(exact[..., kept]).max() > 10.0  # cm per radian: not a comparison of zeros
+
+
+@pytest.mark.parametrize("which", ["mixed", "synthetic"])
+def test_tree_layout_solve_equals_a_dense_solve(which):
+    """rigid_tree: the systems of a batch of frames, factored in the tree layout, solve as the
+    same matrices assembled densely do (float64: agreement to rounding), on a skeleton with
+    partial joints and on the corpus's 64-node one (chains of 13 through the fingers)."""
+    skeleton = _mixed_skeleton() if which == "mixed" else synthetic.skeleton()
+    motion = _random_motion(skeleton, 5, seed=2)
+    positions = _stretch(kinematics.positions(motion), skeleton.parents, seed=3)
+    structure = rigid._structure(skeleton)
+    layout = rigid_tree.tree(structure.parents, structure.free)
+    a = len(structure.free)
+    rng = np.random.default_rng(1)
+    with rigid_start.float64():
+        pos = jnp.asarray(positions)
+        blocks = jax.vmap(lambda p, s: rigid._tree_system(structure, p, s, 0.1))(
+            pos, jnp.asarray(rng.uniform(0.0, 8.0, (len(pos), a)))
+        )
+        g = jnp.asarray(rng.normal(size=(len(pos), a + 2, 3))).at[:, -1].set(0.0)
+        solve = jax.jit(lambda b, g: rigid_tree.solve(layout, rigid_tree.factor(layout, b), g))
+        x = np.asarray(solve(blocks, g))
+    dense = np.zeros((len(pos), 3 * (a + 1), 3 * (a + 1)))
+    for b in range(a + 1):  # every stored block and its mirror
+        for k in np.flatnonzero(layout.valid[b]):
+            r = layout.ancestors[b, k]
+            dense[:, 3 * r : 3 * r + 3, 3 * b : 3 * b + 3] = blocks[:, b, k]
+            dense[:, 3 * b : 3 * b + 3, 3 * r : 3 * r + 3] = np.swapaxes(blocks[:, b, k], -1, -2)
+    expected = np.linalg.solve(dense, np.asarray(g)[:, :-1].reshape(len(pos), -1, 1))[..., 0]
+    np.testing.assert_allclose(x[:, :-1].reshape(len(pos), -1), expected, rtol=1e-8, atol=1e-10)
+    assert not x[:, -1].any()  # the spare row
