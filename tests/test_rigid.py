@@ -263,7 +263,7 @@ import threading
 import numpy as np
 from gesture_jax import kinematics, rigid, rigid_stream, synthetic
 
-rng = np.random.default_rng(0)  # the 64-node skeleton: big enough for LAPACK to split batches
+rng = np.random.default_rng(0)  # the 64-node skeleton: big enough for XLA to split its work
 clips = [synthetic.utterance(rng, 2.0, fps=20)[1] for _ in range(2)]
 skeleton = clips[0].with_values(clips[0].values[:1])
 motions = [kinematics.positions(c) + rng.normal(0.0, 0.3, (c.num_frames, 64, 3)) for c in clips]
