@@ -204,25 +204,15 @@ def row_sums(
     return [total.reshape(t, -1, 3) for total in totals]
 
 
-def gains(
-    skeleton: Clip,
-    positions: np.ndarray,
-    ontos: Sequence[Callable[[Clip], Clip] | None] = (None,),
-    **options,
-) -> list[float]:
-    """The fit's gain G (cm per cm) for each output map of ``ontos`` (None: the fitted clip
-    itself): the ∞-norm of the Jacobian of ``p ↦ FK(onto(fit(p)))`` at ``positions``, the
-    largest of :func:`row_sums` (``options``: its keywords). An input change with ``max |δ| ≤
-    d`` moves every output coordinate by at most ``G d`` to first order; G ≥ 1 where the root
-    has all three position channels (a shift of every input shifts the output by as much)."""
-    return [float(rows.max()) for rows in row_sums(skeleton, positions, ontos, **options)]
-
-
 def sensitivity(
     skeleton: Clip, positions: np.ndarray, onto: Callable[[Clip], Clip] | None = None, **options
 ) -> float:
-    """The gain of :func:`gains` for one output map ``onto`` (None: the fitted clip)."""
-    return gains(skeleton, positions, (onto,), **options)[0]
+    """The fit's gain G (cm per cm): the ∞-norm of the Jacobian of ``p ↦ FK(onto(fit(p)))`` at
+    ``positions`` (``onto`` None: the fitted clip itself), the largest of :func:`row_sums`
+    (``options``: its keywords). An input change with ``max |δ| ≤ d`` moves every output
+    coordinate by at most ``G d`` to first order; G ≥ 1 where the root has all three position
+    channels (a shift of every input shifts the output by as much)."""
+    return float(row_sums(skeleton, positions, (onto,), **options)[0].max())
 
 
 def rounding_shift(skeleton: Clip, scale: float, iterations: int = ITERATIONS) -> float:

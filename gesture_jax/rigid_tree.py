@@ -100,16 +100,10 @@ class Factor(NamedTuple):
     below: tuple[jax.Array, ...]
 
 
-def _children_sum(update: jax.Array | None, children: np.ndarray) -> jax.Array | float:
+def _children_sum(update: jax.Array, children: np.ndarray) -> jax.Array:
     """The sum over each row's children of their contributions ``update`` (L', ..., F) from the
-    level before (zero for the first level)."""
-    if update is None:
-        return 0.0
+    level before (the first level has no children: zero rows of it give zeros)."""
     return jnp.concatenate([update, jnp.zeros_like(update[:1])])[children].sum(1)
-
-
-def _chain_length(layout: Tree, level: np.ndarray) -> int:
-    return int(layout.valid[level[0]].sum())
 
 
 def factor(layout: Tree, blocks: jax.Array) -> Factor:
@@ -117,18 +111,18 @@ def factor(layout: Tree, blocks: jax.Array) -> Factor:
     b]``), level by level, the longest chains first (multifrontal: each joint's elimination
     leaves an update to its chain's blocks, which its parent gathers; no scatter)."""
     blocks = jnp.moveaxis(blocks, 0, -1)
-    inverse, below, update = [], [], None
+    k = blocks.shape[1]  # the first level's chain length: nothing lies below it
+    inverse, below = [], []
+    update = jnp.zeros((0, k, k) + blocks.shape[2:], blocks.dtype)
     for level, kids in zip(layout.levels, layout.children):
-        d = _chain_length(layout, level)
-        front = _children_sum(update, kids)  # (L, d, d, 3, 3, F) or 0
-        column = blocks[level, :d] + (front[:, :, 0] if update is not None else 0.0)
+        d = int(layout.valid[level[0]].sum())  # the level's chain length
+        front = _children_sum(update, kids)  # (L, d, d, 3, 3, F)
+        column = blocks[level, :d] + front[:, :, 0]
         m = _cholesky3(column[:, 0])
         w = jnp.einsum("lkijf,lmjf->lkimf", column[:, 1:], m)
         inverse.append(m)
         below.append(w)
-        if d > 1:
-            rest = front[:, 1:, 1:] if update is not None else 0.0
-            update = rest - jnp.einsum("laijf,lbkjf->labikf", w, w)
+        update = front[:, 1:, 1:] - jnp.einsum("laijf,lbkjf->labikf", w, w)
     return Factor(tuple(inverse), tuple(below))
 
 
@@ -137,15 +131,13 @@ def solve(layout: Tree, fac: Factor, g: jax.Array) -> jax.Array:
     ignored and its result zero): forward substitution by levels, the longest chains first,
     back substitution from the translation out."""
     g = jnp.moveaxis(g, 0, -1)
-    zs, update = [], None
+    zs = []
+    update = jnp.zeros((0, fac.below[0].shape[1] + 1) + g.shape[1:], g.dtype)
     for level, kids, m, w in zip(layout.levels, layout.children, fac.inverse, fac.below):
-        incoming = _children_sum(update, kids)  # (L, d, 3, F) or 0
-        rhs = g[level] - (incoming[:, 0] if update is not None else 0.0)
-        z = jnp.einsum("lijf,ljf->lif", m, rhs)
+        incoming = _children_sum(update, kids)  # (L, d, 3, F)
+        z = jnp.einsum("lijf,ljf->lif", m, g[level] - incoming[:, 0])
         zs.append(z)
-        if w.shape[1]:
-            rest = incoming[:, 1:] if update is not None else 0.0
-            update = rest + jnp.einsum("lkijf,ljf->lkif", w, z)
+        update = incoming[:, 1:] + jnp.einsum("lkijf,ljf->lkif", w, z)
     x = jnp.zeros_like(g)
     for level, z, m, w in reversed(list(zip(layout.levels, zs, fac.inverse, fac.below))):
         chain = layout.ancestors[level, 1 : w.shape[1] + 1]

@@ -116,14 +116,19 @@ def fk_atol(trained_proposed, offline, fit_rows) -> np.ndarray:
     return fk_bound(trained_proposed[1].skeleton, offline[0], fit_rows["fit"])
 
 
+def assert_fk_within(fk: np.ndarray, expected: np.ndarray, atol: np.ndarray) -> None:
+    """Node positions within ``atol`` cm of ``expected``, coordinate by coordinate."""
+    excess = np.abs(fk - expected) / atol
+    assert excess.max() <= 1.0, (
+        f"{excess.max():.3g} × the bound at {np.unravel_index(excess.argmax(), excess.shape)}"
+    )
+
+
 def assert_same_motion(values, clip, atol: np.ndarray) -> None:
     """Channel values give the clip's forward kinematics within ``atol`` cm (per coordinate)."""
     assert values.shape == clip.values.shape
     fk = kinematics.positions(clip.with_values(np.asarray(values, np.float64)))
-    excess = np.abs(fk - kinematics.positions(clip)) / atol
-    assert excess.max() <= 1.0, (
-        f"{excess.max():.3g} × the bound at {np.unravel_index(excess.argmax(), excess.shape)}"
-    )
+    assert_fk_within(fk, kinematics.positions(clip), atol)
 
 
 def assert_equal_offline(received: client.Received, offline, fk_atol) -> None:
@@ -175,7 +180,7 @@ def test_client_files_equal_generate_files(url, speech, trained_proposed, fit_ro
     fk_atol = fk_bound(skeleton, live_raw, fit_rows["fit"])
     assert_same_motion(a.values, same_input, fk_atol)
     fk = kinematics.positions(same_input)
-    assert (np.abs(np.load(live("npy")) - fk) <= fk_atol).all()
+    assert_fk_within(np.load(live("npy")), fk, fk_atol)
 
 
 def test_two_utterances_on_one_connection(url, speech, trained_proposed):
