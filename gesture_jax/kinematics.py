@@ -18,10 +18,7 @@ Positions cover every node, End Sites included, in file order: (T, J, 3) float64
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from gesture_jax.bvh import Clip
 
@@ -154,11 +151,57 @@ def matrices_to_channels(local: np.ndarray, axes: str) -> np.ndarray:
     if len(set(axes)) != len(axes):
         raise ValueError(f"rotation channels {axes} repeat an axis")
     order = axes + "".join(a for a in "XYZ" if a not in axes)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Gimbal lock")  # still a valid solution
-        angles = Rotation.from_matrix(np.reshape(local, (-1, 3, 3))).as_euler(order, degrees=True)
-    angles = angles.reshape(np.shape(local)[:-2] + (3,))[..., : len(axes)]
+    angles = _euler_angles(_quaternions(local), order)[..., : len(axes)]
     return np.unwrap(angles, period=360.0, axis=0)
+
+
+def _quaternions(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (4, …) as (x, y, z, w) of rotation matrices (…, 3, 3).
+
+    Of the four equivalent formulas each matrix takes the one with the largest pivot (Markley,
+    "Unit Quaternion from Rotation Matrix", 2008), and the result is normalised: matrices
+    rounded to float32 give the quaternion of a rotation within their rounding. (scipy's
+    ``Rotation.from_matrix`` first replaces every matrix not orthogonal to 1e-12 by the nearest
+    rotation, an SVD each: for the fit's float32 rotations, a third of a live BVH stream's CPU.)
+    """
+    e = lambda i, j: m[..., i, j]
+    trace = e(0, 0) + e(1, 1) + e(2, 2)
+    cases = np.stack(
+        [
+            [1 - trace + 2 * e(0, 0), e(1, 0) + e(0, 1), e(2, 0) + e(0, 2), e(2, 1) - e(1, 2)],
+            [e(1, 0) + e(0, 1), 1 - trace + 2 * e(1, 1), e(2, 1) + e(1, 2), e(0, 2) - e(2, 0)],
+            [e(2, 0) + e(0, 2), e(2, 1) + e(1, 2), 1 - trace + 2 * e(2, 2), e(1, 0) - e(0, 1)],
+            [e(2, 1) - e(1, 2), e(0, 2) - e(2, 0), e(1, 0) - e(0, 1), 1 + trace],
+        ]
+    )  # (case, component, …)
+    choice = np.argmax(np.stack([e(0, 0), e(1, 1), e(2, 2), trace]), axis=0)
+    q = np.take_along_axis(cases, choice[None, None], axis=0)[0]
+    return q / np.linalg.norm(q, axis=0)
+
+
+def _euler_angles(q: np.ndarray, order: str) -> np.ndarray:
+    """Intrinsic Euler angles (…, 3) in degrees, each in [−180°, 180°), of unit quaternions
+    (4, …) for an ``order`` of three distinct axes.
+
+    The direct method of Bernardes and Viollet ("Quaternion to Euler angles conversion", 2022,
+    as scipy's ``as_euler``): the first and third angles come from their half sum and half
+    difference, each an atan2 of two quaternion components, so near gimbal lock the angle pair
+    stays consistent with the rotation. At gimbal lock (the middle angle within 1e-7 rad of
+    ±90°) the third angle is 0.
+    """
+    k, j, i = ("XYZ".index(a) for a in order)  # the extrinsic axes: the order reversed
+    sign = (i - j) * (j - k) * (k - i) // 2  # +1 for a cyclic order, −1 otherwise
+    w = q[3]
+    a, b = w - q[j], q[i] + sign * q[k]
+    c, d = q[j] + w, sign * q[k] - q[i]
+    half_sum, half_diff = np.arctan2(b, a), np.arctan2(d, c)
+    middle = 2 * np.arctan2(np.hypot(c, d), np.hypot(a, b))
+    low, high = np.abs(middle) <= 1e-7, np.abs(middle - np.pi) <= 1e-7
+    lock = np.where(low, 2 * half_sum, 2 * half_diff)
+    first = sign * np.where(low | high, lock, half_sum + half_diff)
+    third = np.where(low | high, 0.0, half_sum - half_diff)
+    angles = np.stack([first, middle - np.pi / 2, third], axis=-1)
+    return np.degrees((angles + np.pi) % (2 * np.pi) - np.pi)
 
 
 def alignment_children(template: Clip) -> list[tuple[list[int], int | None]]:

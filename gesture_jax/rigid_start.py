@@ -127,11 +127,14 @@ def analytic_start(skeleton: Clip, p: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jnp.stack(local, axis=1), pos[0]
 
 
-def channel_values(skeleton: Clip, local: np.ndarray, root: np.ndarray) -> np.ndarray:
+def channel_values(skeleton: Clip, local: np.ndarray, root: np.ndarray, joints=None) -> np.ndarray:
     """Channel values (T, C) of a fit's local rotations and root translation, as
-    :func:`gesture_jax.rigid.fit` writes them (position channels below the root at the OFFSET)."""
+    :func:`gesture_jax.rigid.fit` writes them (position channels below the root at the OFFSET).
+    ``joints``: only these joints' rotations (the others' stay 0, for a caller that writes them
+    itself); default all."""
     values = np.zeros((len(local), skeleton.num_channels))
-    write_rotations(skeleton, values, local, range(len(skeleton.joints)))
+    joints = range(len(skeleton.joints)) if joints is None else joints
+    write_rotations(skeleton, values, local, joints)
     for j, (joint, start) in enumerate(zip(skeleton.joints, skeleton.channel_starts)):
         for k, c in enumerate(joint.channels):
             if c.endswith("position"):

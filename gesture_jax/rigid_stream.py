@@ -32,10 +32,11 @@ from gesture_jax.rigid import (
     _write_fit,
 )
 
-LEAST_STEPS = 2  # frames per level: the fewest a batched staircase is padded to
-# frames of state per frame of a level, the least a batched staircase is padded to: a stream's
-# buffer holds iterations + 1 + k frames for k new, so pushes of 1 to 3 frames stay within 8 ·
-# the level's frames, and the level's padded size alone picks the compiled program
+# frames of a level iterated together: a level runs as many of these chunks as it has frames
+# for (a loop of its own length), so a push pays for its own frames, not a padded width
+STEP_CHUNK = 16
+# frames of state per frame of a level, for warming up: a stream's buffer holds iterations + 1 +
+# k frames for k new, so pushes of 1 to 3 frames stay within 8 · the level's frames
 SLOTS_PER_STEP = 8
 # frames the analytic start of a tick's new frames is padded to, at least: its float64 program
 # takes about 9 s to compile and little to run, so one size serves the pushes of 32 connections
@@ -241,7 +242,8 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
         positions = np.concatenate([w.positions for w in windows])
         if structure.free:
             local, root = _analytic_start(skeleton, positions)
-            start = rigid_start.channel_values(skeleton, local, root)
+            held = [j for j in range(n) if j not in structure.free]  # the fit writes the rest
+            start = rigid_start.channel_values(skeleton, local, root, held)
         else:  # without fitted joints the fit is the analytic solve itself
             start = kinematics.solve_rotations(skeleton, positions).values
         _own_turns(skeleton, start, bounds)
@@ -262,9 +264,8 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
             origin,
         )
         buffers.append(old.then(new))
-    widths = [sum(len(w.steps[k][0]) for w in windows) for k in range(len(windows[0].steps))]
-    if any(widths):
-        buffers = _climb(fit, windows, buffers, bucket(max(widths), LEAST_STEPS))
+    if any(len(step[0]) for w in windows for step in w.steps):
+        buffers = _climb(fit, windows, buffers)
     return _finals(fit, windows, buffers)
 
 
@@ -317,14 +318,16 @@ def _own_turns(skeleton: Clip, values: np.ndarray, bounds: np.ndarray) -> None:
             values[a:b, rotation] -= 360.0 * np.round(values[a, rotation] / 360.0)
 
 
-def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved], width: int):
-    """The buffers after the pushes' staircases, solved in one compiled call of ``width``
-    frames per level."""
+def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved]):
+    """The buffers after the pushes' staircases, solved in one compiled call: the state padded
+    to a power of two of frames (which alone picks the program), each level's frames in chunks
+    of ``STEP_CHUNK``."""
     offsets = np.cumsum([0, *(len(s.root) for s in buffers)])
-    slots = bucket(max(offsets[-1], SLOTS_PER_STEP * width), LEAST_STEPS)
+    slots = bucket(offsets[-1], STEP_CHUNK)
     levels = len(windows[0].steps)
-    plan = np.full((levels, 4, width), slots)  # padded entries: beyond the state (ignored)
-    weights = np.zeros((levels, width, 2), np.float32)
+    plan = np.full((levels, 4, slots), slots)  # padded entries: beyond the state (ignored)
+    weights = np.zeros((levels, slots, 2), np.float32)
+    chunks = np.zeros(levels, np.int32)
     for k in range(levels):
         steps = [w.steps[k] for w in windows]
         entries = np.concatenate(
@@ -336,24 +339,26 @@ def _climb(fit: StreamingFit, windows: list[Window], buffers: list[Solved], widt
         )
         plan[k, :, : entries.shape[1]] = entries
         weights[k, : entries.shape[1]] = np.concatenate([s[4] for s in steps])
+        chunks[k] = -(-entries.shape[1] // STEP_CHUNK)
     pad = lambda x: np.concatenate([x, np.repeat(x[-1:], slots - len(x), axis=0)])
     fields = ("local", "prev", "root", "target")
     state = [pad(np.concatenate([getattr(s, f) for s in buffers])) for f in fields]
-    local, prev, root = _run(fit.skeleton, fit.structure, fit.smoothness, state, plan, weights)
+    local, prev, root = _run(fit, state, plan, weights, chunks)
     return [
         Solved(local[a:b], prev[a:b], root[a:b], s.target, s.values, s.origin)
         for s, a, b in zip(buffers, offsets[:-1], offsets[1:])
     ]
 
 
-def _run(skeleton, structure, smoothness, state, plan, weights):
+def _run(fit, state, plan, weights, chunks):
     out = _staircase(
-        structure,
-        jnp.asarray(skeleton.offsets, jnp.float32),
+        fit.structure,
+        jnp.asarray(fit.skeleton.offsets, jnp.float32),
         *(jnp.asarray(x, jnp.float32) for x in state),
         jnp.asarray(plan, jnp.int32),
         jnp.asarray(weights, jnp.float32),
-        jnp.full((len(structure.free),), smoothness, jnp.float32),
+        jnp.asarray(chunks, jnp.int32),
+        jnp.full((len(fit.structure.free),), fit.smoothness, jnp.float32),
     )
     return [np.asarray(x) for x in out]
 
@@ -362,16 +367,19 @@ def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
     """Compile the staircases and analytic starts of batched pushes of up to ``frames`` frames
     per level (the programs a server's first connections would otherwise wait for: one of each
     per power of two)."""
-    structure = _structure(skeleton)
-    width = LEAST_STEPS
-    while structure.free:
-        slots = SLOTS_PER_STEP * width
-        n = len(skeleton.joints)
+    fit = StreamingFit(skeleton, iterations=iterations)
+    n, slots = len(skeleton.joints), STEP_CHUNK
+    while fit.structure.free:
         rotations = np.broadcast_to(np.eye(3), (slots, n, 3, 3))
         state = [rotations, rotations, np.zeros((slots, 3)), np.zeros((slots, n, 3))]
-        plan = np.full((iterations, 4, width), slots)
-        weights = np.zeros((iterations, width, 2))
-        _run(skeleton, structure, SMOOTHNESS, state, plan, weights)
+        plan = np.full((iterations, 4, slots), slots)
+        weights = np.zeros((iterations, slots, 2))
+        _run(fit, state, plan, weights, np.ones(iterations, np.int32))
+        if slots >= SLOTS_PER_STEP * frames:
+            break
+        slots *= 2
+    width = START_FRAMES
+    while fit.structure.free:
         _analytic_start(skeleton, np.zeros((width, n, 3)))
         if width >= frames:
             break
@@ -379,30 +387,38 @@ def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
 
 
 @functools.partial(jax.jit, static_argnames="structure")
-def _staircase(structure, offsets, local, prev, root, target, plan, weights, lam):
+def _staircase(structure, offsets, local, prev, root, target, plan, weights, chunks, lam):
     """The levels of one batched push: for each k, the frames ``plan[k, 0]`` take iteration k
     (:func:`gesture_jax.rigid._iterate`) with left neighbours ``plan[k, 1]`` (their previous
-    iterate where ``plan[k, 2]``) and right neighbours ``plan[k, 3]``; → (local, prev, root)."""
+    iterate where ``plan[k, 2]``) and right neighbours ``plan[k, 3]``, ``STEP_CHUNK`` at a time
+    for ``chunks[k]`` chunks, each reading the level's start; → (local, prev, root)."""
 
     def level(k, state):
         local, prev, root = state
-        raised, left, left_prev, right = plan[k, 0], plan[k, 1], plan[k, 2], plan[k, 3]
-        get = lambda x, i: x.at[i].get(mode="clip")  # padded entries: read anything
-        before = jnp.where(left_prev[:, None, None, None] > 0, get(prev, left), get(local, left))
-        turns = get(local, raised)
-        new_local, new_root = _iterate(
-            structure,
-            offsets,
-            turns,
-            get(root, raised),
-            before,
-            get(local, right),
-            get(target, raised),
-            weights[k],
-            lam,
-            k,
-        )
-        put = lambda x, v: x.at[raised].set(v, mode="drop")  # padded entries: dropped
-        return put(local, new_local), put(prev, turns), put(root, new_root)
+
+        def chunk(c, out):
+            part = lambda x: jax.lax.dynamic_slice_in_dim(x, c * STEP_CHUNK, STEP_CHUNK, axis=-1)
+            raised, left, left_prev, right = (part(plan[k, r]) for r in range(4))
+            w = jax.lax.dynamic_slice_in_dim(weights[k], c * STEP_CHUNK, STEP_CHUNK)
+            get = lambda x, i: x.at[i].get(mode="clip")  # padded entries: read anything
+            gave = left_prev[:, None, None, None] > 0  # the left neighbour: already raised
+            before = jnp.where(gave, get(prev, left), get(local, left))
+            turns = get(local, raised)
+            new_local, new_root = _iterate(
+                structure,
+                offsets,
+                turns,
+                get(root, raised),
+                before,
+                get(local, right),
+                get(target, raised),
+                w,
+                lam,
+                k,
+            )
+            put = lambda x, v: x.at[raised].set(v, mode="drop")  # padded entries: dropped
+            return tuple(put(x, v) for x, v in zip(out, (new_local, turns, new_root)))
+
+        return jax.lax.fori_loop(0, chunks[k], chunk, state)
 
     return jax.lax.fori_loop(0, plan.shape[0], level, (local, prev, root))

@@ -119,6 +119,37 @@ def test_every_rotation_order_matches_scipy(order):
     )
 
 
+@pytest.mark.parametrize("order", ORDERS)
+def test_matrices_to_channels_matches_scipy(order):
+    """Euler angles of rotation matrices equal scipy's as_euler (an independent implementation),
+    modulo 360°, and stay continuous over frames."""
+    rotations = Rotation.random(2000, random_state=3)
+    got = kinematics.matrices_to_channels(rotations.as_matrix(), order)
+    want = rotations.as_euler(order, degrees=True)
+    turn = (got - want + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(turn, 0.0, atol=1e-9)
+    np.testing.assert_array_less(np.abs(np.diff(got, axis=0)), 180.0)  # unwrapped
+
+
+@pytest.mark.parametrize("order", ORDERS)
+def test_matrices_to_channels_reproduces_rounded_and_locked_rotations(order):
+    """Float32-rounded matrices at, next to and far from gimbal lock (the middle angle ±90°)
+    convert to angles whose rotation is the true one within the rounding's bound.
+
+    Rounding moves each entry by at most 2⁻²⁴ (|entries| ≤ 1), the matrix by ε ≤ 3 · 2⁻²⁴
+    (Frobenius). The pivoted quaternion's components are sums of entries with |coefficients| ≤ 2
+    summing ≤ 4, so it moves by ≤ 2ε of a norm ≥ 2 (4 × its largest component, ≥ 1/2), and by
+    ≤ 2ε once normalised; the rotation matrix, quadratic in it with derivatives ≤ 4, by ≤ 8ε."""
+    rng = np.random.default_rng(4)
+    angles = rng.uniform(-180.0, 180.0, (600, 3))
+    angles[:400, 1] = np.where(np.arange(400) % 2, 90.0, -90.0)  # locked
+    angles[200:400, 1] += rng.normal(0.0, 1e-5, 200)  # next to it
+    truth = kinematics.euler_matrices(order, angles)
+    rounded = truth.astype(np.float32).astype(np.float64)
+    back = kinematics.euler_matrices(order, kinematics.matrices_to_channels(rounded, order))
+    np.testing.assert_array_less(np.abs(back - truth), 8 * 3 * 2.0**-24)
+
+
 @pytest.mark.parametrize("name, frames", [("067_Speech_2_x_1_0.bvh", 200), ("cmu_example.bvh", 75)])
 @pytest.mark.parametrize("root_translation", [True, False])
 def test_real_files_match_scipy(real_data, name, frames, root_translation):
