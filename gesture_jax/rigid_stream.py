@@ -34,7 +34,7 @@ from gesture_jax.rigid import (
 
 # frames of a level iterated together: a level runs as many of these chunks as it has frames
 # for (a loop of its own length), so a push pays for its own frames, not a padded width
-STEP_CHUNK = 16
+STEP_CHUNK = 8
 # frames of state per frame of a level, for warming up: a stream's buffer holds iterations + 1 +
 # k frames for k new, so pushes of 1 to 3 frames stay within 8 · the level's frames
 SLOTS_PER_STEP = 8

@@ -15,7 +15,7 @@ optionally retargeted onto the server's ``--skeleton``), computed incrementally 
 :class:`gesture_jax.rigid_stream.StreamingFit`, ``rigid.ITERATIONS`` frames later. The work of
 all connections waiting is done together (:class:`gesture_jax.serve_batches.Batcher`): their
 audio pushes in one network call (:func:`gesture_jax.streaming.push_streams`; a sampled run's
-connections each alone), their BVH windows in one rigid fit per core.
+connections each alone), their BVH windows in up to one rigid fit per core at a time.
 
 Built on ``websockets``: no dependencies of its own, the protocol's limits (message size,
 receive queue, write buffer) as arguments, and ``process_request`` to serve the live page and
