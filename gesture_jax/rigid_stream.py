@@ -35,6 +35,7 @@ from gesture_jax.rigid import (
 # frames of a level iterated together: a level runs as many of these chunks as it has frames
 # for (a loop of its own length), so a push pays for its own frames, not a padded width
 STEP_CHUNK = 8
+LEAST_WORK = STEP_CHUNK * ITERATIONS  # frame-iterations worth a core: a full chunk per level
 # frames of state per frame of a level, for warming up: a stream's buffer holds iterations + 1 +
 # k frames for k new, so pushes of 1 to 3 frames stay within 8 · the level's frames
 SLOTS_PER_STEP = 8
@@ -63,6 +64,11 @@ class Window:
     levels: np.ndarray  # every buffer frame's level after the push
     steps: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
     final: slice  # the buffer frames that the push makes final
+
+    @property
+    def work(self) -> int:
+        """Frame-iterations of its staircase: its part of a batch's cost."""
+        return sum(len(step[0]) for step in self.steps)
 
 
 @dataclasses.dataclass

@@ -155,7 +155,13 @@ class GestureServer:
         self.pool = concurrent.futures.ThreadPoolExecutor(workers or cores + 1)
         self.active: dict[int, Session] = {}
         self.networks = Batcher(self.pool, _push_streams)
-        self.fits = Batcher(self.pool, rigid_stream.solve_windows, parts=cores)
+        self.fits = Batcher(
+            self.pool,
+            rigid_stream.solve_windows,
+            parts=cores,
+            least=rigid_stream.LEAST_WORK,
+            size=lambda window: window.work,
+        )
         self._ids = itertools.count(1)
         self.host, self.port = "127.0.0.1", 0
         self.stopping = False  # set on SIGTERM: sessions read no further audio

@@ -1,6 +1,7 @@
 """The server's batches (serve_batches.Batcher): a lone item starts at once, items that arrive
-while every call runs go together in the next, no more calls run at once than asked, and a
-call's failure reaches its own items only."""
+while every call runs go together in the next, free calls share the items of one moment by size
+(none below the least), no more calls run at once than asked, and a call's failure reaches its
+own items only."""
 
 import asyncio
 import concurrent.futures
@@ -61,6 +62,28 @@ def test_items_waiting_for_busy_calls_go_together(parts):
     assert calls.batches[:parts] == [[f"a{k}"] for k in range(parts)]
     assert calls.batches[parts:] == [["b0", "b1", "b2"]]  # the next call took all three
     assert calls.most == parts
+
+
+@pytest.mark.parametrize(
+    "sizes, shares",
+    [
+        ([1, 1, 1, 1], [["i0", "i1"], ["i2", "i3"]]),  # two cores, two equal shares
+        ([3, 1, 1, 1], [["i0"], ["i1", "i2", "i3"]]),  # cut at equal size, not count
+        ([1, 1, 1], [["i0", "i1", "i2"]]),  # 3 < 2 · least: not worth two calls
+    ],
+)
+def test_free_calls_share_the_items_of_one_moment(sizes, shares):
+    calls = Calls()
+    calls.release.set()
+    pool = concurrent.futures.ThreadPoolExecutor(4)
+    size = {f"i{k}": s for k, s in enumerate(sizes)}
+
+    async def main():
+        batcher = Batcher(pool, calls, parts=2, least=2, size=size.get)
+        return await asyncio.gather(*(batcher.submit(item) for item in size))
+
+    assert asyncio.run(main()) == [f"done {item}" for item in size]
+    assert calls.batches == shares
 
 
 def test_a_failing_call_fails_its_own_items_only():
