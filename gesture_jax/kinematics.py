@@ -162,7 +162,7 @@ def _quaternions(m: np.ndarray) -> np.ndarray:
     "Unit Quaternion from Rotation Matrix", 2008), and the result is normalised: matrices
     rounded to float32 give the quaternion of a rotation within their rounding. (scipy's
     ``Rotation.from_matrix`` first replaces every matrix not orthogonal to 1e-12 by the nearest
-    rotation, an SVD each: for the fit's float32 rotations, a third of a live BVH stream's CPU.)
+    rotation, an SVD each: for the fit's float32 rotations, most of a live BVH fit's numpy time.)
     """
     e = lambda i, j: m[..., i, j]
     trace = e(0, 0) + e(1, 1) + e(2, 2)

@@ -370,9 +370,10 @@ def _run(fit, state, plan, weights, chunks):
 
 
 def warmup(skeleton: Clip, frames: int, iterations: int = ITERATIONS) -> None:
-    """Compile the staircases and analytic starts of batched pushes of up to ``frames`` frames
-    per level (the programs a server's first connections would otherwise wait for: one of each
-    per power of two)."""
+    """Compile the programs that batched pushes of up to ``frames`` frames per level use (a
+    server's first connections would otherwise wait for them), one per power of two: the
+    staircases of states of ``STEP_CHUNK`` … ``SLOTS_PER_STEP`` · ``frames`` frames and the
+    analytic starts of ``START_FRAMES`` … ``frames`` frames."""
     fit = StreamingFit(skeleton, iterations=iterations)
     n, slots = len(skeleton.joints), STEP_CHUNK
     while fit.structure.free:
