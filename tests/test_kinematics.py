@@ -132,22 +132,26 @@ def test_matrices_to_channels_matches_scipy(order):
 
 
 @pytest.mark.parametrize("order", ORDERS)
-def test_matrices_to_channels_reproduces_rounded_and_locked_rotations(order):
-    """Float32-rounded matrices at, next to and far from gimbal lock (the middle angle ±90°)
-    convert to angles whose rotation is the true one within the rounding's bound.
+def test_matrices_to_channels_reproduces_perturbed_and_locked_rotations(order):
+    """Matrices with a float32 computation's error, at, next to and far from gimbal lock (the
+    middle angle ±90°), convert to angles whose rotation is the true one within the error's
+    bound. (A fit's float32 rotations carry absolute errors in every entry, tiny entries
+    included: near lock, angles read from those alone lose the sum of the outer two.)
 
-    Rounding moves each entry by at most 2⁻²⁴ (|entries| ≤ 1), the matrix by ε ≤ 3 · 2⁻²⁴
-    (Frobenius). The pivoted quaternion's components are sums of entries with |coefficients| ≤ 2
-    summing ≤ 4, so it moves by ≤ 2ε of a norm ≥ 2 (4 × its largest component, ≥ 1/2), and by
-    ≤ 2ε once normalised; the rotation matrix, quadratic in it with derivatives ≤ 4, by ≤ 8ε."""
+    Rounding to float32 and an absolute error of up to 2⁻²⁴ move each entry by at most 2⁻²³
+    (|entries| ≤ 1), the matrix by ε ≤ 3 · 2⁻²³ (Frobenius). The pivoted quaternion's components
+    are sums of entries with |coefficients| ≤ 2 summing ≤ 4, so it moves by ≤ 2ε of a norm ≥ 2
+    (4 × its largest component, ≥ 1/2), and by ≤ 2ε once normalised; the rotation matrix,
+    quadratic in it with derivatives ≤ 4, by ≤ 8ε."""
     rng = np.random.default_rng(4)
     angles = rng.uniform(-180.0, 180.0, (600, 3))
     angles[:400, 1] = np.where(np.arange(400) % 2, 90.0, -90.0)  # locked
-    angles[200:400, 1] += rng.normal(0.0, 1e-5, 200)  # next to it
+    angles[200:400, 1] += rng.normal(0.0, 1e-4, 200)  # next to it
     truth = kinematics.euler_matrices(order, angles)
-    rounded = truth.astype(np.float32).astype(np.float64)
-    back = kinematics.euler_matrices(order, kinematics.matrices_to_channels(rounded, order))
-    np.testing.assert_array_less(np.abs(back - truth), 8 * 3 * 2.0**-24)
+    noisy = truth.astype(np.float32).astype(np.float64)
+    noisy += rng.uniform(-(2.0**-24), 2.0**-24, noisy.shape)
+    back = kinematics.euler_matrices(order, kinematics.matrices_to_channels(noisy, order))
+    np.testing.assert_array_less(np.abs(back - truth), 8 * 3 * 2.0**-23)
 
 
 @pytest.mark.parametrize("name, frames", [("067_Speech_2_x_1_0.bvh", 200), ("cmu_example.bvh", 75)])
