@@ -270,7 +270,7 @@ def _solve_batch(windows: list[Window]) -> list[Solved]:
             origin,
         )
         buffers.append(old.then(new))
-    if any(len(step[0]) for w in windows for step in w.steps):
+    if any(w.work for w in windows):
         buffers = _climb(fit, windows, buffers)
     return _finals(fit, windows, buffers)
 
