@@ -41,7 +41,7 @@ from follows_ablation import real_take, speed_and_loudness  # experiments/ is sy
 
 from gesture_jax import config as config_lib
 from gesture_jax import data as data_lib
-from gesture_jax import demo, generate, metrics, motion, synthetic, train
+from gesture_jax import demo, evaluate_sampled, generate, metrics, motion, synthetic, train
 from gesture_jax import fgd as fgd_lib
 from gesture_jax.fileio import write_json, write_text
 from gesture_jax.framerate import FPS
@@ -51,45 +51,6 @@ from gesture_jax.workdir import Workdir
 
 STEPS = (1, 2, 4, 8)
 REAL_KEY = "real_speech_r"  # hand speed vs loudness on the ZEGGS take (../shared), per sample
-HISTOGRAM_GROUPS = ("all", "hands")
-FOLLOW = {"beat_r": "corr_beat", "hand_speed_r": "hand_speed_corr"}
-
-
-class Reference:
-    """What every motion is scored against: the held-out truths, their histograms, the FGD
-    extractor and the joint groups."""
-
-    def __init__(self, truths, groups, width: float, extractor):
-        self.truths, self.groups, self.width, self.extractor = truths, groups, width, extractor
-        self.hist = {
-            kind: metrics.group_histograms(truths, self.hist_groups, kind, width)
-            for kind in ("speed", "acceleration")
-        }
-
-    @property
-    def hist_groups(self):
-        return {g: self.groups[g] for g in HISTOGRAM_GROUPS}
-
-    def score(self, motions: list[np.ndarray], swapped: list[np.ndarray]) -> dict[str, float]:
-        """The measures of one motion per held-out file (and of the same model's motion on
-        another file's speech, ``swapped``)."""
-        row = {
-            "ape": float(np.mean([metrics.ape(t, m) for t, m in zip(self.truths, motions)])),
-            **_motion_summary(motions),
-        }
-        for kind, truth in self.hist.items():
-            own = metrics.group_histograms(motions, self.hist_groups, kind, self.width)
-            for g in truth:
-                row[f"hellinger_{kind}_{g}"] = metrics.hellinger(truth[g], own[g])
-        usable = [i for i, t in enumerate(self.truths) if len(t) >= self.extractor.n]
-        row["fgd"] = self.extractor.fgd(
-            [self.truths[i] for i in usable], [motions[i] for i in usable]
-        )
-        for suffix, pos in (("", motions), ("_swapped", swapped)):
-            f = metrics.speech_following(self.truths, pos, float(FPS), self.groups)
-            for key, name in FOLLOW.items():
-                row[key + suffix] = f[name]
-        return row
 
 
 def _real_speech_r(predictor, generator, take, samples: int | None) -> list[list[float]]:
@@ -122,33 +83,6 @@ def _train(config, root: Path, workdir: Path, seeds: int):
     config.seeds = seeds
     train.fit(config, workdir, progress=False)
     return load_trained(workdir)
-
-
-def _redraws(corpus_kw, config, names, truths, count) -> list[np.ndarray]:
-    """(count, T, J, 3) true re-draws per held-out file; checks that the re-made utterance is the
-    corpus file."""
-    out = []
-    redraw_kw = {k: corpus_kw[k] for k in ("min_seconds", "max_seconds", "voices")}
-    for name, truth in zip(names, truths):
-        _, clip, _, clips = synthetic.redraws(corpus_kw["seed"], int(name[3:]), count, **redraw_kw)
-        pos = [
-            motion.positions_from_features(
-                motion.clip_features(
-                    c,
-                    fps=float(FPS),
-                    root_translation=config.data.root_translation,
-                    method=config.data.resample,
-                )
-            )[: len(truth)]
-            for c in [clip, *clips]
-        ]
-        if not np.allclose(pos[0], truth, atol=1e-3):  # %.6f BVH text; else not the same file
-            raise SystemExit(
-                f"error: {name}: the re-made utterance differs from the corpus file by "
-                f"{np.abs(pos[0] - truth).max():.3g} cm"
-            )
-        out.append(np.stack(pos[1:]))
-    return out
 
 
 def measure(
@@ -186,8 +120,10 @@ def measure(
         key = jax.random.PRNGKey(int(config.seed))
         extractor = fgd_lib.train_extractor(train_pos, key, int(config.eval.fgd_steps))
         extractor.save(workdir / "fgd")
-    ref = Reference(truths, groups, float(config.eval.histogram_width), extractor)
-    redrawn = _redraws(corpus_kw, config, test.names, truths, samples)
+    ref = evaluate_sampled.Reference(truths, groups, float(config.eval.histogram_width), extractor)
+    redrawn = evaluate_sampled.test_redraws(corpus, config, test.names, truths, samples)
+    if redrawn is None:
+        raise SystemExit(f"error: {corpus} has no {synthetic.RECIPE} (written before it existed)")
     frames = sum(len(t) for t in truths)
     mean_pose = motion.positions_from_features(train_split.motion).mean(axis=0)
     static = [np.broadcast_to(mean_pose, t.shape) for t in truths]
@@ -276,7 +212,9 @@ def markdown(out: dict) -> str:
     one = lambda v: f"{v:.2f}"
     cell = lambda row, key: pm(row[key]) if isinstance(row[key], list) else one(row[key])
     quality = ("ape", "acceleration", "jerk") + tuple(
-        f"hellinger_{kind}_{g}" for kind in ("speed", "acceleration") for g in HISTOGRAM_GROUPS
+        f"hellinger_{kind}_{g}"
+        for kind in ("speed", "acceleration")
+        for g in evaluate_sampled.HISTOGRAM_GROUPS
     )
     following = ("beat_r", "beat_r_swapped", "hand_speed_r", "hand_speed_r_swapped")
     t = out["truth"]

@@ -71,10 +71,13 @@ def _cmd_evaluate(args) -> None:
         beats=args.beats,
         rigid_output=args.rigid,
         follows=args.follows,
+        samples=args.samples,
     )
     print(evaluate_tables.markdown_table([report]))
     if "follows_speech" in report:
         print("\n" + evaluate_tables.follows_table([report]))
+    if "sampled" in report:
+        print("\n" + evaluate_tables.sampled_table([report]))
     print(f"wrote {Path(args.workdir) / 'eval' / 'metrics.json'}")
 
 
@@ -272,6 +275,14 @@ def build_parser() -> argparse.ArgumentParser:
         dest="follows",
         action="store_false",
         help="skip the follows-the-speech report (own vs another test file's speech)",
+    )
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        metavar="K",
+        help="a sampled run: K samples per test file and seed for its sampled report "
+        "(diversity, and the true re-draws of a synthetic corpus; default 4)",
     )
     p.set_defaults(func=_cmd_evaluate)
 

@@ -20,13 +20,28 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from gesture_jax import audio, bvh, kinematics, metrics, motion, rigid, synthetic, viewer
+from gesture_jax import (
+    audio,
+    bvh,
+    evaluate_sampled,
+    kinematics,
+    metrics,
+    motion,
+    rigid,
+    synthetic,
+    viewer,
+)
 from gesture_jax import data as data_lib
 from gesture_jax import fgd as fgd_lib
-from gesture_jax.errors import DatasetError
+from gesture_jax.errors import ConfigError, DatasetError
 from gesture_jax.evaluate_tables import FOLLOW_LABELS as FOLLOW_LABELS
 from gesture_jax.evaluate_tables import KEYS as KEYS
-from gesture_jax.evaluate_tables import follows_table, markdown_table, plot_histograms
+from gesture_jax.evaluate_tables import (
+    follows_table,
+    markdown_table,
+    plot_histograms,
+    sampled_table,
+)
 from gesture_jax.fileio import read_npy, write_json, write_text
 from gesture_jax.framerate import FPS
 from gesture_jax.generate import Generator, Predictor
@@ -81,11 +96,14 @@ def evaluate(
     beats: bool = True,
     rigid_output: bool = True,
     follows: bool = True,
+    samples: int | None = None,
 ) -> dict:
     """Evaluate every seed of the run in ``workdir`` on its test split; returns (and writes) the
     report. ``report["rigid"]`` (with ``rigid_output``) scores the rigid motion that ``generate``
     writes as BVH, beside the raw network output the paper's metrics are defined on;
-    ``report["follows_speech"]`` (with ``follows``) is :func:`follows_speech_report`."""
+    ``report["follows_speech"]`` (with ``follows``) is :func:`follows_speech_report`; a sampled
+    run's ``report["sampled"]`` scores ``samples`` samples per file (default
+    ``evaluate_sampled.DEFAULT_SAMPLES``; :mod:`gesture_jax.evaluate_sampled`)."""
     work = Workdir(workdir)
     run = load_trained(work.root)
     config = run.config
@@ -97,6 +115,10 @@ def evaluate(
     predictor = Predictor(
         run, use_best=bool(config.eval.use_best), batch_size=int(config.eval.batch_frames)
     )
+    if samples is not None and not predictor.sampled:
+        raise ConfigError("samples", "this run is deterministic (not a sampled model)")
+    if samples is not None and samples < 1:
+        raise ConfigError("samples", f"must be at least 1, got {samples}")
     gts = [motion.positions_from_features(test.motion[s]) for s in test.file_slices()]
     features = test.file_features()
     preds = [predictor.positions(speech, silence) for speech, silence in features]  # (S, T, J, 3)
@@ -152,8 +174,9 @@ def evaluate(
                 }
     report["histograms"] = hist
     report["hellinger"] = distances
+    extractor = _fgd_extractor(work, config, train_set) if fgd else None
     if fgd:
-        report["fgd"] = _fgd_report(work, config, train_set, gts, preds, seeds)
+        report["fgd"] = _fgd_report(extractor, gts, preds, seeds)
     test_pairs = []
     if beats or follows:
         by_label = _test_pairs(config)
@@ -176,11 +199,22 @@ def evaluate(
             fps,
             oracles,
         )
+    if predictor.sampled:
+        order = (
+            report["follows_speech"]["swapped_with"]
+            if "follows_speech" in report
+            else (derangement(len(gts)).tolist() if len(gts) >= 2 else None)
+        )
+        report["sampled"] = _sampled_report(
+            predictor, config, test, gts, features, order, all_groups, extractor, onsets, samples
+        )
     work.eval.mkdir(parents=True, exist_ok=True)
     write_json(work.eval / "metrics.json", report)
     tables = [markdown_table([report])]
     if "follows_speech" in report:
         tables.append(follows_table([report]))
+    if "sampled" in report:
+        tables.append(sampled_table([report]))
     write_text(work.eval / "metrics.md", "\n\n".join(tables) + "\n")
     plot_histograms(work.eval / "histograms.png", report)
     return report
@@ -207,19 +241,53 @@ def _rigid_report(skeleton, gts, preds, seeds, fps, names) -> dict:
     }
 
 
-def _fgd_report(work, config, train_set, gts, preds, seeds) -> dict:
-    """Feature-space FGD (extractor trained on the training motion, kept in W/eval) and raw FGD."""
-    train_pos = [
-        motion.positions_from_features(train_set.motion[s]) for s in train_set.file_slices()
-    ]
+def _sampled_report(
+    predictor, config, test, gts, features, order, groups, extractor, onsets, samples
+) -> dict:
+    """``report["sampled"]``: :func:`gesture_jax.evaluate_sampled.sampled_scores` of the run's
+    samples, mean ± std over seeds, and of the true re-draws (mean ± std over re-draws) when the
+    corpus has a recipe."""
+    samples = evaluate_sampled.DEFAULT_SAMPLES if samples is None else samples
+    ref = evaluate_sampled.Reference(
+        gts, groups, float(config.eval.histogram_width), extractor, onsets or None
+    )
+    redrawn = evaluate_sampled.test_redraws(
+        config.data.root, config, list(test.names), gts, samples
+    )
+    per_seed, redraw_rows = evaluate_sampled.sampled_scores(
+        predictor, features, order, ref, redrawn, samples
+    )
+    out = {
+        "samples": samples,
+        "steps": predictor.steps,
+        "sample_seed": predictor.sample_seed,
+        "swapped_with": None if order is None else list(order),
+        **_seed_rows(per_seed),
+    }
+    if redraw_rows is not None:
+        out["redraw"] = _seed_rows(redraw_rows)
+    return out
+
+
+def _fgd_extractor(work, config, train_set) -> fgd_lib.FGDExtractor:
+    """The FGD feature extractor of the run's training motion, kept in W/eval/fgd (trained afresh
+    when absent or unusable)."""
     directory = work.eval / "fgd"
     try:
-        extractor = fgd_lib.FGDExtractor.load(directory)
+        return fgd_lib.FGDExtractor.load(directory)
     except Exception:  # absent or unusable: train afresh from the training split
+        train_pos = [
+            motion.positions_from_features(train_set.motion[s]) for s in train_set.file_slices()
+        ]
         extractor = fgd_lib.train_extractor(
             train_pos, jax.random.PRNGKey(config.seed), int(config.eval.fgd_steps)
         )
         extractor.save(directory)
+        return extractor
+
+
+def _fgd_report(extractor, gts, preds, seeds) -> dict:
+    """Feature-space FGD (``extractor``: :func:`_fgd_extractor`) and raw FGD."""
     usable = [i for i, g in enumerate(gts) if len(g) >= extractor.n]
     if not usable:
         return {}

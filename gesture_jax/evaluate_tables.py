@@ -33,8 +33,9 @@ def markdown_table(reports: list[dict]) -> str:
     lines = [head, "|---|---|---|---|---|---|---|"]
     for r in reports:
         cells = [f"{r['mean'][k]:.2f} ± {r['std'][k]:.2f}" for k in KEYS]
+        name = f"{r['model']}, sampled (sample 0)" if "sampled" in r else r["model"]
         lines.append(
-            f"| {r['model']} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |"
+            f"| {name} | {r['features']} | {len(r['seeds'])} | " + " | ".join(cells) + " |"
         )
         if "rigid" in r:
             cells = [f"{r['rigid']['mean'][k]:.2f} ± {r['rigid']['std'][k]:.2f}" for k in KEYS]
@@ -90,6 +91,68 @@ def follows_table(reports: list[dict], labels: Sequence[str] | None = None) -> s
                 lines.append(
                     f"| {label} | {which} | " + " | ".join(_follow_cells(first[key][which])) + " |"
                 )
+    return "\n".join(lines)
+
+
+SAMPLED_LABELS = {
+    "ape": "APE (cm)",
+    "acceleration": "acceleration",
+    "jerk": "jerk",
+    "hellinger_speed_all": "H speed all",
+    "hellinger_speed_hands": "H speed hands",
+    "hellinger_acceleration_all": "H accel. all",
+    "hellinger_acceleration_hands": "H accel. hands",
+    "fgd": "FGD",
+    "diversity_upper": "diversity upper body",
+    "diversity_hands_1_4hz": "diversity hands 1–4 Hz",
+    "beat_r": "hands r 1–4 Hz (swapped)",
+    "hand_speed_r": "hand-speed r (swapped)",
+}
+
+
+def _sampled_cells(part: dict) -> list[str]:
+    """Cells of one sampled row (mean ± std; a following measure with its swapped-speech value;
+    diversity in cm where the corpus has no re-draws; – where the row lacks a measure)."""
+    mean, std = part["mean"], part["std"]
+    cells = []
+    for key in SAMPLED_LABELS:
+        key = key if key in mean or f"{key}_cm" not in mean else f"{key}_cm"
+        if key not in mean:
+            cells.append("–")
+            continue
+        text = f"{mean[key]:.2f} ± {std[key]:.2f}" + (" cm" if key.endswith("_cm") else "")
+        if f"{key}_swapped" in mean:
+            text += f" ({mean[key + '_swapped']:.2f})"
+        cells.append(text)
+    return cells
+
+
+def sampled_table(reports: list[dict], labels: Sequence[str] | None = None) -> str:
+    """The sampled runs' table (:mod:`gesture_jax.evaluate_sampled`): per sample, mean over the
+    samples, mean ± std over seeds; then the true re-draws of the first report that has them
+    (mean ± std over re-draws; diversity 1 by definition) and the ground truth's motion."""
+    head = "| model | samples | " + " | ".join(SAMPLED_LABELS.values()) + " |"
+    lines = [head, "|---|---|" + "---|" * len(SAMPLED_LABELS)]
+    for r, label in zip(reports, labels or [r["model"] for r in reports], strict=True):
+        part = r["sampled"]
+        lines.append(
+            f"| {label} ({len(r['seeds'])} seeds, {part['steps']} steps) | {part['samples']} | "
+            + " | ".join(_sampled_cells(part))
+            + " |"
+        )
+    redraws = [r["sampled"]["redraw"] for r in reports if "redraw" in r["sampled"]]
+    if redraws:
+        cells = _sampled_cells(redraws[0])
+        for i, key in enumerate(SAMPLED_LABELS):
+            cells[i] = "1" if key.startswith("diversity") else cells[i]
+        lines.append(
+            f"| true re-draws | {reports[0]['sampled']['samples']} | " + " | ".join(cells) + " |"
+        )
+    g = reports[0]["ground_truth"]
+    truth = ["0", f"{g['acceleration']:.2f}", f"{g['jerk']:.2f}"] + ["0"] * 5
+    lines.append(
+        "| ground truth | – | " + " | ".join(truth + ["–"] * (len(SAMPLED_LABELS) - 8)) + " |"
+    )
     return "\n".join(lines)
 
 

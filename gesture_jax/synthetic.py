@@ -57,6 +57,7 @@ checks it; docs/synthetic-corpus.md).
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 from pathlib import Path
@@ -65,7 +66,7 @@ import numpy as np
 import soundfile
 
 from gesture_jax import bvh, fileio
-from gesture_jax.errors import ConfigError
+from gesture_jax.errors import ConfigError, DatasetError
 from gesture_jax.synthetic_motion import HIP_HEIGHT as HIP_HEIGHT
 from gesture_jax.synthetic_motion import JOINT_CHANNELS as JOINT_CHANNELS
 from gesture_jax.synthetic_motion import ROOT_CHANNELS as ROOT_CHANNELS
@@ -81,6 +82,7 @@ MIN_SECONDS = 2.0  # shortest utterance: leading pause + one 1 s phrase + traili
 ORACLE_DIR = "oracle"  # corpus subfolder of the plan oracles (utterance_with_oracle)
 
 
+RECIPE = "corpus.json"  # write_corpus's arguments, so that evaluate can re-draw the test files
 VOICES = ("narrow", "wide")  # write_corpus(voices=...): one voice at one level, or many
 
 
@@ -213,7 +215,23 @@ def write_corpus(
         bvh.write(clip, out / f"{name}.bvh")  # atomic
         bvh.write(oracle, oracle_path(out / f"{name}.bvh"))
     fileio.write_json(out / "split.json", split)
+    recipe = dict(seed=seed, min_seconds=min_seconds, max_seconds=max_seconds, sr=sr, voices=voices)
+    fileio.write_json(out / RECIPE, {"utterances": utterances, **recipe})
     return out
+
+
+def read_recipe(root: str | os.PathLike) -> dict | None:
+    """The :func:`redraws` keywords of the corpus ``write_corpus`` wrote into ``root`` (its
+    ``corpus.json``: seed, lengths, rate, voices), or None for a folder without one (a corpus
+    written before the recipe existed, or recorded data)."""
+    path = Path(root) / RECIPE
+    if not path.is_file():
+        return None
+    try:
+        recipe = json.loads(path.read_text())
+        return {k: recipe[k] for k in ("seed", "min_seconds", "max_seconds", "sr", "voices")}
+    except (ValueError, KeyError, TypeError) as err:
+        raise DatasetError(path, f"not a corpus recipe: {err}") from None
 
 
 def redraws(

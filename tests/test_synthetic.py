@@ -142,7 +142,9 @@ def test_corpus_is_deterministic(corpus, tmp_path):
     other = synthetic.write_corpus(tmp_path / "c", **dict(kwargs, seed=1))
     files = sorted(str(p.relative_to(first)) for p in first.rglob("*") if p.is_file())
     assert files == sorted(str(p.relative_to(again)) for p in again.rglob("*") if p.is_file())
-    assert len(files) == 10 and not any(name.startswith(".") for name in files)  # no temporaries
+    # 3 pairs, 3 oracles, split.json and the recipe, and no temporaries
+    assert len(files) == 11 and not any(name.startswith(".") for name in files)
+    assert synthetic.RECIPE in files
     assert sum(name.startswith("oracle/") for name in files) == 3
     for name in files:
         assert (first / name).read_bytes() == (again / name).read_bytes(), name
