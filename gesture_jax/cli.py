@@ -199,7 +199,9 @@ def _cmd_client(args) -> None:
 def _cmd_demo(args) -> None:
     from gesture_jax import demo
 
-    demo.end_to_end(args.workdir, utterances=args.utterances, seeds=args.seeds)
+    demo.end_to_end(
+        args.workdir, utterances=args.utterances, seeds=args.seeds, sampled=args.sampled
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -405,6 +407,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workdir", default="demo_run")
     p.add_argument("--utterances", type=int, default=None)
     p.add_argument("--seeds", type=int, default=None)
+    p.add_argument(
+        "--sampled",
+        action="store_true",
+        help="also train and evaluate the sampled model (proposed:sampled; several minutes more)",
+    )
     p.set_defaults(func=_cmd_demo)
     return parser
 

@@ -4,7 +4,8 @@ synthesise a corpus → train the proposed model and the baseline (several seeds
 evaluate both on the held-out split → generate BVH + MP4 for one held-out utterance → print the
 results tables (the paper's metrics; follows the speech) and the paths. Sized to finish in minutes
 on two CPU cores: the ``follow`` config, smoke-sized networks changed so that they follow the
-speech (docs/following-the-speech.md).
+speech (docs/following-the-speech.md). ``sampled=True`` (``--sampled``) also trains and evaluates
+the sampled model (``proposed:sampled``, docs/sampling.md) beside them, several minutes more.
 """
 
 from __future__ import annotations
@@ -22,12 +23,19 @@ from gesture_jax.step_pool import StepPool
 DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (fewer leave too few beats)
 DEMO_SEEDS = 3
 MODELS = ("proposed", "baseline")
+SAMPLED = "sampled"  # the sampled model's run (proposed:sampled), with --sampled
+DEMO_SAMPLES = 4  # samples per test file and seed in the sampled model's evaluation
 DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
 def demo_config(model: str, corpus: Path, seeds: int):
-    """The ``follow`` config of ``model`` on the demo corpus."""
-    config = config_lib.get_config(model, "follow")
+    """The ``follow`` config of ``model`` (one of MODELS) on the demo corpus, or for SAMPLED the
+    ``sampled`` variant of the proposed model."""
+    config = (
+        config_lib.get_config("proposed", "sampled")
+        if model == SAMPLED
+        else config_lib.get_config(model, "follow")
+    )
     config.data.root = str(corpus)
     config.seeds = seeds
     return config
@@ -43,14 +51,18 @@ def evaluate_model(work: Path) -> dict:
     are left out: the rigid (.bvh) scoring, which fits every seed's output for every test file
     (≈ 70 s per model on the demo), and FGD, which trains a feature extractor per run;
     ``gesture-jax evaluate --workdir W`` adds both."""
-    return evaluate.evaluate(work, fgd=False, rigid_output=False)
+    samples = DEMO_SAMPLES if work.name == SAMPLED else None
+    return evaluate.evaluate(work, fgd=False, rigid_output=False, samples=samples)
 
 
 def end_to_end(
-    workdir: str | Path, utterances: int | None = None, seeds: int | None = None
+    workdir: str | Path,
+    utterances: int | None = None,
+    seeds: int | None = None,
+    sampled: bool = False,
 ) -> dict:
-    """The whole demo in ``workdir`` (resumable: finished steps are reused); returns the
-    reports."""
+    """The whole demo in ``workdir`` (resumable: finished steps are reused), with the sampled
+    model too when ``sampled``; returns the reports."""
     root = Path(workdir).absolute()
     utterances = DEMO_UTTERANCES if utterances is None else utterances
     seeds = DEMO_SEEDS if seeds is None else seeds
@@ -60,9 +72,11 @@ def end_to_end(
         print(f"[demo] synthesising {utterances} utterances into {corpus}", flush=True)
         synthetic.write_corpus(corpus, utterances=utterances, **DEMO_CORPUS)
     test_name = json.loads((corpus / "split.json").read_text())["test"][0]
+    runs = (SAMPLED, *MODELS) if sampled else MODELS  # the longest first
     print(
-        f"[demo] training and evaluating {' and '.join(MODELS)} ({seeds} seeds each, one "
-        f"compiled call per stage), then generating gestures for held-out {test_name}.wav, in "
+        f"[demo] training and evaluating {', '.join(runs[:-1])} and {runs[-1]} ({seeds} seeds "
+        "each, one compiled call per stage), then generating gestures for held-out "
+        f"{test_name}.wav, in "
         f"{len(MODELS)} worker processes",
         flush=True,
     )
@@ -72,7 +86,7 @@ def end_to_end(
     rerun = f"rerun `gesture-jax demo --workdir {root}` to resume"
     with StepPool(len(MODELS), root / "logs", rerun) as pool:
         training = {
-            pool.submit(f"train {m}", train_model, m, corpus, seeds, root / m): m for m in MODELS
+            pool.submit(f"train {m}", train_model, m, corpus, seeds, root / m): m for m in runs
         }
         evaluations = {}
         for trained in as_completed(training):
@@ -88,16 +102,21 @@ def end_to_end(
                     corpus / f"{test_name}.wav",
                     root / "gestures" / test_name,
                 )
-        reports = [evaluations[m].result() for m in MODELS]
+        reports = [evaluations[m].result() for m in runs]
         outputs = generation.result()
-    tables = [evaluate_tables.markdown_table(reports), evaluate_tables.follows_table(reports)]
+    tables = [
+        evaluate_tables.markdown_table(reports),
+        evaluate_tables.follows_table(reports, labels=runs),
+    ]
+    if sampled:
+        tables.append(evaluate_tables.sampled_table([reports[0]], labels=[SAMPLED]))
     table = "\n\n".join(tables)
     write_text(root / "results.md", table + "\n")
     print("\n" + table + "\n")
     print(f"[demo] finished in {time.time() - started:.0f} s")
     for path in [
         root / "results.md",
-        *(root / m / "eval" / "metrics.json" for m in MODELS),
+        *(root / m / "eval" / "metrics.json" for m in runs),
         *outputs,
     ]:
         print(f"  {path}")

@@ -87,3 +87,13 @@ def test_evaluate_refuses_samples_for_a_deterministic_run(rel_trained, capsys):
     assert cli.main(["evaluate", "--workdir", str(workdir), "--samples", "2"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "samples" in err[0] and "deterministic" in err[0]
+
+
+def test_the_demo_adds_the_sampled_model_only_when_asked(tmp_path):
+    from gesture_jax import demo, sampling
+
+    config = demo.demo_config(demo.SAMPLED, tmp_path, 2)
+    assert sampling.is_sampled(config) and config.seeds == 2 and config.data.root == str(tmp_path)
+    assert not sampling.is_sampled(demo.demo_config("proposed", tmp_path, 2))
+    parse = cli.build_parser().parse_args
+    assert parse(["demo", "--sampled"]).sampled and not parse(["demo"]).sampled
