@@ -121,7 +121,7 @@ def measure(
         extractor = fgd_lib.train_extractor(train_pos, key, int(config.eval.fgd_steps))
         extractor.save(workdir / "fgd")
     ref = evaluate_sampled.Reference(truths, groups, float(config.eval.histogram_width), extractor)
-    redrawn = evaluate_sampled.test_redraws(corpus, config, test.names, truths, samples)
+    redrawn = evaluate_sampled.split_redraws(corpus, config, test.names, truths, samples)
     if redrawn is None:
         raise SystemExit(f"error: {corpus} has no {synthetic.RECIPE} (written before it existed)")
     frames = sum(len(t) for t in truths)

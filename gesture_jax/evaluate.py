@@ -251,7 +251,7 @@ def _sampled_report(
     ref = evaluate_sampled.Reference(
         gts, groups, float(config.eval.histogram_width), extractor, onsets or None
     )
-    redrawn = evaluate_sampled.test_redraws(
+    redrawn = evaluate_sampled.split_redraws(
         config.data.root, config, list(test.names), gts, samples
     )
     per_seed, redraw_rows = evaluate_sampled.sampled_scores(

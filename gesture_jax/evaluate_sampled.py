@@ -40,7 +40,9 @@ DIVERSITY = {
     "diversity_upper": ("upper_body", None),
     "diversity_hands_1_4hz": ("hands", (1.0, 4.0)),
 }
-REDRAW_ATOL_CM = 1e-3  # BVH text keeps 6 decimals: a re-made file is the corpus file within this
+# a re-made file is the corpus file within this: BVH text keeps 6 decimals, 5e-7 degrees per
+# channel, which moves a joint by under 1e-4 cm (at most 30 channels above it, 100 cm of lever)
+REDRAW_ATOL_CM = 1e-3
 
 
 class Reference:
@@ -85,7 +87,7 @@ class Reference:
         return row
 
 
-def test_redraws(
+def split_redraws(
     root: str | Path, config, names: Sequence[str], truths: Sequence[np.ndarray], count: int
 ) -> list[np.ndarray] | None:
     """(count, T, J, 3) true re-draws of every test file of the synthetic corpus in ``root``,

@@ -64,10 +64,10 @@ def test_redraws_refuse_a_corpus_that_is_not_its_recipes(sampled_eval, rel_corpu
     config = load_trained(workdir).config
     name = report["test_files"][0]
     truth = _truth(config, bvh.read(rel_corpus / f"{name}.bvh"))
-    redrawn = evaluate_sampled.test_redraws(rel_corpus, config, [name], [truth], 2)
+    redrawn = evaluate_sampled.split_redraws(rel_corpus, config, [name], [truth], 2)
     assert redrawn[0].shape == (2, *truth.shape)
     with pytest.raises(DatasetError, match=f"{name}.bvh.*corpus.json"):
-        evaluate_sampled.test_redraws(rel_corpus, config, [name], [truth + 0.01], 2)
+        evaluate_sampled.split_redraws(rel_corpus, config, [name], [truth + 0.01], 2)
 
 
 def _truth(config, clip):
