@@ -24,7 +24,6 @@ DEMO_UTTERANCES = 100  # 3-5 s each: 5.3 min of training speech (fewer leave too
 DEMO_SEEDS = 3
 MODELS = ("proposed", "baseline")
 SAMPLED = "sampled"  # the sampled model's run (proposed:sampled), with --sampled
-DEMO_SAMPLES = 4  # samples per test file and seed in the sampled model's evaluation
 DEMO_CORPUS = dict(seed=0, min_seconds=3.0, max_seconds=5.0, test_fraction=0.2)  # 3-5 s each
 
 
@@ -50,9 +49,9 @@ def evaluate_model(work: Path) -> dict:
     """Evaluate the run in ``work``; returns the report. Two parts the demo's tables do not show
     are left out: the rigid (.bvh) scoring, which fits every seed's output for every test file
     (≈ 70 s per model on the demo), and FGD, which trains a feature extractor per run;
-    ``gesture-jax evaluate --workdir W`` adds both."""
-    samples = DEMO_SAMPLES if work.name == SAMPLED else None
-    return evaluate.evaluate(work, fgd=False, rigid_output=False, samples=samples)
+    ``gesture-jax evaluate --workdir W`` adds both. A sampled run gets its sampled report
+    (``evaluate_sampled.DEFAULT_SAMPLES`` samples per file and seed)."""
+    return evaluate.evaluate(work, fgd=False, rigid_output=False)
 
 
 def end_to_end(
