@@ -319,13 +319,7 @@ def _oracles(
         return None
     out = []
     for path, n in zip(paths, lengths):
-        feats = motion.clip_features(
-            bvh.read(path),
-            fps=float(FPS),
-            root_translation=bool(config.data.root_translation),
-            method=config.data.resample,
-        )
-        out.append(motion.positions_from_features(feats)[:n])
+        out.append(motion.clip_positions(bvh.read(path), config.data)[:n])
     return out
 
 

@@ -102,17 +102,7 @@ def split_redraws(
         if not (name.startswith("utt") and name[3:].isdigit()):
             raise DatasetError(Path(root) / name, "not a file of the synthetic corpus's recipe")
         _, clip, _, clips = synthetic.redraws(seed, int(name[3:]), count, **recipe)
-        pos = [
-            motion.positions_from_features(
-                motion.clip_features(
-                    c,
-                    fps=float(FPS),
-                    root_translation=bool(config.data.root_translation),
-                    method=config.data.resample,
-                )
-            )[: len(truth)]
-            for c in [clip, *clips]
-        ]
+        pos = [motion.clip_positions(c, config.data)[: len(truth)] for c in [clip, *clips]]
         error = float(np.abs(pos[0] - truth).max())
         if not error <= REDRAW_ATOL_CM:
             raise DatasetError(

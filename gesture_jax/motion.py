@@ -156,3 +156,15 @@ def clip_features(
     """BVH clip → (T, J*6) float32 features at ``fps``: FK → resample → positions + velocities."""
     pos = kinematics.positions(clip, root_translation=root_translation)
     return to_features(resample(pos, clip.fps, fps, method=method)).astype(np.float32)
+
+
+def clip_positions(clip: Clip, data_config) -> np.ndarray:
+    """(T, J, 3) positions of a BVH clip processed as a run's ground truth is (``config.data``'s
+    root translation and resampling, at FPS): what generated motion is scored against."""
+    features = clip_features(
+        clip,
+        fps=float(FPS),
+        root_translation=bool(data_config.root_translation),
+        method=data_config.resample,
+    )
+    return positions_from_features(features)

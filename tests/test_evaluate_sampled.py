@@ -9,7 +9,6 @@ import pytest
 
 from gesture_jax import bvh, cli, evaluate, evaluate_sampled, motion, synthetic
 from gesture_jax.errors import DatasetError
-from gesture_jax.framerate import FPS
 from gesture_jax.run import load_trained
 
 CORPUS = dict(utterances=3, seed=11, min_seconds=2.5, max_seconds=3.0, voices="narrow")
@@ -63,22 +62,11 @@ def test_redraws_refuse_a_corpus_that_is_not_its_recipes(sampled_eval, rel_corpu
     workdir, report, _ = sampled_eval
     config = load_trained(workdir).config
     name = report["test_files"][0]
-    truth = _truth(config, bvh.read(rel_corpus / f"{name}.bvh"))
+    truth = motion.clip_positions(bvh.read(rel_corpus / f"{name}.bvh"), config.data)
     redrawn = evaluate_sampled.split_redraws(rel_corpus, config, [name], [truth], 2)
     assert redrawn[0].shape == (2, *truth.shape)
     with pytest.raises(DatasetError, match=f"{name}.bvh.*corpus.json"):
         evaluate_sampled.split_redraws(rel_corpus, config, [name], [truth + 0.01], 2)
-
-
-def _truth(config, clip):
-    """A clip's positions processed like the run's ground truth."""
-    features = motion.clip_features(
-        clip,
-        fps=float(FPS),
-        root_translation=bool(config.data.root_translation),
-        method=config.data.resample,
-    )
-    return motion.positions_from_features(features)
 
 
 @pytest.mark.slow
