@@ -82,6 +82,73 @@ def test_flow_learns_a_two_mode_conditional_distribution():
         assert spread[sign, 1] < spread[sign, 8] / 2  # one step: the mean, not a sample
 
 
+def test_speech_dropout_learns_the_speechless_flow_that_guidance_contrasts():
+    """Trained with a third of the speech dropped (the training path's ``drop_speech``), the
+    zeroed condition samples the marginal (both modes of the two-mode data), the speech its own
+    mode; guidance w = 0 is the speechless flow and w = 2 stays on the speech's mode; the guided
+    velocity is v(∅) + w (v(speech) − v(∅)) as two separate calls give it."""
+    enc = models.SpeechEncoder(out_dim=4, hidden=4)
+    model = sampling.FlowModel(2, 2, 1, 32, 1, enc, speech_dropout=1 / 3)
+    b, mu, sd = 128, 1.5, 0.3
+    prev, valid = jnp.zeros((b, 1, 2)), jnp.zeros((b, 1))
+    args = (jnp.zeros((b, 2, 2)), jnp.zeros((b,)), jnp.zeros((b, 2, 4)), prev, valid)
+    params = model.init(jax.random.PRNGKey(0), *args, method="velocity")
+    tx = optax.adam(3e-3)
+    dropped = lambda m, x, tau, cond: m.velocity(x, tau, m.drop_speech(cond, True), prev, valid)
+
+    @jax.jit
+    def step(params, opt, key):
+        kc, kx, k0, kt, kd = jax.random.split(key, 5)
+        sign = jnp.where(jax.random.bernoulli(kc, 0.5, (b,)), 1.0, -1.0)[:, None, None]
+        cond, x1 = sign * jnp.ones((b, 2, 4)), sign * mu + sd * jax.random.normal(kx, (b, 2, 2))
+        x0, tau = jax.random.normal(k0, x1.shape), jax.random.uniform(kt, (b,))
+
+        def loss(p):
+            xt = (1 - tau[:, None, None]) * x0 + tau[:, None, None] * x1
+            v = model.apply(p, xt, tau, cond, method=dropped, rngs={"dropout": kd})
+            return jnp.mean(flow_training.flow_loss(x1, v, x0))
+
+        grads = jax.grad(loss)(params)
+        updates, opt = tx.update(grads, opt, params)
+        return optax.apply_updates(params, updates), opt
+
+    opt = tx.init(params)
+    for i in range(800):
+        params, opt = step(params, opt, jax.random.PRNGKey(i + 1))
+    n = 1000
+    x0 = jax.random.normal(jax.random.PRNGKey(99), (n, 2, 2))
+    p, v = jnp.zeros((n, 1, 2)), jnp.zeros((n, 1))
+
+    def sample(cond, guidance):
+        guided = model.clone(guidance=guidance)
+        vel = lambda x, tau: guided.apply(params, x, tau, cond, p, v, method="guided_velocity")
+        return np.asarray(sampling.euler(vel, x0, 8)).mean(axis=(1, 2))
+
+    # each sample's mean is within 0.75 of a mode (2.5 of its stds) for ≥ 9 in 10 samples
+    near = lambda x, m: np.mean(np.abs(x - m) < 0.75)
+    for sign in (1.0, -1.0):
+        speech = sign * jnp.ones((n, 2, 4))
+        for w in (1.0, 2.0):
+            assert near(sample(speech, w), sign * mu) > 0.9, (sign, w)
+        speechless = sample(speech, 0.0)  # w = 0: v(∅), the marginal: both modes
+        assert 0.2 < near(speechless, mu) < 0.8 and near(speechless, -mu) > 0.15
+        np.testing.assert_array_equal(speechless, sample(jnp.zeros((n, 2, 4)), 1.0))
+    # the guided velocity from its two halves (one batch of 2n rows against two of n: each
+    # output is the same float32 products, summed over at most 36 terms per layer: rtol 1e-5)
+    x, tau = x0, jnp.full((n,), 0.5)
+    speech, zero = jnp.ones((n, 2, 4)), jnp.zeros((n, 2, 4))
+    half = lambda cond: model.apply(params, x, tau, cond, p, v, method="velocity")
+    want = half(zero) + 2.0 * (half(speech) - half(zero))
+    got = model.clone(guidance=2.0).apply(params, x, tau, speech, p, v, method="guided_velocity")
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # guidance needs a model trained with speech dropped: refused with one line otherwise
+    bad = config_lib.get_config("proposed", "sampled")
+    bad.sampling.guidance = 2.0
+    bad.sampling.speech_dropout = 0.0
+    with pytest.raises(ConfigError, match="sampling.guidance.*speech_dropout"):
+        config_lib.validate(bad)
+
+
 def test_pca_offsets_whiten_the_training_chunks_and_invert_exactly():
     """``offset_statistics(…, "pca")``: the training chunks' offsets in the flow's space have the
     identity as second moment (whitened as a whole chunk, not per frame: their frames are
