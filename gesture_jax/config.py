@@ -60,8 +60,6 @@ ADDED_FIELDS = {
     "data.mfcc_coefficients": MFCC_COEFFICIENTS,
     "data.level_relative": False,
     "sampling.offsets": "std",
-    "sampling.speech_dropout": 0.0,
-    "sampling.guidance": 1.0,
 }
 
 
@@ -385,12 +383,5 @@ def validate(config: ml_collections.ConfigDict) -> None:
         need(s.previous >= 1, "sampling.previous", "must be at least 1 (the anchor frame)")
         need(s.patience >= 0, "sampling.patience", "must be non-negative (0 = off)")
         need(s.previous_noise >= 0, "sampling.previous_noise", "must be non-negative")
-        need(0 <= s.speech_dropout < 1, "sampling.speech_dropout", "must be in [0, 1)")
-        need(s.guidance >= 0, "sampling.guidance", "must be non-negative (1 = unguided)")
-        need(
-            s.guidance == 1 or s.speech_dropout > 0,
-            "sampling.guidance",
-            "needs sampling.speech_dropout > 0 (a model trained without the speech dropped)",
-        )
         need(s.learning_rate > 0, "sampling.learning_rate", "must be positive")
         need(config.model == "proposed", "model", "the sampled model is a proposed-model variant")

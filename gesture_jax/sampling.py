@@ -70,8 +70,6 @@ class FlowModel(nn.Module):
     blocks: int
     encoder: models.SpeechEncoder
     offsets: str = "std"  # the flow's space: offsets per (frame, dim) std, or "pca"-whitened
-    speech_dropout: float = 0.0  # training chunks whose speech encoding is zeroed (no speech)
-    guidance: float = 1.0  # the sampler's v_none + w (v_speech − v_none); 1 = v_speech alone
 
     def setup(self):
         c, n = self.code_dim, self.chunk * self.code_dim
@@ -140,34 +138,8 @@ class FlowModel(nn.Module):
         return out.reshape(x.shape)
 
     def __call__(self, frames, x, tau, prev, valid, train: bool) -> Array:
-        """The velocity of a batch of training chunks from their speech frames; in training a
-        ``speech_dropout`` share of them (``dropout`` rng) have their speech encoding zeroed, the
-        "no speech" condition that guidance (:meth:`guided_velocity`) contrasts with."""
-        cond = self.drop_speech(self.speech_runs(frames, train), train)
-        return self.velocity(x, tau, cond, prev, valid)
-
-    def drop_speech(self, cond: Array, train: bool) -> Array:
-        """In training, zero the speech encodings (B, chunk, E) of a ``speech_dropout`` share of
-        the chunks (``dropout`` rng); otherwise ``cond`` as it is."""
-        if not train or self.speech_dropout == 0:
-            return cond
-        keep = jax.random.bernoulli(
-            self.make_rng("dropout"), 1.0 - self.speech_dropout, (cond.shape[0], 1, 1)
-        )
-        return cond * keep
-
-    def guided_velocity(self, x, tau, cond, prev, valid) -> Array:
-        """The sampler's velocity: with ``guidance`` w ≠ 1, classifier-free guidance
-        v(∅) + w (v(speech) − v(∅)), both halves from one call on a batch of two, which follows
-        the speech more closely for w > 1 (Ho & Salimans 2022); w = 1 is :meth:`velocity`."""
-        if self.guidance == 1:
-            return self.velocity(x, tau, cond, prev, valid)
-        two = lambda a: jnp.concatenate([a, a])
-        both = self.velocity(
-            two(x), two(tau), jnp.concatenate([cond, 0 * cond]), two(prev), two(valid)
-        )
-        speech, none = jnp.split(both, 2)
-        return none + self.guidance * (speech - none)
+        """The velocity of a batch of training chunks from their speech frames."""
+        return self.velocity(x, tau, self.speech_runs(frames, train), prev, valid)
 
 
 def flow_model(config: ml_collections.ConfigDict) -> FlowModel:
@@ -181,8 +153,6 @@ def flow_model(config: ml_collections.ConfigDict) -> FlowModel:
         blocks=int(s.blocks),
         encoder=models.speech_model(config, int(s.cond)),
         offsets=str(s.offsets),
-        speech_dropout=float(s.speech_dropout),
-        guidance=float(s.guidance),
     )
 
 
@@ -249,7 +219,7 @@ def sample_chunk(
     L, P, C = model.chunk, model.previous, model.code_dim
     x0 = jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond_c.dtype)
     v = lambda x, tau: model.apply(
-        variables, x, tau, cond_c[None], prev[None], valid[None], method="guided_velocity"
+        variables, x, tau, cond_c[None], prev[None], valid[None], method="velocity"
     )
     anchor = model.apply(variables, prev, valid, method="anchor")
     x = model.apply(variables, euler(v, x0, steps)[0], anchor, method="from_offsets")
