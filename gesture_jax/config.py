@@ -16,7 +16,7 @@ from pathlib import Path
 
 import ml_collections
 
-from gesture_jax import motion, variants
+from gesture_jax import variants
 from gesture_jax.errors import ConfigError
 from gesture_jax.variants import paper
 from gesture_jax.variants.converged_cpu import (  # noqa: F401 (public names)
@@ -59,7 +59,6 @@ ADDED_FIELDS = {
     "data.future_context": -1,
     "data.mfcc_coefficients": MFCC_COEFFICIENTS,
     "data.level_relative": False,
-    "data.motion_scale": "max_abs",
     "sampling.offsets": "std",
 }
 
@@ -338,11 +337,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
         not config.data.level_relative or config.data.features == "mfcc",
         "data.level_relative",
         f"needs data.features 'mfcc' (got {config.data.features!r})",
-    )
-    need(
-        config.data.motion_scale in motion.MOTION_SCALES,
-        "data.motion_scale",
-        f"must be one of {', '.join(motion.MOTION_SCALES)}",
     )
     need(config.speech.hidden >= 1, "speech.hidden", "must be at least 1")
     need(0 <= config.speech.dropout < 1, "speech.dropout", "must be in [0, 1)")

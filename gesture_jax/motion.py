@@ -15,7 +15,6 @@ from gesture_jax.bvh import Clip
 from gesture_jax.framerate import FPS
 
 NORM_EPS = 1e-8  # added to max|Y| so constant-zero dimensions do not divide by zero
-MOTION_SCALES = ("max_abs", "centred")  # data.motion_scale: NormStats.fit's scale
 _DELETION_RATES = (20.0, 24.0, 100.0)
 
 
@@ -100,8 +99,7 @@ class NormStats:
     """Per-dimension statistics of the DAE path: ``(Y - mean) / (max_abs + 1e-8)``.
 
     As in the authors' code ``max_abs = max|Y|`` is taken before centring, so normalized
-    values lie in [-2, 2] rather than [-1, 1]; ``fit(…, "centred")`` takes it after (an opt-in,
-    ``data.motion_scale``). ``denormalize`` is the exact inverse.
+    values lie in [-2, 2] rather than [-1, 1]. ``denormalize`` is the exact inverse.
     """
 
     mean: np.ndarray  # (D,) float64
@@ -118,22 +116,12 @@ class NormStats:
         object.__setattr__(self, "max_abs", max_abs)
 
     @classmethod
-    def fit(cls, y: np.ndarray, scale: str = "max_abs") -> NormStats:
-        """Statistics of training features ``y`` (N, D); ``scale`` (``data.motion_scale``):
-        ``"max_abs"``, max|Y| as the authors take it, or ``"centred"``, max|Y − mean|.
-
-        Why centred: a coordinate the training motion holds still (the hips' height, 95 cm) gets
-        scale 95 from max|Y| and 1e-8 centred, so a network's error of ε there is 95 ε cm of
-        wobble with the first and none with the second; every position coordinate, far from 0,
-        is likewise scaled by its distance from the origin instead of by its own range."""
+    def fit(cls, y: np.ndarray) -> NormStats:
+        """Statistics of training features ``y`` (N, D)."""
         y = np.asarray(y, dtype=np.float64)
         if y.ndim != 2 or y.shape[0] == 0:
             raise ValueError(f"need a non-empty (N, D) array, got {y.shape}")
-        if scale not in MOTION_SCALES:
-            raise ValueError(f"scale must be one of {MOTION_SCALES}, got {scale!r}")
-        mean = y.mean(axis=0)
-        about = mean if scale == "centred" else 0.0
-        return cls(mean=mean, max_abs=np.abs(y - about).max(axis=0))
+        return cls(mean=y.mean(axis=0), max_abs=np.abs(y).max(axis=0))
 
     def _cast(self, y, out):
         dtype = y.dtype if np.issubdtype(y.dtype, np.floating) else np.float64

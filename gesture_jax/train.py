@@ -323,7 +323,7 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted, held) -> Train
     n_dev = 0 if dev is None else dev.num_frames
     norm = None
     if "dae" in names:
-        norm = motion.NormStats.fit(train.motion, config.data.motion_scale)
+        norm = motion.NormStats.fit(train.motion)
         if primary:
             write_json(work.normalization, norm.to_dict())
         train_norm = norm.normalize(train.motion).astype(np.float32)
@@ -351,7 +351,7 @@ def _fit(config, workdir, progress, stop_after_epochs, preempted, held) -> Train
             decoder = None
     else:
         if config.speech.normalize_targets:
-            norm = motion.NormStats.fit(train.motion, config.data.motion_scale)
+            norm = motion.NormStats.fit(train.motion)
             if primary:
                 write_json(work.normalization, norm.to_dict())
         scale = (

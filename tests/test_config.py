@@ -125,13 +125,12 @@ CHANGED = {"proposed:sampled": SAMPLED_CHANGES, "proposed:sampled_paper": SAMPLE
 @pytest.mark.parametrize("name", sorted(FROZEN))
 def test_every_variant_is_the_config_the_old_code_built(name):
     """Every variant is the config the old code built, bit for bit (the paper's among them), but
-    for the listed deliberate changes of the sampled variants; a field added since, at the value
-    that means its absence (config.ADDED_FIELDS), is the old config."""
+    for the listed deliberate changes of the sampled variants."""
     model, variant = name.split(":")
     text = config_lib.get_config(model, variant).to_json(sort_keys=True)
     expected = json.loads(json.dumps(FROZEN[name]["config"]))
     expected.get("sampling", {}).update(CHANGED.get(name, {}))
-    assert config_lib.comparable(json.loads(text)) == config_lib.comparable(expected)
+    assert json.loads(text) == expected
     if name not in CHANGED:
         assert _hash(json.loads(text)) == FROZEN[name]["hash"]  # also catches 1 turned into 1.0
 

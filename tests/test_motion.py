@@ -104,24 +104,6 @@ def test_norm_stats():
         motion.NormStats.fit(np.zeros((0, 3)))
 
 
-def test_centred_norm_stats_hold_a_still_coordinate_still():
-    """``fit(…, "centred")`` scales by max|Y − mean|: values in [-1, 1], and a coordinate the
-    data holds still (95 cm) comes back as its value whatever the network puts there, where the
-    authors' max|Y| turns an error of 0.01 into 0.95 cm."""
-    y = np.array([[1.0, -4.0, 95.0], [3.0, 2.0, 95.0], [2.0, -1.0, 95.0]])
-    centred = motion.NormStats.fit(y, "centred")
-    np.testing.assert_array_equal(centred.max_abs, [1.0, 3.0, 0.0])
-    norm = centred.normalize(y)
-    assert np.abs(norm).max() <= 1.0 and np.all(norm[:, 2] == 0.0)
-    np.testing.assert_allclose(centred.denormalize(norm), y, atol=1e-12)
-    off = norm + 0.01  # a network's small error on every coordinate
-    assert np.abs(centred.denormalize(off)[:, 2] - 95.0).max() <= 1e-9
-    authors = motion.NormStats.fit(y)
-    np.testing.assert_allclose(authors.denormalize(authors.normalize(y) + 0.01)[:, 2], 95.95)
-    with pytest.raises(ValueError, match="scale"):
-        motion.NormStats.fit(y, "std")
-
-
 def test_clip_features_real_file(real_data):
     clip = bvh.read(real_data / "cmu_example.bvh")  # 75 frames at 120 fps -> 13 frames at 20 fps
     feat = motion.clip_features(clip)

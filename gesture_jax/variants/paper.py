@@ -33,9 +33,6 @@ def get_config(model: str, features: str = "mfcc") -> ml_collections.ConfigDict:
     # MFCC c0 relative to a causal running level (audio.relative_c0): the same features at any
     # gain, offline and streamed; MFCC features only. Paper: absolute c0 (False)
     c.data.level_relative = False
-    # the motion's per-coordinate scale (motion.NormStats.fit): max|Y| (the authors', "max_abs")
-    # or max|Y - mean| ("centred")
-    c.data.motion_scale = "max_abs"
     c.data.augment_noise = False  # code: train audio duplicated with white noise (vol 0.01)
     c.data.context = 30  # paper: 30 past + current + 30 future frames = 61
     # future frames per window (latency: future_context / 20 s); -1 = data.context (the paper)
