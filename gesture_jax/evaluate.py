@@ -245,8 +245,9 @@ def _sampled_report(
     predictor, config, test, gts, features, order, groups, extractor, onsets, samples
 ) -> dict:
     """``report["sampled"]``: :func:`gesture_jax.evaluate_sampled.sampled_scores` of the run's
-    samples, mean ± std over seeds, and of the true re-draws (mean ± std over re-draws) when the
-    corpus has a recipe."""
+    samples, mean ± std over seeds, and when the corpus has a recipe of the true re-draws
+    (``redraw``) and of the re-draws with the speaker's style redrawn too (``redraw_style``: the
+    ceiling of a model that hears only the speech), each mean ± std over re-draws."""
     samples = evaluate_sampled.DEFAULT_SAMPLES if samples is None else samples
     ref = evaluate_sampled.Reference(
         gts, groups, float(config.eval.histogram_width), extractor, onsets or None
@@ -266,6 +267,10 @@ def _sampled_report(
     }
     if redraw_rows is not None:
         out["redraw"] = _seed_rows(redraw_rows)
+        styled = evaluate_sampled.split_redraws(
+            config.data.root, config, list(test.names), gts, samples, style=True
+        )
+        out["redraw_style"] = _seed_rows(evaluate_sampled.redraw_scores(ref, styled, order))
     return out
 
 

@@ -88,9 +88,15 @@ class Reference:
 
 
 def split_redraws(
-    root: str | Path, config, names: Sequence[str], truths: Sequence[np.ndarray], count: int
+    root: str | Path,
+    config,
+    names: Sequence[str],
+    truths: Sequence[np.ndarray],
+    count: int,
+    style: bool = False,
 ) -> list[np.ndarray] | None:
-    """(count, T, J, 3) true re-draws of every test file of the synthetic corpus in ``root``,
+    """(count, T, J, 3) true re-draws of every test file of the synthetic corpus in ``root``
+    (``style``: with the speaker's style constants redrawn too, ``synthetic.redraws``),
     processed like its ground truth; None when the corpus has no recipe. ``DatasetError`` when a
     re-made utterance is not the corpus file (a corpus changed after it was written)."""
     recipe = synthetic.read_recipe(root)
@@ -101,7 +107,7 @@ def split_redraws(
     for name, truth in zip(names, truths):
         if not (name.startswith("utt") and name[3:].isdigit()):
             raise DatasetError(Path(root) / name, "not a file of the synthetic corpus's recipe")
-        _, clip, _, clips = synthetic.redraws(seed, int(name[3:]), count, **recipe)
+        _, clip, _, clips = synthetic.redraws(seed, int(name[3:]), count, style=style, **recipe)
         pos = [motion.clip_positions(c, config.data)[: len(truth)] for c in [clip, *clips]]
         error = float(np.abs(pos[0] - truth).max())
         if not error <= REDRAW_ATOL_CM:
@@ -157,15 +163,21 @@ def sampled_scores(
         if samples >= 2:
             row |= _diversity([d[s] for d in drawn], redrawn, ref.groups)
         per_seed.append(row)
-    if redrawn is None:
-        return per_seed, None
-    redraw_rows = [
+    return per_seed, None if redrawn is None else redraw_scores(ref, redrawn, order)
+
+
+def redraw_scores(
+    ref: Reference, redrawn: list[np.ndarray], order: Sequence[int] | None
+) -> list[dict]:
+    """Per re-draw k, the measures of the re-draws ``redrawn`` ((K, T, J, 3) per test file), the
+    swapped control being another file's re-draw k (``order``; None: none)."""
+    truths = ref.truths
+    return [
         ref.score(
             [r[k] for r in redrawn],
             None
             if order is None
             else [fit_length(redrawn[j][k], len(truths[i])) for i, j in enumerate(order)],
         )
-        for k in range(samples)
+        for k in range(len(redrawn[0]))
     ]
-    return per_seed, redraw_rows

@@ -130,7 +130,9 @@ def _sampled_cells(part: dict) -> list[str]:
 def sampled_table(reports: list[dict], labels: Sequence[str] | None = None) -> str:
     """The sampled runs' table (:mod:`gesture_jax.evaluate_sampled`): per sample, mean over the
     samples, mean ± std over seeds; then the true re-draws of the first report that has them
-    (mean ± std over re-draws; diversity 1 by definition) and the ground truth's motion."""
+    (mean ± std over re-draws; diversity 1 by definition), those with the speaker's style
+    redrawn too (the ceiling of a model that hears only the speech) and the ground truth's
+    motion."""
     head = "| model | samples | " + " | ".join(SAMPLED_LABELS.values()) + " |"
     lines = [head, "|---|---|" + "---|" * len(SAMPLED_LABELS)]
     for r, label in zip(reports, labels or [r["model"] for r in reports], strict=True):
@@ -140,14 +142,18 @@ def sampled_table(reports: list[dict], labels: Sequence[str] | None = None) -> s
             + " | ".join(_sampled_cells(part))
             + " |"
         )
-    redraws = [r["sampled"]["redraw"] for r in reports if "redraw" in r["sampled"]]
-    if redraws:
-        cells = _sampled_cells(redraws[0])
+    with_redraws = [r["sampled"] for r in reports if "redraw" in r["sampled"]]
+    if with_redraws:
+        part = with_redraws[0]
+        cells = _sampled_cells(part["redraw"])
         for i, key in enumerate(SAMPLED_LABELS):
             cells[i] = "1" if key.startswith("diversity") else cells[i]
-        lines.append(
-            f"| true re-draws | {reports[0]['sampled']['samples']} | " + " | ".join(cells) + " |"
-        )
+        lines.append(f"| true re-draws | {part['samples']} | " + " | ".join(cells) + " |")
+        if "redraw_style" in part:  # recorded before it existed: absent
+            cells = _sampled_cells(part["redraw_style"])
+            lines.append(
+                f"| true re-draws, style too | {part['samples']} | " + " | ".join(cells) + " |"
+            )
     g = reports[0]["ground_truth"]
     truth = ["0", f"{g['acceleration']:.2f}", f"{g['jerk']:.2f}"] + ["0"] * 5
     lines.append(

@@ -243,6 +243,7 @@ def redraws(
     max_seconds: float = 14.0,
     sr: int = 16000,
     voices: str = "narrow",
+    style: bool = False,
 ) -> tuple[np.ndarray, bvh.Clip, bvh.Clip, list[bvh.Clip]]:
     """Utterance ``index`` of ``write_corpus(seed=corpus_seed, ...)`` (same keyword values) and
     ``count`` **re-draws** of its motion: the same plan, speech and style constants, new draws of
@@ -250,8 +251,12 @@ def redraws(
     joint noise). Returns (audio, the corpus clip, its plan oracle, the re-draws); re-draw k
     draws from ``SeedSequence(redraw_seed, spawn_key=(corpus_seed, index, k))``.
 
-    The re-draws sample the true conditional distribution of the motion given the speech: what a
-    perfect sampler would produce, the reference of :func:`gesture_jax.metrics.diversity_ratio`.
+    The re-draws sample the conditional distribution of the motion given the speech and the
+    speaker's style: what a perfect sampler would produce, the reference of
+    :func:`gesture_jax.metrics.diversity_ratio`. With ``style`` they also redraw the per-utterance
+    style constants (``draw_motion``'s ``style_rng``, from ``spawn_key=(corpus_seed, index, k,
+    1)``), which the speech does not reveal either: the motion given the speech alone, the
+    ceiling of a model that hears only the speech.
     """
     if count < 1:
         raise ConfigError("count", f"must be at least 1, got {count}")
@@ -268,6 +273,18 @@ def redraws(
         unheard = np.random.default_rng(
             np.random.SeedSequence(redraw_seed, spawn_key=(corpus_seed, index, k))
         )
-        values = draw_motion(copy.deepcopy(replay), plan, joints, frames, fps, unheard_rng=unheard)
+        style_rng = None
+        if style:
+            key = np.random.SeedSequence(redraw_seed, spawn_key=(corpus_seed, index, k, 1))
+            style_rng = np.random.default_rng(key)
+        values = draw_motion(
+            copy.deepcopy(replay),
+            plan,
+            joints,
+            frames,
+            fps,
+            unheard_rng=unheard,
+            style_rng=style_rng,
+        )
         out.append(bvh.Clip(joints=joints, frame_time=1.0 / fps, values=values))
     return audio, clip, oracle, out

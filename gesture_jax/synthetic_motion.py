@@ -103,6 +103,7 @@ def draw_motion(
     fps: float,
     audible_only: bool = False,
     unheard_rng: np.random.Generator | None = None,
+    style_rng: np.random.Generator | None = None,
 ) -> np.ndarray:
     """(frames, C) BVH channel values (cm, degrees) driven by the plan's latent controls.
 
@@ -110,10 +111,17 @@ def draw_motion(
     speech does not determine: gesticulation paths, idle sway of spine and arms, head and root
     drift, and the small noise on every joint. ``unheard_rng`` (a re-draw,
     :func:`gesture_jax.synthetic.redraws`) takes those parts from its own draws; ``rng`` still
-    makes every draw, so the rest is the same.
+    makes every draw, so the rest is the same. ``style_rng`` likewise takes the per-utterance
+    style constants (amplitude factor, the other hand's weight, how far the gestures lead the
+    syllables, rest and lift angles): the speech does not reveal them either, but the plan oracle
+    and a plain re-draw keep them.
     """
     unheard = 0.0 if audible_only else 1.0
     t = np.arange(frames) / fps
+
+    def style(low: float, high: float) -> float:
+        own = rng.uniform(low, high)
+        return own if style_rng is None else style_rng.uniform(low, high)
 
     def unheard_sines(channels: int, fmin: float, fmax: float) -> np.ndarray:
         own = sines(rng, t, channels, fmin, fmax)
@@ -129,13 +137,13 @@ def draw_motion(
         values[:, columns[name, channel]] += series
 
     # per-utterance style
-    amp = rng.uniform(0.7, 1.2) * (0.75 + 0.5 * plan.arousal)
+    amp = style(0.7, 1.2) * (0.75 + 0.5 * plan.arousal)
     dominant = (
         "Left" if plan.f0_base > 148.0 else "Right"
     )  # audible: high voices gesture left-handed
-    weight = {side: 1.0 if side == dominant else rng.uniform(0.6, 0.9) for side, _ in _SIDES}
-    lead = rng.uniform(0.2, 0.4)
-    beat_lead = rng.uniform(0.05, 0.12)
+    weight = {side: 1.0 if side == dominant else style(0.6, 0.9) for side, _ in _SIDES}
+    lead = style(0.2, 0.4)
+    beat_lead = style(0.05, 0.12)
 
     # latent control signals at the motion frame times
     tau = 0.45
@@ -158,26 +166,20 @@ def draw_motion(
         w = weight[side] * amp
         gest = unheard * 0.4 * unheard_sines(4, 0.5, 1.5) * energy[:, None] * w
         sway = unheard * unheard_sines(2, 0.08, 0.3) * idle[:, None]
-        rest_down = rng.uniform(73.0, 77.0)
-        add(f"{side}Shoulder", "Zrotation", m * (rng.uniform(-1.0, 1.0) + 4.0 * w * lift))
+        rest_down = style(73.0, 77.0)
+        add(f"{side}Shoulder", "Zrotation", m * (style(-1.0, 1.0) + 4.0 * w * lift))
         add(
             f"{side}Arm",
             "Zrotation",
-            m
-            * (
-                -rest_down
-                + rng.uniform(22.0, 30.0) * w * lift
-                + 15.0 * gest[:, 0]
-                + 2.0 * sway[:, 0]
-            ),
+            m * (-rest_down + style(22.0, 30.0) * w * lift + 15.0 * gest[:, 0] + 2.0 * sway[:, 0]),
         )
         add(
             f"{side}Arm",
             "Yrotation",
             -m
             * (
-                rng.uniform(8.0, 12.0)
-                + rng.uniform(22.0, 30.0) * w * lift
+                style(8.0, 12.0)
+                + style(22.0, 30.0) * w * lift
                 + 15.0 * gest[:, 1]
                 + 2.0 * sway[:, 1]
             ),
@@ -188,19 +190,19 @@ def draw_motion(
             "Yrotation",
             -m
             * (
-                rng.uniform(15.0, 20.0)
-                + rng.uniform(40.0, 50.0) * w * lift
-                + rng.uniform(40.0, 50.0) * w * beats
+                style(15.0, 20.0)
+                + style(40.0, 50.0) * w * lift
+                + style(40.0, 50.0) * w * beats
                 + 15.0 * gest[:, 3]
             ),
         )
-        add(f"{side}ForeArm", "Xrotation", rng.uniform(-4.0, 4.0) + 5.0 * gest[:, 2])
+        add(f"{side}ForeArm", "Xrotation", style(-4.0, 4.0) + 5.0 * gest[:, 2])
         add(
             f"{side}Hand",
             "Zrotation",
-            m * (rng.uniform(-3.0, 3.0) + rng.uniform(20.0, 30.0) * w * flicks),
+            m * (style(-3.0, 3.0) + style(20.0, 30.0) * w * flicks),
         )
-        curl = rng.uniform(10.0, 25.0) - 10.0 * lift * w
+        curl = style(10.0, 25.0) - 10.0 * lift * w
         for finger, segments in _FINGERS:
             for i in range(1, len(segments)):
                 add(
@@ -215,11 +217,11 @@ def draw_motion(
         add(name, "Yrotation", share * (3.0 * spine[:, 1] * idle - 6.0 * twist * amp * lift))
         add(name, "Xrotation", share * (2.0 * spine[:, 2] + 4.0 * amp * lift))
     head = unheard * unheard_sines(3, 0.1, 0.5)
-    add("Neck", "Xrotation", rng.uniform(-3.0, 3.0) + 0.3 * rng.uniform(4.0, 8.0) * amp * nods)
+    add("Neck", "Xrotation", style(-3.0, 3.0) + 0.3 * style(4.0, 8.0) * amp * nods)
     add(
         "Head",
         "Xrotation",
-        rng.uniform(-3.0, 5.0) + rng.uniform(8.0, 16.0) * amp * nods + 2.0 * head[:, 0],
+        style(-3.0, 5.0) + style(8.0, 16.0) * amp * nods + 2.0 * head[:, 0],
     )
     add("Head", "Yrotation", 4.0 * head[:, 1])
     add("Head", "Zrotation", 2.0 * head[:, 2])

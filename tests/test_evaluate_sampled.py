@@ -52,7 +52,10 @@ def test_evaluate_scores_samples_beside_the_true_redraws(sampled_eval):
     # than the samples of a 12-epoch flow on two training files
     assert redraw["ape"] < part["mean"]["ape"]
     assert redraw["hellinger_speed_all"] < part["mean"]["hellinger_speed_all"]
-    assert "true re-draws" in (workdir / "eval" / "metrics.md").read_text()
+    # with the speaker's style redrawn too they share less with the truth: further from it
+    assert part["redraw_style"]["mean"]["ape"] > redraw["ape"]
+    table = (workdir / "eval" / "metrics.md").read_text()
+    assert "| true re-draws |" in table and "| true re-draws, style too |" in table
     again = evaluate.evaluate(workdir, **options)["sampled"]  # sample seed 0 both times
     np.testing.assert_equal(again["per_seed"], part["per_seed"])  # NaN equals NaN here
 

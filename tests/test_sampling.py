@@ -298,6 +298,24 @@ def test_redraws_keep_speech_plan_and_oracle_and_redraw_the_rest(tmp_path):
         np.testing.assert_array_equal(a.values, b.values)
 
 
+def test_style_redraws_also_redraw_the_speakers_constants():
+    """``redraws(style=True)``: the same speech, the same unheard draws as the plain re-draw k
+    (the root's sway, drawn from them alone, is equal), and new style constants: the re-draws'
+    postures (each channel's time mean) spread several times as much as the plain ones', whose
+    means differ only by the unheard noise's."""
+    from gesture_jax import synthetic
+
+    kw = dict(min_seconds=2.5, max_seconds=3.0)
+    audio, _, _, plain = synthetic.redraws(4, 0, 4, **kw)
+    audio_style, _, _, styled = synthetic.redraws(4, 0, 4, style=True, **kw)
+    np.testing.assert_array_equal(audio_style, audio)
+    for p, q in zip(plain, styled):
+        np.testing.assert_array_equal(q.values[:, :6], p.values[:, :6])
+        assert not np.allclose(q.values, p.values)
+    spread = lambda clips: np.std([c.values.mean(axis=0) for c in clips], axis=0).mean()
+    assert spread(styled) > 3 * spread(plain)
+
+
 def test_diversity_is_zero_for_a_deterministic_model_and_about_one_for_redraws():
     from gesture_jax import kinematics, metrics, synthetic
 
