@@ -60,6 +60,7 @@ ADDED_FIELDS = {
     "data.mfcc_coefficients": MFCC_COEFFICIENTS,
     "data.level_relative": False,
     "sampling.offsets": "std",
+    "sampling.temperature": 1.0,
 }
 
 
@@ -383,5 +384,6 @@ def validate(config: ml_collections.ConfigDict) -> None:
         need(s.previous >= 1, "sampling.previous", "must be at least 1 (the anchor frame)")
         need(s.patience >= 0, "sampling.patience", "must be non-negative (0 = off)")
         need(s.previous_noise >= 0, "sampling.previous_noise", "must be non-negative")
+        need(s.temperature > 0, "sampling.temperature", "must be positive")
         need(s.learning_rate > 0, "sampling.learning_rate", "must be positive")
         need(config.model == "proposed", "model", "the sampled model is a proposed-model variant")

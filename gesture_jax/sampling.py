@@ -70,6 +70,7 @@ class FlowModel(nn.Module):
     blocks: int
     encoder: models.SpeechEncoder
     offsets: str = "std"  # the flow's space: offsets per (frame, dim) std, or "pca"-whitened
+    temperature: float = 1.0  # the sampler's starting noise std (training's is 1)
 
     def setup(self):
         c, n = self.code_dim, self.chunk * self.code_dim
@@ -153,6 +154,7 @@ def flow_model(config: ml_collections.ConfigDict) -> FlowModel:
         blocks=int(s.blocks),
         encoder=models.speech_model(config, int(s.cond)),
         offsets=str(s.offsets),
+        temperature=float(s.temperature),
     )
 
 
@@ -215,9 +217,11 @@ def sample_chunk(
     """Chunk ``c`` of a sequence (the sampler's one step, offline and streamed): its frames'
     speech encodings (chunk, E), the previous codes (P, C) and their flags (P,) → its codes
     (chunk, C) and the next chunk's previous codes and flags. Starts from
-    ``normal(fold_in(key, c))``."""
+    ``temperature × normal(fold_in(key, c))``: below 1 the samples keep nearer the flow's
+    likelier paths (measured on the demo corpus: closer to the data's distribution and to the
+    speech, a little less varied; experiments/results/sampled_demo/temperature.md)."""
     L, P, C = model.chunk, model.previous, model.code_dim
-    x0 = jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond_c.dtype)
+    x0 = model.temperature * jax.random.normal(jax.random.fold_in(key, c), (1, L, C), cond_c.dtype)
     v = lambda x, tau: model.apply(
         variables, x, tau, cond_c[None], prev[None], valid[None], method="velocity"
     )

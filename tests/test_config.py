@@ -117,8 +117,9 @@ def _hash(resolved: dict) -> str:
 
 
 # Deliberate changes to the sampled variants since the frozen record, each measured on the demo
-# corpus (experiments/results/sampled_demo): whitened chunk offsets, 2 Euler steps, 150 epochs.
-SAMPLED_CHANGES = {"offsets": "pca", "steps": 2, "epochs": 150}
+# corpus (experiments/results/sampled_demo): whitened chunk offsets, 2 Euler steps, 150 epochs,
+# the starting noise at 0.8 of the flow's.
+SAMPLED_CHANGES = {"offsets": "pca", "steps": 2, "epochs": 150, "temperature": 0.8}
 CHANGED = {"proposed:sampled": SAMPLED_CHANGES, "proposed:sampled_paper": SAMPLED_CHANGES}
 
 

@@ -4,6 +4,7 @@ generator and the CLI."""
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import types
 
@@ -222,6 +223,34 @@ def test_same_sample_seed_same_motion_other_seeds_differ(sampled_run):
             assert not np.allclose(a[s, k], other[s, k])
             assert all(not np.allclose(a[s, k], a[s, j]) for j in range(k))
     assert not np.allclose(a[0], a[1])  # two trained seeds
+
+
+def test_the_temperature_scales_the_starting_noise(sampled_run):
+    """``sampling.temperature`` T: each chunk starts from T × the same normal draw, so T = 0
+    would be the flow's deterministic path from 0 and a smaller T gives samples closer together;
+    the variant's 0.8 is the default a run samples with."""
+    _, trained = sampled_run
+    rng = np.random.default_rng(0)
+    speech = rng.standard_normal((70, trained.feature_dim)).astype(np.float32)
+    silence = np.zeros(trained.feature_dim, np.float32)
+
+    def samples(temperature):
+        config = trained.config.copy_and_resolve_references()
+        config.sampling.temperature = temperature
+        run = dataclasses.replace(trained, config=config)
+        return generate.Predictor(run).positions(speech, silence, samples=4)[0]
+
+    spread = lambda x: np.mean([np.abs(x[i] - x[j]).mean() for i in range(4) for j in range(i)])
+    default = generate.Predictor(trained).positions(speech, silence, samples=4)[0]
+    assert trained.config.sampling.temperature == 0.8
+    np.testing.assert_array_equal(samples(0.8), default)
+    hot, cold = samples(1.0), samples(0.25)
+    assert not np.allclose(hot, default)
+    assert spread(cold) < 0.5 * spread(hot)
+    bad = config_lib.get_config("proposed", "sampled")
+    bad.sampling.temperature = 0.0
+    with pytest.raises(ConfigError, match="sampling.temperature"):
+        config_lib.validate(bad)
 
 
 def test_a_frame_depends_only_on_speech_up_to_its_chunks_look_ahead(sampled_run):

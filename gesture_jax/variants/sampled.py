@@ -24,6 +24,7 @@ def with_sampling(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     s.offsets = "pca"  # the flow's space: a chunk's offsets whitened as a whole (flow_training.py)
     s.previous_noise = 0.1  # std of the noise on the conditioning codes in training (std units)
     s.steps = 2  # Euler steps per chunk (1 = the conditional mean); chosen by sampled_demo
+    s.temperature = 0.8  # the starting noise's std (1 = the flow's N(0, I)); temperature.md
     s.epochs = 150  # the dev loss still falls at the speech stage's 80 (sampled_demo)
     s.patience = c.speech.patience  # 0 = off
     s.batch_size = c.speech.batch_size  # chunks per optimiser step
